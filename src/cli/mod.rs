@@ -1,0 +1,86 @@
+//! Command-line interface: one file per subcommand, each with its clap `Args`
+//! and a `run` that wires library calls together (errors via `anyhow`).
+
+pub mod bench;
+pub mod compare;
+pub mod demo;
+pub mod describe;
+pub mod feature;
+pub mod mesh;
+pub mod replay;
+pub mod serve;
+pub mod simulate;
+pub mod track;
+pub mod watch;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// organflow: surface motion of a soft organ from dynamic MRI masks.
+#[derive(Debug, Parser)]
+#[command(name = "organflow", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Geodesic shape feature of one mask (Laplace + correspondence lengths).
+    Feature(feature::Args),
+    /// Pure quad surface mesh of a mask.
+    Mesh(mesh::Args),
+    /// Track a quad mesh onto the next frame by control-point LDDMM.
+    Track(track::Args),
+    /// Per-vertex shape descriptors of a quad mesh.
+    Describe(describe::Args),
+    /// Write a simulated breathing sequence with its ground truth.
+    Simulate(simulate::Args),
+    /// Simulate a sequence in memory and stream it through the full pipeline.
+    Demo(demo::Args),
+    /// Run the pipeline over recorded frames.
+    Replay(replay::Args),
+    /// Run the pipeline on frames as they appear in a directory.
+    Watch(watch::Args),
+    /// Measure pipeline throughput and latency on a simulated sequence.
+    Bench(bench::Args),
+    /// Serve the MRD (ISMRMRD) streaming protocol.
+    Serve(serve::Args),
+    /// Compare subjects' runs (depth matrices, spherical maps).
+    Compare(compare::Args),
+}
+
+/// Runs one parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Feature(a) => feature::run(a),
+        Command::Mesh(a) => mesh::run(a),
+        Command::Track(a) => track::run(a),
+        Command::Describe(a) => describe::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Replay(a) => replay::run(a),
+        Command::Watch(a) => watch::run(a),
+        Command::Bench(a) => bench::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Compare(a) => compare::run(a),
+    }
+}
+
+/// Entry point of the binary: logging (`RUST_LOG`, default `info`) to stderr,
+/// then the command; errors are printed with their causes, exit code 1.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! describe (placeholder until its issue lands).

@@ -1,0 +1,1 @@
+//! geodesic (placeholder until its issue lands).

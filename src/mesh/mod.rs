@@ -1,0 +1,221 @@
+//! Surface meshes: the dense triangle surface of a mask (marching cubes) and the
+//! quasi-regular pure quad mesh M_t whose connectivity is fixed for a sequence.
+
+use crate::Vec3;
+use std::sync::Arc;
+
+/// Errors of mesh construction, remeshing and mesh I/O.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    /// The connectivity is not usable (index out of range, repeated vertex, ...).
+    #[error("invalid mesh connectivity: {0}")]
+    Topology(String),
+    /// Positions and connectivity disagree.
+    #[error("mesh has {got} positions but its connectivity has {expected} vertices")]
+    VertexCount {
+        /// Vertices the connectivity expects.
+        expected: usize,
+        /// Positions given.
+        got: usize,
+    },
+    /// A position is NaN or infinite.
+    #[error("vertex {0} has a non-finite position")]
+    NonFinite(usize),
+    /// Remeshing or surface extraction could not proceed.
+    #[error("{0}")]
+    Surface(String),
+    /// Reading or writing a mesh file failed.
+    #[error("{path}: {reason}")]
+    File {
+        /// File concerned.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
+/// A triangle surface in world mm; triangles are counter-clockwise seen from
+/// outside (normals point out of the organ).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TriMesh {
+    /// Vertex positions.
+    pub positions: Vec<Vec3>,
+    /// Vertex indices of each triangle.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// Area of each triangle (mm^2).
+    pub fn triangle_areas(&self) -> Vec<f64> {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| self.positions[i as usize]);
+                0.5 * (b - a).cross(&(c - a)).norm()
+            })
+            .collect()
+    }
+}
+
+/// Fixed connectivity of a pure quad mesh (the cubical complex K of the paper):
+/// computed once, shared by every frame's mesh.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuadTopology {
+    n_vertices: usize,
+    quads: Vec<[u32; 4]>,
+    neighbour_offsets: Vec<usize>,
+    neighbours: Vec<u32>,
+    face_offsets: Vec<usize>,
+    vertex_faces: Vec<u32>,
+}
+
+impl QuadTopology {
+    /// Builds the adjacency of `quads` (each counter-clockwise seen from outside)
+    /// over `n_vertices` vertices.
+    pub fn new(n_vertices: usize, quads: Vec<[u32; 4]>) -> Result<Self, MeshError> {
+        let mut nbr: Vec<Vec<u32>> = vec![Vec::new(); n_vertices];
+        let mut faces: Vec<Vec<u32>> = vec![Vec::new(); n_vertices];
+        for (f, q) in quads.iter().enumerate() {
+            for c in 0..4 {
+                let (a, b) = (q[c], q[(c + 1) % 4]);
+                if a as usize >= n_vertices {
+                    return Err(MeshError::Topology(format!("face {f} uses vertex {a}, mesh has {n_vertices}")));
+                }
+                if q.iter().filter(|&&v| v == a).count() > 1 {
+                    return Err(MeshError::Topology(format!("face {f} repeats vertex {a}")));
+                }
+                faces[a as usize].push(f as u32);
+                for (x, y) in [(a, b), (b, a)] {
+                    if !nbr[x as usize].contains(&y) {
+                        nbr[x as usize].push(y);
+                    }
+                }
+            }
+        }
+        let csr = |lists: Vec<Vec<u32>>| {
+            let mut offsets = Vec::with_capacity(lists.len() + 1);
+            offsets.push(0);
+            let mut flat = Vec::new();
+            for l in lists {
+                flat.extend(l);
+                offsets.push(flat.len());
+            }
+            (offsets, flat)
+        };
+        let (neighbour_offsets, neighbours) = csr(nbr);
+        let (face_offsets, vertex_faces) = csr(faces);
+        Ok(QuadTopology { n_vertices, quads, neighbour_offsets, neighbours, face_offsets, vertex_faces })
+    }
+
+    /// Number of vertices.
+    pub fn n_vertices(&self) -> usize {
+        self.n_vertices
+    }
+
+    /// The quads, each counter-clockwise seen from outside.
+    pub fn quads(&self) -> &[[u32; 4]] {
+        &self.quads
+    }
+
+    /// Edge neighbours of vertex `v` (4 for a regular vertex).
+    pub fn neighbours(&self, v: usize) -> &[u32] {
+        &self.neighbours[self.neighbour_offsets[v]..self.neighbour_offsets[v + 1]]
+    }
+
+    /// Faces incident to vertex `v`.
+    pub fn faces_of(&self, v: usize) -> &[u32] {
+        &self.vertex_faces[self.face_offsets[v]..self.face_offsets[v + 1]]
+    }
+
+    /// Each undirected edge once, as (low, high) vertex indices.
+    pub fn edges(&self) -> Vec<[u32; 2]> {
+        (0..self.n_vertices)
+            .flat_map(|v| self.neighbours(v).iter().filter(move |&&w| w as usize > v).map(move |&w| [v as u32, w]))
+            .collect()
+    }
+
+    /// Euler characteristic V - E + F.
+    pub fn euler(&self) -> i64 {
+        self.n_vertices as i64 - self.edges().len() as i64 + self.quads.len() as i64
+    }
+}
+
+/// A pure quad mesh: shared fixed connectivity plus this frame's positions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuadMesh {
+    topology: Arc<QuadTopology>,
+    /// Vertex positions in world mm (length = topology vertex count).
+    pub positions: Vec<Vec3>,
+}
+
+impl QuadMesh {
+    /// A mesh on `topology`; checks the vertex count and that positions are finite.
+    pub fn new(topology: Arc<QuadTopology>, positions: Vec<Vec3>) -> Result<Self, MeshError> {
+        if positions.len() != topology.n_vertices() {
+            return Err(MeshError::VertexCount { expected: topology.n_vertices(), got: positions.len() });
+        }
+        if let Some(i) = positions.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+            return Err(MeshError::NonFinite(i));
+        }
+        Ok(QuadMesh { topology, positions })
+    }
+
+    /// The shared connectivity.
+    pub fn topology(&self) -> &Arc<QuadTopology> {
+        &self.topology
+    }
+
+    /// Same connectivity, new positions (the next frame's M_t).
+    pub fn with_positions(&self, positions: Vec<Vec3>) -> Result<Self, MeshError> {
+        QuadMesh::new(self.topology.clone(), positions)
+    }
+
+    /// Splits each quad along its shorter diagonal (orientation kept).
+    pub fn triangulate(&self) -> TriMesh {
+        let p = &self.positions;
+        let mut triangles = Vec::with_capacity(2 * self.topology.quads.len());
+        for &[a, b, c, d] in &self.topology.quads {
+            let d02 = (p[a as usize] - p[c as usize]).norm_squared();
+            let d13 = (p[b as usize] - p[d as usize]).norm_squared();
+            if d02 <= d13 {
+                triangles.push([a, b, c]);
+                triangles.push([a, c, d]);
+            } else {
+                triangles.push([a, b, d]);
+                triangles.push([b, c, d]);
+            }
+        }
+        TriMesh { positions: p.clone(), triangles }
+    }
+}
+
+/// Per-vertex data tied to a quad topology (a "feature map" when T = f64).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VertexMap<T> {
+    topology: Arc<QuadTopology>,
+    /// One value per vertex, in vertex order.
+    pub values: Vec<T>,
+}
+
+impl<T> VertexMap<T> {
+    /// Ties `values` to `topology`; the length must equal its vertex count.
+    pub fn new(topology: Arc<QuadTopology>, values: Vec<T>) -> Result<Self, MeshError> {
+        if values.len() != topology.n_vertices() {
+            return Err(MeshError::VertexCount { expected: topology.n_vertices(), got: values.len() });
+        }
+        Ok(VertexMap { topology, values })
+    }
+
+    /// The connectivity these values belong to.
+    pub fn topology(&self) -> &Arc<QuadTopology> {
+        &self.topology
+    }
+}
+
+impl<T: Clone> VertexMap<T> {
+    /// A map with every vertex set to `value`.
+    pub fn filled(topology: Arc<QuadTopology>, value: T) -> Self {
+        let values = vec![value; topology.n_vertices()];
+        VertexMap { topology, values }
+    }
+}

@@ -1,0 +1,1 @@
+//! simulate (placeholder until its issue lands).

@@ -1,0 +1,1 @@
+//! track (placeholder until its issue lands).

@@ -1,0 +1,102 @@
+//! Voxel grids in world millimetres: the grid geometry (shape + affine), typed
+//! volumes on it, NIfTI I/O, mask cleanup, morphology and PCA.
+
+pub mod nifti_io;
+
+use crate::Vec3;
+use nalgebra::Matrix4;
+use ndarray::Array3;
+
+pub use nifti_io::{read_image, write_volume, Image, NiftiError, VoxelType};
+
+/// Geometry of a voxel grid: its shape and the voxel-index -> world (mm) affine.
+///
+/// Voxel (i, j, k) has its centre at `affine * (i, j, k, 1)`, as in NIfTI.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    /// Number of voxels along i, j, k.
+    pub dims: [usize; 3],
+    /// Voxel index -> world millimetres (homogeneous 4x4, last row 0 0 0 1).
+    pub affine: Matrix4<f64>,
+}
+
+impl Grid {
+    /// An axis-aligned grid with the given spacing whose voxel (0,0,0) is at `origin`.
+    pub fn axis_aligned(dims: [usize; 3], spacing: [f64; 3], origin: Vec3) -> Self {
+        let mut affine = Matrix4::identity();
+        for a in 0..3 {
+            affine[(a, a)] = spacing[a];
+            affine[(a, 3)] = origin[a];
+        }
+        Grid { dims, affine }
+    }
+
+    /// Total number of voxels.
+    pub fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    /// True when the grid holds no voxel.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Voxel spacing in mm along each index axis (norms of the affine columns).
+    pub fn spacing(&self) -> [f64; 3] {
+        let c = |a: usize| {
+            (self.affine[(0, a)].powi(2) + self.affine[(1, a)].powi(2) + self.affine[(2, a)].powi(2))
+                .sqrt()
+        };
+        [c(0), c(1), c(2)]
+    }
+
+    /// World position (mm) of a continuous voxel index.
+    pub fn to_world(&self, ijk: Vec3) -> Vec3 {
+        let h = self.affine * nalgebra::Vector4::new(ijk.x, ijk.y, ijk.z, 1.0);
+        Vec3::new(h.x, h.y, h.z)
+    }
+
+    /// Continuous voxel index of a world position; `None` if the affine is singular.
+    pub fn to_index(&self, world: Vec3) -> Option<Vec3> {
+        let inv = self.affine.try_inverse()?;
+        let h = inv * nalgebra::Vector4::new(world.x, world.y, world.z, 1.0);
+        Some(Vec3::new(h.x, h.y, h.z))
+    }
+
+    /// Volume of one voxel in mm^3 (absolute determinant of the linear part).
+    pub fn voxel_volume_mm3(&self) -> f64 {
+        self.affine.fixed_view::<3, 3>(0, 0).determinant().abs()
+    }
+}
+
+/// A scalar field on a [`Grid`]; `data[[i, j, k]]` is voxel (i, j, k).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Volume<T> {
+    /// Geometry of the samples.
+    pub grid: Grid,
+    /// Samples, shape `grid.dims`.
+    pub data: Array3<T>,
+}
+
+impl<T: Clone> Volume<T> {
+    /// A volume filled with `value`.
+    pub fn filled(grid: Grid, value: T) -> Self {
+        let data = Array3::from_elem((grid.dims[0], grid.dims[1], grid.dims[2]), value);
+        Volume { grid, data }
+    }
+}
+
+/// A binary organ mask: 1 inside, 0 outside.
+pub type Mask = Volume<u8>;
+
+impl Mask {
+    /// Number of voxels set.
+    pub fn count(&self) -> usize {
+        self.data.iter().filter(|&&v| v != 0).count()
+    }
+
+    /// Organ volume in millilitres (voxel count x voxel volume).
+    pub fn volume_ml(&self) -> f64 {
+        self.count() as f64 * self.grid.voxel_volume_mm3() / 1000.0
+    }
+}

@@ -1,0 +1,391 @@
+//! NIfTI-1 reading and writing (`.nii`, `.nii.gz`).
+//!
+//! The header is parsed by the `nifti` crate; the voxel data are decoded here so
+//! that every size is validated against the header *before* anything is allocated.
+
+use super::{Grid, Volume};
+use crate::Vec3;
+use flate2::read::MultiGzDecoder;
+use nalgebra::{Matrix4, Quaternion, UnitQuaternion};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+/// Largest voxel count accepted from a header (2^31).
+pub const MAX_VOXELS: u64 = 1 << 31;
+
+/// Errors of NIfTI I/O; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum NiftiError {
+    /// The file could not be opened or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// File concerned.
+        path: PathBuf,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The file is not a valid NIfTI-1 image.
+    #[error("{path}: {reason}")]
+    Invalid {
+        /// File concerned.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// On-disk voxel type of an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VoxelType {
+    /// unsigned 8-bit
+    U8,
+    /// signed 8-bit
+    I8,
+    /// unsigned 16-bit
+    U16,
+    /// signed 16-bit
+    I16,
+    /// unsigned 32-bit
+    U32,
+    /// signed 32-bit
+    I32,
+    /// 32-bit float
+    F32,
+    /// 64-bit float
+    F64,
+}
+
+impl VoxelType {
+    fn from_code(code: i16) -> Option<Self> {
+        Some(match code {
+            2 => VoxelType::U8,
+            256 => VoxelType::I8,
+            512 => VoxelType::U16,
+            4 => VoxelType::I16,
+            768 => VoxelType::U32,
+            8 => VoxelType::I32,
+            16 => VoxelType::F32,
+            64 => VoxelType::F64,
+            _ => return None,
+        })
+    }
+
+    fn code(self) -> i16 {
+        match self {
+            VoxelType::U8 => 2,
+            VoxelType::I8 => 256,
+            VoxelType::U16 => 512,
+            VoxelType::I16 => 4,
+            VoxelType::U32 => 768,
+            VoxelType::I32 => 8,
+            VoxelType::F32 => 16,
+            VoxelType::F64 => 64,
+        }
+    }
+
+    /// Bytes per voxel.
+    pub fn size(self) -> usize {
+        match self {
+            VoxelType::U8 | VoxelType::I8 => 1,
+            VoxelType::U16 | VoxelType::I16 => 2,
+            VoxelType::U32 | VoxelType::I32 | VoxelType::F32 => 4,
+            VoxelType::F64 => 8,
+        }
+    }
+
+    /// True for floating-point types (masks are thresholded at 0.5 rather than != 0).
+    pub fn is_float(self) -> bool {
+        matches!(self, VoxelType::F32 | VoxelType::F64)
+    }
+}
+
+/// A scalar image as read from disk, with scl_slope/scl_inter applied.
+#[derive(Debug, Clone)]
+pub struct Image {
+    /// Samples (first volume of a 4D file) as f64.
+    pub volume: Volume<f64>,
+    /// On-disk voxel type.
+    pub voxel_type: VoxelType,
+    /// Number of volumes in the file (dim[4]); only the first is read.
+    pub volumes_in_file: usize,
+}
+
+fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
+    NiftiError::Invalid { path: path.to_path_buf(), reason: reason.into() }
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> NiftiError {
+    NiftiError::Io { path: path.to_path_buf(), source }
+}
+
+fn is_gz(path: &Path) -> bool {
+    path.extension().is_some_and(|e| e.eq_ignore_ascii_case("gz"))
+}
+
+/// Reads the first 3D volume of a NIfTI-1 file (gzip detected from the magic bytes).
+pub fn read_image(path: &Path) -> Result<Image, NiftiError> {
+    let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
+    read_image_bytes(path, &bytes)
+}
+
+/// As [`read_image`], from the file's bytes; `path` only names the source in errors.
+pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> {
+    let gz = bytes.len() >= 2 && bytes[0] == 0x1f && bytes[1] == 0x8b;
+    if is_gz(path) && !gz {
+        return Err(invalid(path, "named .gz but not gzip-compressed"));
+    }
+    if gz {
+        let mut dec = MultiGzDecoder::new(bytes);
+        let mut head = vec![0u8; 352];
+        dec.read_exact(&mut head)
+            .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
+        let layout = parse_header(path, &head)?;
+        let mut data = Vec::new();
+        // Read at most what the header declares (+1 byte to detect nothing, bounded).
+        dec.take(layout.data_end().saturating_sub(352))
+            .read_to_end(&mut data)
+            .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
+        head.extend_from_slice(&data);
+        decode(path, &head, layout)
+    } else {
+        let layout = parse_header(path, bytes)?;
+        decode(path, bytes, layout)
+    }
+}
+
+struct Layout {
+    header: nifti::NiftiHeader,
+    dims: [usize; 3],
+    volumes: usize,
+    voxel_type: VoxelType,
+    offset: u64,
+}
+
+impl Layout {
+    fn n3(&self) -> u64 {
+        self.dims.iter().map(|&d| d as u64).product()
+    }
+    fn data_end(&self) -> u64 {
+        self.offset + self.n3() * self.voxel_type.size() as u64
+    }
+}
+
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
+    if bytes.len() < 348 {
+        return Err(invalid(path, format!("truncated header ({} bytes, need 348)", bytes.len())));
+    }
+    let header = nifti::NiftiHeader::from_reader(&bytes[..348])
+        .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
+    let nd = header.dim[0] as usize;
+    if !(1..=7).contains(&nd) {
+        return Err(invalid(path, format!("dim[0] = {} is not in 1..7", header.dim[0])));
+    }
+    let mut dims = [1usize; 3];
+    for (a, d) in dims.iter_mut().enumerate().take(nd.min(3)) {
+        *d = header.dim[a + 1] as usize;
+        if *d == 0 {
+            return Err(invalid(path, format!("dim[{}] is 0", a + 1)));
+        }
+    }
+    let mut volumes = 1usize;
+    for a in 4..=nd {
+        volumes = volumes.saturating_mul((header.dim[a] as usize).max(1));
+    }
+    let n: u64 = dims.iter().map(|&d| d as u64).product::<u64>() * volumes as u64;
+    if n > MAX_VOXELS {
+        return Err(invalid(path, format!("declares {n} voxels, over the limit of 2^31")));
+    }
+    let voxel_type = VoxelType::from_code(header.datatype).ok_or_else(|| {
+        invalid(path, format!("unsupported datatype code {} (need an integer or real scalar type)", header.datatype))
+    })?;
+    let offset = if header.vox_offset.is_finite() && header.vox_offset >= 348.0 {
+        header.vox_offset as u64
+    } else {
+        352
+    };
+    Ok(Layout { header, dims, volumes, voxel_type, offset })
+}
+
+fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError> {
+    if (bytes.len() as u64) < layout.data_end() {
+        return Err(invalid(
+            path,
+            format!(
+                "data size does not match the header: need {} bytes of voxels from offset {}, file has {}",
+                layout.n3() * layout.voxel_type.size() as u64,
+                layout.offset,
+                bytes.len()
+            ),
+        ));
+    }
+    let h = &layout.header;
+    let little = h.endianness == nifti::Endianness::Little;
+    let raw = &bytes[layout.offset as usize..layout.data_end() as usize];
+    let (slope, inter) = if h.scl_slope.is_finite() && h.scl_slope != 0.0 {
+        (h.scl_slope as f64, if h.scl_inter.is_finite() { h.scl_inter as f64 } else { 0.0 })
+    } else {
+        (1.0, 0.0)
+    };
+    let size = layout.voxel_type.size();
+    let mut values = Vec::with_capacity(layout.n3() as usize);
+    for chunk in raw.chunks_exact(size) {
+        let mut b = [0u8; 8];
+        b[..size].copy_from_slice(chunk);
+        if !little {
+            b[..size].reverse();
+        }
+        let v = match layout.voxel_type {
+            VoxelType::U8 => b[0] as f64,
+            VoxelType::I8 => b[0] as i8 as f64,
+            VoxelType::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
+            VoxelType::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
+            VoxelType::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            VoxelType::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            VoxelType::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            VoxelType::F64 => f64::from_le_bytes(b),
+        };
+        values.push(v * slope + inter);
+    }
+    let [nx, ny, nz] = layout.dims;
+    // NIfTI stores x fastest: that is Fortran order for an [i, j, k] array.
+    let data = ndarray::Array3::from_shape_vec(ndarray::ShapeBuilder::f((nx, ny, nz)), values)
+        .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
+    let affine = header_affine(path, h)?;
+    Ok(Image {
+        volume: Volume { grid: Grid { dims: layout.dims, affine }, data },
+        voxel_type: layout.voxel_type,
+        volumes_in_file: layout.volumes,
+    })
+}
+
+/// Voxel -> world affine: sform if set, else qform, else pixdim scaling.
+fn header_affine(path: &Path, h: &nifti::NiftiHeader) -> Result<Matrix4<f64>, NiftiError> {
+    let pix = |a: usize| {
+        let p = h.pixdim[a] as f64;
+        if p.is_finite() && p > 0.0 { p } else { 1.0 }
+    };
+    let m = if h.sform_code > 0 {
+        let r = [h.srow_x, h.srow_y, h.srow_z];
+        let mut m = Matrix4::identity();
+        for (i, row) in r.iter().enumerate() {
+            for j in 0..4 {
+                m[(i, j)] = row[j] as f64;
+            }
+        }
+        m
+    } else if h.qform_code > 0 {
+        let (b, c, d) = (h.quatern_b as f64, h.quatern_c as f64, h.quatern_d as f64);
+        let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+        let rot = UnitQuaternion::from_quaternion(Quaternion::new(a, b, c, d)).to_rotation_matrix();
+        let qfac = if h.pixdim[0] < 0.0 { -1.0 } else { 1.0 };
+        let mut m = Matrix4::identity();
+        let scale = [pix(1), pix(2), pix(3) * qfac];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[(i, j)] = rot[(i, j)] * scale[j];
+            }
+        }
+        m[(0, 3)] = h.quatern_x as f64;
+        m[(1, 3)] = h.quatern_y as f64;
+        m[(2, 3)] = h.quatern_z as f64;
+        m
+    } else {
+        let mut m = Matrix4::identity();
+        for a in 0..3 {
+            m[(a, a)] = pix(a + 1);
+        }
+        m
+    };
+    if m.iter().any(|v| !v.is_finite()) || m.fixed_view::<3, 3>(0, 0).determinant().abs() < 1e-12 {
+        return Err(invalid(path, "the voxel-to-world affine is singular or not finite"));
+    }
+    Ok(m)
+}
+
+/// Scalars that can be written as NIfTI voxels.
+pub trait NiftiScalar: Copy {
+    /// On-disk type.
+    const TYPE: VoxelType;
+    /// Little-endian bytes of the value.
+    fn write_le(self, out: &mut Vec<u8>);
+}
+
+macro_rules! nifti_scalar {
+    ($t:ty, $v:expr) => {
+        impl NiftiScalar for $t {
+            const TYPE: VoxelType = $v;
+            fn write_le(self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+        }
+    };
+}
+nifti_scalar!(u8, VoxelType::U8);
+nifti_scalar!(i16, VoxelType::I16);
+nifti_scalar!(f32, VoxelType::F32);
+nifti_scalar!(f64, VoxelType::F64);
+
+/// Writes a volume as a single-file NIfTI-1 (`.nii`, or gzip-compressed when the
+/// name ends in `.gz`), with the grid affine as both sform and pixdim.
+pub fn write_volume<T: NiftiScalar>(path: &Path, volume: &Volume<T>) -> Result<(), NiftiError> {
+    let bytes = encode_volume(volume);
+    let file = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
+    let mut w = std::io::BufWriter::new(file);
+    if is_gz(path) {
+        let mut enc = flate2::write::GzEncoder::new(w, flate2::Compression::fast());
+        enc.write_all(&bytes).map_err(|e| io_err(path, e))?;
+        enc.finish().map_err(|e| io_err(path, e))?.flush().map_err(|e| io_err(path, e))?;
+    } else {
+        w.write_all(&bytes).map_err(|e| io_err(path, e))?;
+        w.flush().map_err(|e| io_err(path, e))?;
+    }
+    Ok(())
+}
+
+/// The bytes of an uncompressed single-file NIfTI-1 image of `volume`.
+pub fn encode_volume<T: NiftiScalar>(volume: &Volume<T>) -> Vec<u8> {
+    let g = &volume.grid;
+    let sp = g.spacing();
+    let mut h = vec![0u8; 352];
+    let put_i16 = |h: &mut Vec<u8>, at: usize, v: i16| h[at..at + 2].copy_from_slice(&v.to_le_bytes());
+    let put_f32 = |h: &mut Vec<u8>, at: usize, v: f32| h[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    h[0..4].copy_from_slice(&348i32.to_le_bytes());
+    put_i16(&mut h, 40, 3);
+    for a in 0..3 {
+        put_i16(&mut h, 42 + 2 * a, g.dims[a] as i16);
+    }
+    for a in 3..7 {
+        put_i16(&mut h, 42 + 2 * a, 1);
+    }
+    put_i16(&mut h, 70, T::TYPE.code());
+    put_i16(&mut h, 72, (T::TYPE.size() * 8) as i16);
+    put_f32(&mut h, 76, 1.0); // pixdim[0] = qfac
+    for a in 0..3 {
+        put_f32(&mut h, 80 + 4 * a, sp[a] as f32);
+    }
+    put_f32(&mut h, 108, 352.0); // vox_offset
+    put_f32(&mut h, 112, 1.0); // scl_slope
+    h[123] = 2; // xyzt_units: mm
+    put_i16(&mut h, 254, 2); // sform_code: aligned
+    for r in 0..3 {
+        for c in 0..4 {
+            put_f32(&mut h, 280 + 16 * r + 4 * c, g.affine[(r, c)] as f32);
+        }
+    }
+    h[344..348].copy_from_slice(b"n+1\0");
+    h.reserve(g.len() * T::TYPE.size());
+    // x fastest on disk.
+    for k in 0..g.dims[2] {
+        for j in 0..g.dims[1] {
+            for i in 0..g.dims[0] {
+                volume.data[[i, j, k]].write_le(&mut h);
+            }
+        }
+    }
+    h
+}
+
+/// World position of the centre of voxel `ijk` (helper for tests and callers).
+pub fn voxel_centre(grid: &Grid, ijk: [usize; 3]) -> Vec3 {
+    grid.to_world(Vec3::new(ijk[0] as f64, ijk[1] as f64, ijk[2] as f64))
+}
