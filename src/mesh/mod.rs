@@ -79,7 +79,9 @@ impl QuadTopology {
             for c in 0..4 {
                 let (a, b) = (q[c], q[(c + 1) % 4]);
                 if a as usize >= n_vertices {
-                    return Err(MeshError::Topology(format!("face {f} uses vertex {a}, mesh has {n_vertices}")));
+                    return Err(MeshError::Topology(format!(
+                        "face {f} uses vertex {a}, mesh has {n_vertices}"
+                    )));
                 }
                 if q.iter().filter(|&&v| v == a).count() > 1 {
                     return Err(MeshError::Topology(format!("face {f} repeats vertex {a}")));
@@ -104,7 +106,14 @@ impl QuadTopology {
         };
         let (neighbour_offsets, neighbours) = csr(nbr);
         let (face_offsets, vertex_faces) = csr(faces);
-        Ok(QuadTopology { n_vertices, quads, neighbour_offsets, neighbours, face_offsets, vertex_faces })
+        Ok(QuadTopology {
+            n_vertices,
+            quads,
+            neighbour_offsets,
+            neighbours,
+            face_offsets,
+            vertex_faces,
+        })
     }
 
     /// Number of vertices.
@@ -130,7 +139,12 @@ impl QuadTopology {
     /// Each undirected edge once, as (low, high) vertex indices.
     pub fn edges(&self) -> Vec<[u32; 2]> {
         (0..self.n_vertices)
-            .flat_map(|v| self.neighbours(v).iter().filter(move |&&w| w as usize > v).map(move |&w| [v as u32, w]))
+            .flat_map(|v| {
+                self.neighbours(v)
+                    .iter()
+                    .filter(move |&&w| w as usize > v)
+                    .map(move |&w| [v as u32, w])
+            })
             .collect()
     }
 
@@ -152,12 +166,21 @@ impl QuadMesh {
     /// A mesh on `topology`; checks the vertex count and that positions are finite.
     pub fn new(topology: Arc<QuadTopology>, positions: Vec<Vec3>) -> Result<Self, MeshError> {
         if positions.len() != topology.n_vertices() {
-            return Err(MeshError::VertexCount { expected: topology.n_vertices(), got: positions.len() });
+            return Err(MeshError::VertexCount {
+                expected: topology.n_vertices(),
+                got: positions.len(),
+            });
         }
-        if let Some(i) = positions.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+        if let Some(i) = positions
+            .iter()
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
             return Err(MeshError::NonFinite(i));
         }
-        Ok(QuadMesh { topology, positions })
+        Ok(QuadMesh {
+            topology,
+            positions,
+        })
     }
 
     /// The shared connectivity.
@@ -185,7 +208,10 @@ impl QuadMesh {
                 triangles.push([b, c, d]);
             }
         }
-        TriMesh { positions: p.clone(), triangles }
+        TriMesh {
+            positions: p.clone(),
+            triangles,
+        }
     }
 }
 
@@ -201,7 +227,10 @@ impl<T> VertexMap<T> {
     /// Ties `values` to `topology`; the length must equal its vertex count.
     pub fn new(topology: Arc<QuadTopology>, values: Vec<T>) -> Result<Self, MeshError> {
         if values.len() != topology.n_vertices() {
-            return Err(MeshError::VertexCount { expected: topology.n_vertices(), got: values.len() });
+            return Err(MeshError::VertexCount {
+                expected: topology.n_vertices(),
+                got: values.len(),
+            });
         }
         Ok(VertexMap { topology, values })
     }
@@ -217,5 +246,104 @@ impl<T: Clone> VertexMap<T> {
     pub fn filled(topology: Arc<QuadTopology>, value: T) -> Self {
         let values = vec![value; topology.n_vertices()];
         VertexMap { topology, values }
+    }
+}
+
+/// A quad-meshed sphere of radius `radius` about `centre`: an `n x n` grid on
+/// each face of a cube, mapped onto the sphere by the equal-angle map.
+/// 6 n^2 + 2 vertices; only the 8 cube corners have valence 3. A test and
+/// initialisation helper with known geometry.
+pub fn cube_sphere(n: usize, radius: f64, centre: Vec3) -> QuadMesh {
+    let n = n.max(1);
+    let mut index = std::collections::HashMap::new();
+    let mut positions = Vec::new();
+    let mut quads = Vec::with_capacity(6 * n * n);
+    // Each cube face: normal axis, sign; (u, v) axes chosen so u x v = outward normal.
+    let faces: [(usize, f64, usize, usize); 6] = [
+        (0, 1.0, 1, 2),
+        (0, -1.0, 2, 1),
+        (1, 1.0, 2, 0),
+        (1, -1.0, 0, 2),
+        (2, 1.0, 0, 1),
+        (2, -1.0, 1, 0),
+    ];
+    let mut vertex = |p: [i64; 3], positions: &mut Vec<Vec3>| -> u32 {
+        *index.entry(p).or_insert_with(|| {
+            let t =
+                |c: i64| (std::f64::consts::FRAC_PI_4 * (2.0 * c as f64 / n as f64 - 1.0)).tan();
+            let d = Vec3::new(t(p[0]), t(p[1]), t(p[2])).normalize();
+            positions.push(centre + radius * d);
+            (positions.len() - 1) as u32
+        })
+    };
+    let n_i = n as i64;
+    for &(axis, sign, u, v) in &faces {
+        let fixed = if sign > 0.0 { n_i } else { 0 };
+        for a in 0..n_i {
+            for b in 0..n_i {
+                let mut corner = |da: i64, db: i64, positions: &mut Vec<Vec3>| {
+                    let mut p = [0i64; 3];
+                    p[axis] = fixed;
+                    p[u] = a + da;
+                    p[v] = b + db;
+                    vertex(p, positions)
+                };
+                let q = [
+                    corner(0, 0, &mut positions),
+                    corner(1, 0, &mut positions),
+                    corner(1, 1, &mut positions),
+                    corner(0, 1, &mut positions),
+                ];
+                quads.push(q);
+            }
+        }
+    }
+    let topology = Arc::new(
+        QuadTopology::new(positions.len(), quads).expect("cube-sphere connectivity is valid"),
+    );
+    QuadMesh {
+        topology,
+        positions,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cube_sphere_is_closed_outward_and_genus_zero() {
+        let m = cube_sphere(7, 30.0, Vec3::new(1.0, 2.0, 3.0));
+        assert_eq!(m.positions.len(), 6 * 49 + 2);
+        assert_eq!(m.topology().euler(), 2);
+        // Each edge in exactly two faces with opposite directions: closed, oriented.
+        let mut directed = std::collections::HashSet::new();
+        for q in m.topology().quads() {
+            for c in 0..4 {
+                assert!(
+                    directed.insert((q[c], q[(c + 1) % 4])),
+                    "edge used twice in one direction"
+                );
+            }
+        }
+        for &(a, b) in &directed {
+            assert!(directed.contains(&(b, a)), "boundary edge");
+        }
+        // Outward: signed volume of the triangulated surface is positive, close to 4/3 pi r^3.
+        let t = m.triangulate();
+        let vol: f64 = t
+            .triangles
+            .iter()
+            .map(|tr| {
+                let [a, b, c] = tr.map(|i| t.positions[i as usize] - Vec3::new(1.0, 2.0, 3.0));
+                a.dot(&b.cross(&c)) / 6.0
+            })
+            .sum();
+        let exact = 4.0 / 3.0 * std::f64::consts::PI * 27000.0;
+        assert!(vol > 0.97 * exact && vol < exact, "volume {vol} vs {exact}");
+        let valence3 = (0..m.positions.len())
+            .filter(|&v| m.topology().neighbours(v).len() == 3)
+            .count();
+        assert_eq!(valence3, 8);
     }
 }

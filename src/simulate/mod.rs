@@ -1,1 +1,3 @@
-//! simulate (placeholder until its issue lands).
+//! Simulated organ masks and breathing sequences with known ground truth.
+
+pub mod shapes;

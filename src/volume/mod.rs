@@ -44,8 +44,10 @@ impl Grid {
     /// Voxel spacing in mm along each index axis (norms of the affine columns).
     pub fn spacing(&self) -> [f64; 3] {
         let c = |a: usize| {
-            (self.affine[(0, a)].powi(2) + self.affine[(1, a)].powi(2) + self.affine[(2, a)].powi(2))
-                .sqrt()
+            (self.affine[(0, a)].powi(2)
+                + self.affine[(1, a)].powi(2)
+                + self.affine[(2, a)].powi(2))
+            .sqrt()
         };
         [c(0), c(1), c(2)]
     }

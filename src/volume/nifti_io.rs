@@ -111,15 +111,22 @@ pub struct Image {
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
-    NiftiError::Invalid { path: path.to_path_buf(), reason: reason.into() }
+    NiftiError::Invalid {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> NiftiError {
-    NiftiError::Io { path: path.to_path_buf(), source }
+    NiftiError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn is_gz(path: &Path) -> bool {
-    path.extension().is_some_and(|e| e.eq_ignore_ascii_case("gz"))
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("gz"))
 }
 
 /// Reads the first 3D volume of a NIfTI-1 file (gzip detected from the magic bytes).
@@ -172,13 +179,19 @@ impl Layout {
 
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     if bytes.len() < 348 {
-        return Err(invalid(path, format!("truncated header ({} bytes, need 348)", bytes.len())));
+        return Err(invalid(
+            path,
+            format!("truncated header ({} bytes, need 348)", bytes.len()),
+        ));
     }
     let header = nifti::NiftiHeader::from_reader(&bytes[..348])
         .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
     let nd = header.dim[0] as usize;
     if !(1..=7).contains(&nd) {
-        return Err(invalid(path, format!("dim[0] = {} is not in 1..7", header.dim[0])));
+        return Err(invalid(
+            path,
+            format!("dim[0] = {} is not in 1..7", header.dim[0]),
+        ));
     }
     let mut dims = [1usize; 3];
     for (a, d) in dims.iter_mut().enumerate().take(nd.min(3)) {
@@ -193,17 +206,32 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     }
     let n: u64 = dims.iter().map(|&d| d as u64).product::<u64>() * volumes as u64;
     if n > MAX_VOXELS {
-        return Err(invalid(path, format!("declares {n} voxels, over the limit of 2^31")));
+        return Err(invalid(
+            path,
+            format!("declares {n} voxels, over the limit of 2^31"),
+        ));
     }
     let voxel_type = VoxelType::from_code(header.datatype).ok_or_else(|| {
-        invalid(path, format!("unsupported datatype code {} (need an integer or real scalar type)", header.datatype))
+        invalid(
+            path,
+            format!(
+                "unsupported datatype code {} (need an integer or real scalar type)",
+                header.datatype
+            ),
+        )
     })?;
     let offset = if header.vox_offset.is_finite() && header.vox_offset >= 348.0 {
         header.vox_offset as u64
     } else {
         352
     };
-    Ok(Layout { header, dims, volumes, voxel_type, offset })
+    Ok(Layout {
+        header,
+        dims,
+        volumes,
+        voxel_type,
+        offset,
+    })
 }
 
 fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError> {
@@ -222,7 +250,14 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
     let little = h.endianness == nifti::Endianness::Little;
     let raw = &bytes[layout.offset as usize..layout.data_end() as usize];
     let (slope, inter) = if h.scl_slope.is_finite() && h.scl_slope != 0.0 {
-        (h.scl_slope as f64, if h.scl_inter.is_finite() { h.scl_inter as f64 } else { 0.0 })
+        (
+            h.scl_slope as f64,
+            if h.scl_inter.is_finite() {
+                h.scl_inter as f64
+            } else {
+                0.0
+            },
+        )
     } else {
         (1.0, 0.0)
     };
@@ -252,7 +287,13 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
         .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
     let affine = header_affine(path, h)?;
     Ok(Image {
-        volume: Volume { grid: Grid { dims: layout.dims, affine }, data },
+        volume: Volume {
+            grid: Grid {
+                dims: layout.dims,
+                affine,
+            },
+            data,
+        },
         voxel_type: layout.voxel_type,
         volumes_in_file: layout.volumes,
     })
@@ -262,7 +303,11 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
 fn header_affine(path: &Path, h: &nifti::NiftiHeader) -> Result<Matrix4<f64>, NiftiError> {
     let pix = |a: usize| {
         let p = h.pixdim[a] as f64;
-        if p.is_finite() && p > 0.0 { p } else { 1.0 }
+        if p.is_finite() && p > 0.0 {
+            p
+        } else {
+            1.0
+        }
     };
     let m = if h.sform_code > 0 {
         let r = [h.srow_x, h.srow_y, h.srow_z];
@@ -297,7 +342,10 @@ fn header_affine(path: &Path, h: &nifti::NiftiHeader) -> Result<Matrix4<f64>, Ni
         m
     };
     if m.iter().any(|v| !v.is_finite()) || m.fixed_view::<3, 3>(0, 0).determinant().abs() < 1e-12 {
-        return Err(invalid(path, "the voxel-to-world affine is singular or not finite"));
+        return Err(invalid(
+            path,
+            "the voxel-to-world affine is singular or not finite",
+        ));
     }
     Ok(m)
 }
@@ -334,7 +382,10 @@ pub fn write_volume<T: NiftiScalar>(path: &Path, volume: &Volume<T>) -> Result<(
     if is_gz(path) {
         let mut enc = flate2::write::GzEncoder::new(w, flate2::Compression::fast());
         enc.write_all(&bytes).map_err(|e| io_err(path, e))?;
-        enc.finish().map_err(|e| io_err(path, e))?.flush().map_err(|e| io_err(path, e))?;
+        enc.finish()
+            .map_err(|e| io_err(path, e))?
+            .flush()
+            .map_err(|e| io_err(path, e))?;
     } else {
         w.write_all(&bytes).map_err(|e| io_err(path, e))?;
         w.flush().map_err(|e| io_err(path, e))?;
@@ -347,8 +398,10 @@ pub fn encode_volume<T: NiftiScalar>(volume: &Volume<T>) -> Vec<u8> {
     let g = &volume.grid;
     let sp = g.spacing();
     let mut h = vec![0u8; 352];
-    let put_i16 = |h: &mut Vec<u8>, at: usize, v: i16| h[at..at + 2].copy_from_slice(&v.to_le_bytes());
-    let put_f32 = |h: &mut Vec<u8>, at: usize, v: f32| h[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    let put_i16 =
+        |h: &mut Vec<u8>, at: usize, v: i16| h[at..at + 2].copy_from_slice(&v.to_le_bytes());
+    let put_f32 =
+        |h: &mut Vec<u8>, at: usize, v: f32| h[at..at + 4].copy_from_slice(&v.to_le_bytes());
     h[0..4].copy_from_slice(&348i32.to_le_bytes());
     put_i16(&mut h, 40, 3);
     for a in 0..3 {
