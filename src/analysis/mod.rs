@@ -1,1 +1,317 @@
-//! analysis (placeholder until its issue lands).
+//! Online motion characterisation of a feature-map sequence (METHOD.md §4):
+//! correlation c(t) of each descriptor with the reference frame, deformation
+//! depth, error ratio, respiratory frequency from the maxima of c(t), and the
+//! motion pattern maps. Pure, no I/O; memory is a few maps per descriptor and
+//! the last K peak times, whatever the number of frames.
+
+mod frequency;
+mod peaks;
+mod pearson;
+
+pub use frequency::{FrequencyEstimate, FrequencyEstimator};
+pub use peaks::{Peak, PeakConfig, PeakDetector};
+pub use pearson::OnlinePearson;
+
+use serde::{Deserialize, Serialize};
+
+/// The four descriptors whose maps are correlated with the reference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Descriptor {
+    /// The geodesic shape feature f = R / (L0 + L1).
+    Geodesic,
+    /// Mean curvature H.
+    Curvature,
+    /// Elongation; correlated on the mean neighbour distance d(t).
+    Elongation,
+    /// Distortion; correlated on the maximal dihedral angle theta(t).
+    Distortion,
+}
+
+impl Descriptor {
+    /// All four, in output order.
+    pub const ALL: [Descriptor; 4] = [
+        Descriptor::Geodesic,
+        Descriptor::Curvature,
+        Descriptor::Elongation,
+        Descriptor::Distortion,
+    ];
+
+    /// Lower-case name used in the JSON outputs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Descriptor::Geodesic => "geodesic",
+            Descriptor::Curvature => "curvature",
+            Descriptor::Elongation => "elongation",
+            Descriptor::Distortion => "distortion",
+        }
+    }
+}
+
+/// One value per descriptor (serialised as an object with the four names).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PerDescriptor<T> {
+    /// Geodesic feature.
+    pub geodesic: T,
+    /// Mean curvature.
+    pub curvature: T,
+    /// Elongation (neighbour distance).
+    pub elongation: T,
+    /// Distortion (maximal dihedral angle).
+    pub distortion: T,
+}
+
+impl<T> PerDescriptor<T> {
+    /// Builds from a function of the descriptor.
+    pub fn from_fn(mut f: impl FnMut(Descriptor) -> T) -> Self {
+        PerDescriptor {
+            geodesic: f(Descriptor::Geodesic),
+            curvature: f(Descriptor::Curvature),
+            elongation: f(Descriptor::Elongation),
+            distortion: f(Descriptor::Distortion),
+        }
+    }
+
+    /// The value of descriptor `d`.
+    pub fn get(&self, d: Descriptor) -> &T {
+        match d {
+            Descriptor::Geodesic => &self.geodesic,
+            Descriptor::Curvature => &self.curvature,
+            Descriptor::Elongation => &self.elongation,
+            Descriptor::Distortion => &self.distortion,
+        }
+    }
+
+    /// The value of descriptor `d`, mutably.
+    pub fn get_mut(&mut self, d: Descriptor) -> &mut T {
+        match d {
+            Descriptor::Geodesic => &mut self.geodesic,
+            Descriptor::Curvature => &mut self.curvature,
+            Descriptor::Elongation => &mut self.elongation,
+            Descriptor::Distortion => &mut self.distortion,
+        }
+    }
+
+    /// Applies `f` to each value.
+    pub fn map<'a, U>(&'a self, mut f: impl FnMut(Descriptor, &'a T) -> U) -> PerDescriptor<U> {
+        PerDescriptor::from_fn(|d| f(d, self.get(d)))
+    }
+}
+
+/// Parameters of the online analysis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnalysisConfig {
+    /// Descriptor whose c(t) maxima give the respiratory frequency (the paper: geodesic).
+    pub frequency_descriptor: Descriptor,
+    /// Peak detector thresholds (applied to every descriptor's c(t)).
+    pub peaks: PeakConfig,
+    /// K: number of most recent peak times kept for the frequency.
+    pub peak_history: usize,
+    /// Intervals needed before a frequency is reported.
+    pub min_cycles: usize,
+}
+
+impl Default for AnalysisConfig {
+    fn default() -> Self {
+        AnalysisConfig {
+            frequency_descriptor: Descriptor::Geodesic,
+            peaks: PeakConfig::default(),
+            peak_history: 16,
+            min_cycles: 2,
+        }
+    }
+}
+
+/// Errors of the analysis.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AnalysisError {
+    /// A map has a different vertex count than the reference.
+    #[error("{descriptor} map has {got} values, reference has {expected}")]
+    Length {
+        /// Descriptor name.
+        descriptor: &'static str,
+        /// Reference vertex count.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A map contains NaN or infinite values.
+    #[error("{0} map has non-finite values")]
+    NonFinite(&'static str),
+}
+
+/// What one frame added.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnalysisStep {
+    /// c(t) per descriptor (`None` when undefined: constant map).
+    pub corr: PerDescriptor<Option<f64>>,
+    /// Peaks of the frequency descriptor confirmed by this frame.
+    pub peak: Option<Peak>,
+    /// Current frequency estimate.
+    pub frequency: Option<FrequencyEstimate>,
+}
+
+/// State of one descriptor.
+#[derive(Debug, Clone)]
+struct Channel {
+    reference: Vec<f64>,
+    pearson: Option<OnlinePearson>,
+    detector: PeakDetector,
+    min_c: Option<f64>,
+    last_peak_c: Option<f64>,
+    /// Running mean of |F(t) - F(0)| per vertex.
+    pattern: Vec<f64>,
+}
+
+/// Online analysis of a sequence of feature maps; the first frame pushed is
+/// the reference (rest) shape F(0).
+#[derive(Debug)]
+pub struct MotionAnalysis {
+    cfg: AnalysisConfig,
+    channels: Option<PerDescriptor<Channel>>,
+    frequency: FrequencyEstimator,
+    frames: usize,
+    reference_time: f64,
+}
+
+impl MotionAnalysis {
+    /// An analysis waiting for its reference frame.
+    pub fn new(cfg: AnalysisConfig) -> Self {
+        let frequency = FrequencyEstimator::new(cfg.peak_history, cfg.min_cycles);
+        MotionAnalysis {
+            cfg,
+            channels: None,
+            frequency,
+            frames: 0,
+            reference_time: 0.0,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AnalysisConfig {
+        &self.cfg
+    }
+
+    /// Frames pushed (the reference included).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Adds the maps of the frame at `time_s`. The maps of one frame are
+    /// checked before any state changes, so a rejected frame leaves no trace.
+    pub fn push(
+        &mut self,
+        time_s: f64,
+        maps: PerDescriptor<&[f64]>,
+    ) -> Result<AnalysisStep, AnalysisError> {
+        for d in Descriptor::ALL {
+            let m = maps.get(d);
+            if !m.iter().all(|v| v.is_finite()) {
+                return Err(AnalysisError::NonFinite(d.name()));
+            }
+            if let Some(ch) = &self.channels {
+                let expected = ch.get(d).reference.len();
+                if m.len() != expected {
+                    return Err(AnalysisError::Length {
+                        descriptor: d.name(),
+                        expected,
+                        got: m.len(),
+                    });
+                }
+            }
+        }
+        self.frames += 1;
+        let n = self.frames as f64;
+        let channels = self.channels.get_or_insert_with(|| {
+            self.reference_time = time_s;
+            maps.map(|_, m| Channel {
+                reference: m.to_vec(),
+                pearson: OnlinePearson::new(m),
+                detector: PeakDetector::new(self.cfg.peaks.clone()),
+                min_c: None,
+                last_peak_c: None,
+                pattern: vec![0.0; m.len()],
+            })
+        });
+        let mut peak = None;
+        let mut corr = PerDescriptor::default();
+        for d in Descriptor::ALL {
+            let ch = channels.get_mut(d);
+            let m = maps.get(d);
+            for ((p, v), r) in ch.pattern.iter_mut().zip(m.iter()).zip(&ch.reference) {
+                *p += ((v - r).abs() - *p) / n;
+            }
+            let c = ch.pearson.as_ref().and_then(|p| p.correlate(m));
+            if let Some(c) = c {
+                ch.min_c = Some(ch.min_c.map_or(c, |m: f64| m.min(c)));
+                if let Some(pk) = ch.detector.push(time_s, c) {
+                    if pk.sample_time_s > self.reference_time {
+                        ch.last_peak_c = Some(pk.value);
+                    }
+                    if d == self.cfg.frequency_descriptor {
+                        self.frequency.push(pk.time_s);
+                        peak = Some(pk);
+                    }
+                }
+            }
+            *corr.get_mut(d) = c;
+        }
+        Ok(AnalysisStep {
+            corr,
+            peak,
+            frequency: self.frequency.estimate(),
+        })
+    }
+
+    /// Current frequency estimate.
+    pub fn frequency(&self) -> Option<FrequencyEstimate> {
+        self.frequency.estimate()
+    }
+
+    /// Times of the remembered peaks of the frequency descriptor (last K).
+    pub fn peak_times(&self) -> Vec<f64> {
+        self.frequency.peak_times()
+    }
+
+    /// Deformation depth 1 - min_t c(t) per descriptor.
+    pub fn depth(&self) -> PerDescriptor<Option<f64>> {
+        self.per_channel(|ch| ch.min_c.map(|m| 1.0 - m))
+    }
+
+    /// Error ratio 1 - c(t_max), t_max the last maximum of c after the
+    /// reference: the last confirmed peak, or a maximum still pending at the
+    /// end of the data (a sequence that ends at rest). `None` before any revisit.
+    pub fn error_ratio(&self) -> PerDescriptor<Option<f64>> {
+        self.per_channel(|ch| {
+            let pending = ch
+                .detector
+                .pending()
+                .filter(|p| p.sample_time_s > self.reference_time);
+            pending.map(|p| p.value).or(ch.last_peak_c).map(|c| 1.0 - c)
+        })
+    }
+
+    /// Reference maps F(0) (`None` before the first frame).
+    pub fn reference(&self) -> Option<PerDescriptor<&[f64]>> {
+        let ch = self.channels.as_ref()?;
+        Some(ch.map(|_, c| c.reference.as_slice()))
+    }
+
+    /// Motion pattern maps: per-vertex mean over the frames pushed (reference
+    /// included) of |F(t) - F(0)|.
+    pub fn motion_pattern(&self) -> Option<PerDescriptor<&[f64]>> {
+        let ch = self.channels.as_ref()?;
+        Some(ch.map(|_, c| c.pattern.as_slice()))
+    }
+
+    fn per_channel<U: Default>(&self, f: impl Fn(&Channel) -> U) -> PerDescriptor<U> {
+        match &self.channels {
+            Some(ch) => ch.map(|_, c| f(c)),
+            None => PerDescriptor::default(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,186 @@
+//! Synthetic feature-map sequences with known rhythm, depth and pattern.
+
+use super::*;
+
+/// Small deterministic generator (xorshift64*), uniform in [0, 1).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Approximately standard normal (sum of 12 uniforms).
+    fn normal(&mut self) -> f64 {
+        (0..12).map(|_| self.next()).sum::<f64>() - 6.0
+    }
+}
+
+/// Reference r and pattern p, centred, orthogonal and of equal norm, so that
+/// Pearson(r, r + a p) = 1 / sqrt(1 + a^2) exactly.
+fn orthogonal_pair(n: usize, rng: &mut Rng) -> (Vec<f64>, Vec<f64>) {
+    let centre = |v: &mut Vec<f64>| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        v.iter_mut().for_each(|x| *x -= m);
+    };
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    let mut r: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+    let mut p: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+    centre(&mut r);
+    centre(&mut p);
+    let k = dot(&p, &r) / dot(&r, &r);
+    p.iter_mut().zip(&r).for_each(|(x, y)| *x -= k * y);
+    let s = (dot(&r, &r) / dot(&p, &p)).sqrt();
+    p.iter_mut().for_each(|x| *x *= s);
+    // Offset r so the maps look like positive feature values.
+    r.iter_mut().for_each(|x| *x += 10.0);
+    (r, p)
+}
+
+/// Breathing amplitude: cycles of jittered period, a(t) = amp sin^2(pi tau / T_k);
+/// returns per-frame amplitudes and the true mean frequency (cycles / duration).
+fn breathing(
+    fps: f64,
+    cycles: usize,
+    period: f64,
+    jitter: f64,
+    amp: f64,
+    rng: &mut Rng,
+) -> (Vec<f64>, f64) {
+    let mut a = Vec::new();
+    let mut duration = 0.0;
+    for _ in 0..cycles {
+        let t_k = period * (1.0 + jitter * (2.0 * rng.next() - 1.0));
+        let frames = (t_k * fps).round() as usize;
+        for i in 0..frames {
+            let tau = i as f64 / frames as f64;
+            a.push(amp * (std::f64::consts::PI * tau).sin().powi(2));
+        }
+        duration += frames as f64 / fps;
+    }
+    a.push(0.0); // ends at rest
+    (a, cycles as f64 / duration)
+}
+
+fn push_same(ma: &mut MotionAnalysis, t: f64, m: &[f64]) -> AnalysisStep {
+    ma.push(
+        t,
+        PerDescriptor {
+            geodesic: m,
+            curvature: m,
+            elongation: m,
+            distortion: m,
+        },
+    )
+    .unwrap()
+}
+
+#[test]
+fn noise_free_sequence_has_closed_form_depth_error_ratio_and_pattern() {
+    let mut rng = Rng(7);
+    let (r, p) = orthogonal_pair(342, &mut rng);
+    let (a, true_hz) = breathing(8.0, 6, 4.0, 0.0, 0.75, &mut rng);
+    let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+    let mut sum_a = 0.0;
+    for (i, &ai) in a.iter().enumerate() {
+        let f: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + ai * y).collect();
+        let step = push_same(&mut ma, i as f64 / 8.0, &f);
+        let c = step.corr.geodesic.unwrap();
+        // Exact by construction (orthogonal centred r, p of equal norm); rounding only.
+        assert!((c - 1.0 / (1.0 + ai * ai).sqrt()).abs() < 1e-12);
+        sum_a += ai;
+    }
+    let depth = ma.depth().geodesic.unwrap();
+    assert!((depth - (1.0 - 1.0 / (1.0f64 + 0.75 * 0.75).sqrt())).abs() < 1e-12);
+    // Every revisit is exact: error ratio 0 up to rounding.
+    assert!(ma.error_ratio().curvature.unwrap() < 1e-12);
+    let hz = ma.frequency().unwrap().hz;
+    assert!((hz - true_hz).abs() / true_hz < 1e-9, "{hz} vs {true_hz}");
+    // Pattern: mean_t |a(t) p_i| = mean(a) |p_i|.
+    let mean_a = sum_a / a.len() as f64;
+    let pat = ma.motion_pattern().unwrap().elongation;
+    for (v, pi) in pat.iter().zip(&p) {
+        assert!((v - mean_a * pi.abs()).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn jittered_noisy_rhythm_within_two_percent() {
+    // 5 % period jitter, per-vertex noise of 10 % of the pattern amplitude at
+    // every frame (segmentation noise on the maps); 12 cycles at 8 fps.
+    // 2 % is the tolerance; the median of 11 jittered intervals is within
+    // about 1 % of the mean frequency for this jitter.
+    let mut rng = Rng(2024);
+    let (r, p) = orthogonal_pair(350, &mut rng);
+    let (a, true_hz) = breathing(8.0, 12, 4.0, 0.05, 0.75, &mut rng);
+    let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+    let mut peaks = 0;
+    for (i, &ai) in a.iter().enumerate() {
+        let f: Vec<f64> = r
+            .iter()
+            .zip(&p)
+            .map(|(x, y)| x + ai * y + 0.1 * rng.normal())
+            .collect();
+        peaks += push_same(&mut ma, i as f64 / 8.0, &f).peak.is_some() as usize;
+    }
+    // One peak per cycle boundary: the reference and the 11 confirmed revisits.
+    assert_eq!(peaks, 12);
+    let est = ma.frequency().unwrap();
+    let rel = (est.hz - true_hz).abs() / true_hz;
+    assert!(rel < 0.02, "estimate {est:?} truth {true_hz} rel {rel}");
+    assert_eq!(est.cycles, 11);
+    assert!(est.period_spread_s < 0.5);
+    assert!(ma.depth().geodesic.unwrap() > 0.15);
+    // Noise keeps c(rest) slightly below 1: error ratio small but positive.
+    let er = ma.error_ratio().geodesic.unwrap();
+    assert!(er > 0.0 && er < 0.05, "{er}");
+}
+
+#[test]
+fn memory_is_bounded_by_history() {
+    let mut ma = MotionAnalysis::new(AnalysisConfig {
+        peak_history: 8,
+        ..AnalysisConfig::default()
+    });
+    let mut rng = Rng(3);
+    let (r, p) = orthogonal_pair(20, &mut rng);
+    let (a, _) = breathing(8.0, 100, 2.0, 0.0, 0.5, &mut rng);
+    for (i, &ai) in a.iter().enumerate() {
+        let f: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + ai * y).collect();
+        push_same(&mut ma, i as f64 / 8.0, &f);
+    }
+    assert_eq!(ma.peak_times().len(), 8);
+    assert_eq!(ma.frequency().unwrap().cycles, 7);
+    assert!((ma.frequency().unwrap().hz - 0.5).abs() < 1e-9);
+}
+
+#[test]
+fn rejects_wrong_length_and_non_finite_without_changing_state() {
+    let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+    push_same(&mut ma, 0.0, &[1.0, 2.0, 3.0]);
+    let bad = ma.push(
+        0.1,
+        PerDescriptor {
+            geodesic: &[1.0, 2.0][..],
+            curvature: &[1.0, 2.0, 3.0],
+            elongation: &[1.0, 2.0, 3.0],
+            distortion: &[1.0, 2.0, 3.0],
+        },
+    );
+    assert_eq!(
+        bad.unwrap_err().to_string(),
+        "geodesic map has 2 values, reference has 3"
+    );
+    let nan = ma.push(
+        0.1,
+        PerDescriptor {
+            geodesic: &[1.0, 2.0, 3.0][..],
+            curvature: &[1.0, f64::NAN, 3.0],
+            elongation: &[1.0, 2.0, 3.0],
+            distortion: &[1.0, 2.0, 3.0],
+        },
+    );
+    assert!(matches!(nan, Err(AnalysisError::NonFinite("curvature"))));
+    assert_eq!(ma.frames(), 1);
+}
