@@ -1,10 +1,189 @@
-//! `organflow bench` (issue #6).
+//! `organflow bench` (issue #6): a simulated bladder-like sequence through the
+//! real pipeline at the acquisition rate; prints one JSON object.
+
+use super::replay::load_config;
+use crate::stream::{
+    Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, SaveMeshes, Summary,
+};
+use crate::volume::Mask;
+use std::time::Instant;
 
 /// Arguments of `organflow bench`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Frames to stream.
+    #[arg(long, default_value_t = 120)]
+    pub frames: usize,
+    /// Acquisition rate, frames/s (the source is paced at it).
+    #[arg(long, default_value_t = 8.0)]
+    pub fps: f64,
+    /// Vertex count of the quad mesh.
+    #[arg(long, default_value_t = 350)]
+    pub vertices: usize,
+    /// Output directory (default: a temporary directory, removed afterwards).
+    #[arg(long)]
+    pub out: Option<std::path::PathBuf>,
+}
+
+/// A bladder-like breathing sequence generated frame by frame (deterministic).
+/// TODO(integration): replaced by `simulate::Simulator` when it is on main.
+pub(crate) struct BreathingSequence {
+    fps: f64,
+    breath_hz: f64,
+    depth: f64,
+}
+
+impl BreathingSequence {
+    /// The default sequence: 0.25 Hz breathing, 8 % volume-preserving stretch.
+    pub(crate) fn new(fps: f64) -> Self {
+        BreathingSequence {
+            fps,
+            breath_hz: 0.25,
+            depth: 0.08,
+        }
+    }
+
+    /// True respiratory frequency, Hz.
+    pub(crate) fn true_hz(&self) -> f64 {
+        self.breath_hz
+    }
+
+    /// Mask of frame `i`: the bladder stretched along x by 1 + a(t) and shrunk
+    /// along y, z by 1 / sqrt(1 + a(t)) (volume preserved), a = depth sin^2(pi f t).
+    pub(crate) fn frame(&self, i: usize) -> Mask {
+        use crate::simulate::shapes::{grid_around, rasterize, Shape};
+        let t = i as f64 / self.fps;
+        let a = self.depth * (std::f64::consts::PI * self.breath_hz * t).sin().powi(2);
+        let (sx, syz) = (1.0 + a, 1.0 / (1.0 + a).sqrt());
+        let shape = Shape::Bladder;
+        let grid = grid_around(
+            &shape,
+            crate::Vec3::zeros(),
+            [1.0; 3],
+            5.0 + 40.0 * self.depth,
+        );
+        rasterize(&grid, |p| {
+            shape.contains(crate::Vec3::new(p.x / sx, p.y / syz, p.z / syz))
+        })
+    }
+}
+
+/// Streams `frames` simulated frames at `fps` through a pipeline writing to
+/// `out`; `each` sees every record. Returns the summary and the wall time.
+pub(crate) fn stream_simulated(
+    frames: usize,
+    fps: f64,
+    vertices: usize,
+    out: OutputOptions,
+    policy: LivePolicy,
+    line: bool,
+) -> anyhow::Result<(Summary, f64)> {
+    let mut cfg = load_config(None, Some(fps), Some(vertices))?;
+    cfg.runtime.policy = policy;
+    let seq = BreathingSequence::new(fps);
+    let pipeline = Pipeline::start(cfg, out)?;
+    let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
+    let stop = super::replay::stop_flag();
+    let tx = pipeline.sender();
+    let start = Instant::now();
+    for i in 0..frames {
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            pipeline.mark_interrupted();
+            break;
+        }
+        // Generate ahead of the due time, then wait: the frame "arrives" on time.
+        let mask = seq.frame(i);
+        crate::stream::source::pace(start, i, fps, true);
+        if tx
+            .send(Frame::new(i, i as f64 / fps, FramePayload::Mask(mask)))
+            .is_err()
+        {
+            break;
+        }
+    }
+    drop(tx);
+    let summary = pipeline.finish()?;
+    let wall = start.elapsed().as_secs_f64();
+    let _ = printer.join();
+    Ok((summary, wall))
+}
 
 /// Runs `organflow bench`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("organflow bench is not built yet (issue #6)")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    let tmp;
+    let dir = match &args.out {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempdir()?;
+            tmp.0.clone()
+        }
+    };
+    let out = OutputOptions {
+        out_dir: dir,
+        save_meshes: SaveMeshes::None,
+        plots: false,
+    };
+    let (s, wall) = stream_simulated(
+        args.frames,
+        args.fps,
+        args.vertices,
+        out,
+        LivePolicy::Skip,
+        false,
+    )?;
+    let st = &s.stage_latency_ms;
+    // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.
+    let threads = [
+        ("prepare", st.prepare.p50),
+        ("geodesic", st.geodesic.p50),
+        ("track", st.track.p50),
+        ("describe+analysis", st.describe.p50 + st.analysis.p50),
+    ];
+    let (bound, bound_ms) =
+        threads
+            .iter()
+            .copied()
+            .fold(("none", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let json = serde_json::json!({
+        "frames": s.frames,
+        "ok": s.ok,
+        "errors": s.errors,
+        "fps": args.fps,
+        "vertices": args.vertices,
+        "throughput_fps": s.ok as f64 / wall,
+        "wall_s": wall,
+        "latency_ms": {
+            "end_to_end": s.latency_ms,
+            "queue": st.queue,
+            "prepare": st.prepare,
+            "geodesic": st.geodesic,
+            "track": st.track,
+            "describe": st.describe,
+            "analysis": st.analysis,
+        },
+        "dropped": s.skipped,
+        "bounding_stage": bound,
+        "capacity_fps": if bound_ms > 0.0 { 1000.0 / bound_ms } else { f64::INFINITY },
+        "peak_rss_mb": s.peak_rss_mb,
+        "resp_hz": s.resp_hz,
+        "true_hz": BreathingSequence::new(args.fps).true_hz(),
+    });
+    println!("{}", serde_json::to_string_pretty(&json)?);
+    Ok(())
+}
+
+/// A temporary directory removed on drop.
+struct TempDir(std::path::PathBuf);
+
+fn tempdir() -> anyhow::Result<TempDir> {
+    let d = std::env::temp_dir().join(format!("organflow-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d)?;
+    Ok(TempDir(d))
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }

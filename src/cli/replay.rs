@@ -1,10 +1,258 @@
-//! `organflow replay` (issue #6).
+//! `organflow replay` (issue #6): run the pipeline over a recorded sequence.
+//! Also holds the pieces the other streaming commands share (config loading,
+//! the SIGINT/SIGTERM flag, the record printer).
+
+use crate::stream::source::{self, list_frames, Nifti4d};
+use crate::stream::{
+    Frame, FrameRecord, LivePolicy, OutputOptions, Pipeline, PipelineConfig, SaveMeshes, Status,
+    Summary,
+};
+use anyhow::Context;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
 
 /// Arguments of `organflow replay`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// A directory of frames (ordered by the number in the file name), a glob
+    /// such as 'data/frame_*.nii.gz', or one 4D NIfTI file.
+    pub input: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Acquisition rate, frames/s (times = index / fps).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Pace the source at fps (the live situation) instead of as fast as possible.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Vertex count of the quad mesh.
+    #[arg(long)]
+    pub vertices: Option<usize>,
+    /// TOML file with every stage's parameters (missing keys: paper defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Tracked meshes to write: all, none or every:K.
+    #[arg(long, default_value = "all")]
+    pub save_meshes: SaveMeshes,
+}
+
+/// Loads `--config` (or the defaults) and applies the command-line overrides.
+pub(crate) fn load_config(
+    file: Option<&Path>,
+    fps: Option<f64>,
+    vertices: Option<usize>,
+) -> anyhow::Result<PipelineConfig> {
+    let mut cfg = match file {
+        Some(p) => PipelineConfig::from_toml_file(p)?,
+        None => PipelineConfig::default(),
+    };
+    if let Some(f) = fps {
+        anyhow::ensure!(f.is_finite() && f > 0.0, "--fps must be positive, got {f}");
+        cfg.runtime.fps = f;
+    }
+    if let Some(v) = vertices {
+        anyhow::ensure!(v >= 8, "--vertices must be at least 8, got {v}");
+        cfg.mesh.vertices = v;
+    }
+    Ok(cfg)
+}
+
+/// A flag raised by SIGINT/SIGTERM (the handler is installed once per process).
+pub(crate) fn stop_flag() -> Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        if let Err(e) = ctrlc::set_handler(move || f.store(true, Ordering::SeqCst)) {
+            tracing::warn!("cannot install the SIGINT/SIGTERM handler: {e}");
+        }
+        flag
+    })
+    .clone()
+}
+
+/// Consumes the records on a thread: a progress bar on a terminal (when the
+/// total is known), else nothing; `line` prints a line per record instead.
+pub(crate) fn spawn_printer(
+    pipeline: &Pipeline,
+    total: Option<usize>,
+    line: bool,
+) -> std::thread::JoinHandle<()> {
+    let rx = pipeline.records();
+    std::thread::spawn(move || {
+        let bar = (!line && std::io::stderr().is_terminal())
+            .then(|| total.map(|n| indicatif::ProgressBar::new(n as u64)))
+            .flatten();
+        if let Some(b) = &bar {
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} frames {per_sec} eta {eta} {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+        }
+        for r in rx {
+            if line {
+                println!("{}", record_line(&r));
+            }
+            if let Some(b) = &bar {
+                b.inc(1);
+                if let Some(hz) = r.resp_hz {
+                    b.set_message(format!("f_r {hz:.3} Hz"));
+                }
+            }
+        }
+        if let Some(b) = bar {
+            b.finish_and_clear();
+        }
+    })
+}
+
+/// One human-readable line per frame.
+pub(crate) fn record_line(r: &FrameRecord) -> String {
+    let c = |v: Option<f64>| v.map_or("  -  ".to_string(), |v| format!("{v:.3}"));
+    match r.status {
+        Status::Ok => format!(
+            "frame {:4}  t {:6.2} s  c: geodesic {} curvature {} elongation {} distortion {}  f_r {}  ({:.0} ms)",
+            r.frame,
+            r.time_s,
+            c(r.corr.geodesic),
+            c(r.corr.curvature),
+            c(r.corr.elongation),
+            c(r.corr.distortion),
+            r.resp_hz.map_or("  -  ".into(), |h| format!("{h:.3} Hz")),
+            r.latency_ms
+        ),
+        _ => format!(
+            "frame {:4}  t {:6.2} s  {:?}: {}",
+            r.frame,
+            r.time_s,
+            r.status,
+            r.error.as_deref().unwrap_or("")
+        ),
+    }
+}
+
+/// The end-of-run lines: the summary's key figures and the files written.
+pub(crate) fn print_summary(s: &Summary, out: &Path) {
+    let d = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    println!(
+        "{} frames: {} ok, {} errors, {} skipped{}",
+        s.frames,
+        s.ok,
+        s.errors,
+        s.skipped,
+        if s.interrupted { " (interrupted)" } else { "" }
+    );
+    match (s.resp_hz, s.period_s) {
+        (Some(hz), Some(t)) => println!(
+            "respiratory frequency {hz:.3} Hz (period {t:.2} s over {} cycles)",
+            s.cycles
+        ),
+        _ => println!("respiratory frequency: not estimable (fewer than 2 cycles)"),
+    }
+    println!(
+        "depth: geodesic {} curvature {} elongation {} distortion {}",
+        d(s.depth.geodesic),
+        d(s.depth.curvature),
+        d(s.depth.elongation),
+        d(s.depth.distortion)
+    );
+    println!(
+        "error ratio: geodesic {} curvature {} elongation {} distortion {}",
+        d(s.error_ratio.geodesic),
+        d(s.error_ratio.curvature),
+        d(s.error_ratio.elongation),
+        d(s.error_ratio.distortion)
+    );
+    println!(
+        "latency p50 {:.0} ms, p99 {:.0} ms; tracking distance last {} mm",
+        s.latency_ms.p50,
+        s.latency_ms.p99,
+        d(s.track_mean_dist_mm.last)
+    );
+    for f in [
+        "summary.json",
+        "frames.ndjson",
+        "reference.vtk",
+        "motion_pattern.vtk",
+    ] {
+        println!("wrote {}", out.join(f).display());
+    }
+    println!("wrote {}", out.join("plots/correlation.svg").display());
+    println!("wrote {}", out.join("plots/track_error.svg").display());
+    println!("wrote {}", out.join("meshes/").display());
+}
 
 /// Runs `organflow replay`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("organflow replay is not built yet (issue #6)")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut cfg = load_config(args.config.as_deref(), args.fps, args.vertices)?;
+    if !args.realtime {
+        // Not live: as fast as the pipeline goes, nothing skipped.
+        cfg.runtime.policy = LivePolicy::Block;
+    }
+    let fps = cfg.runtime.fps;
+    // 4D file, or a directory / glob of frames.
+    let four_d = if args.input.is_file() {
+        Nifti4d::open(&args.input)?
+    } else {
+        None
+    };
+    let (frames, notes): (
+        Box<dyn Iterator<Item = (usize, crate::stream::FramePayload)>>,
+        _,
+    ) = match four_d {
+        Some(v) => (Box::new(v.enumerate()), Vec::new()),
+        None if args.input.is_file() => (
+            Box::new(std::iter::once((0, source::read_frame(&args.input)))),
+            Vec::new(),
+        ),
+        None => {
+            let l = list_frames(&args.input)?;
+            let it = l
+                .frames
+                .into_iter()
+                .map(|f| (f.index, source::read_frame(&f.path)));
+            (Box::new(it), l.notes)
+        }
+    };
+    let total = frames.size_hint().1;
+    let out = OutputOptions {
+        out_dir: args.out.clone(),
+        save_meshes: args.save_meshes,
+        plots: true,
+    };
+    let pipeline = Pipeline::start(cfg, out).context("starting the pipeline")?;
+    for n in notes {
+        pipeline.note(n);
+    }
+    let printer = spawn_printer(&pipeline, total, false);
+    let stop = stop_flag();
+    let tx = pipeline.sender();
+    let start = Instant::now();
+    for (i, (index, payload)) in frames.enumerate() {
+        if stop.load(Ordering::SeqCst) {
+            pipeline.mark_interrupted();
+            break;
+        }
+        source::pace(start, i, fps, args.realtime);
+        if tx
+            .send(Frame::new(index, index as f64 / fps, payload))
+            .is_err()
+        {
+            break;
+        }
+    }
+    if stop.load(Ordering::SeqCst) {
+        pipeline.mark_interrupted();
+    }
+    drop(tx);
+    let summary = pipeline.finish()?;
+    let _ = printer.join();
+    print_summary(&summary, &args.out);
+    Ok(())
 }

@@ -1,0 +1,146 @@
+//! The whole pipeline configuration (the `--config` TOML) and output options.
+
+use super::stages::{DescribeConfig, GeodesicConfig, MaskConfig, RemeshConfig, TrackConfig};
+use crate::analysis::AnalysisConfig;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Every stage's parameters; each section defaults to the paper's values, so
+/// an empty TOML file is the paper's method. The resolved value is written
+/// into `summary.json`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Mask cleanup (threshold / label, largest component, hole filling).
+    pub mask: MaskConfig,
+    /// Geodesic shape feature (Laplace + correspondence lengths).
+    pub geodesic: GeodesicConfig,
+    /// Quad remeshing of the reference frame (`vertices`, ...).
+    pub mesh: RemeshConfig,
+    /// Control-point LDDMM tracking.
+    pub track: TrackConfig,
+    /// Per-vertex descriptors.
+    pub describe: DescribeConfig,
+    /// Online correlation, peaks and frequency.
+    pub analysis: AnalysisConfig,
+    /// Threads, queues, live policy.
+    pub runtime: RuntimeConfig,
+}
+
+impl PipelineConfig {
+    /// Reads a TOML file (missing sections and keys take their defaults).
+    pub fn from_toml_file(path: &std::path::Path) -> Result<Self, super::StreamError> {
+        let text = std::fs::read_to_string(path).map_err(|e| super::StreamError::Config {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        toml::from_str(&text).map_err(|e| super::StreamError::Config {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })
+    }
+}
+
+/// What to do when frames arrive faster than the pipeline processes them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LivePolicy {
+    /// Backpressure: the source waits (no frame is lost; latency grows).
+    #[default]
+    Block,
+    /// Process the newest waiting frame; older waiting frames get a
+    /// "skipped" record (latency stays bounded).
+    Skip,
+}
+
+/// Runtime parameters of the streaming pipeline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Acquisition rate, frames/s (times of frames without timestamps = index / fps).
+    pub fps: f64,
+    /// Capacity of the input queue (frames waiting before the first stage).
+    pub queue: usize,
+    /// Policy when falling behind (`block` or `skip`); `replay` without
+    /// `--realtime` always blocks.
+    pub policy: LivePolicy,
+    /// A tracked mesh farther than this (mean vertex distance to the frame's
+    /// surface, mm) is a tracking failure: error record, tracking resumes from
+    /// the last good mesh.
+    pub max_track_dist_mm: f64,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            fps: 8.0,
+            queue: 16,
+            policy: LivePolicy::Block,
+            max_track_dist_mm: 3.0,
+        }
+    }
+}
+
+/// Which tracked meshes to write to `meshes/frame_NNNN.vtk`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SaveMeshes {
+    /// Every ok frame.
+    All,
+    /// None (reference.vtk and motion_pattern.vtk are still written).
+    None,
+    /// Every K-th frame index (0, K, 2K, ...).
+    Every(usize),
+}
+
+impl std::str::FromStr for SaveMeshes {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "all" => Ok(SaveMeshes::All),
+            "none" => Ok(SaveMeshes::None),
+            _ => {
+                let k = s
+                    .strip_prefix("every:")
+                    .and_then(|k| k.parse::<usize>().ok())
+                    .filter(|&k| k > 0);
+                k.map(SaveMeshes::Every)
+                    .ok_or_else(|| format!("expected all, none or every:K (K >= 1), got {s:?}"))
+            }
+        }
+    }
+}
+
+impl SaveMeshes {
+    /// Whether frame `index` is written.
+    pub fn wants(self, index: usize) -> bool {
+        match self {
+            SaveMeshes::All => true,
+            SaveMeshes::None => false,
+            SaveMeshes::Every(k) => index % k == 0,
+        }
+    }
+}
+
+/// Where and what a pipeline writes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputOptions {
+    /// OUTDIR (created if missing): frames.ndjson, summary.json, reference.vtk,
+    /// motion_pattern.vtk, meshes/, plots/.
+    pub out_dir: PathBuf,
+    /// Tracked meshes to write.
+    pub save_meshes: SaveMeshes,
+    /// Write plots/correlation.svg and plots/track_error.svg at the end.
+    pub plots: bool,
+}
+
+impl OutputOptions {
+    /// All outputs into `out_dir`, every mesh saved.
+    pub fn new(out_dir: impl Into<PathBuf>) -> Self {
+        OutputOptions {
+            out_dir: out_dir.into(),
+            save_meshes: SaveMeshes::All,
+            plots: true,
+        }
+    }
+}

@@ -1,0 +1,482 @@
+//! The threads of the pipeline and their wiring.
+
+use super::record::{LatencyHistogram, RunningStats};
+use super::sinks::{self, Outputs};
+use super::stages::{self, DescribeStage, GeodesicStage, Maps, Prepared, TrackStage, Tracked};
+use super::{
+    Frame, FrameRecord, LivePolicy, OutputOptions, PipelineConfig, StageMs, Status, StreamError,
+    Summary,
+};
+use crate::analysis::{MotionAnalysis, PerDescriptor};
+use crate::mesh::QuadMesh;
+use crossbeam_channel::{bounded, select, unbounded, Receiver, Sender};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+/// At most this many notes are kept for the summary (bounded memory).
+const MAX_NOTES: usize = 100;
+
+/// A running pipeline. Send frames with [`Pipeline::sender`] (bounded: the
+/// send blocks when the input queue is full), read records in frame order
+/// from [`Pipeline::records`], and call [`Pipeline::finish`] at the end.
+/// No global state: several pipelines (one per MRD connection) can run at once,
+/// each with its own OUTDIR.
+pub struct Pipeline {
+    input: Sender<Frame>,
+    stop: Option<Sender<()>>,
+    records: Receiver<FrameRecord>,
+    threads: Vec<(&'static str, JoinHandle<()>)>,
+    join: Option<JoinHandle<Result<Finished, StreamError>>>,
+    notes: Arc<Mutex<Vec<String>>>,
+    interrupted: Arc<AtomicBool>,
+    cfg: PipelineConfig,
+    out: OutputOptions,
+    started: Instant,
+}
+
+/// A frame between stages.
+#[derive(Clone)]
+struct Item {
+    index: usize,
+    time_s: f64,
+    created: Instant,
+    ms: StageMs,
+    kind: Kind,
+}
+
+#[derive(Clone)]
+enum Kind {
+    Skipped,
+    Failed(String),
+    Ready(Arc<Prepared>),
+}
+
+struct GeoOut {
+    index: usize,
+    ms: f64,
+    field: Option<Result<stages::GeodesicField, String>>,
+}
+
+struct TrackOut {
+    item: Item,
+    tracked: Option<Result<Tracked, String>>,
+}
+
+/// What the join thread hands to `finish`.
+pub(crate) struct Finished {
+    pub analysis: MotionAnalysis,
+    pub frames: usize,
+    pub ok: usize,
+    pub errors: usize,
+    pub skipped: usize,
+    pub latency: LatencyHistogram,
+    pub stages: [LatencyHistogram; 6],
+    pub track: RunningStats,
+    pub reference: Option<(usize, QuadMesh, Vec<(&'static str, Vec<f64>)>)>,
+    pub time_range: Option<(f64, f64)>,
+}
+
+fn spawn<T: Send + 'static>(
+    name: &'static str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<JoinHandle<T>, StreamError> {
+    std::thread::Builder::new()
+        .name(format!("organflow-{name}"))
+        .spawn(f)
+        .map_err(|e| StreamError::Thread(format!("cannot start {name}: {e}")))
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl Pipeline {
+    /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
+    pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
+        let outputs = Outputs::create(&out)?;
+        let (input_tx, input_rx) = bounded::<Frame>(cfg.runtime.queue.max(1));
+        let (stop_tx, stop_rx) = bounded::<()>(1);
+        // Capacity 1 between stages: backpressure reaches the input queue quickly,
+        // where the live policy can act on it.
+        let (geo_in_tx, geo_in_rx) = bounded::<Item>(1);
+        let (trk_in_tx, trk_in_rx) = bounded::<Item>(1);
+        let (geo_out_tx, geo_out_rx) = bounded::<GeoOut>(2);
+        let (trk_out_tx, trk_out_rx) = bounded::<TrackOut>(2);
+        let (rec_tx, rec_rx) = unbounded::<FrameRecord>();
+        let notes = Arc::new(Mutex::new(Vec::new()));
+
+        let mut threads = Vec::new();
+        {
+            let cfg = cfg.clone();
+            let notes = notes.clone();
+            threads.push((
+                "prepare",
+                spawn("prepare", move || {
+                    prepare_loop(&cfg, input_rx, stop_rx, geo_in_tx, trk_in_tx, &notes)
+                })?,
+            ));
+        }
+        {
+            let mut stage = GeodesicStage::new(&cfg.geodesic);
+            threads.push((
+                "geodesic",
+                spawn("geodesic", move || {
+                    for item in geo_in_rx {
+                        let t = Instant::now();
+                        let field = match &item.kind {
+                            Kind::Ready(p) => {
+                                let _s =
+                                    tracing::debug_span!("geodesic", frame = item.index).entered();
+                                Some(stage.solve(&p.mask))
+                            }
+                            _ => None,
+                        };
+                        let ms = ms_since(t);
+                        tracing::debug!(frame = item.index, ms, "geodesic");
+                        let out = GeoOut {
+                            index: item.index,
+                            ms,
+                            field,
+                        };
+                        if geo_out_tx.send(out).is_err() {
+                            break;
+                        }
+                    }
+                })?,
+            ));
+        }
+        {
+            let mut stage = TrackStage::new(&cfg.mesh, &cfg.track, cfg.runtime.max_track_dist_mm);
+            threads.push((
+                "track",
+                spawn("track", move || {
+                    for mut item in trk_in_rx {
+                        let t = Instant::now();
+                        let tracked = match &item.kind {
+                            Kind::Ready(p) => {
+                                let _s =
+                                    tracing::debug_span!("track", frame = item.index).entered();
+                                Some(stage.track(p))
+                            }
+                            _ => None,
+                        };
+                        item.ms.track = ms_since(t);
+                        tracing::debug!(frame = item.index, ms = item.ms.track, "track");
+                        if trk_out_tx.send(TrackOut { item, tracked }).is_err() {
+                            break;
+                        }
+                    }
+                })?,
+            ));
+        }
+        let join = {
+            let cfg = cfg.clone();
+            let save = out.save_meshes;
+            spawn("join", move || {
+                join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, rec_tx)
+            })?
+        };
+        Ok(Pipeline {
+            input: input_tx,
+            stop: Some(stop_tx),
+            records: rec_rx,
+            threads,
+            join: Some(join),
+            notes,
+            interrupted: Arc::new(AtomicBool::new(false)),
+            cfg,
+            out,
+            started: Instant::now(),
+        })
+    }
+
+    /// The input (bounded, capacity `runtime.queue`). Frames must come in
+    /// increasing index order. Frames sent after [`Pipeline::finish`] started
+    /// are refused (the send returns an error).
+    pub fn sender(&self) -> Sender<Frame> {
+        self.input.clone()
+    }
+
+    /// Records in frame order, as each completes (unbounded: read them, or
+    /// ignore this and use frames.ndjson).
+    pub fn records(&self) -> Receiver<FrameRecord> {
+        self.records.clone()
+    }
+
+    /// Adds a note on the input to the summary (numbering gap, skipped file, ...).
+    pub fn note(&self, note: impl Into<String>) {
+        push_note(&self.notes, note.into());
+    }
+
+    /// Marks the run as stopped early (SIGINT/SIGTERM); recorded in the summary.
+    pub fn mark_interrupted(&self) {
+        self.interrupted.store(true, Ordering::SeqCst);
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.cfg
+    }
+
+    /// Stops taking frames, processes the frames already sent, then writes
+    /// reference.vtk, motion_pattern.vtk, the plots and summary.json.
+    pub fn finish(mut self) -> Result<Summary, StreamError> {
+        // The prepare thread drains what is queued, then ends; the others follow.
+        drop(self.stop.take());
+        for (name, t) in self.threads.drain(..) {
+            t.join()
+                .map_err(|_| StreamError::Thread(format!("{name} thread panicked")))?;
+        }
+        let fin = self
+            .join
+            .take()
+            .ok_or_else(|| StreamError::Thread("finished twice".into()))?
+            .join()
+            .map_err(|_| StreamError::Thread("join thread panicked".into()))??;
+        let notes = self.notes.lock().map(|n| n.clone()).unwrap_or_default();
+        sinks::finish(
+            &self.cfg,
+            &self.out,
+            fin,
+            notes,
+            self.interrupted.load(Ordering::SeqCst),
+            self.started.elapsed().as_secs_f64(),
+        )
+    }
+}
+
+fn push_note(notes: &Mutex<Vec<String>>, note: String) {
+    tracing::info!("{note}");
+    if let Ok(mut n) = notes.lock() {
+        if n.len() < MAX_NOTES {
+            n.push(note);
+        }
+    }
+}
+
+/// Reads frames, applies the live policy, cleans masks and extracts surfaces.
+fn prepare_loop(
+    cfg: &PipelineConfig,
+    input: Receiver<Frame>,
+    stop: Receiver<()>,
+    geo: Sender<Item>,
+    trk: Sender<Item>,
+    notes: &Mutex<Vec<String>>,
+) {
+    let mut last_grid: Option<crate::volume::Grid> = None;
+    let mut handle = |f: Frame, skipped: bool| -> bool {
+        let mut ms = StageMs {
+            queue: ms_since(f.created),
+            ..StageMs::default()
+        };
+        let t = Instant::now();
+        let kind = if skipped {
+            Kind::Skipped
+        } else {
+            let _s = tracing::debug_span!("prepare", frame = f.index).entered();
+            match stages::prepare(f.payload, &cfg.mask) {
+                Ok(p) => {
+                    if last_grid.as_ref().is_some_and(|g| *g != p.mask.grid) {
+                        push_note(
+                            notes,
+                            format!(
+                                "frame {}: grid or spacing changed ({:?} -> {:?} voxels); \
+                                 tracking continues in world coordinates",
+                                f.index,
+                                last_grid.as_ref().map(|g| g.dims).unwrap_or_default(),
+                                p.mask.grid.dims
+                            ),
+                        );
+                    }
+                    last_grid = Some(p.mask.grid.clone());
+                    Kind::Ready(Arc::new(p))
+                }
+                Err(e) => Kind::Failed(e),
+            }
+        };
+        ms.prepare = ms_since(t);
+        tracing::debug!(frame = f.index, ms = ms.prepare, "prepare");
+        let item = Item {
+            index: f.index,
+            time_s: f.time_s,
+            created: f.created,
+            ms,
+            kind,
+        };
+        geo.send(item.clone()).is_ok() && trk.send(item).is_ok()
+    };
+    loop {
+        let f = select! {
+            recv(input) -> f => match f {
+                Ok(f) => f,
+                Err(_) => return,
+            },
+            recv(stop) -> _ => {
+                // Finish what was sent before the stop, refuse the rest.
+                let pending: Vec<Frame> = input.try_iter().collect();
+                drop(input);
+                for f in pending {
+                    if !handle(f, false) {
+                        return;
+                    }
+                }
+                return;
+            }
+        };
+        let mut newest = f;
+        if cfg.runtime.policy == LivePolicy::Skip {
+            // Everything waiting but the newest is skipped (still recorded).
+            for next in input.try_iter() {
+                let old = std::mem::replace(&mut newest, next);
+                if !handle(old, true) {
+                    return;
+                }
+            }
+        }
+        if !handle(newest, false) {
+            return;
+        }
+    }
+}
+
+/// Pairs the tracker and geodesic results of each frame, describes, analyses,
+/// writes the per-frame outputs and emits the record.
+fn join_loop(
+    cfg: &PipelineConfig,
+    save: super::SaveMeshes,
+    mut outputs: Outputs,
+    trk: Receiver<TrackOut>,
+    geo: Receiver<GeoOut>,
+    records: Sender<FrameRecord>,
+) -> Result<Finished, StreamError> {
+    let mut describe = DescribeStage::new(&cfg.describe);
+    let mut fin = Finished {
+        analysis: MotionAnalysis::new(cfg.analysis.clone()),
+        frames: 0,
+        ok: 0,
+        errors: 0,
+        skipped: 0,
+        latency: LatencyHistogram::default(),
+        stages: Default::default(),
+        track: RunningStats::default(),
+        reference: None,
+        time_range: None,
+    };
+    for TrackOut { item, tracked } in trk {
+        let g = geo
+            .recv()
+            .map_err(|_| StreamError::Thread("geodesic stage ended early".into()))?;
+        debug_assert_eq!(g.index, item.index);
+        let mut ms = item.ms;
+        ms.geodesic = g.ms;
+        let mut rec = FrameRecord {
+            frame: item.index,
+            time_s: item.time_s,
+            status: Status::Ok,
+            error: None,
+            latency_ms: 0.0,
+            volume_ml: None,
+            track_mean_dist_mm: None,
+            corr: PerDescriptor::default(),
+            resp_hz: None,
+            stage_ms: ms,
+        };
+        let result: Result<(), String> = match (item.kind, tracked, g.field) {
+            (Kind::Skipped, ..) => {
+                rec.status = Status::Skipped;
+                rec.error = Some("skipped: a newer frame was waiting (live policy skip)".into());
+                Ok(())
+            }
+            (Kind::Failed(e), ..) => Err(e),
+            (Kind::Ready(p), Some(tracked), Some(field)) => {
+                rec.volume_ml = Some(p.volume_ml);
+                let t = Instant::now();
+                let r = (|| {
+                    let tracked = tracked?;
+                    rec.track_mean_dist_mm = Some(tracked.mean_dist_mm);
+                    let field = field.map_err(|e| format!("geodesic feature: {e}"))?;
+                    let maps = {
+                        let _s = tracing::debug_span!("describe", frame = item.index).entered();
+                        describe.describe(&tracked.mesh, &field)?
+                    };
+                    rec.stage_ms.describe = ms_since(t);
+                    let t = Instant::now();
+                    analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)?;
+                    rec.stage_ms.analysis = ms_since(t);
+                    Ok(())
+                })();
+                r
+            }
+            (Kind::Ready(_), ..) => Err("internal: stage result missing".into()),
+        };
+        if let Err(e) = result {
+            rec.status = Status::Error;
+            rec.error = Some(e);
+        }
+        rec.latency_ms = ms_since(item.created);
+        fin.frames += 1;
+        match rec.status {
+            Status::Ok => {
+                fin.ok += 1;
+                fin.latency.record(rec.latency_ms);
+                let s = &rec.stage_ms;
+                for (h, v) in fin.stages.iter_mut().zip([
+                    s.queue, s.prepare, s.geodesic, s.track, s.describe, s.analysis,
+                ]) {
+                    h.record(v);
+                }
+            }
+            Status::Error => {
+                fin.errors += 1;
+                tracing::warn!(
+                    frame = rec.frame,
+                    "frame error: {}",
+                    rec.error.as_deref().unwrap_or("")
+                );
+            }
+            Status::Skipped => fin.skipped += 1,
+        }
+        fin.time_range = Some(match fin.time_range {
+            None => (rec.time_s, rec.time_s),
+            Some((a, _)) => (a, rec.time_s),
+        });
+        outputs.write_record(&rec)?;
+        let _ = records.send(rec);
+    }
+    Ok(fin)
+}
+
+/// The analysis step of an ok frame and its mesh output.
+fn analyse(
+    fin: &mut Finished,
+    rec: &mut FrameRecord,
+    tracked: &Tracked,
+    maps: Maps,
+    save: super::SaveMeshes,
+    outputs: &mut Outputs,
+) -> Result<(), String> {
+    let step = fin
+        .analysis
+        .push(
+            rec.time_s,
+            PerDescriptor {
+                geodesic: &maps.corr.geodesic[..],
+                curvature: &maps.corr.curvature[..],
+                elongation: &maps.corr.elongation[..],
+                distortion: &maps.corr.distortion[..],
+            },
+        )
+        .map_err(|e| format!("analysis: {e}"))?;
+    rec.corr = step.corr;
+    rec.resp_hz = step.frequency.map(|f| f.hz);
+    fin.track.push(tracked.mean_dist_mm);
+    if fin.reference.is_none() {
+        fin.reference = Some((rec.frame, tracked.mesh.clone(), maps.point_data.clone()));
+    }
+    if save.wants(rec.frame) {
+        outputs.write_frame_mesh(rec.frame, &tracked.mesh, &maps.point_data)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,455 @@
+//! Frame sources: recorded sequences (a directory, a glob or one 4D NIfTI)
+//! and a watched directory that the reconstruction host writes into.
+
+use super::{Frame, FramePayload, StreamError};
+use crate::volume::{nifti_io::read_image_bytes, read_image};
+use crossbeam_channel::Sender;
+use flate2::read::MultiGzDecoder;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Whether a file name looks like NIfTI (`.nii` or `.nii.gz`, any case).
+pub fn is_nifti(path: &Path) -> bool {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_lowercase())
+        .unwrap_or_default();
+    name.ends_with(".nii") || name.ends_with(".nii.gz")
+}
+
+/// The frame number of a file: the last run of digits in its name without
+/// the extension (`frame_0012.nii.gz` -> 12).
+pub fn frame_number(path: &Path) -> Option<usize> {
+    let name = path.file_name()?.to_string_lossy().to_lowercase();
+    let stem = name.trim_end_matches(".gz").trim_end_matches(".nii");
+    let digits: String = stem
+        .chars()
+        .rev()
+        .skip_while(|c| !c.is_ascii_digit())
+        .take_while(|c| c.is_ascii_digit())
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    digits.parse().ok()
+}
+
+/// A recorded frame file and its index.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFile {
+    /// Frame index (the number in the name).
+    pub index: usize,
+    /// The file.
+    pub path: PathBuf,
+}
+
+/// A listed sequence: its frames in order and notes on what was skipped or odd.
+#[derive(Debug, Clone, Default)]
+pub struct Listing {
+    /// Frames, ordered by index.
+    pub frames: Vec<FrameFile>,
+    /// Human-readable notes (skipped files, numbering gaps) for the summary.
+    pub notes: Vec<String>,
+}
+
+/// Matches a file name against a pattern with `*` (any run) and `?` (one character).
+fn wildcard(pattern: &[char], name: &[char]) -> bool {
+    match (pattern.first(), name.first()) {
+        (None, None) => true,
+        (Some('*'), _) => {
+            wildcard(&pattern[1..], name) || (!name.is_empty() && wildcard(pattern, &name[1..]))
+        }
+        (Some('?'), Some(_)) => wildcard(&pattern[1..], &name[1..]),
+        (Some(p), Some(n)) if p == n => wildcard(&pattern[1..], &name[1..]),
+        _ => false,
+    }
+}
+
+/// Lists the frames of a directory or a glob (wildcards in the file-name part
+/// only, e.g. `data/frame_*.nii.gz`), ordered by the number in the name
+/// (natural order). Non-NIfTI files are skipped with a log line and a note; a
+/// gap in the numbering is noted (times come from the index, so a gap keeps
+/// the time axis right).
+pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
+    let text = input.to_string_lossy();
+    let (dir, pattern) = if input.is_dir() {
+        (input.to_path_buf(), None)
+    } else if text.contains('*') || text.contains('?') {
+        let dir = input
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        let pat: Vec<char> = input
+            .file_name()
+            .map(|n| n.to_string_lossy().chars().collect())
+            .unwrap_or_default();
+        (dir, Some(pat))
+    } else {
+        return Err(StreamError::Input(format!(
+            "{}: not a directory or a glob pattern",
+            input.display()
+        )));
+    };
+    let entries = std::fs::read_dir(&dir).map_err(|source| StreamError::Io {
+        path: dir.clone(),
+        source,
+    })?;
+    let mut listing = Listing::default();
+    let mut files = Vec::new();
+    for e in entries.flatten() {
+        let path = e.path();
+        let name: Vec<char> = e.file_name().to_string_lossy().chars().collect();
+        if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) || !path.is_file() {
+            continue;
+        }
+        if !is_nifti(&path) {
+            let note = format!(
+                "skipped {}: not a NIfTI file (.nii, .nii.gz)",
+                path.display()
+            );
+            tracing::info!("{note}");
+            listing.notes.push(note);
+            continue;
+        }
+        files.push(path);
+    }
+    if files.is_empty() {
+        return Err(StreamError::Input(format!(
+            "{}: no NIfTI frames (*.nii, *.nii.gz) found",
+            input.display()
+        )));
+    }
+    let mut numbered: Vec<(Option<usize>, PathBuf)> =
+        files.into_iter().map(|p| (frame_number(&p), p)).collect();
+    numbered.sort_by(|a, b| a.0.cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
+    let mut nums: Vec<usize> = numbered.iter().filter_map(|f| f.0).collect();
+    nums.dedup();
+    if nums.len() == numbered.len() {
+        listing.frames = numbered
+            .into_iter()
+            .map(|(n, path)| FrameFile {
+                index: n.unwrap_or_default(),
+                path,
+            })
+            .collect();
+        for w in listing.frames.windows(2) {
+            if w[1].index > w[0].index + 1 {
+                listing.notes.push(format!(
+                    "numbering gap: frames {}..{} missing after {}; times from the index",
+                    w[0].index + 1,
+                    w[1].index - 1,
+                    w[0].path.display()
+                ));
+            }
+        }
+    } else {
+        listing.notes.push(
+            "file names do not carry distinct frame numbers: frames indexed by name order".into(),
+        );
+        listing.frames = numbered
+            .into_iter()
+            .enumerate()
+            .map(|(i, (_, path))| FrameFile { index: i, path })
+            .collect();
+    }
+    Ok(listing)
+}
+
+/// Reads one frame file; an unreadable file becomes a `Failed` payload.
+pub fn read_frame(path: &Path) -> FramePayload {
+    match read_image(path) {
+        Ok(img) if img.volumes_in_file > 1 => FramePayload::Failed(format!(
+            "{}: 4D file inside a sequence of frames",
+            path.display()
+        )),
+        Ok(img) => FramePayload::Image(img),
+        Err(e) => FramePayload::Failed(e.to_string()),
+    }
+}
+
+/// Reads a 4D NIfTI volume by volume (bounded memory: one volume at a time).
+pub struct Nifti4d {
+    path: PathBuf,
+    reader: Box<dyn Read + Send>,
+    header: Vec<u8>,
+    volume_bytes: usize,
+    volumes: usize,
+    next: usize,
+}
+
+impl Nifti4d {
+    /// Opens the file and reads its header; `Ok(None)` when it holds one volume only.
+    pub fn open(path: &Path) -> Result<Option<Nifti4d>, StreamError> {
+        let bad = |reason: String| StreamError::Input(format!("{}: {reason}", path.display()));
+        let mut f = std::fs::File::open(path).map_err(|source| StreamError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut magic = [0u8; 2];
+        f.read_exact(&mut magic)
+            .map_err(|e| bad(format!("cannot read: {e}")))?;
+        let f = std::fs::File::open(path).map_err(|source| StreamError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut reader: Box<dyn Read + Send> = if magic == [0x1f, 0x8b] {
+            Box::new(MultiGzDecoder::new(std::io::BufReader::new(f)))
+        } else {
+            Box::new(std::io::BufReader::new(f))
+        };
+        let mut header = vec![0u8; 348];
+        reader
+            .read_exact(&mut header)
+            .map_err(|e| bad(format!("truncated header: {e}")))?;
+        let h = nifti::NiftiHeader::from_reader(&header[..])
+            .map_err(|e| bad(format!("not a NIfTI-1 header: {e}")))?;
+        let nd = h.dim[0].clamp(0, 7) as usize;
+        let volumes: usize = (4..=nd).map(|a| (h.dim[a] as usize).max(1)).product();
+        if volumes <= 1 {
+            return Ok(None);
+        }
+        let offset = if h.vox_offset.is_finite() && h.vox_offset >= 352.0 {
+            h.vox_offset as usize
+        } else {
+            352
+        };
+        let mut rest = vec![0u8; offset - 348];
+        reader
+            .read_exact(&mut rest)
+            .map_err(|e| bad(format!("truncated header: {e}")))?;
+        header.extend(rest);
+        // This volume's header: dim[0] = 3, dim[4] = 1 in the file's byte order.
+        let little = i32::from_le_bytes([header[0], header[1], header[2], header[3]]) == 348;
+        let put = |v: i16| {
+            if little {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            }
+        };
+        header[40..42].copy_from_slice(&put(3));
+        header[48..50].copy_from_slice(&put(1));
+        let n3: usize = (1..=3).map(|a| (h.dim[a] as usize).max(1)).product();
+        let volume_bytes = n3 * (h.bitpix.max(8) as usize / 8);
+        Ok(Some(Nifti4d {
+            path: path.to_path_buf(),
+            reader,
+            header,
+            volume_bytes,
+            volumes,
+            next: 0,
+        }))
+    }
+
+    /// Number of volumes.
+    pub fn volumes(&self) -> usize {
+        self.volumes
+    }
+}
+
+impl Iterator for Nifti4d {
+    type Item = FramePayload;
+    fn next(&mut self) -> Option<FramePayload> {
+        if self.next >= self.volumes {
+            return None;
+        }
+        self.next += 1;
+        let mut bytes = self.header.clone();
+        bytes.resize(self.header.len() + self.volume_bytes, 0);
+        if let Err(e) = self.reader.read_exact(&mut bytes[self.header.len()..]) {
+            // The rest of the file is unreadable: every remaining volume fails.
+            return Some(FramePayload::Failed(format!(
+                "{} volume {}: {e}",
+                self.path.display(),
+                self.next - 1
+            )));
+        }
+        let name = self.path.with_extension("nii");
+        Some(match read_image_bytes(&name, &bytes) {
+            Ok(img) => FramePayload::Image(img),
+            Err(e) => FramePayload::Failed(format!("volume {}: {e}", self.next - 1)),
+        })
+    }
+}
+
+/// Paces frames at `fps` from `start` (the live situation) when `realtime`.
+pub fn pace(start: Instant, i: usize, fps: f64, realtime: bool) {
+    if realtime && fps > 0.0 {
+        let due = start + Duration::from_secs_f64(i as f64 / fps);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+    }
+}
+
+/// Options of [`watch`].
+#[derive(Debug, Clone)]
+pub struct WatchOptions {
+    /// Frames/s (times = index / fps).
+    pub fps: f64,
+    /// End after this long without a new frame (`None`: wait for END).
+    pub idle_timeout: Option<Duration>,
+    /// A file is complete once its size is unchanged for this long.
+    pub settle: Duration,
+    /// Directory polling period.
+    pub poll: Duration,
+}
+
+impl Default for WatchOptions {
+    fn default() -> Self {
+        WatchOptions {
+            fps: 8.0,
+            idle_timeout: None,
+            settle: Duration::from_millis(150),
+            poll: Duration::from_millis(25),
+        }
+    }
+}
+
+/// Why a watch ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchEnd {
+    /// An `END` file appeared.
+    EndFile,
+    /// No new frame for the idle timeout.
+    Idle,
+    /// The stop flag was raised (SIGINT/SIGTERM).
+    Stopped,
+    /// The pipeline refused frames.
+    Closed,
+}
+
+/// Sends the NIfTI files appearing in `dir` to `tx` in frame-number order.
+/// A file is taken once complete: its size is non-zero and unchanged for
+/// `settle` (a rename into place is complete at once and passes the same
+/// check). Ends on a file named `END`, the idle timeout, or `stop`.
+/// Files present before the start are part of the sequence.
+pub fn watch(
+    dir: &Path,
+    opts: &WatchOptions,
+    tx: &Sender<Frame>,
+    stop: &AtomicBool,
+    mut note: impl FnMut(String),
+) -> Result<WatchEnd, StreamError> {
+    use std::collections::{BTreeMap, HashMap, HashSet};
+    if !dir.is_dir() {
+        return Err(StreamError::Input(format!(
+            "{}: not a directory",
+            dir.display()
+        )));
+    }
+    // path -> (size, time the size was first seen)
+    let mut seen: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
+    let mut done: HashSet<PathBuf> = HashSet::new();
+    let mut skipped_note: HashSet<PathBuf> = HashSet::new();
+    let mut last_new = Instant::now();
+    let mut last_index: Option<usize> = None;
+    let mut next_auto = 0usize;
+    let mut end_seen: Option<Instant> = None;
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            return Ok(WatchEnd::Stopped);
+        }
+        let end = dir.join("END").exists();
+        let entries = std::fs::read_dir(dir).map_err(|source| StreamError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let now = Instant::now();
+        let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
+        for e in entries.flatten() {
+            let path = e.path();
+            if done.contains(&path) || !path.is_file() {
+                continue;
+            }
+            let name = e.file_name().to_string_lossy().to_string();
+            if name == "END" || name.starts_with('.') {
+                continue;
+            }
+            if !is_nifti(&path) {
+                if skipped_note.insert(path.clone()) {
+                    note(format!("skipped {}: not a NIfTI file", path.display()));
+                }
+                continue;
+            }
+            let size = e.metadata().map(|m| m.len()).unwrap_or(0);
+            let entry = seen.entry(path.clone()).or_insert((size, now));
+            if entry.0 != size {
+                *entry = (size, now);
+            }
+            if size > 0 && now.duration_since(entry.1) >= opts.settle {
+                let n = frame_number(&path).unwrap_or(usize::MAX);
+                ready.insert((n, path), ());
+            }
+        }
+        for ((n, path), ()) in ready {
+            let index = if n == usize::MAX || last_index.is_some_and(|l| n <= l) {
+                let i = last_index.map_or(next_auto, |l| l + 1);
+                note(format!(
+                    "{}: frame number missing or out of order; indexed {i}",
+                    path.display()
+                ));
+                i
+            } else {
+                if let Some(l) = last_index {
+                    if n > l + 1 {
+                        note(format!(
+                            "numbering gap: frames {}..{} missing; times from the index",
+                            l + 1,
+                            n - 1
+                        ));
+                    }
+                }
+                n
+            };
+            last_index = Some(index);
+            next_auto = index + 1;
+            let payload = read_frame(&path);
+            done.insert(path.clone());
+            seen.remove(&path);
+            last_new = Instant::now();
+            if tx
+                .send(Frame::new(index, index as f64 / opts.fps, payload))
+                .is_err()
+            {
+                return Ok(WatchEnd::Closed);
+            }
+        }
+        // After END, files still being written get two settle intervals to complete.
+        if end {
+            let since = *end_seen.get_or_insert(now);
+            if now.duration_since(since) >= 2 * opts.settle {
+                return Ok(WatchEnd::EndFile);
+            }
+        }
+        if opts.idle_timeout.is_some_and(|t| last_new.elapsed() >= t) {
+            return Ok(WatchEnd::Idle);
+        }
+        std::thread::sleep(opts.poll);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numbers_and_wildcards() {
+        assert_eq!(frame_number(Path::new("a/frame_0012.nii.gz")), Some(12));
+        assert_eq!(frame_number(Path::new("s3_t7.nii")), Some(7));
+        assert_eq!(frame_number(Path::new("mask.nii")), None);
+        let w = |p: &str, n: &str| {
+            wildcard(
+                &p.chars().collect::<Vec<_>>(),
+                &n.chars().collect::<Vec<_>>(),
+            )
+        };
+        assert!(w("frame_*.nii.gz", "frame_0001.nii.gz"));
+        assert!(!w("frame_*.nii.gz", "frame_0001.nii"));
+        assert!(w("f?.nii", "f1.nii"));
+        assert!(!w("f?.nii", "f12.nii"));
+    }
+}
