@@ -1,14 +1,46 @@
 //! Voxel grids in world millimetres: the grid geometry (shape + affine), typed
 //! volumes on it, NIfTI I/O, mask cleanup, morphology and PCA.
 
+pub mod mask;
 pub mod nifti_io;
+pub mod pca;
 
 use crate::Vec3;
 use nalgebra::Matrix4;
 use ndarray::Array3;
 
+pub use mask::{clean_mask, erode, read_mask, MaskConfig};
 pub use nifti_io::{read_image, write_volume, Image, NiftiError, VoxelType};
+pub use pca::{pca_poles, Poles};
 
+/// Errors of the volume stage (reading and cleaning a mask).
+#[derive(Debug, thiserror::Error)]
+pub enum VolumeError {
+    /// Reading the NIfTI file failed.
+    #[error(transparent)]
+    Nifti(#[from] NiftiError),
+    /// No voxel survives thresholding.
+    #[error("{0}: the mask is empty (no voxel above threshold)")]
+    EmptyMask(String),
+    /// The mask vanishes under erosion.
+    #[error("{source_name}: the mask erodes to nothing after {steps} erosion step(s)")]
+    ErodesToNothing {
+        /// Name of the mask (file or frame).
+        source_name: String,
+        /// Erosion steps requested.
+        steps: usize,
+    },
+    /// Some voxels are NaN or infinite.
+    #[error("{source_name}: {count} voxel(s) are NaN or infinite, e.g. voxel {first:?}")]
+    NonFinite {
+        /// Name of the mask (file or frame).
+        source_name: String,
+        /// How many voxels are not finite.
+        count: usize,
+        /// Index of the first one.
+        first: [usize; 3],
+    },
+}
 /// Geometry of a voxel grid: its shape and the voxel-index -> world (mm) affine.
 ///
 /// Voxel (i, j, k) has its centre at `affine * (i, j, k, 1)`, as in NIfTI.

@@ -130,6 +130,11 @@ fn is_gz(path: &Path) -> bool {
 }
 
 /// Reads the first 3D volume of a NIfTI-1 file (gzip detected from the magic bytes).
+///
+/// Every size is validated before allocation: dims of 0, more than 2^31 declared
+/// voxels, data shorter than the header declares (all volumes), unsupported
+/// datatypes, corrupt/truncated gzip and `.gz` files that are not gzip are errors
+/// naming the file. A 4D file gives its first volume and a warning.
 pub fn read_image(path: &Path) -> Result<Image, NiftiError> {
     let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
     read_image_bytes(path, &bytes)
@@ -147,23 +152,68 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
         dec.read_exact(&mut head)
             .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
         let layout = parse_header(path, &head)?;
-        let mut data = Vec::new();
-        // Read at most what the header declares (+1 byte to detect nothing, bounded).
-        dec.take(layout.data_end().saturating_sub(352))
-            .read_to_end(&mut data)
-            .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
-        head.extend_from_slice(&data);
+        let gz_err =
+            |e: std::io::Error| invalid(path, format!("corrupt or truncated gzip stream: {e}"));
+        // Keep only the first volume in memory (grows with the data actually
+        // present, so a lying header cannot make us allocate); count the rest.
+        (&mut dec)
+            .take(layout.data_end().saturating_sub(352))
+            .read_to_end(&mut head)
+            .map_err(gz_err)?;
+        // Draining to the end also verifies the gzip CRC.
+        let rest = std::io::copy(&mut dec, &mut std::io::sink()).map_err(gz_err)?;
+        let total = head.len() as u64 + rest;
+        check_size(path, &layout, total)?;
         decode(path, &head, layout)
     } else {
         let layout = parse_header(path, bytes)?;
+        check_size(path, &layout, bytes.len() as u64)?;
         decode(path, bytes, layout)
+    }
+}
+
+/// The data must hold every voxel the header declares (all volumes).
+fn check_size(path: &Path, layout: &Layout, total: u64) -> Result<(), NiftiError> {
+    if total < layout.file_end() {
+        return Err(invalid(
+            path,
+            format!(
+                "data size does not match the header: it declares {}x{}x{} x {} volume(s) of {} byte(s) from offset {} ({} bytes), the data has {} bytes",
+                layout.dims[0],
+                layout.dims[1],
+                layout.dims[2],
+                layout.volumes,
+                layout.voxel_type.size(),
+                layout.offset,
+                layout.file_end(),
+                total
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Human name of a NIfTI datatype code (for error messages).
+fn datatype_name(code: i16) -> &'static str {
+    match code {
+        0 => "unknown",
+        1 => "binary (1 bit)",
+        32 => "complex64",
+        128 => "RGB24",
+        1024 => "int64",
+        1280 => "uint64",
+        1536 => "float128",
+        1792 => "complex128",
+        2048 => "complex256",
+        2304 => "RGBA32",
+        _ => "unrecognised",
     }
 }
 
 struct Layout {
     header: nifti::NiftiHeader,
     dims: [usize; 3],
-    volumes: usize,
+    volumes: u64,
     voxel_type: VoxelType,
     offset: u64,
 }
@@ -172,8 +222,13 @@ impl Layout {
     fn n3(&self) -> u64 {
         self.dims.iter().map(|&d| d as u64).product()
     }
+    /// End of the first volume's bytes.
     fn data_end(&self) -> u64 {
         self.offset + self.n3() * self.voxel_type.size() as u64
+    }
+    /// End of all volumes' bytes, as the header declares (n <= 2^31 checked, no overflow).
+    fn file_end(&self) -> u64 {
+        self.offset + self.n3() * self.volumes * self.voxel_type.size() as u64
     }
 }
 
@@ -200,11 +255,16 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
             return Err(invalid(path, format!("dim[{}] is 0", a + 1)));
         }
     }
-    let mut volumes = 1usize;
+    let mut volumes = 1u64;
     for a in 4..=nd {
-        volumes = volumes.saturating_mul((header.dim[a] as usize).max(1));
+        volumes = volumes.saturating_mul((header.dim[a] as u64).max(1));
     }
-    let n: u64 = dims.iter().map(|&d| d as u64).product::<u64>() * volumes as u64;
+    // dims are u16, so the 3D product fits in u64; the 4D one may saturate.
+    let n: u64 = dims
+        .iter()
+        .map(|&d| d as u64)
+        .product::<u64>()
+        .saturating_mul(volumes);
     if n > MAX_VOXELS {
         return Err(invalid(
             path,
@@ -215,12 +275,26 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
         invalid(
             path,
             format!(
-                "unsupported datatype code {} (need an integer or real scalar type)",
+                "unsupported datatype {} (code {}); supported: u8, i8, u16, i16, u32, i32, f32, f64",
+                datatype_name(header.datatype),
                 header.datatype
             ),
         )
     })?;
+    if &header.magic != b"n+1\0" {
+        return Err(invalid(
+            path,
+            "two-file NIfTI (.hdr/.img, magic \"ni1\") is not supported; convert to single-file .nii",
+        ));
+    }
+    // vox_offset below the header means "right after the header" in sloppy writers.
     let offset = if header.vox_offset.is_finite() && header.vox_offset >= 348.0 {
+        if header.vox_offset > 1e9 {
+            return Err(invalid(
+                path,
+                format!("vox_offset {} is implausibly large", header.vox_offset),
+            ));
+        }
         header.vox_offset as u64
     } else {
         352
@@ -236,15 +310,15 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
 
 fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError> {
     if (bytes.len() as u64) < layout.data_end() {
-        return Err(invalid(
-            path,
-            format!(
-                "data size does not match the header: need {} bytes of voxels from offset {}, file has {}",
-                layout.n3() * layout.voxel_type.size() as u64,
-                layout.offset,
-                bytes.len()
-            ),
-        ));
+        return Err(invalid(path, "data size does not match the header"));
+    }
+    if layout.volumes > 1 {
+        // Documented choice: a 4D file yields its first volume, with a warning.
+        tracing::warn!(
+            "{}: 4D image with {} volumes; using the first",
+            path.display(),
+            layout.volumes
+        );
     }
     let h = &layout.header;
     let little = h.endianness == nifti::Endianness::Little;
@@ -295,7 +369,7 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
             data,
         },
         voxel_type: layout.voxel_type,
-        volumes_in_file: layout.volumes,
+        volumes_in_file: layout.volumes as usize,
     })
 }
 
@@ -369,7 +443,11 @@ macro_rules! nifti_scalar {
     };
 }
 nifti_scalar!(u8, VoxelType::U8);
+nifti_scalar!(i8, VoxelType::I8);
+nifti_scalar!(u16, VoxelType::U16);
 nifti_scalar!(i16, VoxelType::I16);
+nifti_scalar!(u32, VoxelType::U32);
+nifti_scalar!(i32, VoxelType::I32);
 nifti_scalar!(f32, VoxelType::F32);
 nifti_scalar!(f64, VoxelType::F64);
 

@@ -1,0 +1,242 @@
+//! Mask cleanup (threshold, largest 6-connected component, enclosed holes
+//! filled) and erosion with the 6-connected cross (METHOD.md §0, §3 step 1).
+
+use super::{read_image, Image, Mask, Volume, VolumeError};
+use ndarray::Array3;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// How a NIfTI image becomes a binary organ mask.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MaskConfig {
+    /// Keep only voxels equal to this label (after scl_slope/inter); `None`:
+    /// threshold at > 0.5 for float images, != 0 for integer images.
+    pub label: Option<i64>,
+    /// Keep only the largest 6-connected component (default true).
+    pub keep_largest: bool,
+    /// Fill background cavities not connected to the image border (default true).
+    pub fill_holes: bool,
+}
+
+impl Default for MaskConfig {
+    fn default() -> Self {
+        MaskConfig {
+            label: None,
+            keep_largest: true,
+            fill_holes: true,
+        }
+    }
+}
+
+/// Reads a NIfTI file and cleans it into a mask ([`read_image`] + [`clean_mask`]);
+/// errors name the file.
+pub fn read_mask(path: &Path, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
+    let image = read_image(path)?;
+    clean_named(&image, cfg, &path.display().to_string())
+}
+
+/// Thresholds an image into a 0/1 mask, keeps its largest 6-connected
+/// component and fills enclosed holes. Errors on NaN/infinite voxels and on an
+/// empty result.
+pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
+    clean_named(image, cfg, "mask")
+}
+
+fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
+    let vol = &image.volume;
+    let dims = vol.grid.dims;
+    let mut bad = 0usize;
+    let mut first = [0usize; 3];
+    for ((i, j, k), &v) in vol.data.indexed_iter() {
+        if !v.is_finite() {
+            if bad == 0 {
+                first = [i, j, k];
+            }
+            bad += 1;
+        }
+    }
+    if bad > 0 {
+        return Err(VolumeError::NonFinite {
+            source_name: name.to_string(),
+            count: bad,
+            first,
+        });
+    }
+    let float = image.voxel_type.is_float();
+    // Logical (C) order: flat index = (i * ny + j) * nz + k.
+    let mut m: Vec<u8> = vol
+        .data
+        .iter()
+        .map(|&v| {
+            let on = match cfg.label {
+                Some(l) => v.round() == l as f64 && (v - v.round()).abs() < 1e-6,
+                None if float => v > 0.5,
+                None => v != 0.0,
+            };
+            on as u8
+        })
+        .collect();
+    if !m.contains(&1) {
+        return Err(VolumeError::EmptyMask(name.to_string()));
+    }
+    if cfg.keep_largest {
+        keep_largest_component(&mut m, dims);
+    }
+    if cfg.fill_holes {
+        fill_holes(&mut m, dims);
+    }
+    Ok(from_flat(vol.grid.clone(), m))
+}
+
+/// Builds a mask from C-order flat data.
+fn from_flat(grid: super::Grid, m: Vec<u8>) -> Mask {
+    let d = grid.dims;
+    // Length always equals the grid size here.
+    let data = Array3::from_shape_vec((d[0], d[1], d[2]), m)
+        .unwrap_or_else(|_| Array3::zeros((d[0], d[1], d[2])));
+    Volume { grid, data }
+}
+
+/// In-grid neighbours of flat index `p` along the 6 axis directions.
+fn for_each_face_neighbour(p: usize, dims: [usize; 3], mut f: impl FnMut(usize)) {
+    let [nx, ny, nz] = dims;
+    let k = p % nz;
+    let j = (p / nz) % ny;
+    let i = p / (ny * nz);
+    let sj = nz;
+    let si = ny * nz;
+    if i > 0 {
+        f(p - si);
+    }
+    if i + 1 < nx {
+        f(p + si);
+    }
+    if j > 0 {
+        f(p - sj);
+    }
+    if j + 1 < ny {
+        f(p + sj);
+    }
+    if k > 0 {
+        f(p - 1);
+    }
+    if k + 1 < nz {
+        f(p + 1);
+    }
+}
+
+/// Zeroes every 6-connected component but the largest (first found on ties).
+fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
+    let mut label = vec![0u32; m.len()];
+    let mut sizes = vec![0usize]; // label 0 = unlabelled
+    let mut stack = Vec::new();
+    for start in 0..m.len() {
+        if m[start] == 0 || label[start] != 0 {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        let mut size = 0;
+        label[start] = id;
+        stack.push(start);
+        while let Some(p) = stack.pop() {
+            size += 1;
+            for_each_face_neighbour(p, dims, |q| {
+                if m[q] != 0 && label[q] == 0 {
+                    label[q] = id;
+                    stack.push(q);
+                }
+            });
+        }
+        sizes.push(size);
+    }
+    let best = (1..sizes.len()).max_by_key(|&l| (sizes[l], usize::MAX - l));
+    if let Some(best) = best {
+        for (v, &l) in m.iter_mut().zip(&label) {
+            if l != best as u32 {
+                *v = 0;
+            }
+        }
+    }
+}
+
+/// Sets background voxels not connected to the image border. Background is
+/// 26-connected (the complement of a 6-connected object), so cavities open
+/// only through a diagonal stay open.
+fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
+    let [nx, ny, nz] = dims;
+    let mut outside = vec![false; m.len()];
+    let mut stack = Vec::new();
+    for i in 0..nx {
+        for j in 0..ny {
+            for k in 0..nz {
+                let border =
+                    i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz;
+                let p = (i * ny + j) * nz + k;
+                if border && m[p] == 0 {
+                    outside[p] = true;
+                    stack.push(p);
+                }
+            }
+        }
+    }
+    while let Some(p) = stack.pop() {
+        let k = (p % nz) as isize;
+        let j = ((p / nz) % ny) as isize;
+        let i = (p / (ny * nz)) as isize;
+        for di in -1..=1isize {
+            for dj in -1..=1isize {
+                for dk in -1..=1isize {
+                    let (a, b, c) = (i + di, j + dj, k + dk);
+                    if a < 0
+                        || b < 0
+                        || c < 0
+                        || a >= nx as isize
+                        || b >= ny as isize
+                        || c >= nz as isize
+                    {
+                        continue;
+                    }
+                    let q = (a as usize * ny + b as usize) * nz + c as usize;
+                    if m[q] == 0 && !outside[q] {
+                        outside[q] = true;
+                        stack.push(q);
+                    }
+                }
+            }
+        }
+    }
+    for (v, &o) in m.iter_mut().zip(&outside) {
+        if !o {
+            *v = 1;
+        }
+    }
+}
+
+/// Erodes the mask `steps` times with the 6-connected cross: a voxel stays
+/// when it and its 6 face neighbours are set. Voxels outside the image count
+/// as background, so a mask touching the border erodes there too.
+pub fn erode(mask: &Mask, steps: usize) -> Mask {
+    let dims = mask.grid.dims;
+    let mut cur: Vec<u8> = mask.data.iter().map(|&v| (v != 0) as u8).collect();
+    let [nx, ny, nz] = dims;
+    for _ in 0..steps {
+        let mut next = vec![0u8; cur.len()];
+        for (p, out) in next.iter_mut().enumerate() {
+            if cur[p] == 0 {
+                continue;
+            }
+            let k = p % nz;
+            let j = (p / nz) % ny;
+            let i = p / (ny * nz);
+            if i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz {
+                continue;
+            }
+            let mut all = true;
+            for_each_face_neighbour(p, dims, |q| all &= cur[q] != 0);
+            *out = all as u8;
+        }
+        cur = next;
+    }
+    from_flat(mask.grid.clone(), cur)
+}

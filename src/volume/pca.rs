@@ -1,0 +1,105 @@
+//! Principal axis of a mask and its poles (METHOD.md §3 step 2).
+
+use super::{Mask, VolumeError};
+use crate::Vec3;
+use nalgebra::{Matrix3, SymmetricEigen};
+
+/// The principal axis of a mask's voxels and where it meets the surface.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Poles {
+    /// First pole (world mm), on the negative side of the axis.
+    pub p1: Vec3,
+    /// Second pole (world mm), on the positive side of the axis.
+    pub p2: Vec3,
+    /// l = |p1 - p2| (mm); the outer sphere radius is 0.8 l.
+    pub length: f64,
+    /// Coordinate-wise median of the mask voxel centres (world mm): the sphere centre.
+    pub centre_median: Vec3,
+    /// Mean of the mask voxel centres (world mm), where the axis passes.
+    pub centroid: Vec3,
+    /// Unit principal axis (largest-variance eigenvector of the voxel covariance).
+    pub axis: Vec3,
+}
+
+/// PCA of the mask voxel centres in world coordinates; the principal axis
+/// through the centroid is walked in steps of a tenth of the smallest spacing,
+/// and each pole is the farthest point on it (either side) still inside the
+/// mask, moved half a step out (the surface lies between inside and outside).
+/// Errors on an empty mask.
+pub fn pca_poles(mask: &Mask) -> Result<Poles, VolumeError> {
+    let g = &mask.grid;
+    let mut pts: Vec<Vec3> = Vec::new();
+    for ((i, j, k), &v) in mask.data.indexed_iter() {
+        if v != 0 {
+            pts.push(g.to_world(Vec3::new(i as f64, j as f64, k as f64)));
+        }
+    }
+    if pts.is_empty() {
+        return Err(VolumeError::EmptyMask("mask".into()));
+    }
+    let n = pts.len() as f64;
+    let centroid = pts.iter().sum::<Vec3>() / n;
+    let mut cov = Matrix3::zeros();
+    for p in &pts {
+        let d = p - centroid;
+        cov += d * d.transpose();
+    }
+    cov /= n;
+    let eig = SymmetricEigen::new(cov);
+    let imax = eig.eigenvalues.imax();
+    let mut axis: Vec3 = eig.eigenvectors.column(imax).into_owned();
+    // A deterministic sign: largest component positive.
+    if axis[axis.iamax()] < 0.0 {
+        axis = -axis;
+    }
+    let mut median = Vec3::zeros();
+    for a in 0..3 {
+        let mut c: Vec<f64> = pts.iter().map(|p| p[a]).collect();
+        c.sort_by(|x, y| x.total_cmp(y));
+        let m = c.len();
+        median[a] = if m % 2 == 1 {
+            c[m / 2]
+        } else {
+            0.5 * (c[m / 2 - 1] + c[m / 2])
+        };
+    }
+    let sp = g.spacing();
+    let step = 0.1 * sp[0].min(sp[1]).min(sp[2]);
+    let diag: f64 = (0..3)
+        .map(|a| (g.dims[a] as f64 * sp[a]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let inv = g
+        .affine
+        .try_inverse()
+        .ok_or_else(|| VolumeError::EmptyMask("mask with a singular affine".into()))?;
+    let inside = |p: Vec3| {
+        let q = inv * nalgebra::Vector4::new(p.x, p.y, p.z, 1.0);
+        let idx = [q.x.round(), q.y.round(), q.z.round()];
+        if (0..3).any(|a| idx[a] < 0.0 || idx[a] >= g.dims[a] as f64) {
+            return false;
+        }
+        mask.data[[idx[0] as usize, idx[1] as usize, idx[2] as usize]] != 0
+    };
+    let extreme = |dir: f64| {
+        let steps = (diag / step).ceil() as usize;
+        let mut last = 0.0;
+        for s in 1..=steps {
+            let t = s as f64 * step;
+            if inside(centroid + axis * (dir * t)) {
+                last = t;
+            }
+        }
+        centroid + axis * (dir * (last + 0.5 * step))
+    };
+    let p1 = extreme(-1.0);
+    let p2 = extreme(1.0);
+    Ok(Poles {
+        p1,
+        p2,
+        length: (p1 - p2).norm(),
+        centre_median: median,
+        centroid,
+        axis,
+    })
+}

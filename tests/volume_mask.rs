@@ -1,0 +1,172 @@
+//! Mask cleanup, erosion and PCA poles against hand-countable truth.
+
+use organflow::simulate::shapes::{rasterize, shape_mask, Shape};
+use organflow::volume::{
+    clean_mask, erode, pca_poles, read_mask, write_volume, Grid, Image, MaskConfig, Volume,
+    VolumeError, VoxelType,
+};
+use organflow::Vec3;
+
+fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
+    let d = data.dim();
+    Image {
+        volume: Volume {
+            grid: Grid::axis_aligned([d.0, d.1, d.2], [1.0; 3], Vec3::zeros()),
+            data,
+        },
+        voxel_type,
+        volumes_in_file: 1,
+    }
+}
+
+#[test]
+fn thresholds_float_int_and_label() {
+    let data = ndarray::Array3::from_shape_fn((3, 1, 1), |(i, _, _)| [0.4, 0.6, 2.0][i]);
+    let f = clean_mask(
+        &image(data.clone(), VoxelType::F32),
+        &MaskConfig {
+            keep_largest: false,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(f.data.iter().copied().collect::<Vec<_>>(), vec![0, 1, 1]);
+    let i = clean_mask(
+        &image(data.mapv(|v| v.floor()), VoxelType::I16),
+        &MaskConfig {
+            keep_largest: false,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(i.data.iter().copied().collect::<Vec<_>>(), vec![0, 0, 1]);
+    let l = clean_mask(
+        &image(
+            ndarray::Array3::from_shape_fn((3, 1, 1), |(i, _, _)| i as f64),
+            VoxelType::U8,
+        ),
+        &MaskConfig {
+            label: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(l.data.iter().copied().collect::<Vec<_>>(), vec![0, 1, 0]);
+}
+
+#[test]
+fn keeps_largest_six_connected_component() {
+    // A 3x3x3 cube and a diagonal neighbour (26- but not 6-connected) plus a far pair.
+    let mut d = ndarray::Array3::zeros((10, 10, 10));
+    for i in 1..4 {
+        for j in 1..4 {
+            for k in 1..4 {
+                d[[i, j, k]] = 1.0;
+            }
+        }
+    }
+    d[[4, 4, 4]] = 1.0;
+    d[[8, 8, 8]] = 1.0;
+    d[[8, 8, 7]] = 1.0;
+    let m = clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()).unwrap();
+    assert_eq!(m.count(), 27);
+    assert_eq!(m.data[[4, 4, 4]], 0);
+}
+
+#[test]
+fn fills_enclosed_holes_only() {
+    // Hollow 7^3 cube (5^3 cavity): filled to 343. With a tunnel to the border, not filled.
+    let mut d = ndarray::Array3::zeros((9, 9, 9));
+    for ((i, j, k), v) in d.indexed_iter_mut() {
+        let shell = (1..8).contains(&i) && (1..8).contains(&j) && (1..8).contains(&k);
+        let cavity = (2..7).contains(&i) && (2..7).contains(&j) && (2..7).contains(&k);
+        if shell && !cavity {
+            *v = 1.0;
+        }
+    }
+    let m = clean_mask(&image(d.clone(), VoxelType::U8), &MaskConfig::default()).unwrap();
+    assert_eq!(m.count(), 343);
+    d[[4, 4, 7]] = 0.0; // open the lid
+    let m = clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()).unwrap();
+    assert_eq!(m.count(), 7 * 7 * 7 - 125 - 1);
+}
+
+#[test]
+fn empty_and_nan_masks_are_errors() {
+    let d = ndarray::Array3::zeros((4, 4, 4));
+    let e = clean_mask(&image(d.clone(), VoxelType::F32), &MaskConfig::default()).unwrap_err();
+    assert!(
+        matches!(e, VolumeError::EmptyMask(_)) && e.to_string().contains("empty"),
+        "{e}"
+    );
+    let mut d = d;
+    d[[1, 2, 3]] = f64::NAN;
+    let e = clean_mask(&image(d, VoxelType::F32), &MaskConfig::default()).unwrap_err();
+    assert!(
+        e.to_string().contains("NaN") && e.to_string().contains("[1, 2, 3]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn read_mask_names_the_file_when_empty() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("empty.nii.gz");
+    let v = Volume::filled(Grid::axis_aligned([4, 4, 4], [1.0; 3], Vec3::zeros()), 0u8);
+    write_volume(&p, &v).unwrap();
+    let e = read_mask(&p, &MaskConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("empty.nii.gz") && e.contains("empty"), "{e}");
+}
+
+#[test]
+fn erosion_with_the_cross() {
+    // A 5^3 cube erodes to 3^3 then 1; a cross keeps only its centre; border voxels erode.
+    let g = Grid::axis_aligned([7, 7, 7], [1.0; 3], Vec3::zeros());
+    let cube = rasterize(&g, |p| {
+        (1.0..=5.0).contains(&p.x) && (1.0..=5.0).contains(&p.y) && (1.0..=5.0).contains(&p.z)
+    });
+    assert_eq!(erode(&cube, 1).count(), 27);
+    assert_eq!(erode(&cube, 2).count(), 1);
+    assert_eq!(erode(&cube, 3).count(), 0);
+    let full = Volume::filled(g, 1u8);
+    assert_eq!(erode(&full, 1).count(), 125);
+}
+
+#[test]
+fn pca_poles_of_an_oriented_ellipsoid() {
+    // Semi-axes 30, 20, 15 rotated 30 degrees about z: axis along (cos30, sin30, 0),
+    // l = 60 mm within 1.5 voxel (the oblique tips of the staircase lose up to a voxel each), median at the centre within 0.5 voxel.
+    let rot = nalgebra::Rotation3::from_axis_angle(&Vec3::z_axis(), 30f64.to_radians());
+    let c = Vec3::new(3.3, -1.7, 0.4);
+    let shape = Shape::Ellipsoid {
+        semi_axes: [30.0, 20.0, 15.0],
+    };
+    let g = Grid::axis_aligned([75, 75, 40], [1.0; 3], c - Vec3::new(37.0, 37.0, 19.5));
+    let m = rasterize(&g, |p| shape.contains(rot.inverse() * (p - c)));
+    let p = pca_poles(&m).unwrap();
+    assert!((p.length - 60.0).abs() < 1.5, "l = {}", p.length);
+    let want = rot * Vec3::x();
+    assert!(p.axis.dot(&want).abs() > 0.999, "axis {:?}", p.axis);
+    assert!(
+        (p.centre_median - c).norm() < 0.9,
+        "median {:?}",
+        p.centre_median
+    );
+    assert!(((p.p1 + p.p2) / 2.0 - c).norm() < 1.0);
+}
+
+#[test]
+fn mask_touching_the_border_is_fine() {
+    // A ball cut by the image border: cleanup keeps it, erosion and PCA work.
+    let m = shape_mask(&Shape::Ball { radius: 10.0 }, Vec3::zeros(), [1.0; 3]);
+    let g = Grid::axis_aligned([15, 31, 31], [1.0; 3], Vec3::new(-4.0, -15.0, -15.0));
+    let cut = rasterize(&g, |p| p.norm() <= 10.0);
+    let img = image(cut.data.mapv(|v| v as f64), VoxelType::U8);
+    let c = clean_mask(&img, &MaskConfig::default()).unwrap();
+    assert_eq!(c.count(), cut.count());
+    assert!(erode(&c, 1).count() > 0);
+    assert!(pca_poles(&c).is_ok());
+    assert!(m.count() > c.count());
+}

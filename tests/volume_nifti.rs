@@ -1,0 +1,260 @@
+//! NIfTI reading: round trips of every datatype, header conventions
+//! (scl_slope/inter, sform > qform > pixdim, 4D) and every bad input of issue #2.
+
+use nalgebra::Matrix4;
+use organflow::volume::nifti_io::{encode_volume, read_image_bytes, NiftiScalar};
+use organflow::volume::{read_image, write_volume, Grid, Volume};
+use organflow::Vec3;
+use proptest::prelude::*;
+use std::io::Write;
+use std::path::Path;
+
+fn oblique_grid(dims: [usize; 3]) -> Grid {
+    // 30 degrees about z, anisotropic spacing, non-zero origin.
+    let (s, c) = (30f64.to_radians().sin(), 30f64.to_radians().cos());
+    let sp = [0.8, 1.1, 2.0];
+    let mut a = Matrix4::identity();
+    let r = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+    for i in 0..3 {
+        for j in 0..3 {
+            a[(i, j)] = r[i][j] * sp[j];
+        }
+    }
+    a[(0, 3)] = -12.5;
+    a[(1, 3)] = 3.25;
+    a[(2, 3)] = 40.0;
+    Grid { dims, affine: a }
+}
+
+fn volume_of<T: Clone>(f: impl Fn(usize, usize, usize) -> T) -> Volume<T> {
+    let g = oblique_grid([5, 4, 3]);
+    let data = ndarray::Array3::from_shape_fn((5, 4, 3), |(i, j, k)| f(i, j, k));
+    Volume { grid: g, data }
+}
+
+fn gz(bytes: &[u8]) -> Vec<u8> {
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    e.write_all(bytes).unwrap();
+    e.finish().unwrap()
+}
+
+fn round_trip<T: NiftiScalar + Clone>(
+    f: impl Fn(usize, usize, usize) -> T,
+    to_f64: impl Fn(T) -> f64,
+) {
+    let v = volume_of(&f);
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["a.nii", "a.nii.gz"] {
+        let p = dir.path().join(name);
+        write_volume(&p, &v).unwrap();
+        let img = read_image(&p).unwrap();
+        assert_eq!(img.voxel_type, T::TYPE);
+        assert_eq!(img.volume.grid.dims, [5, 4, 3]);
+        // Affine stored as f32: 1e-5 mm.
+        assert!((img.volume.grid.affine - v.grid.affine).abs().max() < 1e-5);
+        for ((i, j, k), &x) in img.volume.data.indexed_iter() {
+            assert_eq!(x, to_f64(f(i, j, k)), "{name} voxel {i},{j},{k}");
+        }
+    }
+}
+
+#[test]
+fn every_datatype_round_trips_nii_and_gz() {
+    round_trip(|i, j, k| (i + 5 * j + 20 * k) as u8, |x| x as f64);
+    round_trip(|i, j, k| (i as i8) - (j as i8) * 30 - k as i8, |x| x as f64);
+    round_trip(|i, j, k| (i * 1000 + j * 7 + k) as u16, |x| x as f64);
+    round_trip(|i, j, k| (i as i16) * -3000 + (j * k) as i16, |x| x as f64);
+    round_trip(
+        |i, j, k| (i as u32) * 4_000_000 + (j + k) as u32,
+        |x| x as f64,
+    );
+    round_trip(
+        |i, j, k| (i as i32) * -400_000_000 + (j + k) as i32,
+        |x| x as f64,
+    );
+    round_trip(
+        |i, j, k| i as f32 * 0.25 - j as f32 + k as f32 * 1e-3,
+        |x| x as f64,
+    );
+    round_trip(|i, j, k| i as f64 * 0.1 - j as f64 * 1e10 + k as f64, |x| x);
+}
+
+fn put_f32(b: &mut [u8], at: usize, v: f32) {
+    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+}
+fn put_i16(b: &mut [u8], at: usize, v: i16) {
+    b[at..at + 2].copy_from_slice(&v.to_le_bytes());
+}
+
+fn small_u8() -> Vec<u8> {
+    encode_volume(&volume_of(|i, j, k| ((i + j + k) % 3) as u8))
+}
+
+fn read(name: &str, bytes: &[u8]) -> Result<organflow::volume::Image, String> {
+    read_image_bytes(Path::new(name), bytes).map_err(|e| e.to_string())
+}
+
+#[test]
+fn scl_slope_and_inter_are_applied() {
+    let mut b = small_u8();
+    put_f32(&mut b, 112, 2.5);
+    put_f32(&mut b, 116, -1.0);
+    let img = read("s.nii", &b).unwrap();
+    for ((i, j, k), &x) in img.volume.data.indexed_iter() {
+        assert_eq!(x, ((i + j + k) % 3) as f64 * 2.5 - 1.0);
+    }
+}
+
+#[test]
+fn qform_used_when_no_sform_then_pixdim() {
+    let mut b = small_u8();
+    put_i16(&mut b, 254, 0); // sform_code
+    put_i16(&mut b, 252, 1); // qform_code
+                             // 90 degrees about z: (a, b, c, d) = (cos 45, 0, 0, sin 45).
+    put_f32(&mut b, 256, 0.0);
+    put_f32(&mut b, 260, 0.0);
+    put_f32(&mut b, 264, std::f32::consts::FRAC_1_SQRT_2);
+    put_f32(&mut b, 268, 7.0);
+    put_f32(&mut b, 272, 8.0);
+    put_f32(&mut b, 276, 9.0);
+    put_f32(&mut b, 80, 2.0);
+    put_f32(&mut b, 84, 3.0);
+    put_f32(&mut b, 88, 4.0);
+    let a = read("q.nii", &b).unwrap().volume.grid.affine;
+    let want = Matrix4::new(
+        0.0, -3.0, 0.0, 7.0, 2.0, 0.0, 0.0, 8.0, 0.0, 0.0, 4.0, 9.0, 0.0, 0.0, 0.0, 1.0,
+    );
+    assert!((a - want).abs().max() < 1e-5, "{a}");
+    put_i16(&mut b, 252, 0);
+    let a = read("p.nii", &b).unwrap().volume.grid.affine;
+    let want = Matrix4::new_nonuniform_scaling(&Vec3::new(2.0, 3.0, 4.0));
+    assert!((a - want).abs().max() < 1e-6, "{a}");
+}
+
+#[test]
+fn four_d_gives_first_volume() {
+    let mut b = small_u8();
+    put_i16(&mut b, 40, 4);
+    put_i16(&mut b, 48, 2);
+    let first = b[352..].to_vec();
+    b.extend(first.iter().map(|&x| x + 10));
+    let img = read("4d.nii", &b).unwrap();
+    assert_eq!(img.volumes_in_file, 2);
+    for ((i, j, k), &x) in img.volume.data.indexed_iter() {
+        assert_eq!(x, ((i + j + k) % 3) as f64);
+    }
+    // The declared second volume missing is a size mismatch.
+    let err = read("4d.nii", &b[..b.len() - 5]).unwrap_err();
+    assert!(
+        err.contains("4d.nii") && err.contains("data size does not match"),
+        "{err}"
+    );
+}
+
+#[test]
+fn missing_file_is_named() {
+    let err = read_image(Path::new("/nonexistent/dir/m.nii.gz"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("/nonexistent/dir/m.nii.gz"), "{err}");
+}
+
+#[test]
+fn gzip_problems_are_reported() {
+    let z = gz(&small_u8());
+    let err = read("t.nii.gz", &z[..z.len() / 2]).unwrap_err();
+    assert!(err.contains("t.nii.gz") && err.contains("gzip"), "{err}");
+    // Cut only the 8-byte trailer: the data are complete but the stream is not.
+    let err = read("t.nii.gz", &z[..z.len() - 4]).unwrap_err();
+    assert!(err.contains("gzip"), "{err}");
+    let mut bad = z.clone();
+    let n = bad.len();
+    for b in &mut bad[20..n - 8] {
+        *b ^= 0x5a;
+    }
+    let err = read("c.nii.gz", &bad).unwrap_err();
+    assert!(err.contains("c.nii.gz"), "{err}");
+    let err = read("plain.nii.gz", &small_u8()).unwrap_err();
+    assert!(
+        err.contains("plain.nii.gz") && err.contains("not gzip"),
+        "{err}"
+    );
+}
+
+#[test]
+fn header_sizes_are_checked_before_allocating() {
+    let mut b = small_u8();
+    put_i16(&mut b, 44, 0);
+    let err = read("z.nii", &b).unwrap_err();
+    assert!(
+        err.contains("z.nii") && err.contains("dim[2] is 0"),
+        "{err}"
+    );
+    let mut b = small_u8();
+    for a in 0..3 {
+        put_i16(&mut b, 42 + 2 * a, 2000);
+    }
+    let err = read("big.nii", &b).unwrap_err();
+    assert!(err.contains("over the limit of 2^31"), "{err}");
+    // 1290^3 < 2^31 voxels but the file holds 60: size mismatch, no allocation.
+    let mut b = small_u8();
+    for a in 0..3 {
+        put_i16(&mut b, 42 + 2 * a, 1290);
+    }
+    let err = read("short.nii", &b).unwrap_err();
+    assert!(err.contains("data size does not match the header"), "{err}");
+    let err = read("short.nii.gz", &gz(&b)).unwrap_err();
+    assert!(err.contains("data size does not match the header"), "{err}");
+    let b = small_u8();
+    let err = read("cut.nii", &b[..300]).unwrap_err();
+    assert!(err.contains("truncated header"), "{err}");
+}
+
+#[test]
+fn unsupported_datatypes_are_named() {
+    for (code, name) in [
+        (32i16, "complex64"),
+        (128, "RGB24"),
+        (1792, "complex128"),
+        (1024, "int64"),
+    ] {
+        let mut b = small_u8();
+        put_i16(&mut b, 70, code);
+        let err = read("c.nii", &b).unwrap_err();
+        assert!(
+            err.contains(name) && err.contains("unsupported datatype"),
+            "{err}"
+        );
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+    /// Any byte mutation of a valid file (raw or gzip) gives Ok or Err, never a panic.
+    #[test]
+    fn mutated_files_never_panic(
+        muts in proptest::collection::vec((0usize..412, any::<u8>()), 1..6),
+        cut in 0usize..420,
+        use_gz in any::<bool>(),
+    ) {
+        let mut b = small_u8();
+        // Bias half the mutations into the header, where the sizes live.
+        for (at, v) in &muts {
+            let at = if at % 2 == 0 { at % 348 } else { at % b.len() };
+            b[at] = *v;
+        }
+        if cut < b.len() && cut % 3 == 0 {
+            b.truncate(cut);
+        }
+        if use_gz {
+            let mut z = gz(&small_u8());
+            for (at, v) in &muts {
+                let n = z.len();
+                z[at % n] = *v;
+            }
+            let _ = read_image_bytes(Path::new("m.nii.gz"), &z);
+        } else {
+            let _ = read_image_bytes(Path::new("m.nii"), &b);
+        }
+    }
+}
