@@ -1,0 +1,134 @@
+//! The descriptor solver: keeps every per-frame buffer so that a stream of
+//! frames on one connectivity allocates nothing after the first.
+
+use super::curvature::CurvatureEstimator;
+use super::dihedral::{max_dihedral_deg, quad_normals};
+use super::neighbour::{elongation, neighbour_distances};
+use super::{DescribeConfig, DescribeError, Descriptors};
+use crate::mesh::{QuadMesh, QuadTopology, VertexMap};
+use crate::Vec3;
+use std::sync::Arc;
+
+/// Computes [`Descriptors`] frame after frame.
+#[derive(Debug, Clone)]
+pub struct DescriptorSolver {
+    cfg: DescribeConfig,
+    curvature: CurvatureEstimator,
+    face_normals: Vec<Option<Vec3>>,
+}
+
+impl DescriptorSolver {
+    /// A solver with `cfg` (checked at the first compute).
+    pub fn new(cfg: DescribeConfig) -> Self {
+        DescriptorSolver {
+            cfg,
+            curvature: CurvatureEstimator::default(),
+            face_normals: Vec::new(),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DescribeConfig {
+        &self.cfg
+    }
+
+    /// Descriptors of `mesh`; with `reference` (the rest frame's descriptors,
+    /// same connectivity) also elongation and distortion.
+    pub fn compute(
+        &mut self,
+        mesh: &QuadMesh,
+        reference: Option<&Descriptors>,
+    ) -> Result<Descriptors, DescribeError> {
+        let mut out = Descriptors::new(mesh.topology().clone());
+        self.compute_into(mesh, reference, &mut out)?;
+        Ok(out)
+    }
+
+    /// As [`compute`](Self::compute), writing into `out`; no allocation when
+    /// `out` already holds maps on this connectivity (e.g. the last frame's).
+    pub fn compute_into(
+        &mut self,
+        mesh: &QuadMesh,
+        reference: Option<&Descriptors>,
+        out: &mut Descriptors,
+    ) -> Result<(), DescribeError> {
+        let tol = self.cfg.degenerate_tolerance;
+        if !(0.0..1.0).contains(&tol) {
+            return Err(DescribeError::Config(format!(
+                "degenerate_tolerance must be in [0, 1), got {tol}"
+            )));
+        }
+        let topo = mesh.topology();
+        if let Some(i) = mesh
+            .positions
+            .iter()
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
+            return Err(DescribeError::NonFinite(i));
+        }
+        if let Some(r) = reference {
+            if !same_topology(r.topology(), topo) {
+                return Err(DescribeError::ConnectivityMismatch {
+                    vertices: topo.n_vertices(),
+                    faces: topo.quads().len(),
+                    ref_vertices: r.topology().n_vertices(),
+                    ref_faces: r.topology().quads().len(),
+                });
+            }
+        }
+
+        neighbour_distances(mesh, on(&mut out.neighbour_distance, topo));
+        self.face_normals.resize(topo.quads().len(), None);
+        quad_normals(mesh, tol, &mut self.face_normals);
+        max_dihedral_deg(
+            mesh,
+            &self.face_normals,
+            on(&mut out.max_dihedral_deg, topo),
+        );
+        self.curvature
+            .mean_curvature(mesh, tol, on(&mut out.mean_curvature, topo));
+        out.degenerate_faces = (0..topo.quads().len())
+            .filter(|&q| self.face_normals[q].is_none() || !self.curvature.triangles_valid(q))
+            .count();
+
+        match reference {
+            Some(r) => {
+                let e = on_optional(&mut out.elongation, topo);
+                let d = &out.neighbour_distance.values;
+                for ((e, &d), &d0) in e.iter_mut().zip(d).zip(&r.neighbour_distance.values) {
+                    *e = elongation(d, d0);
+                }
+                let dist = on_optional(&mut out.distortion_deg, topo);
+                let theta = &out.max_dihedral_deg.values;
+                for ((x, &t), &t0) in dist.iter_mut().zip(theta).zip(&r.max_dihedral_deg.values) {
+                    *x = (t - t0).abs();
+                }
+            }
+            None => {
+                out.elongation = None;
+                out.distortion_deg = None;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn same_topology(a: &Arc<QuadTopology>, b: &Arc<QuadTopology>) -> bool {
+    Arc::ptr_eq(a, b) || **a == **b
+}
+
+/// The values of `map`, re-created on `topo` if it belongs to another mesh.
+fn on<'a>(map: &'a mut VertexMap<f64>, topo: &Arc<QuadTopology>) -> &'a mut [f64] {
+    if !same_topology(map.topology(), topo) {
+        *map = VertexMap::filled(topo.clone(), 0.0);
+    }
+    &mut map.values
+}
+
+/// As [`on`], creating the map if absent.
+fn on_optional<'a>(map: &'a mut Option<VertexMap<f64>>, topo: &Arc<QuadTopology>) -> &'a mut [f64] {
+    on(
+        map.get_or_insert_with(|| VertexMap::filled(topo.clone(), 0.0)),
+        topo,
+    )
+}
