@@ -1,0 +1,136 @@
+//! The TCP server: one session per connection, at most `max_sessions` at once
+//! (further connections get `ERROR server busy` and CLOSE), each with its own
+//! output folder `OUTDIR/session_NNNN`.
+
+use super::message::{write_message, Message};
+use super::session::{run_session, FrameConsumer, SessionConfig};
+use std::io::Write;
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Duration;
+
+/// Settings of the server.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Parent of the per-session output folders.
+    pub out_dir: PathBuf,
+    /// Most sessions served at the same time.
+    pub max_sessions: usize,
+    /// Settings of each session.
+    pub session: SessionConfig,
+}
+
+/// A bound MRD server (call [`Server::run`] to serve).
+pub struct Server {
+    listener: TcpListener,
+    cfg: ServerConfig,
+}
+
+/// How often the accept loop looks at the stop flag.
+const POLL: Duration = Duration::from_millis(10);
+
+/// Creates the first free `dir/session_NNNN` (create_dir is atomic, so two
+/// servers on one OUTDIR never share a folder).
+fn new_session_dir(dir: &Path) -> std::io::Result<PathBuf> {
+    std::fs::create_dir_all(dir)?;
+    for n in 1..=1_000_000u32 {
+        let p = dir.join(format!("session_{n:04}"));
+        match std::fs::create_dir(&p) {
+            Ok(()) => return Ok(p),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::other("no free session folder"))
+}
+
+/// Tells a client we will not serve it, then closes.
+fn refuse(mut stream: TcpStream, reason: &str) {
+    tracing::warn!("refusing a connection: {reason}");
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+    let _ = write_message(&mut stream, &Message::Text(format!("ERROR {reason}")))
+        .and_then(|_| write_message(&mut stream, &Message::Close))
+        .and_then(|_| stream.flush());
+}
+
+impl Server {
+    /// Binds the listening socket.
+    pub fn bind(addr: impl ToSocketAddrs, cfg: ServerConfig) -> std::io::Result<Server> {
+        let listener = TcpListener::bind(addr)?;
+        listener.set_nonblocking(true)?;
+        Ok(Server { listener, cfg })
+    }
+
+    /// The address actually bound (port 0 picks a free one).
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// Serves connections until `stop` is set, then waits for running sessions
+    /// (each ends at its client's CLOSE or its read timeout). `make` builds the
+    /// consumer of one session from its output folder.
+    pub fn run<C, F>(self, make: F, stop: &AtomicBool) -> std::io::Result<()>
+    where
+        C: FrameConsumer,
+        F: Fn(&Path) -> Result<C, String> + Sync,
+    {
+        let active = AtomicUsize::new(0);
+        std::thread::scope(|scope| {
+            while !stop.load(Ordering::Acquire) {
+                let (stream, peer) = match self.listener.accept() {
+                    Ok(c) => c,
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        std::thread::sleep(POLL);
+                        continue;
+                    }
+                    Err(e) => {
+                        tracing::warn!("accept failed: {e}");
+                        std::thread::sleep(POLL);
+                        continue;
+                    }
+                };
+                if stream.set_nonblocking(false).is_err() {
+                    continue;
+                }
+                if active.load(Ordering::Acquire) >= self.cfg.max_sessions {
+                    refuse(
+                        stream,
+                        &format!("server busy: {} sessions running", self.cfg.max_sessions),
+                    );
+                    continue;
+                }
+                let consumer = new_session_dir(&self.cfg.out_dir)
+                    .map_err(|e| format!("cannot create a session folder: {e}"))
+                    .and_then(|dir| make(&dir).map(|c| (dir, c)));
+                let (dir, consumer) = match consumer {
+                    Ok(c) => c,
+                    Err(e) => {
+                        refuse(stream, &e);
+                        continue;
+                    }
+                };
+                active.fetch_add(1, Ordering::AcqRel);
+                let (active, cfg) = (&active, &self.cfg.session);
+                scope.spawn(move || {
+                    tracing::info!("session {} from {peer}", dir.display());
+                    let report = run_session(stream, consumer, cfg);
+                    match &report.error {
+                        Some(e) => tracing::warn!(
+                            "session {} ended after {} frames: {e}",
+                            dir.display(),
+                            report.frames
+                        ),
+                        None => tracing::info!(
+                            "session {} done: {} frames",
+                            dir.display(),
+                            report.frames
+                        ),
+                    }
+                    active.fetch_sub(1, Ordering::AcqRel);
+                });
+            }
+        });
+        Ok(())
+    }
+}

@@ -1,0 +1,293 @@
+//! One MRD session: read messages from a TCP connection, turn each 3D image into
+//! a frame for a [`FrameConsumer`], reply each frame record as an MRD TEXT
+//! (`"INFO " + JSON`), and after the client's CLOSE (or an error) reply the
+//! summary JSON and CLOSE.
+
+use super::image::{image_from_mrd, unsupported_reason, TICK_S};
+use super::message::{read_message, write_message, Limits, Message};
+use super::ProtocolError;
+use crate::volume::Image;
+use crossbeam_channel::{Receiver, RecvTimeoutError};
+use serde::Serialize;
+use std::io::{BufReader, Write};
+use std::net::{Shutdown, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// One decoded frame handed to the consumer (`payload` is `Err` for a frame
+/// that could not be decoded; the consumer records it as an error record).
+#[derive(Debug, Clone)]
+pub struct SessionFrame {
+    /// 0-based position in the session.
+    pub index: usize,
+    /// Frame time, seconds (see [`SessionConfig::fps`]).
+    pub time_s: f64,
+    /// The image, or why there is none.
+    pub payload: Result<Image, String>,
+}
+
+/// What processes a session's frames: the streaming pipeline in `organflow
+/// serve`. Records come back on [`FrameConsumer::records`] in frame order.
+pub trait FrameConsumer: Send {
+    /// One frame's result (a frames.ndjson line).
+    type Record: Serialize + Send + 'static;
+    /// The end-of-session summary (summary.json).
+    type Summary: Serialize;
+    /// The stream of records, one per pushed frame, in frame order.
+    fn records(&self) -> Receiver<Self::Record>;
+    /// Hands a frame over (may block while the consumer is busy).
+    fn push(&mut self, frame: SessionFrame) -> Result<(), String>;
+    /// Processes what is pending and returns the summary.
+    fn finish(self) -> Result<Self::Summary, String>;
+}
+
+/// Settings of a session.
+#[derive(Debug, Clone)]
+pub struct SessionConfig {
+    /// Frame rate used for the time of frames without an acquisition time stamp.
+    pub fps: f64,
+    /// Bounds on lengths read from the stream.
+    pub limits: Limits,
+    /// Longest silence of the client before the session ends.
+    pub read_timeout: Duration,
+}
+
+impl Default for SessionConfig {
+    /// 8 fps, default limits, 60 s read timeout.
+    fn default() -> Self {
+        SessionConfig {
+            fps: 8.0,
+            limits: Limits::default(),
+            read_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+/// How a session went (for logs and tests).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionReport {
+    /// Frames pushed to the consumer, including the error frame if any.
+    pub frames: usize,
+    /// Why the session ended early, if it did.
+    pub error: Option<String>,
+    /// The summary JSON sent to the client (None if the consumer failed).
+    pub summary_json: Option<String>,
+}
+
+/// Frame times: `acquisition_time_stamp * 2.5 ms` when non-zero, shifted so the
+/// first stamped frame keeps its `index / fps`; otherwise `index / fps`.
+struct FrameClock {
+    fps: f64,
+    origin: Option<f64>,
+}
+
+impl FrameClock {
+    fn time(&mut self, index: usize, stamp: u32) -> f64 {
+        let nominal = index as f64 / self.fps;
+        if stamp == 0 {
+            return nominal;
+        }
+        let t = stamp as f64 * TICK_S;
+        t - *self.origin.get_or_insert(t - nominal)
+    }
+}
+
+fn send_text(w: &mut impl Write, text: String) -> std::io::Result<()> {
+    write_message(w, &Message::Text(text))?;
+    w.flush()
+}
+
+/// Forwards records to the client until the consumer has finished (`done`) and
+/// no record is pending; keeps draining after a write failure so the consumer
+/// never blocks on a gone client.
+fn forward_records<R: Serialize>(
+    records: Receiver<R>,
+    mut out: TcpStream,
+    done: Arc<AtomicBool>,
+) -> (TcpStream, bool) {
+    let mut alive = true;
+    let mut forward = |r: R, alive: &mut bool| {
+        if *alive {
+            let line =
+                serde_json::to_string(&r).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"));
+            *alive = send_text(&mut out, format!("INFO {line}")).is_ok();
+        }
+    };
+    loop {
+        match records.recv_timeout(Duration::from_millis(20)) {
+            Ok(r) => forward(r, &mut alive),
+            Err(RecvTimeoutError::Timeout) if done.load(Ordering::Acquire) => {
+                while let Ok(r) = records.try_recv() {
+                    forward(r, &mut alive);
+                }
+                break;
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    (out, alive)
+}
+
+/// Reads messages until CLOSE or an error; returns (frames pushed, error).
+fn read_frames<C: FrameConsumer>(
+    stream: &TcpStream,
+    consumer: &mut C,
+    cfg: &SessionConfig,
+) -> (usize, Option<String>) {
+    let mut reader = BufReader::with_capacity(1 << 16, stream);
+    let mut clock = FrameClock {
+        fps: cfg.fps,
+        origin: None,
+    };
+    let mut index = 0;
+    let error = loop {
+        let msg = match read_message(&mut reader, &cfg.limits) {
+            Ok(Some(m)) => m,
+            Ok(None) => break Some("client disconnected without CLOSE".to_string()),
+            Err(ProtocolError::Timeout { what }) => {
+                break Some(format!(
+                    "read timeout: nothing received for {:.1} s while waiting for {what}",
+                    cfg.read_timeout.as_secs_f64()
+                ))
+            }
+            Err(e) => break Some(e.to_string()),
+        };
+        match msg {
+            Message::Close => break None,
+            Message::Image(img) => {
+                // A stream of complex, multi-channel or 2D images will not turn
+                // into masks later: refuse it with the reason and end the session.
+                if let Some(reason) = unsupported_reason(&img.header) {
+                    break Some(format!("image {index}: {reason}"));
+                }
+                let time_s = clock.time(index, img.header.acquisition_time_stamp);
+                let payload = image_from_mrd(&img).map_err(|e| format!("image {index}: {e}"));
+                if let Err(e) = consumer.push(SessionFrame {
+                    index,
+                    time_s,
+                    payload,
+                }) {
+                    return (index, Some(format!("frame consumer failed: {e}")));
+                }
+                index += 1;
+            }
+            Message::ConfigFile(name) => tracing::info!("CONFIG_FILE {name:?} (ignored)"),
+            Message::ConfigText(t) => tracing::info!("CONFIG_TEXT of {} bytes (ignored)", t.len()),
+            Message::MetadataXml(t) => tracing::debug!("XML header of {} bytes", t.len()),
+            Message::Text(t) => tracing::info!("client says: {t}"),
+            Message::Acquisition { bytes } | Message::Waveform { bytes } => {
+                tracing::debug!("skipped a {bytes}-byte raw message")
+            }
+        }
+    };
+    if let Some(reason) = &error {
+        let time_s = clock.time(index, 0);
+        let frame = SessionFrame {
+            index,
+            time_s,
+            payload: Err(reason.clone()),
+        };
+        if consumer.push(frame).is_ok() {
+            index += 1;
+        }
+    }
+    (index, error)
+}
+
+/// Runs one session on an accepted connection until CLOSE, an error or the
+/// read timeout; never panics on input. The reply sequence is: `INFO <record>`
+/// per frame, `ERROR <reason>` if the session ended early, the summary JSON,
+/// CLOSE.
+pub fn run_session<C: FrameConsumer>(
+    stream: TcpStream,
+    mut consumer: C,
+    cfg: &SessionConfig,
+) -> SessionReport {
+    // Small replies must not wait for Nagle's algorithm (per-frame latency).
+    let _ = stream.set_nodelay(true);
+    let setup = stream
+        .set_read_timeout(Some(cfg.read_timeout.max(Duration::from_millis(1))))
+        .and_then(|_| stream.try_clone());
+    let out = match setup {
+        Ok(out) => out,
+        Err(e) => {
+            let error = Some(format!("connection error: {e}"));
+            let summary_json = consumer
+                .finish()
+                .ok()
+                .and_then(|s| serde_json::to_string(&s).ok());
+            return SessionReport {
+                frames: 0,
+                error,
+                summary_json,
+            };
+        }
+    };
+    let done = Arc::new(AtomicBool::new(false));
+    let records = consumer.records();
+    let writer = {
+        let done = done.clone();
+        std::thread::spawn(move || forward_records(records, out, done))
+    };
+    let (frames, error) = read_frames(&stream, &mut consumer, cfg);
+    let summary = consumer.finish();
+    done.store(true, Ordering::Release);
+    let (mut out, alive) = match writer.join() {
+        Ok(r) => r,
+        Err(_) => {
+            return SessionReport {
+                frames,
+                error: Some("reply writer panicked".into()),
+                summary_json: None,
+            }
+        }
+    };
+    let summary_json = match summary {
+        Ok(s) => serde_json::to_string(&s).map_err(|e| e.to_string()),
+        Err(e) => Err(e),
+    };
+    if alive {
+        let mut replies = Vec::new();
+        if let Some(reason) = &error {
+            replies.push(format!("ERROR {reason}"));
+        }
+        match &summary_json {
+            Ok(s) => replies.push(s.clone()),
+            Err(e) => replies.push(format!("ERROR summary: {e}")),
+        }
+        let sent = replies
+            .into_iter()
+            .try_for_each(|t| send_text(&mut out, t))
+            .and_then(|_| write_message(&mut out, &Message::Close))
+            .and_then(|_| out.flush());
+        if let Err(e) = sent {
+            tracing::warn!("could not send the summary: {e}");
+        }
+    }
+    let _ = stream.shutdown(Shutdown::Write);
+    SessionReport {
+        frames,
+        error,
+        summary_json: summary_json.ok(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn clock_uses_stamps_relative_to_the_first_stamped_frame() {
+        let mut c = FrameClock {
+            fps: 8.0,
+            origin: None,
+        };
+        assert_eq!(c.time(0, 0), 0.0);
+        // First stamp at index 1 keeps 1/8 s; 50 ticks later = +0.125 s.
+        assert!((c.time(1, 1000) - 0.125).abs() < 1e-12);
+        assert!((c.time(2, 1050) - 0.25).abs() < 1e-12);
+        assert!((c.time(3, 1100) - 0.375).abs() < 1e-12);
+    }
+}
