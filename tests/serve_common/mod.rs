@@ -1,0 +1,199 @@
+//! Shared pieces of the serve tests: an in-process server on 127.0.0.1:0, a
+//! blocking MRD test client with bounded reads, and a recording frame consumer.
+#![allow(dead_code)]
+
+use crossbeam_channel::{unbounded, Receiver, Sender};
+use organflow::protocol::{
+    read_message, write_message, FrameConsumer, Limits, Message, Server, ServerConfig,
+    SessionConfig, SessionFrame,
+};
+use serde::Serialize;
+use std::io::{BufReader, Write};
+use std::net::{Shutdown, SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// The record the fake consumer makes of a frame: enough to check the decoding.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FakeRecord {
+    pub index: usize,
+    pub time_s: f64,
+    pub voxels_set: Option<usize>,
+    pub error: Option<String>,
+}
+
+/// Records each frame at once (no processing) and keeps the frames for the test.
+pub struct FakeConsumer {
+    tx: Sender<FakeRecord>,
+    rx: Receiver<FakeRecord>,
+    seen: Arc<Mutex<Vec<SessionFrame>>>,
+}
+
+impl FrameConsumer for FakeConsumer {
+    type Record = FakeRecord;
+    type Summary = serde_json::Value;
+    fn records(&self) -> Receiver<FakeRecord> {
+        self.rx.clone()
+    }
+    fn push(&mut self, frame: SessionFrame) -> Result<(), String> {
+        let rec = FakeRecord {
+            index: frame.index,
+            time_s: frame.time_s,
+            voxels_set: frame
+                .payload
+                .as_ref()
+                .ok()
+                .map(|im| im.volume.data.iter().filter(|&&v| v > 0.5).count()),
+            error: frame.payload.as_ref().err().cloned(),
+        };
+        self.seen.lock().unwrap().push(frame);
+        self.tx.send(rec).map_err(|e| e.to_string())
+    }
+    fn finish(self) -> Result<serde_json::Value, String> {
+        let seen = self.seen.lock().unwrap();
+        let errors = seen.iter().filter(|f| f.payload.is_err()).count();
+        Ok(serde_json::json!({ "frames": seen.len(), "errors": errors }))
+    }
+}
+
+/// A server running in a background thread, stopped and joined on drop.
+pub struct TestServer {
+    pub addr: SocketAddr,
+    pub out: tempfile::TempDir,
+    /// Frames of every session, in session-creation order.
+    pub sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl TestServer {
+    pub fn start(max_sessions: usize, read_timeout: Duration) -> TestServer {
+        let out = tempfile::tempdir().unwrap();
+        let cfg = ServerConfig {
+            out_dir: out.path().to_path_buf(),
+            max_sessions,
+            session: SessionConfig {
+                fps: 8.0,
+                limits: Limits::default(),
+                read_timeout,
+            },
+        };
+        let server = Server::bind("127.0.0.1:0", cfg).unwrap();
+        let addr = server.local_addr().unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>> = Default::default();
+        let thread = {
+            let (stop, sessions) = (stop.clone(), sessions.clone());
+            std::thread::spawn(move || {
+                let make = |_dir: &Path| {
+                    let (tx, rx) = unbounded();
+                    let seen = Arc::new(Mutex::new(Vec::new()));
+                    sessions.lock().unwrap().push(seen.clone());
+                    Ok(FakeConsumer { tx, rx, seen })
+                };
+                server.run(make, &stop).unwrap();
+            })
+        };
+        TestServer {
+            addr,
+            out,
+            sessions,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Frames the consumer of session `n` (0-based) saw, waiting up to 5 s for it to exist.
+    pub fn frames_of(&self, n: usize) -> Vec<SessionFrame> {
+        for _ in 0..500 {
+            if let Some(s) = self.sessions.lock().unwrap().get(n) {
+                return s.lock().unwrap().clone();
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        panic!("session {n} never started");
+    }
+
+    pub fn session_count(&self) -> usize {
+        self.sessions.lock().unwrap().len()
+    }
+
+    pub fn out_path(&self) -> PathBuf {
+        self.out.path().to_path_buf()
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A blocking MRD client; every read gives up after 10 s so a test cannot hang.
+pub struct Client {
+    pub stream: TcpStream,
+}
+
+impl Client {
+    pub fn connect(addr: SocketAddr) -> Client {
+        let stream = TcpStream::connect(addr).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
+        stream.set_nodelay(true).unwrap();
+        Client { stream }
+    }
+
+    pub fn send(&mut self, msg: &Message) {
+        write_message(&mut self.stream, msg).unwrap();
+    }
+
+    pub fn send_raw(&mut self, bytes: &[u8]) {
+        // The server may already have hung up on a malformed stream.
+        let _ = self.stream.write_all(bytes);
+    }
+
+    /// Half-closes: the server sees end of stream but can still reply.
+    pub fn finish_sending(&mut self) {
+        let _ = self.stream.shutdown(Shutdown::Write);
+    }
+
+    /// Reads replies up to and including CLOSE (or the end of the stream).
+    pub fn replies(&mut self) -> Vec<Message> {
+        let limits = Limits::default();
+        let mut r = BufReader::new(&self.stream);
+        let mut out = Vec::new();
+        for _ in 0..100_000 {
+            match read_message(&mut r, &limits).unwrap() {
+                Some(Message::Close) => {
+                    out.push(Message::Close);
+                    break;
+                }
+                Some(m) => out.push(m),
+                None => break,
+            }
+        }
+        out
+    }
+}
+
+/// Texts of the replies, split into (INFO payloads, other texts), and whether CLOSE came last.
+pub fn texts(replies: &[Message]) -> (Vec<String>, Vec<String>, bool) {
+    let mut info = Vec::new();
+    let mut other = Vec::new();
+    for m in replies {
+        if let Message::Text(t) = m {
+            match t.strip_prefix("INFO ") {
+                Some(rest) => info.push(rest.to_string()),
+                None => other.push(t.clone()),
+            }
+        }
+    }
+    (info, other, replies.last() == Some(&Message::Close))
+}
