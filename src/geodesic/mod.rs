@@ -1,1 +1,687 @@
-//! geodesic (placeholder until its issue lands).
+//! The geodesic shape feature (the paper's contribution, METHOD.md §3 steps
+//! 1-6): h harmonic between the eroded mask S_e (h = 1) and the outside of a
+//! sphere of radius R about the median centre (h = 0); N = -grad h / |grad h|;
+//! L0, L1 the lengths of the correspondence trajectories out to the sphere and
+//! in to S_e; feature = R / (L0 + L1).
+
+mod lengths;
+mod multigrid;
+
+use crate::volume::{erode, median_centre, pca_poles, Grid, Mask, VolumeError};
+use crate::Vec3;
+use multigrid::{Multigrid, DOMAIN, INNER, OUTSIDE};
+use nalgebra::{Matrix3, Matrix4};
+use ndarray::Array3;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Settings of the geodesic feature; defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GeodesicConfig {
+    /// R = radius_factor x l, l the pole-to-pole length (paper: 0.8).
+    pub radius_factor: f64,
+    /// Fixed outer radius R in mm (overrides radius_factor; a sequence holds
+    /// R fixed at frame 0, which the solver does by itself when this is None).
+    pub radius_mm: Option<f64>,
+    /// Fixed sphere centre in world mm (default: median of the mask voxels, per frame).
+    pub centre_mm: Option<[f64; 3]>,
+    /// Erosion steps with the 6-connected cross giving S_e (paper: 1).
+    pub erosion_steps: usize,
+    /// Relative residual |b - A h| / |b| at which the Laplace solve stops.
+    /// 1e-5: tightening it to 1e-6 changes the feature by at most 2e-5
+    /// relative at surface points of the bladder and ellipsoid shapes
+    /// (1e-4 would give 1.1e-4: too loose for the < 1e-4 requirement).
+    pub tolerance: f64,
+    /// Background voxels added around the sphere's bounding box.
+    pub margin_voxels: usize,
+    /// Upper bound on CG iterations (a solve that needs more is an error, not a silent result).
+    pub max_cycles: usize,
+    /// Start from the previous solve's h when the grid allows it.
+    pub warm_start: bool,
+    /// Largest centre shift (mm) between frames for which h is reused.
+    pub warm_start_max_shift_mm: f64,
+}
+
+impl Default for GeodesicConfig {
+    fn default() -> Self {
+        GeodesicConfig {
+            radius_factor: 0.8,
+            radius_mm: None,
+            centre_mm: None,
+            erosion_steps: 1,
+            tolerance: 1e-5,
+            margin_voxels: 2,
+            max_cycles: 100,
+            warm_start: true,
+            warm_start_max_shift_mm: 5.0,
+        }
+    }
+}
+
+/// Errors of the geodesic feature.
+#[derive(Debug, thiserror::Error)]
+pub enum GeodesicError {
+    /// Mask problems (empty, erodes to nothing, ...).
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+    /// A setting is unusable.
+    #[error("invalid geodesic settings: {0}")]
+    Config(String),
+    /// Part of S_e lies outside the outer sphere.
+    #[error("the eroded mask reaches {reach_mm:.2} mm from the centre, beyond the sphere radius R = {radius_mm:.2} mm; use a larger radius")]
+    SphereTooSmall {
+        /// R (mm).
+        radius_mm: f64,
+        /// Farthest S_e voxel centre from the sphere centre (mm).
+        reach_mm: f64,
+    },
+    /// The Laplace solve did not reach its tolerance.
+    #[error("the Laplace solve stopped at relative residual {residual:.3e} after {cycles} V-cycles (tolerance {tolerance:.1e})")]
+    NotConverged {
+        /// Cycles run.
+        cycles: usize,
+        /// Final relative residual.
+        residual: f64,
+        /// Requested tolerance.
+        tolerance: f64,
+    },
+    /// A sample point has no domain voxel to interpolate from.
+    #[error("point {index} ({x:.3}, {y:.3}, {z:.3}) mm is outside the feature domain: {reason}")]
+    PointOutside {
+        /// Position of the point in the input list (0-based).
+        index: usize,
+        /// World x (mm).
+        x: f64,
+        /// World y (mm).
+        y: f64,
+        /// World z (mm).
+        z: f64,
+        /// Why.
+        reason: &'static str,
+    },
+}
+
+/// Milliseconds spent in each step of one solve.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepTimes {
+    /// Erosion of the mask (S_e).
+    pub erosion: f64,
+    /// PCA poles (first solve) or the median centre.
+    pub pca: f64,
+    /// Solver grid, node classes, multigrid lists, warm-start copy.
+    pub setup: f64,
+    /// Laplace V-cycles.
+    pub laplace: f64,
+    /// N = -grad h / |grad h|.
+    pub normals: f64,
+    /// L0 and L1 upwind passes.
+    pub lengths: f64,
+    /// Copying the fields out.
+    pub output: f64,
+    /// Whole solve.
+    pub total: f64,
+}
+
+/// Figures of one solve.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SolveStats {
+    /// V-cycles run.
+    pub cycles: usize,
+    /// Final relative residual of the Laplace system.
+    pub residual: f64,
+    /// Relative residual of the starting h (1 cold; small when warm-started).
+    pub initial_residual: f64,
+    /// True when the previous solve's h was the starting point.
+    pub warm_started: bool,
+    /// Unknown voxels (between S_e and the sphere).
+    pub domain_voxels: usize,
+    /// Upwind terms dropped because their neighbour was not earlier in h order
+    /// (flat spots of h; see `lengths::upwind_pass`).
+    pub upwind_dropped: usize,
+    /// Time per step.
+    pub ms: StepTimes,
+}
+
+/// Feature values at one point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSample {
+    /// Harmonic function (1 on S_e, 0 outside the sphere).
+    pub h: f64,
+    /// Length (mm) of the trajectory from the point out to the sphere.
+    pub l0: f64,
+    /// Length (mm) of the trajectory from the point in to S_e.
+    pub l1: f64,
+    /// G = L0 + L1 (mm).
+    pub g: f64,
+    /// R / G (mm^-1 with R in mm held fixed; dimensionless ratio otherwise).
+    pub feature: f64,
+}
+
+/// The solved fields on the solver grid (the sphere's bounding box plus a
+/// margin, with the mask's orientation and spacing).
+#[derive(Debug, Clone)]
+pub struct GeodesicField {
+    /// Solver grid (voxel -> world mm).
+    pub grid: Grid,
+    /// h (1 on S_e, 0 outside the sphere).
+    pub h: Array3<f64>,
+    /// L0 in mm (0 off the domain).
+    pub l0: Array3<f64>,
+    /// L1 in mm (0 off the domain).
+    pub l1: Array3<f64>,
+    /// Node class: 0 outside the sphere, 1 domain, 2 S_e.
+    pub kind: Array3<u8>,
+    /// Outer radius R (mm).
+    pub radius_mm: f64,
+    /// Sphere centre (world mm).
+    pub centre: Vec3,
+    /// Solve figures.
+    pub stats: SolveStats,
+}
+
+/// The stateful solver: keeps its multigrid buffers across frames, fixes R at
+/// its first solve (unless configured), and warm-starts from its previous h.
+#[derive(Debug)]
+pub struct GeodesicSolver {
+    cfg: GeodesicConfig,
+    radius: Option<f64>,
+    mg: Multigrid,
+    /// Affine and shape of the previous solve's grid (for warm starts).
+    prev: Option<(Matrix4<f64>, [usize; 3])>,
+    kind: Vec<u8>,
+    domain: Vec<u32>,
+    scratch: Vec<f64>,
+}
+
+/// Coarse multigrid levels at most (coarsest spacing 16 voxels).
+const MAX_LEVELS: usize = 4;
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl GeodesicSolver {
+    /// A solver with these settings (R from `cfg.radius_mm` or the first mask).
+    pub fn new(cfg: GeodesicConfig) -> Self {
+        GeodesicSolver {
+            radius: cfg.radius_mm,
+            cfg,
+            mg: Multigrid::default(),
+            prev: None,
+            kind: Vec::new(),
+            domain: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    /// The outer radius R in use (None before the first solve unless configured).
+    pub fn radius(&self) -> Option<f64> {
+        self.radius
+    }
+
+    /// Fixes R (mm) for the following solves.
+    pub fn set_radius(&mut self, radius_mm: f64) {
+        self.radius = Some(radius_mm);
+    }
+
+    /// Forgets the previous h (the next solve starts cold).
+    pub fn reset_warm_start(&mut self) {
+        self.prev = None;
+    }
+
+    /// Solves one mask (already cleaned, e.g. by `volume::clean_mask`).
+    pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, GeodesicError> {
+        let t_all = Instant::now();
+        let cfg = self.cfg.clone();
+        if !(cfg.tolerance > 0.0 && cfg.tolerance < 1.0) {
+            return Err(GeodesicError::Config(format!(
+                "tolerance {} is not in (0, 1)",
+                cfg.tolerance
+            )));
+        }
+        let mut st = SolveStats::default();
+        let t = Instant::now();
+        let eroded = erode(mask, cfg.erosion_steps);
+        let eroded_count = eroded.count();
+        if mask.count() == 0 {
+            return Err(VolumeError::EmptyMask("mask".into()).into());
+        }
+        if eroded_count == 0 {
+            return Err(VolumeError::ErodesToNothing {
+                source_name: "mask".into(),
+                steps: cfg.erosion_steps,
+            }
+            .into());
+        }
+        st.ms.erosion = ms(t);
+
+        let t = Instant::now();
+        let radius = match self.radius {
+            Some(r) => r,
+            None => {
+                let poles = pca_poles(mask)?;
+                cfg.radius_factor * poles.length
+            }
+        };
+        if !(radius.is_finite() && radius > 0.0) {
+            return Err(GeodesicError::Config(format!(
+                "sphere radius {radius} mm is not a positive number"
+            )));
+        }
+        self.radius = Some(radius);
+        let centre = match cfg.centre_mm {
+            Some(c) => Vec3::from(c),
+            None => median_centre(mask)?,
+        };
+        st.ms.pca = ms(t);
+
+        let t = Instant::now();
+        let (grid, lo) = solver_grid(&mask.grid, centre, radius, cfg.margin_voxels)?;
+        let dims = grid.dims;
+        let spacing = grid.spacing();
+        let n = grid.len();
+        // Node classes: S_e wins; else inside the sphere = domain; else outside.
+        self.kind.clear();
+        self.kind.resize(n, OUTSIDE);
+        self.domain.clear();
+        let r2 = radius * radius;
+        let lin: Matrix3<f64> = grid.affine.fixed_view::<3, 3>(0, 0).into_owned();
+        let origin = grid.to_world(Vec3::zeros()) - centre;
+        let md = mask.grid.dims;
+        let mut reach2 = 0.0f64;
+        for i in 0..dims[0] {
+            for j in 0..dims[1] {
+                let row = origin + lin.column(0) * i as f64 + lin.column(1) * j as f64;
+                let base = (i * dims[1] + j) * dims[2];
+                let (mi, mj) = (i as i64 + lo[0], j as i64 + lo[1]);
+                let in_ij = mi >= 0 && mj >= 0 && (mi as usize) < md[0] && (mj as usize) < md[1];
+                for k in 0..dims[2] {
+                    let x = row + lin.column(2) * k as f64;
+                    let d2 = x.norm_squared();
+                    let mk = k as i64 + lo[2];
+                    let inner = in_ij
+                        && mk >= 0
+                        && (mk as usize) < md[2]
+                        && eroded.data[[mi as usize, mj as usize, mk as usize]] != 0;
+                    let p = base + k;
+                    if inner {
+                        self.kind[p] = INNER;
+                        reach2 = reach2.max(d2);
+                    } else if d2 < r2 {
+                        self.kind[p] = DOMAIN;
+                        self.domain.push(p as u32);
+                    }
+                }
+            }
+        }
+        let inner_in_grid = self.kind.iter().filter(|&&k| k == INNER).count();
+        if reach2 >= r2 || inner_in_grid < eroded_count {
+            let reach = if inner_in_grid < eroded_count {
+                farthest(&eroded, centre)
+            } else {
+                reach2.sqrt()
+            };
+            return Err(GeodesicError::SphereTooSmall {
+                radius_mm: radius,
+                reach_mm: reach,
+            });
+        }
+        // Warm start: the previous h, shifted by the whole-voxel grid offset.
+        let warm = cfg.warm_start && self.shift_previous(&grid);
+        self.mg.setup(
+            dims,
+            spacing,
+            &self.kind,
+            multigrid::levels_for(dims, MAX_LEVELS),
+        );
+        if !warm {
+            self.mg.reset_domain(0.0);
+        }
+        st.warm_started = warm;
+        st.domain_voxels = self.domain.len();
+        st.ms.setup = ms(t);
+
+        let t = Instant::now();
+        let rep = self.mg.solve(cfg.tolerance, cfg.max_cycles);
+        st.cycles = rep.cycles;
+        st.residual = rep.residual;
+        st.initial_residual = rep.initial_residual;
+        st.ms.laplace = ms(t);
+        self.prev = Some((grid.affine, dims));
+        if rep.residual > cfg.tolerance {
+            return Err(GeodesicError::NotConverged {
+                cycles: rep.cycles,
+                residual: rep.residual,
+                tolerance: cfg.tolerance,
+            });
+        }
+
+        let t = Instant::now();
+        let h = self.mg.solution();
+        let c_idx = grid.to_index(centre).unwrap_or_default();
+        let normals = lengths::normals(h, dims, spacing, &self.domain, [c_idx.x, c_idx.y, c_idx.z]);
+        st.ms.normals = ms(t);
+
+        let t = Instant::now();
+        let order = lengths::order_by_h(h, &self.domain);
+        let mut l0 = vec![0.0; n];
+        let mut l1 = vec![0.0; n];
+        // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
+        st.upwind_dropped += lengths::upwind_pass(
+            &mut l0,
+            h,
+            dims,
+            spacing,
+            &self.domain,
+            &normals,
+            order.iter().copied(),
+            1.0,
+        );
+        st.upwind_dropped += lengths::upwind_pass(
+            &mut l1,
+            h,
+            dims,
+            spacing,
+            &self.domain,
+            &normals,
+            order.iter().rev().copied(),
+            -1.0,
+        );
+        st.ms.lengths = ms(t);
+
+        let t = Instant::now();
+        let shape = (dims[0], dims[1], dims[2]);
+        let arr = |v: Vec<f64>| {
+            Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
+        };
+        let field_h = arr(h.to_vec())?;
+        let field_l0 = arr(l0)?;
+        let field_l1 = arr(l1)?;
+        let kind = Array3::from_shape_vec(shape, self.kind.clone())
+            .map_err(|e| GeodesicError::Config(e.to_string()))?;
+        st.ms.output = ms(t);
+        st.ms.total = ms(t_all);
+        Ok(GeodesicField {
+            grid,
+            h: field_h,
+            l0: field_l0,
+            l1: field_l1,
+            kind,
+            radius_mm: radius,
+            centre,
+            stats: st,
+        })
+    }
+
+    /// Moves the previous h onto `grid` when it has the same shape and
+    /// orientation and its origin differs by whole voxels within the allowed
+    /// shift; returns whether it did.
+    fn shift_previous(&mut self, grid: &Grid) -> bool {
+        let Some((prev_affine, prev_dims)) = self.prev else {
+            return false;
+        };
+        if prev_dims != grid.dims
+            || (prev_affine.fixed_view::<3, 3>(0, 0) - grid.affine.fixed_view::<3, 3>(0, 0))
+                .abs()
+                .max()
+                > 1e-9
+        {
+            return false;
+        }
+        let Some(inv) = prev_affine.try_inverse() else {
+            return false;
+        };
+        let o = grid.to_world(Vec3::zeros());
+        let q = inv * nalgebra::Vector4::new(o.x, o.y, o.z, 1.0);
+        let d = [q.x.round(), q.y.round(), q.z.round()];
+        if (q.x - d[0]).abs() > 1e-6 || (q.y - d[1]).abs() > 1e-6 || (q.z - d[2]).abs() > 1e-6 {
+            return false;
+        }
+        let o_prev = Vec3::new(
+            prev_affine[(0, 3)],
+            prev_affine[(1, 3)],
+            prev_affine[(2, 3)],
+        );
+        if (o - o_prev).norm() > self.cfg.warm_start_max_shift_mm {
+            return false;
+        }
+        let d = [d[0] as i64, d[1] as i64, d[2] as i64];
+        if d == [0, 0, 0] {
+            return true;
+        }
+        // new[i] = old[i + d]; outside the old grid: 0 (the boundaries are reset by setup).
+        let dims = grid.dims;
+        let old = self.mg.solution_mut();
+        self.scratch.clear();
+        self.scratch.resize(old.len(), 0.0);
+        for i in 0..dims[0] {
+            let oi = i as i64 + d[0];
+            if oi < 0 || oi >= dims[0] as i64 {
+                continue;
+            }
+            for j in 0..dims[1] {
+                let oj = j as i64 + d[1];
+                if oj < 0 || oj >= dims[1] as i64 {
+                    continue;
+                }
+                let k0 = (-d[2]).max(0) as usize;
+                let k1 = (dims[2] as i64 - d[2]).min(dims[2] as i64).max(0) as usize;
+                if k0 >= k1 {
+                    continue;
+                }
+                let dst = (i * dims[1] + j) * dims[2];
+                let src = (oi as usize * dims[1] + oj as usize) * dims[2];
+                let (s0, s1) = ((k0 as i64 + d[2]) as usize, (k1 as i64 + d[2]) as usize);
+                self.scratch[dst + k0..dst + k1].copy_from_slice(&old[src + s0..src + s1]);
+            }
+        }
+        std::mem::swap(old, &mut self.scratch);
+        true
+    }
+}
+
+/// Farthest voxel centre of `mask` from `centre` (mm).
+fn farthest(mask: &Mask, centre: Vec3) -> f64 {
+    mask.data
+        .indexed_iter()
+        .filter(|(_, &v)| v != 0)
+        .map(|((i, j, k), _)| {
+            (mask.grid.to_world(Vec3::new(i as f64, j as f64, k as f64)) - centre).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The solver grid: the mask's orientation and spacing, its voxel lattice
+/// (so mask voxels map to grid nodes exactly), covering the sphere's bounding
+/// box plus `margin` voxels, with every dim - 1 a multiple of 2^MAX_LEVELS
+/// (the multigrid coarsens by 2). Returns the grid and the mask index of its
+/// voxel (0, 0, 0).
+fn solver_grid(
+    mask: &Grid,
+    centre: Vec3,
+    radius: f64,
+    margin: usize,
+) -> Result<(Grid, [i64; 3]), GeodesicError> {
+    let lin: Matrix3<f64> = mask.affine.fixed_view::<3, 3>(0, 0).into_owned();
+    let inv = lin
+        .try_inverse()
+        .ok_or_else(|| GeodesicError::Config("the mask affine is singular".into()))?;
+    let t = Vec3::new(
+        mask.affine[(0, 3)],
+        mask.affine[(1, 3)],
+        mask.affine[(2, 3)],
+    );
+    let qc = inv * (centre - t);
+    let mut lo = [0i64; 3];
+    let mut dims = [0usize; 3];
+    let step = 1usize << MAX_LEVELS;
+    for a in 0..3 {
+        // Half extent along index axis a of the sphere's image: R |row_a(L^-1)|.
+        let ext = radius * inv.row(a).norm();
+        let l = (qc[a] - ext).floor() as i64 - margin as i64;
+        let h = (qc[a] + ext).ceil() as i64 + margin as i64;
+        let n = (h - l) as usize; // = dims - 1
+        let padded = n.div_ceil(step) * step;
+        let extra = padded - n;
+        lo[a] = l - (extra / 2) as i64;
+        dims[a] = padded + 1;
+    }
+    if dims.iter().map(|&d| d as u64).product::<u64>() > 1 << 28 {
+        return Err(GeodesicError::Config(format!(
+            "the solver grid {dims:?} for R = {radius:.1} mm is too large"
+        )));
+    }
+    let mut affine = mask.affine;
+    let o = mask.to_world(Vec3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64));
+    for a in 0..3 {
+        affine[(a, 3)] = o[a];
+    }
+    Ok((Grid { dims, affine }, lo))
+}
+
+/// One-shot feature of one mask (a fresh solver, cold start).
+pub fn compute_feature(mask: &Mask, cfg: &GeodesicConfig) -> Result<GeodesicField, GeodesicError> {
+    GeodesicSolver::new(cfg.clone()).solve(mask)
+}
+
+impl GeodesicField {
+    /// Trilinear stencil of `p`: flat node indices and weights, or why not.
+    fn stencil(&self, p: Vec3) -> Result<([usize; 8], [f64; 8]), &'static str> {
+        if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
+            return Err("not a finite position");
+        }
+        let q = self.grid.to_index(p).ok_or("singular grid")?;
+        let d = self.grid.dims;
+        let mut base = [0usize; 3];
+        let mut frac = [0.0; 3];
+        for a in 0..3 {
+            let f = q[a].floor();
+            if f < 0.0 || f + 1.0 > (d[a] - 1) as f64 {
+                return Err("outside the solver grid");
+            }
+            base[a] = f as usize;
+            frac[a] = q[a] - f;
+        }
+        let mut idx = [0usize; 8];
+        let mut w = [0.0; 8];
+        for c in 0..8 {
+            let (di, dj, dk) = (c >> 2 & 1, c >> 1 & 1, c & 1);
+            idx[c] = ((base[0] + di) * d[1] + base[1] + dj) * d[2] + base[2] + dk;
+            let f = |b: usize, t: f64| if b == 1 { t } else { 1.0 - t };
+            w[c] = f(di, frac[0]) * f(dj, frac[1]) * f(dk, frac[2]);
+        }
+        Ok((idx, w))
+    }
+
+    /// Interpolates `value(node)` over the domain nodes of the stencil only
+    /// (L0, L1 are undefined in S_e: a plain stencil would drag them to 0).
+    fn domain_interp(
+        &self,
+        idx: &[usize; 8],
+        w: &[f64; 8],
+        value: impl Fn(usize) -> f64,
+    ) -> Option<f64> {
+        let kind = self.kind.as_slice()?;
+        let (mut s, mut ws) = (0.0, 0.0);
+        for c in 0..8 {
+            if kind[idx[c]] == DOMAIN {
+                s += w[c] * value(idx[c]);
+                ws += w[c];
+            }
+        }
+        (ws > 1e-9).then(|| s / ws)
+    }
+
+    fn outside(index: usize, p: Vec3, reason: &'static str) -> GeodesicError {
+        GeodesicError::PointOutside {
+            index,
+            x: p.x,
+            y: p.y,
+            z: p.z,
+            reason,
+        }
+    }
+
+    /// h, L0, L1, G and the feature R / G at world points (trilinear; L0 and L1
+    /// from the domain nodes of each stencil). A point with no domain node
+    /// around it is an error naming it.
+    pub fn sample(&self, points: &[Vec3]) -> Result<Vec<FeatureSample>, GeodesicError> {
+        let (h, l0, l1) = match (self.h.as_slice(), self.l0.as_slice(), self.l1.as_slice()) {
+            (Some(h), Some(a), Some(b)) => (h, a, b),
+            _ => return Err(GeodesicError::Config("fields are not contiguous".into())),
+        };
+        points
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let (idx, w) = self.stencil(p).map_err(|r| Self::outside(i, p, r))?;
+                let hv: f64 = (0..8).map(|c| w[c] * h[idx[c]]).sum();
+                let none = "no domain voxel around it (inside S_e or outside the sphere)";
+                let a = self
+                    .domain_interp(&idx, &w, |q| l0[q])
+                    .ok_or_else(|| Self::outside(i, p, none))?;
+                let b = self
+                    .domain_interp(&idx, &w, |q| l1[q])
+                    .ok_or_else(|| Self::outside(i, p, none))?;
+                let g = a + b;
+                Ok(FeatureSample {
+                    h: hv,
+                    l0: a,
+                    l1: b,
+                    g,
+                    feature: self.radius_mm / g,
+                })
+            })
+            .collect()
+    }
+
+    /// Implicit mean curvature kappa = 1/2 div N, N = -grad h / |grad h|, of the
+    /// isosurfaces of h at world points (the paper's 1/2 div(grad h/|grad h|)
+    /// with the sign chosen so that a convex surface is positive: 1/r on a
+    /// sphere of radius r). Central differences with spacing at the stencil's
+    /// domain nodes, interpolated like [`sample`](Self::sample).
+    pub fn implicit_curvature(&self, points: &[Vec3]) -> Result<Vec<f64>, GeodesicError> {
+        let h = self
+            .h
+            .as_slice()
+            .ok_or_else(|| GeodesicError::Config("fields are not contiguous".into()))?;
+        let d = self.grid.dims;
+        let sp = self.grid.spacing();
+        let st = [d[1] * d[2], d[2], 1];
+        let n = h.len();
+        let unit = |q: usize, a: usize| -> f64 {
+            let mut g = [0.0; 3];
+            for b in 0..3 {
+                let (lo, hi) = (q.saturating_sub(st[b]), (q + st[b]).min(n - 1));
+                g[b] = -(h[hi] - h[lo]) / (2.0 * sp[b]);
+            }
+            let m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            if m > 1e-300 {
+                g[a] / m
+            } else {
+                0.0
+            }
+        };
+        let kappa = |p: usize| -> f64 {
+            (0..3)
+                .map(|a| (unit(p + st[a], a) - unit(p - st[a], a)) / (2.0 * sp[a]))
+                .sum::<f64>()
+                * 0.5
+        };
+        points
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let (idx, w) = self.stencil(p).map_err(|r| Self::outside(i, p, r))?;
+                self.domain_interp(&idx, &w, kappa).ok_or_else(|| {
+                    Self::outside(
+                        i,
+                        p,
+                        "no domain voxel around it (inside S_e or outside the sphere)",
+                    )
+                })
+            })
+            .collect()
+    }
+}

@@ -11,7 +11,7 @@ use ndarray::Array3;
 
 pub use mask::{clean_mask, erode, read_mask, MaskConfig};
 pub use nifti_io::{read_image, write_volume, Image, NiftiError, VoxelType};
-pub use pca::{pca_poles, Poles};
+pub use pca::{median_centre, pca_poles, Poles};
 
 /// Errors of the volume stage (reading and cleaning a mask).
 #[derive(Debug, thiserror::Error)]

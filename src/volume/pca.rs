@@ -21,6 +21,43 @@ pub struct Poles {
     pub axis: Vec3,
 }
 
+/// Coordinate-wise median of the mask voxel centres (world mm): the sphere
+/// centre of the geodesic feature. Errors on an empty mask.
+pub fn median_centre(mask: &Mask) -> Result<Vec3, VolumeError> {
+    let g = &mask.grid;
+    let pts: Vec<Vec3> = mask
+        .data
+        .indexed_iter()
+        .filter(|(_, &v)| v != 0)
+        .map(|((i, j, k), _)| g.to_world(Vec3::new(i as f64, j as f64, k as f64)))
+        .collect();
+    if pts.is_empty() {
+        return Err(VolumeError::EmptyMask("mask".into()));
+    }
+    Ok(median_of(&pts))
+}
+
+/// Coordinate-wise median (mean of the two middle values for an even count);
+/// selection, not sorting, so O(n).
+fn median_of(pts: &[Vec3]) -> Vec3 {
+    let mut median = Vec3::zeros();
+    let mut c: Vec<f64> = Vec::with_capacity(pts.len());
+    for a in 0..3 {
+        c.clear();
+        c.extend(pts.iter().map(|p| p[a]));
+        let m = c.len();
+        let (lower, mid, _) = c.select_nth_unstable_by(m / 2, |x, y| x.total_cmp(y));
+        let hi = *mid;
+        median[a] = if m % 2 == 1 {
+            hi
+        } else {
+            let lo = lower.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            0.5 * (lo + hi)
+        };
+    }
+    median
+}
+
 /// PCA of the mask voxel centres in world coordinates; the principal axis
 /// through the centroid is walked in steps of a tenth of the smallest spacing,
 /// and each pole is the farthest point on it (either side) still inside the
@@ -52,17 +89,7 @@ pub fn pca_poles(mask: &Mask) -> Result<Poles, VolumeError> {
     if axis[axis.iamax()] < 0.0 {
         axis = -axis;
     }
-    let mut median = Vec3::zeros();
-    for a in 0..3 {
-        let mut c: Vec<f64> = pts.iter().map(|p| p[a]).collect();
-        c.sort_by(|x, y| x.total_cmp(y));
-        let m = c.len();
-        median[a] = if m % 2 == 1 {
-            c[m / 2]
-        } else {
-            0.5 * (c[m / 2 - 1] + c[m / 2])
-        };
-    }
+    let median = median_of(&pts);
     let sp = g.spacing();
     let step = 0.1 * sp[0].min(sp[1]).min(sp[2]);
     let diag: f64 = (0..3)
