@@ -1,10 +1,265 @@
-//! `organflow feature` (issue #2).
+//! `organflow feature` (issue #2): the geodesic shape feature of one mask,
+//! sampled at surface points and written as CSV.
+
+use crate::geodesic::{GeodesicConfig, GeodesicField, GeodesicSolver};
+use crate::volume::{clean_mask, read_image, write_volume, Mask, MaskConfig, Volume};
+use crate::Vec3;
+use anyhow::{bail, Context};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Arguments of `organflow feature`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Organ mask (NIfTI-1 `.nii` or `.nii.gz`; binary, labelled or probabilistic).
+    pub mask: PathBuf,
+    /// Output CSV, header `x,y,z,h,L0,L1,G,feature`, one row per point (world mm).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Outer sphere radius R in mm (default 0.8 x the pole-to-pole length).
+    #[arg(long)]
+    pub radius: Option<f64>,
+    /// Sphere centre X,Y,Z in world mm (default: median of the mask voxels).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        num_args = 3,
+        allow_negative_numbers = true
+    )]
+    pub center: Option<Vec<f64>>,
+    /// Sample at these world points (CSV with header `x,y,z`) instead of the
+    /// centres of the mask's boundary voxels.
+    #[arg(long)]
+    pub points: Option<PathBuf>,
+    /// Relative residual tolerance of the Laplace solve (default 1e-5).
+    #[arg(long)]
+    pub tol: Option<f64>,
+    /// Write h, L0, L1 and G as NIfTI (f32) on the solver grid into this directory.
+    #[arg(long)]
+    pub save_fields: Option<PathBuf>,
+    /// Print a one-line JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// Runs `organflow feature`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("organflow feature is not built yet (issue #2)")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let t_all = Instant::now();
+    let mut cfg = GeodesicConfig {
+        radius_mm: args.radius,
+        ..GeodesicConfig::default()
+    };
+    if let Some(c) = &args.center {
+        if c.len() != 3 || c.iter().any(|v| !v.is_finite()) {
+            bail!("--center needs three finite numbers X,Y,Z");
+        }
+        cfg.centre_mm = Some([c[0], c[1], c[2]]);
+    }
+    if let Some(t) = args.tol {
+        cfg.tolerance = t;
+    }
+    if let Some(r) = args.radius {
+        if !(r.is_finite() && r > 0.0) {
+            bail!("--radius must be a positive number of mm, got {r}");
+        }
+    }
+    // Read the points first: a bad points file should fail before the solve.
+    let points = match &args.points {
+        Some(p) => Some(read_points(p)?),
+        None => None,
+    };
+
+    let t = Instant::now();
+    let image = read_image(&args.mask)?;
+    let read_ms = ms(t);
+    let t = Instant::now();
+    let mask = clean_mask(&image, &MaskConfig::default())
+        .map_err(|e| anyhow::anyhow!("{}: {}", args.mask.display(), strip_name(&e.to_string())))?;
+    let cleanup_ms = ms(t);
+
+    let mut solver = GeodesicSolver::new(cfg);
+    let field = solver
+        .solve(&mask)
+        .map_err(|e| anyhow::anyhow!("{}: {}", args.mask.display(), strip_name(&e.to_string())))?;
+
+    let t = Instant::now();
+    let (points, default_points) = match points {
+        Some(p) => (p, false),
+        None => (boundary_voxel_centres(&mask), true),
+    };
+    let samples = field.sample(&points).map_err(|e| match &args.points {
+        Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
+        None => anyhow::anyhow!("{e}"),
+    })?;
+    let sampling_ms = ms(t);
+
+    let t = Instant::now();
+    write_csv(&args.out, &points, &samples)?;
+    if let Some(dir) = &args.save_fields {
+        save_fields(dir, &field)?;
+    }
+    let write_ms = ms(t);
+
+    let s = &field.stats;
+    tracing::info!(
+        "R = {:.2} mm, grid {:?}, {} domain voxels, {} CG/V-cycles, residual {:.2e}, {} points",
+        field.radius_mm,
+        field.grid.dims,
+        s.domain_voxels,
+        s.cycles,
+        s.residual,
+        points.len()
+    );
+    if args.json {
+        let summary = serde_json::json!({
+            "radius_mm": field.radius_mm,
+            "center_mm": [field.centre.x, field.centre.y, field.centre.z],
+            "grid": field.grid.dims,
+            "domain_voxels": s.domain_voxels,
+            "cycles": s.cycles,
+            "residual": s.residual,
+            "points": points.len(),
+            "points_source": if default_points { "boundary_voxel_centres" } else { "file" },
+            "ms": {
+                "read": read_ms,
+                "cleanup": cleanup_ms,
+                "erosion": s.ms.erosion,
+                "pca": s.ms.pca,
+                "setup": s.ms.setup,
+                "laplace": s.ms.laplace,
+                "normals": s.ms.normals,
+                "lengths": s.ms.lengths,
+                "output": s.ms.output,
+                "sampling": sampling_ms,
+                "write": write_ms,
+            },
+            "total_ms": ms(t_all),
+        });
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Library errors about an unnamed mask start with "mask: "; the CLI names the file instead.
+fn strip_name(msg: &str) -> &str {
+    msg.strip_prefix("mask: ").unwrap_or(msg)
+}
+
+/// Centres of the mask voxels with a face neighbour outside the mask (or on
+/// the image border), in world mm: the default sample points until the
+/// marching-cubes surface is wired in. TODO(integration): mesh::marching_cubes vertices.
+pub fn boundary_voxel_centres(mask: &Mask) -> Vec<Vec3> {
+    let d = mask.grid.dims;
+    let m = &mask.data;
+    let mut out = Vec::new();
+    for ((i, j, k), &v) in m.indexed_iter() {
+        if v == 0 {
+            continue;
+        }
+        let off = |a: usize, x: usize, delta: isize| -> Option<usize> {
+            let y = x as isize + delta;
+            (y >= 0 && (y as usize) < d[a]).then_some(y as usize)
+        };
+        let mut boundary = false;
+        for (a, delta) in [(0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)] {
+            let mut ijk = [i, j, k];
+            match off(a, ijk[a], delta) {
+                Some(y) => {
+                    ijk[a] = y;
+                    if m[ijk] == 0 {
+                        boundary = true;
+                    }
+                }
+                None => boundary = true,
+            }
+        }
+        if boundary {
+            out.push(mask.grid.to_world(Vec3::new(i as f64, j as f64, k as f64)));
+        }
+    }
+    out
+}
+
+/// Reads a points CSV with header `x,y,z`.
+pub fn read_points(path: &Path) -> anyhow::Result<Vec<Vec3>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let header = lines
+        .next()
+        .map(|(_, l)| l.trim().to_ascii_lowercase().replace(' ', ""));
+    if header.as_deref() != Some("x,y,z") {
+        bail!(
+            "{}: the first line must be the header x,y,z",
+            path.display()
+        );
+    }
+    let mut pts = Vec::new();
+    for (n, line) in lines {
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|s| s.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .ok()
+            .filter(|v: &Vec<f64>| v.len() == 3 && v.iter().all(|x| x.is_finite()))
+            .with_context(|| {
+                format!(
+                    "{} line {}: expected three finite numbers x,y,z, got {line:?}",
+                    path.display(),
+                    n + 1
+                )
+            })?;
+        pts.push(Vec3::new(v[0], v[1], v[2]));
+    }
+    if pts.is_empty() {
+        bail!("{}: no points", path.display());
+    }
+    Ok(pts)
+}
+
+fn write_csv(
+    path: &Path,
+    points: &[Vec3],
+    samples: &[crate::geodesic::FeatureSample],
+) -> anyhow::Result<()> {
+    let file = std::fs::File::create(path).with_context(|| format!("{}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    let io = |e| anyhow::anyhow!("{}: {e}", path.display());
+    writeln!(w, "x,y,z,h,L0,L1,G,feature").map_err(io)?;
+    for (p, s) in points.iter().zip(samples) {
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{},{}",
+            p.x, p.y, p.z, s.h, s.l0, s.l1, s.g, s.feature
+        )
+        .map_err(io)?;
+    }
+    w.flush().map_err(io)?;
+    Ok(())
+}
+
+/// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the mask).
+fn save_fields(dir: &Path, field: &GeodesicField) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+    let g = &field.l0 + &field.l1;
+    for (name, data) in [
+        ("h", &field.h),
+        ("L0", &field.l0),
+        ("L1", &field.l1),
+        ("G", &g),
+    ] {
+        let v = Volume {
+            grid: field.grid.clone(),
+            data: data.mapv(|x| x as f32),
+        };
+        write_volume(&dir.join(format!("{name}.nii.gz")), &v)?;
+    }
+    Ok(())
 }

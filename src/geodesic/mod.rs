@@ -194,8 +194,9 @@ pub struct GeodesicSolver {
     scratch: Vec<f64>,
 }
 
-/// Coarse multigrid levels at most (coarsest spacing 16 voxels).
-const MAX_LEVELS: usize = 4;
+/// Coarse multigrid levels at most (coarsest spacing 8 voxels: little
+/// padding of the grid, and a coarsest level of a few thousand nodes).
+const MAX_LEVELS: usize = 3;
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -289,21 +290,40 @@ impl GeodesicSolver {
         let lin: Matrix3<f64> = grid.affine.fixed_view::<3, 3>(0, 0).into_owned();
         let origin = grid.to_world(Vec3::zeros()) - centre;
         let md = mask.grid.dims;
+        let er = eroded
+            .data
+            .as_slice()
+            .ok_or_else(|| GeodesicError::Config("eroded mask is not contiguous".into()))?;
         let mut reach2 = 0.0f64;
+        let c2 = lin.column(2).into_owned();
+        let cc = c2.norm_squared();
         for i in 0..dims[0] {
             for j in 0..dims[1] {
                 let row = origin + lin.column(0) * i as f64 + lin.column(1) * j as f64;
                 let base = (i * dims[1] + j) * dims[2];
                 let (mi, mj) = (i as i64 + lo[0], j as i64 + lo[1]);
                 let in_ij = mi >= 0 && mj >= 0 && (mi as usize) < md[0] && (mj as usize) < md[1];
-                for k in 0..dims[2] {
-                    let x = row + lin.column(2) * k as f64;
+                // |row + k c2|^2 < R^2 only for k in (k0, k1): skip the rest.
+                let (b, c) = (row.dot(&c2), row.norm_squared() - r2);
+                let disc = b * b - cc * c;
+                if disc <= 0.0 {
+                    continue;
+                }
+                let k0 = ((-b - disc.sqrt()) / cc).floor().max(0.0) as usize;
+                let k1 = (((-b + disc.sqrt()) / cc).ceil() as usize + 1).min(dims[2]);
+                let mrow = if in_ij {
+                    Some((mi as usize * md[1] + mj as usize) * md[2])
+                } else {
+                    None
+                };
+                for k in k0..k1 {
+                    let x = row + c2 * k as f64;
                     let d2 = x.norm_squared();
                     let mk = k as i64 + lo[2];
-                    let inner = in_ij
-                        && mk >= 0
-                        && (mk as usize) < md[2]
-                        && eroded.data[[mi as usize, mj as usize, mk as usize]] != 0;
+                    let inner = match mrow {
+                        Some(mr) => mk >= 0 && (mk as usize) < md[2] && er[mr + mk as usize] != 0,
+                        None => false,
+                    };
                     let p = base + k;
                     if inner {
                         self.kind[p] = INNER;
@@ -527,7 +547,8 @@ fn solver_grid(
         lo[a] = l - (extra / 2) as i64;
         dims[a] = padded + 1;
     }
-    if dims.iter().map(|&d| d as u64).product::<u64>() > 1 << 28 {
+    if dims.iter().map(|&d| d as u64).product::<u64>() > 1 << 28 || dims.iter().any(|&d| d > 65535)
+    {
         return Err(GeodesicError::Config(format!(
             "the solver grid {dims:?} for R = {radius:.1} mm is too large"
         )));

@@ -33,6 +33,8 @@ struct Level {
     r: Vec<f64>,
     /// Domain nodes by colour (i + j + k even / odd).
     colour: [Vec<u32>; 2],
+    /// Their (i, j, k), for the prolongation.
+    coords: [Vec<[u16; 3]>; 2],
 }
 
 impl Level {
@@ -54,6 +56,7 @@ impl Level {
             f: vec![0.0; n],
             r: vec![0.0; n],
             colour: [Vec::new(), Vec::new()],
+            coords: [Vec::new(), Vec::new()],
         }
     }
 
@@ -171,13 +174,21 @@ impl Multigrid {
         }
         // Fine lists.
         let fine = &mut self.levels[0];
-        fine.colour[0].clear();
-        fine.colour[1].clear();
-        let [_, ny, nz] = dims;
-        for (p, &k) in kind.iter().enumerate() {
-            if k == DOMAIN {
-                let (i, j, kk) = (p / (ny * nz), (p / nz) % ny, p % nz);
-                fine.colour[(i + j + kk) & 1].push(p as u32);
+        for c in 0..2 {
+            fine.colour[c].clear();
+            fine.coords[c].clear();
+        }
+        let [nx, ny, nz] = dims;
+        for i in 0..nx {
+            for j in 0..ny {
+                let base = (i * ny + j) * nz;
+                for (k, &kd) in kind[base..base + nz].iter().enumerate() {
+                    if kd == DOMAIN {
+                        let c = (i + j + k) & 1;
+                        fine.colour[c].push((base + k) as u32);
+                        fine.coords[c].push([i as u16, j as u16, k as u16]);
+                    }
+                }
             }
         }
         // Coarse lists: node I of level l is unknown iff fine node 2I of level
@@ -185,16 +196,19 @@ impl Multigrid {
         let fs = self.levels[0].strides;
         for l in 1..self.levels.len() {
             let c = &mut self.levels[l];
-            c.colour[0].clear();
-            c.colour[1].clear();
+            for col in 0..2 {
+                c.colour[col].clear();
+                c.coords[col].clear();
+            }
             let [cx, cy, cz] = c.dims;
             for i in 1..cx - 1 {
                 for j in 1..cy - 1 {
                     for k in 1..cz - 1 {
                         let fp = ((i * fs[0] + j * fs[1] + k) << l) as usize;
                         if kind[fp] == DOMAIN {
-                            c.colour[(i + j + k) & 1]
-                                .push((i * c.strides[0] + j * c.strides[1] + k) as u32);
+                            let col = (i + j + k) & 1;
+                            c.colour[col].push((i * c.strides[0] + j * c.strides[1] + k) as u32);
+                            c.coords[col].push([i as u16, j as u16, k as u16]);
                         }
                     }
                 }
@@ -400,11 +414,10 @@ impl Multigrid {
         let f = &lower[l];
         let c = &mut upper[0];
         let [si, sj, sk] = f.strides;
-        let [_, cy, cz] = c.dims;
         for col in 0..2 {
-            for &cp in &c.colour[col] {
+            for (&cp, &[i, j, k]) in c.colour[col].iter().zip(&c.coords[col]) {
                 let cp = cp as usize;
-                let (i, j, k) = (cp / (cy * cz), (cp / cz) % cy, cp % cz);
+                let (i, j, k) = (i as usize, j as usize, k as usize);
                 let fp = 2 * i * si + 2 * j * sj + 2 * k * sk;
                 let r = &f.r;
                 let line = |q: usize| 0.5 * r[q] + 0.25 * (r[q - sk] + r[q + sk]);
@@ -420,12 +433,11 @@ impl Multigrid {
         let (lower, upper) = self.levels.split_at_mut(l + 1);
         let f = &mut lower[l];
         let c = &upper[0];
-        let [_, ny, nz] = f.dims;
         let [ci, cj, _] = c.strides;
         for col in 0..2 {
-            for &p in &f.colour[col] {
+            for (&p, &[i, j, k]) in f.colour[col].iter().zip(&f.coords[col]) {
                 let p = p as usize;
-                let (i, j, k) = (p / (ny * nz), (p / nz) % ny, p % nz);
+                let (i, j, k) = (i as usize, j as usize, k as usize);
                 let axis = |x: usize| -> ([usize; 2], [f64; 2], usize) {
                     if x % 2 == 0 {
                         ([x / 2, x / 2], [1.0, 0.0], 1)

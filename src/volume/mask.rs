@@ -80,13 +80,70 @@ fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, Volu
     if !m.contains(&1) {
         return Err(VolumeError::EmptyMask(name.to_string()));
     }
-    if cfg.keep_largest {
-        keep_largest_component(&mut m, dims);
-    }
-    if cfg.fill_holes {
-        fill_holes(&mut m, dims);
+    if cfg.keep_largest || cfg.fill_holes {
+        // Work on the foreground's bounding box grown by one voxel (clipped to
+        // the image): everything outside it is background connected to the
+        // border, so the result is the same at a fraction of the cost.
+        let (lo, hi) = bounding_box(&m, dims);
+        let sub_dims = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+        let mut sub = copy_box(&m, dims, lo, sub_dims);
+        if cfg.keep_largest {
+            keep_largest_component(&mut sub, sub_dims);
+        }
+        if cfg.fill_holes {
+            fill_holes(&mut sub, sub_dims);
+        }
+        for i in 0..sub_dims[0] {
+            for j in 0..sub_dims[1] {
+                let src = (i * sub_dims[1] + j) * sub_dims[2];
+                let dst = ((i + lo[0]) * dims[1] + j + lo[1]) * dims[2] + lo[2];
+                m[dst..dst + sub_dims[2]].copy_from_slice(&sub[src..src + sub_dims[2]]);
+            }
+        }
     }
     Ok(from_flat(vol.grid.clone(), m))
+}
+
+/// Half-open box [lo, hi) holding every set voxel, grown by one voxel and
+/// clipped to the image (the mask is not empty).
+fn bounding_box(m: &[u8], dims: [usize; 3]) -> ([usize; 3], [usize; 3]) {
+    let mut lo = dims;
+    let mut hi = [0usize; 3];
+    for i in 0..dims[0] {
+        for j in 0..dims[1] {
+            let row = &m[(i * dims[1] + j) * dims[2]..(i * dims[1] + j + 1) * dims[2]];
+            if let (Some(a), Some(b)) = (
+                row.iter().position(|&v| v != 0),
+                row.iter().rposition(|&v| v != 0),
+            ) {
+                lo = [lo[0].min(i), lo[1].min(j), lo[2].min(a)];
+                hi = [hi[0].max(i), hi[1].max(j), hi[2].max(b)];
+            }
+        }
+    }
+    let lo = [
+        lo[0].saturating_sub(1),
+        lo[1].saturating_sub(1),
+        lo[2].saturating_sub(1),
+    ];
+    let hi = [
+        (hi[0] + 2).min(dims[0]),
+        (hi[1] + 2).min(dims[1]),
+        (hi[2] + 2).min(dims[2]),
+    ];
+    (lo, hi)
+}
+
+/// The box of `m` starting at `lo` with shape `sub`, C order.
+fn copy_box(m: &[u8], dims: [usize; 3], lo: [usize; 3], sub: [usize; 3]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(sub[0] * sub[1] * sub[2]);
+    for i in 0..sub[0] {
+        for j in 0..sub[1] {
+            let src = ((i + lo[0]) * dims[1] + j + lo[1]) * dims[2] + lo[2];
+            out.extend_from_slice(&m[src..src + sub[2]]);
+        }
+    }
+    out
 }
 
 /// Builds a mask from C-order flat data.

@@ -17,12 +17,12 @@ pub const MAX_VOXELS: u64 = 1 << 31;
 #[derive(Debug, thiserror::Error)]
 pub enum NiftiError {
     /// The file could not be opened or read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         /// File concerned.
         path: PathBuf,
         /// Underlying error.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The file is not a valid NIfTI-1 image.
     #[error("{path}: {reason}")]
@@ -117,10 +117,10 @@ fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
     }
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> NiftiError {
+fn io_err(path: &Path, cause: std::io::Error) -> NiftiError {
     NiftiError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     }
 }
 
