@@ -1,7 +1,14 @@
 //! Surface meshes: the dense triangle surface of a mask (marching cubes) and the
 //! quasi-regular pure quad mesh M_t whose connectivity is fixed for a sequence.
 
+pub mod distance;
+pub mod marching_cubes;
+
+pub use distance::SurfaceDistance;
+pub use marching_cubes::{marching_cubes, marching_cubes_field};
+
 use crate::Vec3;
+use std::collections::HashMap;
 use std::sync::Arc;
 
 /// Errors of mesh construction, remeshing and mesh I/O.
@@ -55,6 +62,93 @@ impl TriMesh {
             })
             .collect()
     }
+
+    /// Total area (mm^2).
+    pub fn area(&self) -> f64 {
+        self.triangle_areas().iter().sum()
+    }
+
+    /// Signed enclosed volume (mm^3; positive when the triangles face outwards).
+    pub fn signed_volume(&self) -> f64 {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| self.positions[i as usize]);
+                a.dot(&b.cross(&c)) / 6.0
+            })
+            .sum()
+    }
+
+    /// Euler characteristic V - E + F (V counts vertices used by a triangle).
+    pub fn euler(&self) -> i64 {
+        let mut used = vec![false; self.positions.len()];
+        let mut edges = std::collections::HashSet::new();
+        for t in &self.triangles {
+            for c in 0..3 {
+                used[t[c] as usize] = true;
+                let (a, b) = (t[c], t[(c + 1) % 3]);
+                edges.insert((a.min(b), a.max(b)));
+            }
+        }
+        let v = used.iter().filter(|&&u| u).count() as i64;
+        v - edges.len() as i64 + self.triangles.len() as i64
+    }
+
+    /// Checks that the surface is a closed, consistently oriented 2-manifold:
+    /// every directed edge occurs once and its reverse once, and the triangles
+    /// around each vertex form a single fan. Returns what is wrong otherwise.
+    pub fn check_closed_manifold(&self) -> Result<(), MeshError> {
+        polygon_check_closed_manifold(self.positions.len(), self.triangles.iter().map(|t| &t[..]))
+    }
+}
+
+/// [`TriMesh::check_closed_manifold`] for any polygons (faces as index slices).
+pub fn polygon_check_closed_manifold<'a>(
+    n_vertices: usize,
+    faces: impl Iterator<Item = &'a [u32]> + Clone,
+) -> Result<(), MeshError> {
+    let bad = |m: String| Err(MeshError::Topology(m));
+    // Directed edge (a, b) -> the vertex before a in its face.
+    let mut prev_of: HashMap<(u32, u32), u32> = HashMap::new();
+    let mut n_out = vec![0usize; n_vertices];
+    for f in faces {
+        let n = f.len();
+        for c in 0..n {
+            let (a, b, p) = (f[c], f[(c + 1) % n], f[(c + n - 1) % n]);
+            if a as usize >= n_vertices || b as usize >= n_vertices {
+                return bad(format!("vertex index out of range ({n_vertices} vertices)"));
+            }
+            if prev_of.insert((a, b), p).is_some() {
+                return bad(format!("edge {a}-{b} used twice in one direction"));
+            }
+            n_out[a as usize] += 1;
+        }
+    }
+    let mut first_out: Vec<Option<u32>> = vec![None; n_vertices];
+    for &(a, b) in prev_of.keys() {
+        if !prev_of.contains_key(&(b, a)) {
+            return bad(format!("edge {a}-{b} is a boundary edge"));
+        }
+        first_out[a as usize].get_or_insert(b);
+    }
+    // Fan around v: the face holding spoke v->w has p->v before it, so v->p
+    // (in the neighbouring face) is the next spoke; one cycle must visit all.
+    for (v, start) in first_out.iter().enumerate() {
+        let Some(start) = *start else { continue };
+        let v = v as u32;
+        let (mut w, mut steps) = (start, 0);
+        loop {
+            w = prev_of[&(v, w)];
+            steps += 1;
+            if w == start || steps > n_out[v as usize] {
+                break;
+            }
+        }
+        if steps != n_out[v as usize] {
+            return bad(format!("vertex {v} is non-manifold (several fans)"));
+        }
+    }
+    Ok(())
 }
 
 /// Fixed connectivity of a pure quad mesh (the cubical complex K of the paper):
