@@ -2,9 +2,11 @@
 //! quasi-regular pure quad mesh M_t whose connectivity is fixed for a sequence.
 
 pub mod distance;
+pub mod io;
 pub mod marching_cubes;
 
 pub use distance::SurfaceDistance;
+pub use io::{read_mesh, write_mesh, PolyMesh};
 pub use marching_cubes::{marching_cubes, marching_cubes_field};
 
 use crate::Vec3;
