@@ -314,11 +314,13 @@ fn prepare_loop(
                 Err(_) => return,
             },
             recv(stop) -> _ => {
-                // Finish what was sent before the stop, refuse the rest.
+                // Finish what was sent before the stop (same policy), refuse the rest.
                 let pending: Vec<Frame> = input.try_iter().collect();
                 drop(input);
-                for f in pending {
-                    if !handle(f, false) {
+                let last = pending.len().saturating_sub(1);
+                for (i, f) in pending.into_iter().enumerate() {
+                    let skip = cfg.runtime.policy == LivePolicy::Skip && i < last;
+                    if !handle(f, skip) {
                         return;
                     }
                 }

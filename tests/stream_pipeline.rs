@@ -1,0 +1,179 @@
+//! The streaming pipeline through its library API, on sequences generated in
+//! the test (small grids at 2 mm spacing so each run takes a few seconds).
+
+use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::stream::{
+    Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, PipelineConfig, SaveMeshes, Status,
+    Summary,
+};
+use organflow::volume::Mask;
+use organflow::Vec3;
+
+/// Ellipsoid breathing by a volume-preserving stretch along x:
+/// s(t) = depth sin^2(pi t / T) (rest at t = k T), scaling (1+s, 1/sqrt(1+s), 1/sqrt(1+s)).
+fn breathing_mask(phase: f64, depth: f64, spacing: f64) -> Mask {
+    let shape = Shape::Ellipsoid {
+        semi_axes: [30.0, 24.0, 20.0],
+    };
+    let s = 1.0 + depth * (std::f64::consts::PI * phase).sin().powi(2);
+    let q = 1.0 / s.sqrt();
+    let grid = grid_around(&shape, Vec3::zeros(), [spacing; 3], 12.0);
+    rasterize(&grid, |p| {
+        shape.contains(Vec3::new(p.x / s, p.y / q, p.z / q))
+    })
+}
+
+fn config(fps: f64) -> PipelineConfig {
+    let mut cfg = PipelineConfig::default();
+    cfg.runtime.fps = fps;
+    cfg.mesh.vertices = 200;
+    cfg
+}
+
+fn options(dir: &std::path::Path) -> OutputOptions {
+    OutputOptions {
+        out_dir: dir.to_path_buf(),
+        save_meshes: SaveMeshes::Every(10),
+        plots: true,
+    }
+}
+
+/// Streams `frames` through a pipeline; returns the records and the summary.
+fn run(
+    cfg: PipelineConfig,
+    dir: &std::path::Path,
+    frames: impl IntoIterator<Item = Frame>,
+) -> (Vec<organflow::stream::FrameRecord>, Summary) {
+    let p = Pipeline::start(cfg, options(dir)).unwrap();
+    let rx = p.records();
+    let tx = p.sender();
+    for f in frames {
+        tx.send(f).unwrap();
+    }
+    drop(tx);
+    let summary = p.finish().unwrap();
+    (rx.iter().collect(), summary)
+}
+
+#[test]
+fn one_record_per_frame_in_order_despite_bad_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let rest = breathing_mask(0.0, 0.2, 2.0);
+    let mut empty = rest.clone();
+    empty.data.fill(0);
+    let frames = (0..10).map(|i| {
+        let payload = match i {
+            3 => FramePayload::Failed("frame_0003.nii: not a NIfTI-1 header".into()),
+            6 => FramePayload::Mask(empty.clone()),
+            _ => FramePayload::Mask(breathing_mask(i as f64 / 16.0, 0.2, 2.0)),
+        };
+        Frame::new(i, i as f64 / 8.0, payload)
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    let idx: Vec<usize> = recs.iter().map(|r| r.frame).collect();
+    assert_eq!(idx, (0..10).collect::<Vec<_>>());
+    assert_eq!(recs[3].status, Status::Error);
+    assert!(recs[3]
+        .error
+        .as_deref()
+        .unwrap()
+        .contains("not a NIfTI-1 header"));
+    assert_eq!(recs[6].status, Status::Error);
+    assert!(
+        recs[6].error.as_deref().unwrap().contains("empty"),
+        "{:?}",
+        recs[6].error
+    );
+    // The stream goes on after each bad frame, tracking from the last good mesh.
+    assert!(recs[4].status == Status::Ok && recs[7].status == Status::Ok);
+    assert!(recs[9].corr.geodesic.is_some());
+    assert_eq!((s.frames, s.ok, s.errors, s.skipped), (10, 8, 2, 0));
+    // frames.ndjson holds the same records, one line each, in order.
+    let text = std::fs::read_to_string(dir.path().join("frames.ndjson")).unwrap();
+    let lines: Vec<organflow::stream::FrameRecord> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // (serde_json parses floats to within an ulp or so, hence the tolerance.)
+    assert_eq!(lines.len(), recs.len());
+    for (a, b) in lines.iter().zip(&recs) {
+        assert_eq!((a.frame, a.status, &a.error), (b.frame, b.status, &b.error));
+        let (x, y) = (
+            a.corr.geodesic.unwrap_or(0.0),
+            b.corr.geodesic.unwrap_or(0.0),
+        );
+        assert!((x - y).abs() < 1e-12);
+    }
+    // summary.json parses back to the returned summary; outputs exist.
+    let back: Summary =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (back.frames, back.ok, back.errors),
+        (s.frames, s.ok, s.errors)
+    );
+    assert_eq!(back.config, s.config);
+    for f in [
+        "reference.vtk",
+        "motion_pattern.vtk",
+        "meshes/frame_0000.vtk",
+        "plots/correlation.svg",
+        "plots/track_error.svg",
+    ] {
+        assert!(dir.path().join(f).is_file(), "{f} missing");
+    }
+    let m = organflow::mesh::read_mesh(&dir.path().join("motion_pattern.vtk")).unwrap();
+    assert!(m.scalar("geodesic_feature").is_some() && m.scalar("elongation").is_some());
+}
+
+#[test]
+fn skip_policy_still_records_every_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(8.0);
+    cfg.runtime.policy = LivePolicy::Skip;
+    cfg.runtime.queue = 64;
+    let m = breathing_mask(0.0, 0.2, 2.0);
+    // 30 frames at once: far faster than the pipeline, so most wait and are skipped.
+    let frames: Vec<Frame> = (0..30)
+        .map(|i| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m.clone())))
+        .collect();
+    let (recs, s) = run(cfg, dir.path(), frames);
+    assert_eq!(
+        recs.iter().map(|r| r.frame).collect::<Vec<_>>(),
+        (0..30).collect::<Vec<_>>()
+    );
+    let skipped = recs.iter().filter(|r| r.status == Status::Skipped).count();
+    assert!(skipped > 0, "nothing skipped");
+    assert_eq!(s.skipped, skipped);
+    assert_eq!(s.ok + s.skipped, 30);
+    assert!(recs
+        .iter()
+        .filter(|r| r.status == Status::Skipped)
+        .all(|r| r.error.as_deref().unwrap().starts_with("skipped")));
+}
+
+#[test]
+fn noise_free_periodic_sequence_revisits_rest() {
+    // 4 fps, period 4 s (16 frames per cycle), 5 cycles, ends at rest.
+    let dir = tempfile::tempdir().unwrap();
+    let per = 16;
+    let n = 5 * per + 1;
+    let frames = (0..n).map(|i| {
+        let m = breathing_mask(i as f64 / per as f64, 0.2, 2.0);
+        Frame::new(i, i as f64 / 4.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(4.0), dir.path(), frames);
+    assert_eq!(s.ok, n);
+    for r in recs.iter().filter(|r| r.frame % per == 0) {
+        // The rest mask is identical at every revisit: the paper's criterion.
+        let c = r.corr.geodesic.unwrap();
+        assert!(c >= 0.99, "frame {}: geodesic c = {c}", r.frame);
+    }
+    let er = s.error_ratio.geodesic.unwrap();
+    assert!(er <= 0.01, "error ratio {er}");
+    assert!(s.depth.geodesic.unwrap() > 0.0);
+    // Exactly periodic: 0.25 Hz within 2 %.
+    let hz = s.resp_hz.unwrap();
+    assert!((hz - 0.25).abs() / 0.25 < 0.02, "resp_hz {hz}");
+    assert!(s.cycles >= 3);
+}
