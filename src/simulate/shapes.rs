@@ -91,7 +91,19 @@ impl Shape {
                 amplitude,
                 width_rad,
             } => {
-                let r = p.norm();
+                // Cheap answers outside the cap's range of radii.
+                let r2 = p.norm_squared();
+                let (lo, hi) = (
+                    radius * (1.0 + amplitude.min(0.0)).max(0.0),
+                    radius * (1.0 + amplitude.max(0.0)),
+                );
+                if r2 <= lo * lo {
+                    return true;
+                }
+                if r2 > hi * hi {
+                    return false;
+                }
+                let r = r2.sqrt();
                 if r == 0.0 {
                     return true;
                 }
