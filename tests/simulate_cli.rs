@@ -1,0 +1,115 @@
+//! `organflow simulate` end to end: files, truth.json, and bad arguments.
+
+use organflow::simulate::shapes::Shape;
+use organflow::volume::read_image;
+use std::process::Command;
+
+fn organflow(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+#[test]
+fn writes_frames_and_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("seq");
+    let o = organflow(&[
+        "simulate",
+        "--shape",
+        "ball",
+        "--out",
+        out.to_str().unwrap(),
+        "--cycles",
+        "1",
+        "--breath-hz",
+        "1",
+        "--jitter",
+        "0",
+        "--spacing",
+        "3,3,3",
+        "--seed",
+        "5",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // 8 fps / 1 Hz = 8 frames per cycle + the closing rest frame.
+    for i in 0..9 {
+        let img = read_image(&out.join(format!("frame_{i:04}.nii.gz"))).unwrap();
+        assert_eq!(img.volume.grid.spacing(), [3.0; 3]);
+        // Every frame holds the ball's 113 mL within 3 % (3 mm voxels).
+        let ml = img.volume.data.iter().filter(|&&v| v > 0.5).count() as f64 * 27.0 / 1000.0;
+        let want = 4.0 / 3.0 * std::f64::consts::PI * 30f64.powi(3) / 1000.0;
+        assert!((ml / want - 1.0).abs() < 0.03, "frame {i}: {ml} mL");
+    }
+    assert!(!out.join("frame_0009.nii.gz").exists());
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["true_hz"], 1.0);
+    assert_eq!(truth["fps"], 8.0);
+    assert_eq!(truth["seed"], 5);
+    assert_eq!(truth["rest_frames"], serde_json::json!([0, 8]));
+    assert_eq!(truth["phase"].as_array().unwrap().len(), 9);
+    assert_eq!(truth["phase"][4], 1.0);
+    assert_eq!(truth["regions"].as_array().unwrap().len(), 4);
+    let shape: Shape = serde_json::from_value(truth["shape_params"].clone()).unwrap();
+    assert_eq!(shape, Shape::Ball { radius: 30.0 });
+}
+
+#[test]
+fn uncompressed_format_and_frame_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = organflow(&[
+        "simulate",
+        "--shape",
+        "torus",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--frames",
+        "3",
+        "--spacing",
+        "4",
+        "--format",
+        "nii",
+        "--noise",
+        "0.1",
+        "--pathology",
+        "sag",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for i in 0..3 {
+        assert!(dir.path().join(format!("frame_{i:04}.nii")).exists());
+    }
+    assert!(!dir.path().join("frame_0003.nii").exists());
+}
+
+#[test]
+fn impossible_arguments_fail_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    for (args, want) in [
+        (
+            vec!["--breath-hz", "-0.25"],
+            "invalid breath-hz: must be a positive frequency",
+        ),
+        (vec!["--fps", "0"], "invalid fps: must be positive"),
+        (vec!["--breath-hz", "5"], "above fps/4"),
+        (vec!["--spacing", "1,0,1"], "invalid spacing"),
+        (vec!["--spacing", "1,1"], "expected 1 or 3 numbers"),
+        (vec!["--frames", "0"], "invalid frames"),
+        (vec!["--shape", "cube"], "invalid value 'cube'"),
+        (
+            vec!["--frames", "3", "--cycles", "2"],
+            "cannot be used with",
+        ),
+    ] {
+        let mut a = vec!["simulate", "--out", d];
+        a.extend(&args);
+        let o = organflow(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+    // Nothing was written by the failed runs.
+    assert_eq!(std::fs::read_dir(d).unwrap().count(), 0);
+}
