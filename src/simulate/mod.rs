@@ -152,7 +152,7 @@ fn bad(name: &'static str, reason: String) -> SimError {
 pub fn default_regions(pathology: Option<Pathology>) -> Vec<(RegionKind, [f64; 3])> {
     let bottom = match pathology {
         None => [0.05, 0.05, -0.10],
-        Some(Pathology::Sag) => [-0.25, -0.25, 0.50],
+        Some(Pathology::Sag) => [-0.35, -0.35, 0.70],
     };
     vec![
         (RegionKind::Top, [0.10, 0.05, -0.15]),
