@@ -1,1 +1,84 @@
-//! track (placeholder until its issue lands).
+//! Frame-to-frame vertex tracking by control-point LDDMM (METHOD.md §2).
+//!
+//! The quad mesh M_t is moved onto the next frame's dense surface by the
+//! geodesic flow of a Gaussian-kernel velocity field carried by control
+//! points (RK2 Hamiltonian shooting), its initial momenta fitted by L-BFGS
+//! with the exact reverse-mode gradient of the discrete scheme, against an
+//! area-weighted kernel (point-cloud) or varifold attachment whose target half
+//! is blurred onto a grid once per frame.
+
+mod attachment;
+mod config;
+mod field;
+mod lbfgs;
+mod shooting;
+mod solver;
+
+pub use attachment::Target;
+pub use config::{Attachment, TrackConfig};
+pub use solver::{control_grid, TrackResult, Tracker};
+
+use crate::mesh::MeshError;
+
+/// Errors of tracking.
+#[derive(Debug, thiserror::Error)]
+pub enum TrackError {
+    /// A configuration value is unusable.
+    #[error("invalid tracking configuration: {0}")]
+    Config(String),
+    /// The source mesh has no vertices or no (non-degenerate) faces.
+    #[error("source mesh is empty (no vertices or zero area)")]
+    EmptySource,
+    /// A source vertex is NaN or infinite.
+    #[error("source mesh vertex {0} has a non-finite position")]
+    NonFiniteSource(usize),
+    /// The target surface is empty (empty mask?).
+    #[error("target surface is empty (empty mask?)")]
+    EmptyTarget,
+    /// The target surface is malformed.
+    #[error("bad target surface: {0}")]
+    BadTarget(String),
+    /// Source and target areas differ by more than 3x.
+    #[error(
+        "target surface area {target_area:.0} mm^2 is {:.2}x the source's {source_area:.0} mm^2: \
+         a different organ size or different units (world mm expected); LDDMM tracking is for \
+         neighbouring frames of one organ — remesh the target frame instead",
+        target_area / source_area
+    )]
+    ScaleMismatch {
+        /// Source mesh area, mm^2.
+        source_area: f64,
+        /// Target surface area, mm^2.
+        target_area: f64,
+    },
+    /// The surfaces do not overlap at the attachment kernel width.
+    #[error(
+        "source and target are too far apart to track (centroids {offset_mm:.1} mm apart, \
+         measure overlap {overlap:.3} at the attachment width): check the frames' geometry"
+    )]
+    TooFar {
+        /// Distance between the centroids, mm.
+        offset_mm: f64,
+        /// Normalised overlap <S, T> / (|S| |T|).
+        overlap: f64,
+    },
+    /// The optimisation ended far from the target.
+    #[error(
+        "tracking did not converge: overlap with the target only {overlap:.3} after {iterations} iterations"
+    )]
+    NotConverged {
+        /// Normalised overlap at the end.
+        overlap: f64,
+        /// Iterations run.
+        iterations: usize,
+    },
+    /// The cost became NaN or infinite.
+    #[error("tracking cost became non-finite at iteration {iteration}; no mesh written")]
+    NonFinite {
+        /// Iteration reached.
+        iteration: usize,
+    },
+    /// Building the output mesh failed.
+    #[error(transparent)]
+    Mesh(#[from] MeshError),
+}

@@ -1,0 +1,177 @@
+//! Limited-memory BFGS with an Armijo backtracking line search (cubic/quadratic
+//! step interpolation), stopping on the relative decrease of the cost.
+
+/// Why the optimiser stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Stop {
+    /// The relative decrease fell below the tolerance.
+    Converged,
+    /// The gradient vanished.
+    Stationary,
+    /// The iteration limit was reached.
+    MaxIter,
+    /// The line search found no decrease (at the precision of the cost).
+    LineSearch,
+    /// The cost or gradient became non-finite.
+    NonFinite,
+}
+
+/// Outcome of a minimisation.
+#[derive(Debug, Clone)]
+pub(crate) struct Outcome {
+    pub f: f64,
+    pub iterations: usize,
+    pub evaluations: usize,
+    pub stop: Stop,
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Minimises `fg` (returns the cost and writes the gradient) from `x`, in place.
+/// `first_step` bounds the largest coordinate change of the first iteration.
+pub(crate) fn minimize(
+    x: &mut [f64],
+    mut fg: impl FnMut(&[f64], &mut [f64]) -> f64,
+    max_iter: usize,
+    tol: f64,
+    first_step: f64,
+) -> Outcome {
+    const M: usize = 8;
+    let n = x.len();
+    let mut g = vec![0.0; n];
+    let mut f = fg(x, &mut g);
+    let mut evaluations = 1;
+    let out = |f: f64, it: usize, ev: usize, stop: Stop| Outcome {
+        f,
+        iterations: it,
+        evaluations: ev,
+        stop,
+    };
+    if !f.is_finite() || g.iter().any(|v| !v.is_finite()) {
+        return out(f, 0, evaluations, Stop::NonFinite);
+    }
+    let mut s_hist: Vec<Vec<f64>> = Vec::new();
+    let mut y_hist: Vec<Vec<f64>> = Vec::new();
+    let mut rho: Vec<f64> = Vec::new();
+    let mut d = vec![0.0; n];
+    let mut x_new = vec![0.0; n];
+    let mut g_new = vec![0.0; n];
+    let mut alpha = vec![0.0; M];
+    for it in 0..max_iter {
+        let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if gmax == 0.0 {
+            return out(f, it, evaluations, Stop::Stationary);
+        }
+        // Two-loop recursion: d = -H g.
+        d.copy_from_slice(&g);
+        for k in (0..s_hist.len()).rev() {
+            alpha[k] = rho[k] * dot(&s_hist[k], &d);
+            for (di, yi) in d.iter_mut().zip(&y_hist[k]) {
+                *di -= alpha[k] * yi;
+            }
+        }
+        let gamma = match s_hist.last() {
+            Some(s) => {
+                let y = y_hist.last().map(|y| y.as_slice()).unwrap_or(&[]);
+                dot(s, y) / dot(y, y)
+            }
+            None => first_step / gmax,
+        };
+        d.iter_mut().for_each(|v| *v *= -gamma);
+        for k in 0..s_hist.len() {
+            let b = rho[k] * dot(&y_hist[k], &d);
+            for (di, si) in d.iter_mut().zip(&s_hist[k]) {
+                *di -= (alpha[k] + b) * si;
+            }
+        }
+        let mut slope = dot(&g, &d);
+        if slope >= 0.0 {
+            // Not a descent direction: restart from steepest descent.
+            s_hist.clear();
+            y_hist.clear();
+            rho.clear();
+            for (di, gi) in d.iter_mut().zip(&g) {
+                *di = -gi * first_step / gmax;
+            }
+            slope = dot(&g, &d);
+        }
+        // Armijo backtracking with interpolation.
+        let mut t = 1.0;
+        let mut accepted = None;
+        for _ in 0..30 {
+            for ((xn, xi), di) in x_new.iter_mut().zip(x.iter()).zip(&d) {
+                *xn = xi + t * di;
+            }
+            let fnew = fg(&x_new, &mut g_new);
+            evaluations += 1;
+            if fnew.is_finite() && fnew <= f + 1e-4 * t * slope {
+                if g_new.iter().any(|v| !v.is_finite()) {
+                    return out(fnew, it + 1, evaluations, Stop::NonFinite);
+                }
+                accepted = Some(fnew);
+                break;
+            }
+            // Quadratic model through f(0), f'(0), f(t); non-finite -> halve.
+            let tq = if fnew.is_finite() {
+                -slope * t * t / (2.0 * (fnew - f - slope * t))
+            } else {
+                0.5 * t
+            };
+            t = tq.clamp(0.1 * t, 0.5 * t);
+        }
+        let Some(fnew) = accepted else {
+            return out(f, it, evaluations, Stop::LineSearch);
+        };
+        let s: Vec<f64> = d.iter().map(|v| t * v).collect();
+        let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
+        let sy = dot(&s, &y);
+        x.copy_from_slice(&x_new);
+        g.copy_from_slice(&g_new);
+        let decrease = f - fnew;
+        let f_old = f;
+        f = fnew;
+        if sy > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
+            if s_hist.len() == M {
+                s_hist.remove(0);
+                y_hist.remove(0);
+                rho.remove(0);
+            }
+            s_hist.push(s);
+            y_hist.push(y);
+            rho.push(1.0 / sy);
+        }
+        if decrease <= tol * f_old.abs() {
+            return out(f, it + 1, evaluations, Stop::Converged);
+        }
+    }
+    out(f, max_iter, evaluations, Stop::MaxIter)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rosenbrock's valley: the minimum (1, 1) is known exactly.
+    #[test]
+    fn lbfgs_finds_rosenbrock_minimum() {
+        let mut x = vec![-1.2, 1.0];
+        let o = minimize(
+            &mut x,
+            |x, g| {
+                let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
+                g[0] = -2.0 * a - 400.0 * x[0] * b;
+                g[1] = 200.0 * b;
+                a * a + 100.0 * b * b
+            },
+            200,
+            0.0,
+            0.5,
+        );
+        assert!(
+            (x[0] - 1.0).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
+            "{x:?} {o:?}"
+        );
+    }
+}

@@ -1,0 +1,398 @@
+//! The stateful frame-to-frame tracker: control-point grid, L-BFGS on the
+//! initial momenta, warm start from the previous frame's momenta.
+
+use super::attachment::{attachment, SourceBuffers, Target};
+use super::config::TrackConfig;
+use super::lbfgs::{minimize, Stop};
+use super::shooting::{hamiltonian, kernel_times, Shooter};
+use super::TrackError;
+use crate::mesh::{QuadMesh, QuadTopology};
+use crate::Vec3;
+use std::time::Instant;
+
+/// Result of tracking one frame pair.
+#[derive(Debug, Clone)]
+pub struct TrackResult {
+    /// The moved mesh Phi(M_t) (same connectivity as the source).
+    pub mesh: QuadMesh,
+    /// L-BFGS iterations.
+    pub iterations: usize,
+    /// Cost evaluations (forward + reverse shooting each).
+    pub evaluations: usize,
+    /// Data term 1/2 d / noise^2 at the optimum.
+    pub cost_data: f64,
+    /// Regularity 1/2 mu^T K mu at the optimum.
+    pub cost_reg: f64,
+    /// Normalised attachment distance d (total target mass 1).
+    pub distance: f64,
+    /// Number of control points.
+    pub control_points: usize,
+    /// True when this frame started from the previous frame's momenta.
+    pub warm_started: bool,
+    /// Why the optimiser stopped ("converged", "max_iter", ...).
+    pub stop: String,
+    /// Faces whose orientation flipped (area vector reversed) during the move.
+    pub flipped_faces: usize,
+    /// Wall time of `track`, ms.
+    pub ms: f64,
+}
+
+/// Control points and momenta kept between frames.
+#[derive(Debug, Clone)]
+struct Carry {
+    q: Vec<Vec3>,
+    mu: Vec<Vec3>,
+    lo: Vec3,
+    hi: Vec3,
+}
+
+/// Frame-to-frame tracker (one per sequence): keeps its buffers, its control
+/// points and the previous frame's momenta for the warm start.
+#[derive(Debug)]
+pub struct Tracker {
+    cfg: TrackConfig,
+    carry: Option<Carry>,
+    shooter: Shooter,
+    buf: SourceBuffers,
+}
+
+/// Regular grid of control points with `spacing` over the box [lo, hi]
+/// (centred; floor(extent / spacing) + 1 points per axis, as Deformetrica).
+pub fn control_grid(lo: Vec3, hi: Vec3, spacing: f64) -> Vec<Vec3> {
+    let mut axes: [Vec<f64>; 3] = Default::default();
+    for a in 0..3 {
+        let ext = (hi[a] - lo[a]).max(0.0);
+        let n = (ext / spacing).floor() as usize + 1;
+        let start = 0.5 * (lo[a] + hi[a]) - 0.5 * (n - 1) as f64 * spacing;
+        axes[a] = (0..n).map(|i| start + i as f64 * spacing).collect();
+    }
+    let mut q = Vec::with_capacity(axes[0].len() * axes[1].len() * axes[2].len());
+    for &x in &axes[0] {
+        for &y in &axes[1] {
+            for &z in &axes[2] {
+                q.push(Vec3::new(x, y, z));
+            }
+        }
+    }
+    q
+}
+
+fn bounds(p: &[Vec3]) -> (Vec3, Vec3) {
+    p.iter().fold(
+        (Vec3::repeat(f64::INFINITY), Vec3::repeat(f64::NEG_INFINITY)),
+        |(lo, hi), v| (lo.inf(v), hi.sup(v)),
+    )
+}
+
+fn area_vectors(mesh: &QuadMesh) -> Vec<Vec3> {
+    let p = &mesh.positions;
+    mesh.topology()
+        .quads()
+        .iter()
+        .map(|q| {
+            let [a, b, c, d] = q.map(|i| p[i as usize]);
+            0.5 * (c - a).cross(&(d - b))
+        })
+        .collect()
+}
+
+/// Buffers of one cost evaluation.
+#[derive(Debug, Default)]
+pub(crate) struct Scratch {
+    mu: Vec<Vec3>,
+    gmu: Vec<Vec3>,
+    kmu: Vec<Vec3>,
+    gx: Vec<Vec3>,
+}
+
+/// One frame pair's cost f(mu0) = 1/2 d(Phi(M_t), T) / noise^2 + 1/2 mu0^T K mu0.
+pub(crate) struct Problem<'a> {
+    pub target: &'a Target,
+    pub topo: &'a QuadTopology,
+    pub x0: &'a [Vec3],
+    pub q0: &'a [Vec3],
+    pub inv: f64,
+    pub data_scale: f64,
+}
+
+impl Problem<'_> {
+    /// Cost at the flat momenta `v`; writes the exact gradient of the discrete
+    /// cost (reverse mode through the RK2 steps) into `g`.
+    pub fn eval(
+        &self,
+        shooter: &mut Shooter,
+        buf: &mut SourceBuffers,
+        s: &mut Scratch,
+        v: &[f64],
+        g: &mut [f64],
+    ) -> f64 {
+        let nq = self.q0.len();
+        for b in [&mut s.mu, &mut s.gmu, &mut s.kmu] {
+            b.resize(nq, Vec3::zeros());
+        }
+        for (m, c) in s.mu.iter_mut().zip(v.chunks_exact(3)) {
+            *m = Vec3::new(c[0], c[1], c[2]);
+        }
+        let x1 = shooter.forward(self.q0, &s.mu, self.x0);
+        s.gx.clear();
+        s.gx.resize(self.x0.len(), Vec3::zeros());
+        let terms = attachment(
+            self.target,
+            self.topo,
+            x1,
+            buf,
+            Some((&mut s.gx, self.data_scale)),
+        );
+        shooter.backward(&s.gx, &mut s.gmu);
+        kernel_times(self.q0, &s.mu, self.inv, &mut s.kmu);
+        let reg: f64 = 0.5 * s.mu.iter().zip(&s.kmu).map(|(a, b)| a.dot(b)).sum::<f64>();
+        for (gc, (a, b)) in g.chunks_exact_mut(3).zip(s.gmu.iter().zip(&s.kmu)) {
+            let t = a + b;
+            gc.copy_from_slice(&[t.x, t.y, t.z]);
+        }
+        self.data_scale * terms.distance() + reg
+    }
+}
+
+impl Tracker {
+    /// A tracker with `cfg` (checked).
+    pub fn new(cfg: TrackConfig) -> Result<Tracker, TrackError> {
+        cfg.validate()?;
+        let shooter = Shooter::new(cfg.kernel_width, cfg.timepoints);
+        Ok(Tracker {
+            cfg,
+            carry: None,
+            shooter,
+            buf: SourceBuffers::default(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrackConfig {
+        &self.cfg
+    }
+
+    /// Forgets the control points and momenta (next frame starts cold).
+    pub fn reset(&mut self) {
+        self.carry = None;
+    }
+
+    /// Control points in use (empty before the first frame).
+    pub fn control_points(&self) -> &[Vec3] {
+        self.carry.as_ref().map(|c| c.q.as_slice()).unwrap_or(&[])
+    }
+
+    /// Momenta of the last tracked frame pair.
+    pub fn momenta(&self) -> &[Vec3] {
+        self.carry.as_ref().map(|c| c.mu.as_slice()).unwrap_or(&[])
+    }
+
+    fn control_points_for(&self, x: &[Vec3]) -> Carry {
+        let (lo, hi) = bounds(x);
+        let m = Vec3::repeat(self.cfg.control_margin);
+        let s = self.cfg.spacing();
+        let mut q = control_grid(lo - m, hi + m, s);
+        if let Some(f) = self.cfg.prune_factor {
+            let r2 = (f * self.cfg.kernel_width).powi(2);
+            q.retain(|c| x.iter().any(|p| (p - c).norm_squared() <= r2));
+        }
+        let n = q.len();
+        Carry {
+            q,
+            mu: vec![Vec3::zeros(); n],
+            lo,
+            hi,
+        }
+    }
+
+    /// Tracks `source` (M_t) onto `target` (the next frame's surface):
+    /// returns Phi(M_t) with the costs and counters. Warm-starts from the
+    /// previous call's momenta when the source still fits its control grid.
+    pub fn track(&mut self, source: &QuadMesh, target: &Target) -> Result<TrackResult, TrackError> {
+        let t0 = Instant::now();
+        let cfg = self.cfg.clone();
+        if target.attachment() != cfg.attachment {
+            return Err(TrackError::Config(
+                "target was built for a different attachment than the tracker's".into(),
+            ));
+        }
+        let x0 = &source.positions;
+        let topo = source.topology().as_ref();
+        if x0.is_empty() || topo.quads().is_empty() {
+            return Err(TrackError::EmptySource);
+        }
+        if let Some(i) = x0.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+            return Err(TrackError::NonFiniteSource(i));
+        }
+        let n0 = area_vectors(source);
+        let source_area: f64 = n0.iter().map(|n| n.norm()).sum();
+        if source_area <= 0.0 {
+            return Err(TrackError::EmptySource);
+        }
+        let ratio = target.area_mm2() / source_area;
+        if !(1.0 / 3.0..=3.0).contains(&ratio) {
+            return Err(TrackError::ScaleMismatch {
+                source_area,
+                target_area: target.area_mm2(),
+            });
+        }
+        let initial = attachment(target, source.topology(), x0, &mut self.buf, None);
+        if initial.overlap() < 0.05 {
+            let centroid = x0.iter().sum::<Vec3>() / x0.len() as f64;
+            return Err(TrackError::TooFar {
+                offset_mm: (centroid - target.centroid()).norm(),
+                overlap: initial.overlap(),
+            });
+        }
+        // Control points: reuse the previous grid (and momenta) while the source fits it.
+        let (lo, hi) = bounds(x0);
+        let slack = 0.5 * cfg.spacing();
+        let reuse = cfg.warm_start
+            && self.carry.as_ref().is_some_and(|c| {
+                (0..3).all(|a| (lo[a] - c.lo[a]).abs() <= slack && (hi[a] - c.hi[a]).abs() <= slack)
+            });
+        if !reuse {
+            self.carry = Some(self.control_points_for(x0));
+        }
+        let Some(carry) = self.carry.as_mut() else {
+            return Err(TrackError::EmptySource);
+        };
+        let q0 = carry.q.clone();
+        let nq = q0.len();
+        let inv = 1.0 / (cfg.kernel_width * cfg.kernel_width);
+        let data_scale = 0.5 / (cfg.noise_std * cfg.noise_std);
+        let mut flat: Vec<f64> = carry.mu.iter().flat_map(|m| [m.x, m.y, m.z]).collect();
+        let shooter = &mut self.shooter;
+        let buf = &mut self.buf;
+        let mut scratch = Scratch::default();
+        let problem = Problem {
+            target,
+            topo,
+            x0,
+            q0: &q0,
+            inv,
+            data_scale,
+        };
+        let fg = |v: &[f64], g: &mut [f64]| problem.eval(shooter, buf, &mut scratch, v, g);
+        let outcome = minimize(&mut flat, fg, cfg.max_iter, cfg.tolerance, 0.2);
+        if outcome.stop == Stop::NonFinite || !outcome.f.is_finite() {
+            self.carry = None;
+            return Err(TrackError::NonFinite {
+                iteration: outcome.iterations,
+            });
+        }
+        for (m, c) in carry.mu.iter_mut().zip(flat.chunks_exact(3)) {
+            *m = Vec3::new(c[0], c[1], c[2]);
+        }
+        carry.lo = lo;
+        carry.hi = hi;
+        let x1 = self.shooter.forward(&q0, &carry.mu, x0).to_vec();
+        if x1.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
+            self.carry = None;
+            return Err(TrackError::NonFinite {
+                iteration: outcome.iterations,
+            });
+        }
+        let terms = attachment(target, source.topology(), &x1, &mut self.buf, None);
+        let cost_reg = hamiltonian(&q0, &carry.mu, inv);
+        let mesh = source.with_positions(x1)?;
+        let flipped_faces = area_vectors(&mesh)
+            .iter()
+            .zip(&n0)
+            .filter(|(a, b)| a.dot(b) <= 0.0)
+            .count();
+        if terms.overlap() < 0.5 {
+            self.carry = None;
+            return Err(TrackError::NotConverged {
+                overlap: terms.overlap(),
+                iterations: outcome.iterations,
+            });
+        }
+        let stop = match outcome.stop {
+            Stop::Converged => "converged",
+            Stop::Stationary => "stationary",
+            Stop::MaxIter => "max_iter",
+            Stop::LineSearch => "line_search",
+            Stop::NonFinite => "non_finite",
+        };
+        Ok(TrackResult {
+            mesh,
+            iterations: outcome.iterations,
+            evaluations: outcome.evaluations,
+            cost_data: data_scale * terms.distance(),
+            cost_reg,
+            distance: terms.distance(),
+            control_points: nq,
+            warm_started: reuse,
+            stop: stop.to_string(),
+            flipped_faces,
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::attachment::tests::dense_surface;
+    use super::*;
+    use crate::mesh::cube_sphere;
+
+    /// The whole frame-pair cost (RK2 shooting + attachment + regularity)
+    /// against central finite differences along random directions of mu0:
+    /// relative error <= 1e-5 (the bar).
+    #[test]
+    fn cost_gradient_matches_finite_differences() {
+        for kind in [
+            super::super::Attachment::PointCloud,
+            super::super::Attachment::Varifold,
+        ] {
+            let cfg = TrackConfig {
+                attachment: kind,
+                ..Default::default()
+            };
+            let target = Target::from_surface(
+                &dense_surface(24, 20.0, |p| Vec3::new(1.08 * p.x, 0.96 * p.y, 0.97 * p.z)),
+                &cfg,
+            )
+            .unwrap();
+            let src = cube_sphere(4, 20.0, Vec3::zeros());
+            let q0 = control_grid(Vec3::repeat(-20.0), Vec3::repeat(20.0), 8.0);
+            let problem = Problem {
+                target: &target,
+                topo: src.topology(),
+                x0: &src.positions,
+                q0: &q0,
+                inv: 1.0 / 64.0,
+                data_scale: 0.5e8,
+            };
+            let mut sh = Shooter::new(8.0, 15);
+            let mut buf = SourceBuffers::default();
+            let mut s = Scratch::default();
+            let v: Vec<f64> = (0..3 * q0.len())
+                .map(|i| 0.3 * (i as f64 * 0.37).sin())
+                .collect();
+            let mut g = vec![0.0; v.len()];
+            let mut g2 = vec![0.0; v.len()];
+            problem.eval(&mut sh, &mut buf, &mut s, &v, &mut g);
+            for dir in 0..3 {
+                let d: Vec<f64> = (0..v.len())
+                    .map(|i| ((i * 3 + dir * 17) as f64).sin())
+                    .collect();
+                // Large enough that rounding in the ~1e6-sized attachment sums
+                // (~1e-9 absolute) stays below the bar; O(eps^2) truncation ~1e-7.
+                let eps = 1e-3;
+                let mut at = |t: f64| {
+                    let w: Vec<f64> = v.iter().zip(&d).map(|(a, b)| a + t * b).collect();
+                    problem.eval(&mut sh, &mut buf, &mut s, &w, &mut g2)
+                };
+                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                let an: f64 = g.iter().zip(&d).map(|(a, b)| a * b).sum();
+                let rel = (fd - an).abs() / an.abs();
+                assert!(
+                    rel < 1e-5,
+                    "{kind:?} dir {dir}: fd {fd} analytic {an} rel {rel}"
+                );
+            }
+        }
+    }
+}
