@@ -33,12 +33,14 @@ fn ball_mean_curvature_is_one_over_r() {
     // coarser cube spheres (296 and 1,352 vertices), which is stricter. The
     // vertices lie exactly on the sphere, so the error is the estimator's own.
     let (nv, mean, max) = sphere_error(7, 30.0);
+    println!("cube sphere {nv} vertices: mean rel err {mean:.4}, max {max:.4}");
     assert_eq!(nv, 296);
     assert!(
         mean <= 0.03,
         "{nv} vertices: mean rel err {mean} (max {max})"
     );
     let (nv, mean, max) = sphere_error(15, 30.0);
+    println!("cube sphere {nv} vertices: mean rel err {mean:.4}, max {max:.4}");
     assert_eq!(nv, 1352);
     assert!(
         mean <= 0.015,
@@ -116,6 +118,7 @@ fn ellipsoid_mean_curvature_correlates_with_closed_form() {
     let h = describe(&m, None).mean_curvature.values;
     let truth: Vec<f64> = m.positions.iter().map(|p| ellipsoid_h(axes, p)).collect();
     let r = pearson(&h, &truth);
+    println!("ellipsoid 296 vertices: Pearson {r:.4}");
     assert!(r >= 0.97, "Pearson {r}");
 }
 
@@ -188,5 +191,55 @@ fn rigid_motion_leaves_no_elongation_or_distortion() {
         .zip(&reference.mean_curvature.values)
     {
         assert!((a - b).abs() <= 1e-9 * b.abs(), "H {a} vs {b}");
+    }
+}
+
+#[test]
+fn torus_curvature_has_the_closed_form_sign_and_shape() {
+    // Saddle-shaped inner side: H = (R + 2 r cos v) / (2 r (R + r cos v)) is
+    // negative where cos v < -R / (2 r). A regular (valence 4) quad grid.
+    let (big, small, nu, nv) = (20.0, 12.0, 48usize, 24usize);
+    let idx = |i: usize, j: usize| ((i % nu) * nv + j % nv) as u32;
+    let mut pos = Vec::new();
+    let mut truth = Vec::new();
+    for i in 0..nu {
+        for j in 0..nv {
+            let (u, v) = (
+                std::f64::consts::TAU * i as f64 / nu as f64,
+                std::f64::consts::TAU * j as f64 / nv as f64,
+            );
+            let rho = big + small * v.cos();
+            pos.push(Vec3::new(rho * u.cos(), rho * u.sin(), small * v.sin()));
+            truth.push((big + 2.0 * small * v.cos()) / (2.0 * small * rho));
+        }
+    }
+    let quads = (0..nu)
+        .flat_map(|i| {
+            (0..nv).map(move |j| [idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)])
+        })
+        .collect();
+    let topo = Arc::new(QuadTopology::new(pos.len(), quads).unwrap());
+    let h = describe(&QuadMesh::new(topo, pos).unwrap(), None)
+        .mean_curvature
+        .values;
+    let r = pearson(&h, &truth);
+    let scale = truth.iter().cloned().fold(0.0, |a: f64, b| a.max(b.abs()));
+    let mean_err = h
+        .iter()
+        .zip(&truth)
+        .map(|(a, b)| (a - b).abs())
+        .sum::<f64>()
+        / h.len() as f64;
+    println!("torus: Pearson {r:.4}, mean abs err {mean_err:.5} (max |H| {scale:.4})");
+    // ~3 mm edges on radii of 12-32 mm: a few percent of the range.
+    assert!(r >= 0.99, "Pearson {r}");
+    assert!(
+        mean_err <= 0.03 * scale,
+        "mean abs error {mean_err} vs max |H| {scale}"
+    );
+    for (a, b) in h.iter().zip(&truth) {
+        if b.abs() > 0.3 * scale {
+            assert_eq!(a.signum(), b.signum(), "H {a} vs {b}");
+        }
     }
 }
