@@ -2,9 +2,10 @@
 //! payload of that id (see the "MR Data Message Format" of python-ismrmrd-server).
 //!
 //! Every length read from the stream is checked against [`Limits`] before it is
-//! used, and payloads are read with `Read::take(..).read_to_end` so a buffer only
-//! grows as bytes actually arrive: a client that announces 4 GiB and sends 10
-//! bytes costs 10 bytes.
+//! used, and payloads are read with `Read::take(..).read_to_end` into a buffer of
+//! at most 64 MiB reserved up front that only grows as bytes actually arrive: a
+//! client that announces 4 GiB and sends 10 bytes costs 64 MiB of address space
+//! (untouched, so no resident memory) and 10 bytes.
 
 use super::ProtocolError;
 use std::io::{ErrorKind, Read, Write};
@@ -352,10 +353,15 @@ fn read_array<const N: usize>(r: &mut impl Read, what: &str) -> Result<[u8; N], 
     Ok(b)
 }
 
-/// Reads exactly `n` bytes (already bounded by the caller); the buffer grows only
-/// as bytes arrive.
+/// Up-front reservation of a payload buffer: typical frames arrive without
+/// regrowth, while a client announcing a huge (but bounded) payload only costs
+/// what it actually sends beyond this.
+const RESERVE_BYTES: u64 = 64 << 20;
+
+/// Reads exactly `n` bytes (already bounded by the caller); beyond
+/// [`RESERVE_BYTES`] the buffer grows only as bytes arrive.
 fn read_bounded(r: &mut impl Read, n: u64, what: &str) -> Result<Vec<u8>, ProtocolError> {
-    let mut v = Vec::new();
+    let mut v = Vec::with_capacity(n.min(RESERVE_BYTES) as usize);
     let got = r
         .take(n)
         .read_to_end(&mut v)

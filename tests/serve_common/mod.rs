@@ -30,6 +30,10 @@ pub struct FakeConsumer {
     tx: Sender<FakeRecord>,
     rx: Receiver<FakeRecord>,
     seen: Arc<Mutex<Vec<SessionFrame>>>,
+    /// Keep frames for the test (off in the benchmark: no growth per frame).
+    keep: bool,
+    pushed: usize,
+    errors: usize,
 }
 
 impl FrameConsumer for FakeConsumer {
@@ -49,13 +53,15 @@ impl FrameConsumer for FakeConsumer {
                 .map(|im| im.volume.data.iter().filter(|&&v| v > 0.5).count()),
             error: frame.payload.as_ref().err().cloned(),
         };
-        self.seen.lock().unwrap().push(frame);
+        self.pushed += 1;
+        self.errors += frame.payload.is_err() as usize;
+        if self.keep {
+            self.seen.lock().unwrap().push(frame);
+        }
         self.tx.send(rec).map_err(|e| e.to_string())
     }
     fn finish(self) -> Result<serde_json::Value, String> {
-        let seen = self.seen.lock().unwrap();
-        let errors = seen.iter().filter(|f| f.payload.is_err()).count();
-        Ok(serde_json::json!({ "frames": seen.len(), "errors": errors }))
+        Ok(serde_json::json!({ "frames": self.pushed, "errors": self.errors }))
     }
 }
 
@@ -71,6 +77,11 @@ pub struct TestServer {
 
 impl TestServer {
     pub fn start(max_sessions: usize, read_timeout: Duration) -> TestServer {
+        Self::start_with(max_sessions, read_timeout, true)
+    }
+
+    /// As `start`; `keep_frames = false` makes the consumer forget frames.
+    pub fn start_with(max_sessions: usize, read_timeout: Duration, keep: bool) -> TestServer {
         let out = tempfile::tempdir().unwrap();
         let cfg = ServerConfig {
             out_dir: out.path().to_path_buf(),
@@ -92,7 +103,14 @@ impl TestServer {
                     let (tx, rx) = unbounded();
                     let seen = Arc::new(Mutex::new(Vec::new()));
                     sessions.lock().unwrap().push(seen.clone());
-                    Ok(FakeConsumer { tx, rx, seen })
+                    Ok(FakeConsumer {
+                        tx,
+                        rx,
+                        seen,
+                        keep,
+                        pushed: 0,
+                        errors: 0,
+                    })
                 };
                 server.run(make, &stop).unwrap();
             })
