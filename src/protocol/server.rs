@@ -102,7 +102,11 @@ impl Server {
                 }
                 let consumer = new_session_dir(&self.cfg.out_dir)
                     .map_err(|e| format!("cannot create a session folder: {e}"))
-                    .and_then(|dir| make(&dir).map(|c| (dir, c)));
+                    .and_then(|dir| {
+                        make(&dir).map(|c| (dir.clone(), c)).inspect_err(|_| {
+                            let _ = std::fs::remove_dir(&dir); // leave no empty session folder
+                        })
+                    });
                 let (dir, consumer) = match consumer {
                     Ok(c) => c,
                     Err(e) => {
