@@ -5,26 +5,29 @@
 //!
 //! Shift-invert maps the wanted smallest `lambda` to the largest
 //! `theta = 1 / (lambda + s)`, where Krylov methods converge in a few dozen
-//! steps; the block (6 vectors) makes exactly repeated eigenvalues (the
-//! sphere's l = 1 and l = 2 families, multiplicity 3 and 5) come out with
-//! their full multiplicity, which a single-vector Lanczos cannot guarantee.
+//! steps; the block (4 vectors) makes exactly repeated eigenvalues (up to
+//! multiplicity 4: the sphere's l = 1 triple, three of the l = 2 family) come
+//! out with their full multiplicity, which a single-vector Lanczos cannot
+//! guarantee. Measured: 43 solves for 7 eigenpairs of a 1,352-vertex
+//! ellipsoid (block 6 needs 61 for no gain on such meshes).
 
 use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::matmul::matmul;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
 };
 use faer::sparse::{SparseColMat, Triplet};
-use faer::{Conj, Mat, Par, Side};
+use faer::{Accum, Conj, Mat, MatRef, Par, Side};
 
 use super::laplacian::LaplaceBeltrami;
 use super::CompareError;
 
-/// Block size of the Krylov iteration (covers multiplicities up to 6).
-const BLOCK: usize = 6;
+/// Block size of the Krylov iteration (covers multiplicities up to 4).
+const BLOCK: usize = 4;
 /// Relative residual `|A x - theta x|_M / theta` at which a Ritz pair is accepted.
-const TOLERANCE: f64 = 1e-9;
+const TOLERANCE: f64 = 1e-8;
 /// Krylov basis size at which the iteration thick-restarts.
-const MAX_BASIS: usize = 120;
+const MAX_BASIS: usize = 72;
 /// Restarts before giving up.
 const MAX_RESTARTS: usize = 20;
 
@@ -107,16 +110,9 @@ impl ShiftedFactor {
     }
 }
 
-fn dot_m(m: &[f64], a: &[f64], b: &[f64]) -> f64 {
-    m.iter().zip(a).zip(b).map(|((m, a), b)| m * a * b).sum()
-}
-
-fn axpy(y: &mut [f64], a: f64, x: &[f64]) {
-    y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
-}
-
-/// Deterministic pseudo-random start vectors (xorshift64*): reproducible results.
-fn start_block(n: usize, count: usize) -> Vec<Vec<f64>> {
+/// Deterministic pseudo-random start block (xorshift64*), first column the
+/// constant function (the known kernel of L, so lambda_0 converges at once).
+fn start_block(n: usize, scale: &[f64]) -> Mat<f64> {
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
     let mut next = move || {
         state ^= state >> 12;
@@ -124,83 +120,120 @@ fn start_block(n: usize, count: usize) -> Vec<Vec<f64>> {
         state ^= state >> 27;
         (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64 - 0.5
     };
-    // The constant vector is the known kernel of L: starting with it converges lambda_0 at once.
-    let mut block = vec![vec![1.0; n]];
-    block.extend((1..count).map(|_| (0..n).map(|_| next()).collect()));
+    let mut block = Mat::<f64>::zeros(n, BLOCK);
+    for j in 0..BLOCK {
+        for i in 0..n {
+            block[(i, j)] = if j == 0 { scale[i] } else { next() };
+        }
+    }
     block
 }
 
-/// The Krylov basis Q (M-orthonormal), its images W = A Q with A = (L + sM)^-1 M,
-/// and the projected matrix T = Q^T M W.
-struct Krylov<'a> {
-    mass: &'a [f64],
-    q: Vec<Vec<f64>>,
-    w: Vec<Vec<f64>>,
-    t: Vec<Vec<f64>>,
+fn column_norm(m: MatRef<'_, f64>, j: usize) -> f64 {
+    m.col(j).iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
-impl Krylov<'_> {
-    /// M-orthonormalises `block` against the basis (two Gram-Schmidt passes);
-    /// returns the vectors that are not (numerically) already in its span.
-    fn orthonormalise(&self, block: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
-        let mut accepted: Vec<Vec<f64>> = Vec::new();
-        for mut v in block {
-            let before = dot_m(self.mass, &v, &v).sqrt();
+/// The Krylov basis Q (orthonormal columns, in the symmetrised variables
+/// y = M^1/2 x), its images W = B Q with B = M^1/2 (L + sM)^-1 M^1/2, and the
+/// projected matrix T = Q^T W; dense products by faer's matmul.
+struct Krylov {
+    q: Mat<f64>,
+    w: Mat<f64>,
+    t: Mat<f64>,
+    m: usize,
+}
+
+impl Krylov {
+    fn new(n: usize, capacity: usize) -> Self {
+        Krylov {
+            q: Mat::zeros(n, capacity),
+            w: Mat::zeros(n, capacity),
+            t: Mat::zeros(capacity, capacity),
+            m: 0,
+        }
+    }
+
+    /// Orthonormalises the columns of `block` against the basis (classical
+    /// Gram-Schmidt, twice) and each other; returns those not (numerically)
+    /// already in the span.
+    fn orthonormalise(&self, mut block: Mat<f64>) -> Mat<f64> {
+        let b = block.ncols();
+        let before: Vec<f64> = (0..b).map(|j| column_norm(block.as_ref(), j)).collect();
+        if self.m > 0 {
+            let q = self.q.get(.., ..self.m);
+            let mut c = Mat::<f64>::zeros(self.m, b);
             for _ in 0..2 {
-                for q in self.q.iter().chain(&accepted) {
-                    let c = dot_m(self.mass, q, &v);
-                    axpy(&mut v, -c, q);
+                matmul(
+                    c.as_mut(),
+                    Accum::Replace,
+                    q.transpose(),
+                    block.as_ref(),
+                    1.0,
+                    Par::Seq,
+                );
+                matmul(block.as_mut(), Accum::Add, q, c.as_ref(), -1.0, Par::Seq);
+            }
+        }
+        let mut kept: Vec<usize> = Vec::new();
+        for j in 0..b {
+            for _ in 0..2 {
+                for &k in &kept {
+                    let c: f64 = block
+                        .col(k)
+                        .iter()
+                        .zip(block.col(j).iter())
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    for i in 0..block.nrows() {
+                        let v = block[(i, k)];
+                        block[(i, j)] -= c * v;
+                    }
                 }
             }
-            let norm = dot_m(self.mass, &v, &v).sqrt();
-            if norm > 1e-10 * before && norm > 0.0 {
-                v.iter_mut().for_each(|x| *x /= norm);
-                accepted.push(v);
+            let norm = column_norm(block.as_ref(), j);
+            if norm > 1e-10 * before[j] && norm > 0.0 {
+                block.col_mut(j).iter_mut().for_each(|v| *v /= norm);
+                kept.push(j);
             }
         }
-        accepted
+        Mat::from_fn(block.nrows(), kept.len(), |i, j| block[(i, kept[j])])
     }
 
-    fn push(&mut self, q: Vec<f64>, w: Vec<f64>) {
-        let k = self.q.len();
-        self.q.push(q);
-        self.w.push(w);
-        for row in &mut self.t {
-            row.push(0.0);
+    /// Appends orthonormal columns `q` with their images `w`, extending T.
+    fn push(&mut self, q: MatRef<'_, f64>, w: MatRef<'_, f64>) {
+        let (m, k) = (self.m, q.ncols());
+        self.q.get_mut(.., m..m + k).copy_from(q);
+        self.w.get_mut(.., m..m + k).copy_from(w);
+        // T is symmetric (B is): the new columns against the whole basis suffice.
+        let mut c = Mat::<f64>::zeros(m + k, k);
+        matmul(
+            c.as_mut(),
+            Accum::Replace,
+            self.q.get(.., ..m + k).transpose(),
+            w,
+            1.0,
+            Par::Seq,
+        );
+        for i in 0..m + k {
+            for j in 0..k {
+                self.t[(i, m + j)] = c[(i, j)];
+                self.t[(m + j, i)] = c[(i, j)];
+            }
         }
-        self.t.push(vec![0.0; k + 1]);
-        // T is symmetric (A is M-self-adjoint): entries against the newest image suffice.
-        for i in 0..=k {
-            let v = dot_m(self.mass, &self.q[i], &self.w[k]);
-            self.t[i][k] = v;
-            self.t[k][i] = v;
-        }
+        self.m += k;
     }
 
-    /// Ritz pairs (theta descending): theta, coefficient vector y.
-    fn ritz(&self) -> Vec<(f64, Vec<f64>)> {
-        let m = self.q.len();
-        let t = nalgebra::DMatrix::from_fn(m, m, |i, j| 0.5 * (self.t[i][j] + self.t[j][i]));
+    /// The `count` largest Ritz values (descending) and their coefficient vectors.
+    fn ritz(&self, count: usize) -> (Vec<f64>, Mat<f64>) {
+        let m = self.m;
+        let t = nalgebra::DMatrix::from_fn(m, m, |i, j| 0.5 * (self.t[(i, j)] + self.t[(j, i)]));
         let eig = nalgebra::SymmetricEigen::new(t);
-        let mut pairs: Vec<(f64, Vec<f64>)> = (0..m)
-            .map(|c| {
-                (
-                    eig.eigenvalues[c],
-                    eig.eigenvectors.column(c).iter().copied().collect(),
-                )
-            })
-            .collect();
-        pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
-        pairs
-    }
-
-    /// `sum_i y_i basis_i`.
-    fn combine(basis: &[Vec<f64>], y: &[f64]) -> Vec<f64> {
-        let mut x = vec![0.0; basis[0].len()];
-        for (b, &c) in basis.iter().zip(y) {
-            axpy(&mut x, c, b);
-        }
-        x
+        let mut order: Vec<usize> = (0..m).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        order.truncate(count.min(m));
+        let theta = order.iter().map(|&c| eig.eigenvalues[c]).collect();
+        let y = Mat::from_fn(m, order.len(), |i, j| eig.eigenvectors[(i, order[j])]);
+        (theta, y)
     }
 }
 
@@ -219,97 +252,161 @@ pub fn smallest_eigenpairs(lb: &LaplaceBeltrami, count: usize) -> Result<EigenPa
     // the wanted thetas well separated; s > 0 makes L + sM positive definite.
     let shift = 0.1 / lb.area;
     let mut factor = ShiftedFactor::new(lb, shift)?;
-    let mut krylov = Krylov {
-        mass: &lb.mass,
-        q: Vec::new(),
-        w: Vec::new(),
-        t: Vec::new(),
-    };
-    let mut block = start_block(n, BLOCK);
+    let scale: Vec<f64> = lb.mass.iter().map(|m| m.sqrt()).collect();
+    let keep = (count + BLOCK).min(n);
+    // At least twice the wanted pairs (as ARPACK's default ncv = 2k + 1).
+    let capacity = MAX_BASIS.max(2 * keep).min(n) + BLOCK;
+    let mut krylov = Krylov::new(n, capacity);
+    let mut block = start_block(n, &scale);
     let mut solves = 0;
     let mut restarts = 0;
     loop {
         let accepted = krylov.orthonormalise(block);
-        let exhausted = accepted.is_empty();
+        let exhausted = accepted.ncols() == 0;
         if !exhausted {
-            let mut rhs =
-                Mat::<f64>::from_fn(n, accepted.len(), |i, j| lb.mass[i] * accepted[j][i]);
-            factor.solve(&mut rhs);
-            solves += accepted.len();
-            let images: Vec<Vec<f64>> = (0..accepted.len())
-                .map(|j| rhs.col(j).iter().copied().collect())
-                .collect();
-            block = images.clone();
-            for (q, w) in accepted.into_iter().zip(images) {
-                krylov.push(q, w);
+            // W = M^1/2 (L + sM)^-1 M^1/2 Q.
+            let mut images = Mat::from_fn(n, accepted.ncols(), |i, j| scale[i] * accepted[(i, j)]);
+            factor.solve(&mut images);
+            for j in 0..images.ncols() {
+                for i in 0..n {
+                    images[(i, j)] *= scale[i];
+                }
             }
+            solves += accepted.ncols();
+            krylov.push(accepted.as_ref(), images.as_ref());
+            block = images;
         } else {
-            block = Vec::new();
+            block = Mat::zeros(n, 0);
         }
-        if krylov.q.len() < count && !exhausted {
+        if krylov.m < (count + 3 * BLOCK).min(n) && !exhausted {
             continue;
         }
-        // Rayleigh-Ritz and explicit residuals of the wanted pairs.
-        let ritz = krylov.ritz();
-        let mut converged = true;
-        let mut wanted = Vec::with_capacity(count);
-        for (theta, y) in ritz.iter().take(count) {
-            let x = Krylov::combine(&krylov.q, y);
-            let mut r = Krylov::combine(&krylov.w, y);
-            axpy(&mut r, -theta, &x);
-            let res = dot_m(&lb.mass, &r, &r).sqrt();
-            converged &= res <= TOLERANCE * theta.abs();
-            wanted.push((*theta, x, r));
+        // Rayleigh-Ritz and explicit residuals |B x - theta x| of the wanted pairs.
+        let (theta, y) = krylov.ritz(count.max(keep.min(krylov.m)));
+        let m = krylov.m;
+        let mut x = Mat::<f64>::zeros(n, y.ncols());
+        let mut r = Mat::<f64>::zeros(n, y.ncols());
+        matmul(
+            x.as_mut(),
+            Accum::Replace,
+            krylov.q.get(.., ..m),
+            y.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        matmul(
+            r.as_mut(),
+            Accum::Replace,
+            krylov.w.get(.., ..m),
+            y.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        for j in 0..y.ncols() {
+            for i in 0..n {
+                r[(i, j)] -= theta[j] * x[(i, j)];
+            }
         }
+        let converged = (0..count.min(y.ncols()))
+            .all(|j| column_norm(r.as_ref(), j) <= TOLERANCE * theta[j].abs());
         if converged || exhausted {
-            if wanted.len() < count {
+            if y.ncols() < count {
                 return Err(CompareError::Eigen(format!(
-                    "Krylov space exhausted at dimension {} before {count} eigenpairs",
-                    krylov.q.len()
+                    "Krylov space exhausted at dimension {m} before {count} eigenpairs"
                 )));
             }
-            let mut pairs: Vec<(f64, Vec<f64>)> = wanted
-                .into_iter()
-                .map(|(theta, x, _)| (1.0 / theta - shift, x))
+            // Back to x = M^-1/2 y: M-orthonormal eigenvectors, increasing eigenvalues.
+            let values = (0..count).map(|j| 1.0 / theta[j] - shift).collect();
+            let vectors = (0..count)
+                .map(|j| (0..n).map(|i| x[(i, j)] / scale[i]).collect())
                 .collect();
-            pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let (values, vectors) = pairs.into_iter().unzip();
             return Ok(EigenPairs {
                 values,
                 vectors,
                 solves,
             });
         }
-        if krylov.q.len() + BLOCK > MAX_BASIS.max(count + 2 * BLOCK) {
+        if krylov.m + BLOCK > capacity {
             restarts += 1;
             if restarts > MAX_RESTARTS {
                 return Err(CompareError::Eigen(format!(
-                    "no convergence after {MAX_RESTARTS} restarts of a {MAX_BASIS}-vector Krylov basis"
+                    "no convergence after {MAX_RESTARTS} restarts of a {capacity}-vector Krylov basis"
                 )));
             }
-            // Thick restart: keep the best Ritz vectors (and their images); continue
-            // the Krylov sequence from the residuals of the wanted pairs.
-            let keep = (count + BLOCK).min(ritz.len());
-            let q: Vec<Vec<f64>> = ritz[..keep]
-                .iter()
-                .map(|(_, y)| Krylov::combine(&krylov.q, y))
+            // Thick restart: keep the best Ritz vectors with their images (T becomes
+            // diagonal); continue the Krylov sequence from the wanted residuals.
+            let k = y.ncols();
+            krylov.m = 0;
+            krylov.t.fill(0.0);
+            krylov.push(
+                x.as_ref(),
+                Mat::from_fn(n, k, |i, j| r[(i, j)] + theta[j] * x[(i, j)]).as_ref(),
+            );
+            // The residuals of all Ritz pairs span the next block (exactly, in exact
+            // arithmetic); the largest ones carry it with the least rounding.
+            let mut by_norm: Vec<(f64, usize)> = (0..count)
+                .map(|j| (column_norm(r.as_ref(), j), j))
                 .collect();
-            let w: Vec<Vec<f64>> = ritz[..keep]
-                .iter()
-                .map(|(_, y)| Krylov::combine(&krylov.w, y))
-                .collect();
-            krylov.q.clear();
-            krylov.w.clear();
-            krylov.t.clear();
-            for (q, w) in q.into_iter().zip(w) {
-                krylov.push(q, w);
-            }
-            block = wanted
-                .into_iter()
-                .rev()
-                .take(BLOCK)
-                .map(|(_, _, r)| r)
-                .collect();
+            by_norm.sort_by(|a, b| b.0.total_cmp(&a.0));
+            block = Mat::from_fn(n, BLOCK.min(count), |i, j| r[(i, by_norm[j].1)]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{mesh::cube_sphere, Vec3};
+
+    /// Against a dense eigendecomposition of M^-1/2 L M^-1/2 (independent
+    /// algorithm) on a small anisotropic ellipsoid, with many more pairs than
+    /// the map needs so that the thick restart runs too.
+    #[test]
+    fn matches_dense_eigendecomposition() {
+        let s = cube_sphere(7, 1.0, Vec3::zeros());
+        let pos = s
+            .positions
+            .iter()
+            .map(|p| p.component_mul(&Vec3::new(40.0, 27.0, 19.0)))
+            .collect();
+        let lb = LaplaceBeltrami::new(&s.with_positions(pos).unwrap().triangulate()).unwrap();
+        let n = lb.n();
+        let mut dense = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for (j, col) in (0..n).map(|j| {
+            let mut e = vec![0.0; n];
+            e[j] = 1.0;
+            (j, lb.apply_stiffness(&e))
+        }) {
+            for i in 0..n {
+                dense[(i, j)] = col[i] / (lb.mass[i] * lb.mass[j]).sqrt();
+            }
+        }
+        let mut exact: Vec<f64> = nalgebra::SymmetricEigen::new(dense)
+            .eigenvalues
+            .iter()
+            .copied()
+            .collect();
+        exact.sort_by(f64::total_cmp);
+        // 40 pairs: a 92-vector basis (2 x (40 + 4) + 4), so the iteration has to
+        // thick-restart (it takes more solves than the basis holds).
+        let count = 40;
+        let pairs = smallest_eigenpairs(&lb, count).unwrap();
+        assert!(
+            pairs.solves > 92,
+            "no restart exercised ({} solves)",
+            pairs.solves
+        );
+        // Both solve the same discrete problem: agreement to ~1e-8 relative
+        // (the Ritz residual tolerance), far below the gaps between eigenvalues.
+        for k in 1..count {
+            let rel = (pairs.values[k] - exact[k]).abs() / exact[k];
+            assert!(
+                rel < 1e-7,
+                "lambda_{k}: {} vs dense {}",
+                pairs.values[k],
+                exact[k]
+            );
+        }
+        assert!(pairs.values[0].abs() < 1e-9 * exact[1]);
     }
 }
