@@ -2,10 +2,10 @@
 //! real pipeline at the acquisition rate; prints one JSON object.
 
 use super::replay::load_config;
+use crate::simulate::{SimConfig, Simulator};
 use crate::stream::{
     Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, SaveMeshes, Summary,
 };
-use crate::volume::Mask;
 use std::time::Instant;
 
 /// Arguments of `organflow bench`.
@@ -25,51 +25,10 @@ pub struct Args {
     pub out: Option<std::path::PathBuf>,
 }
 
-/// A bladder-like breathing sequence generated frame by frame (deterministic).
-/// TODO(integration): replaced by `simulate::Simulator` when it is on main.
-pub(crate) struct BreathingSequence {
-    fps: f64,
-    breath_hz: f64,
-    depth: f64,
-}
-
-impl BreathingSequence {
-    /// The default sequence: 0.25 Hz breathing, 8 % volume-preserving stretch.
-    pub(crate) fn new(fps: f64) -> Self {
-        BreathingSequence {
-            fps,
-            breath_hz: 0.25,
-            depth: 0.08,
-        }
-    }
-
-    /// True respiratory frequency, Hz.
-    pub(crate) fn true_hz(&self) -> f64 {
-        self.breath_hz
-    }
-
-    /// Mask of frame `i`: the bladder stretched along x by 1 + a(t) and shrunk
-    /// along y, z by 1 / sqrt(1 + a(t)) (volume preserved), a = depth sin^2(pi f t).
-    pub(crate) fn frame(&self, i: usize) -> Mask {
-        use crate::simulate::shapes::{grid_around, rasterize, Shape};
-        let t = i as f64 / self.fps;
-        let a = self.depth * (std::f64::consts::PI * self.breath_hz * t).sin().powi(2);
-        let (sx, syz) = (1.0 + a, 1.0 / (1.0 + a).sqrt());
-        let shape = Shape::Bladder;
-        let grid = grid_around(
-            &shape,
-            crate::Vec3::zeros(),
-            [1.0; 3],
-            5.0 + 40.0 * self.depth,
-        );
-        rasterize(&grid, |p| {
-            shape.contains(crate::Vec3::new(p.x / sx, p.y / syz, p.z / syz))
-        })
-    }
-}
-
 /// Streams `frames` simulated frames at `fps` through a pipeline writing to
-/// `out`; `each` sees every record. Returns the summary and the wall time.
+/// `out` (the default bladder-like sequence of `simulate`, 0.25 Hz with 5 %
+/// jitter); `line` prints a line per record. Returns the summary, the wall
+/// time and the true frequency.
 pub(crate) fn stream_simulated(
     frames: usize,
     fps: f64,
@@ -77,10 +36,15 @@ pub(crate) fn stream_simulated(
     out: OutputOptions,
     policy: LivePolicy,
     line: bool,
-) -> anyhow::Result<(Summary, f64)> {
+) -> anyhow::Result<(Summary, f64, f64)> {
     let mut cfg = load_config(None, Some(fps), Some(vertices))?;
     cfg.runtime.policy = policy;
-    let seq = BreathingSequence::new(fps);
+    let sim = Simulator::new(SimConfig {
+        frames: Some(frames),
+        fps,
+        ..SimConfig::default()
+    })?;
+    let true_hz = sim.truth().true_hz;
     let pipeline = Pipeline::start(cfg, out)?;
     let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
     let stop = super::replay::stop_flag();
@@ -92,7 +56,7 @@ pub(crate) fn stream_simulated(
             break;
         }
         // Generate ahead of the due time, then wait: the frame "arrives" on time.
-        let mask = seq.frame(i);
+        let mask = sim.frame(i)?;
         crate::stream::source::pace(start, i, fps, true);
         if tx
             .send(Frame::new(i, i as f64 / fps, FramePayload::Mask(mask)))
@@ -105,7 +69,7 @@ pub(crate) fn stream_simulated(
     let summary = pipeline.finish()?;
     let wall = start.elapsed().as_secs_f64();
     let _ = printer.join();
-    Ok((summary, wall))
+    Ok((summary, wall, true_hz))
 }
 
 /// Runs `organflow bench`.
@@ -124,7 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::None,
         plots: false,
     };
-    let (s, wall) = stream_simulated(
+    let (s, wall, true_hz) = stream_simulated(
         args.frames,
         args.fps,
         args.vertices,
@@ -167,7 +131,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "capacity_fps": if bound_ms > 0.0 { 1000.0 / bound_ms } else { f64::INFINITY },
         "peak_rss_mb": s.peak_rss_mb,
         "resp_hz": s.resp_hz,
-        "true_hz": BreathingSequence::new(args.fps).true_hz(),
+        "true_hz": true_hz,
     });
     println!("{}", serde_json::to_string_pretty(&json)?);
     Ok(())

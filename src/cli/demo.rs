@@ -33,9 +33,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::Every(8),
         plots: true,
     };
-    let (summary, wall) =
+    let (summary, wall, true_hz) =
         stream_simulated(args.frames, args.fps, 350, out, LivePolicy::Skip, true)?;
-    println!("streamed in {wall:.1} s (true frequency 0.250 Hz)");
+    println!("streamed in {wall:.1} s (simulated truth: {true_hz:.3} Hz)");
     super::replay::print_summary(&summary, &args.out);
     Ok(())
 }

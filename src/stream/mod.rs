@@ -50,6 +50,9 @@ pub enum StreamError {
     /// The input cannot be streamed at all (empty directory, no frame found ...).
     #[error("{0}")]
     Input(String),
+    /// A stage cannot be set up with the configuration given.
+    #[error("invalid configuration: {0}")]
+    Setup(String),
     /// A pipeline thread panicked.
     #[error("pipeline thread failed: {0}")]
     Thread(String),

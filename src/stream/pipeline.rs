@@ -95,6 +95,8 @@ fn ms_since(t: Instant) -> f64 {
 impl Pipeline {
     /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
     pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
+        let track_stage = TrackStage::new(&cfg.mesh, &cfg.track, cfg.runtime.max_track_dist_mm)
+            .map_err(StreamError::Setup)?;
         let outputs = Outputs::create(&out)?;
         let (input_tx, input_rx) = bounded::<Frame>(cfg.runtime.queue.max(1));
         let (stop_tx, stop_rx) = bounded::<()>(1);
@@ -148,7 +150,7 @@ impl Pipeline {
             ));
         }
         {
-            let mut stage = TrackStage::new(&cfg.mesh, &cfg.track, cfg.runtime.max_track_dist_mm);
+            let mut stage = track_stage;
             threads.push((
                 "track",
                 spawn("track", move || {

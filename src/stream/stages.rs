@@ -1,10 +1,9 @@
 //! The stage calls of the pipeline, in one place: everything the runtime
 //! needs from the volume, geodesic, mesh, track and describe modules.
 //!
-//! TODO(integration): quad remeshing and LDDMM tracking are not on main yet;
-//! `standin` gives simplified versions with the API.md signatures (a
-//! cube-sphere projected onto the surface; closest-point "tracking") until
-//! `mesh::quad_remesh` and `track::Tracker` merge.
+//! TODO(integration): quad remeshing is not on main yet; `standin` gives a
+//! simplified version with the API.md signature (a cube-sphere projected onto
+//! the surface) until `mesh::quad_remesh` merges.
 
 use crate::analysis::PerDescriptor;
 use crate::describe::{DescriptorSolver, Descriptors};
@@ -15,8 +14,10 @@ use std::path::Path;
 
 pub use crate::describe::DescribeConfig;
 pub use crate::geodesic::{GeodesicConfig, GeodesicField};
+pub use crate::track::TrackConfig;
+use crate::track::{Target, Tracker};
 pub use crate::volume::MaskConfig;
-pub use standin::{RemeshConfig, TrackConfig};
+pub use standin::RemeshConfig;
 
 use super::FramePayload;
 
@@ -80,28 +81,33 @@ pub(crate) struct Tracked {
 /// warm-start momenta, so the next frame is tracked from the last good mesh.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
-    tracker: standin::Tracker,
+    tracker: Tracker,
     track_cfg: TrackConfig,
     last_good: Option<QuadMesh>,
     max_dist_mm: f64,
 }
 
 impl TrackStage {
-    pub fn new(remesh: &RemeshConfig, track: &TrackConfig, max_dist_mm: f64) -> Self {
-        TrackStage {
+    pub fn new(
+        remesh: &RemeshConfig,
+        track: &TrackConfig,
+        max_dist_mm: f64,
+    ) -> Result<Self, String> {
+        Ok(TrackStage {
             remesh: remesh.clone(),
-            tracker: standin::Tracker::new(track.clone()),
+            tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
             track_cfg: track.clone(),
             last_good: None,
             max_dist_mm,
-        }
+        })
     }
 
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
         let mesh = match &self.last_good {
             None => standin::quad_remesh(p, &self.remesh)?,
             Some(prev) => {
-                let target = standin::Target::from_surface(p, &self.track_cfg)?;
+                let target = Target::from_surface(&p.surface, &self.track_cfg)
+                    .map_err(|e| format!("tracking target: {e}"))?;
                 match self.tracker.track(prev, &target) {
                     Ok(r) => r.mesh,
                     Err(e) => {
@@ -198,7 +204,7 @@ pub(crate) fn write_mesh(
     crate::mesh::io::write_vtk(path, mesh, point_data, true).map_err(|e| e.to_string())
 }
 
-/// TODO(integration): replaced by `mesh::quad_remesh` and `track::{Target, Tracker}`.
+/// TODO(integration): replaced by `mesh::quad_remesh`.
 mod standin {
     use super::Prepared;
     use crate::mesh::{cube_sphere, QuadMesh};
@@ -215,17 +221,6 @@ mod standin {
             RemeshConfig { vertices: 350 }
         }
     }
-    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-    #[serde(default)]
-    pub struct TrackConfig {
-        pub kernel_width: f64,
-    }
-    impl Default for TrackConfig {
-        fn default() -> Self {
-            TrackConfig { kernel_width: 8.0 }
-        }
-    }
-
     /// Closest-point projection of every vertex onto the surface.
     fn project(p: &Prepared, pos: &[Vec3]) -> Vec<Vec3> {
         pos.iter()
@@ -242,28 +237,5 @@ mod standin {
         let sphere = cube_sphere(n, r, c);
         let pos = project(p, &sphere.positions);
         sphere.with_positions(pos).map_err(|e| e.to_string())
-    }
-
-    pub struct Target<'a>(&'a Prepared);
-    impl<'a> Target<'a> {
-        pub fn from_surface(p: &'a Prepared, _cfg: &TrackConfig) -> Result<Self, String> {
-            Ok(Target(p))
-        }
-    }
-    pub struct TrackResult {
-        pub mesh: QuadMesh,
-    }
-    pub struct Tracker;
-    impl Tracker {
-        pub fn new(_cfg: TrackConfig) -> Self {
-            Tracker
-        }
-        pub fn reset(&mut self) {}
-        pub fn track(&mut self, m: &QuadMesh, t: &Target) -> Result<TrackResult, String> {
-            let pos = project(t.0, &m.positions);
-            Ok(TrackResult {
-                mesh: m.with_positions(pos).map_err(|e| e.to_string())?,
-            })
-        }
     }
 }

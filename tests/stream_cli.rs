@@ -1,0 +1,264 @@
+//! `organflow replay` / `watch` end to end through the built binary: bad
+//! inputs, 4D files, numbering gaps, grid changes, SIGINT.
+
+use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::stream::{FrameRecord, Status, Summary};
+use organflow::volume::{nifti_io::encode_volume, write_volume, Mask};
+use organflow::Vec3;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_organflow");
+
+/// Light stages so that each run takes seconds: the CLI behaviour is under test.
+const CONFIG: &str = "[mesh]\nvertices = 100\n[track]\ntimepoints = 5\nmax_iter = 8\n";
+
+fn mask(phase: f64, spacing: f64) -> Mask {
+    let shape = Shape::Ellipsoid {
+        semi_axes: [26.0, 20.0, 17.0],
+    };
+    let s = 1.0 + 0.15 * (std::f64::consts::PI * phase).sin().powi(2);
+    let q = 1.0 / s.sqrt();
+    let grid = grid_around(&shape, Vec3::zeros(), [spacing; 3], 10.0);
+    rasterize(&grid, |p| {
+        shape.contains(Vec3::new(p.x / s, p.y / q, p.z / q))
+    })
+}
+
+fn config_file(dir: &Path) -> PathBuf {
+    let p = dir.join("light.toml");
+    std::fs::write(&p, CONFIG).unwrap();
+    p
+}
+
+fn replay(input: &Path, out: &Path, cfg: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(BIN)
+        .arg("replay")
+        .arg(input)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(cfg)
+        .args(["--fps", "4", "--save-meshes", "none"])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn records(out: &Path) -> Vec<FrameRecord> {
+    std::fs::read_to_string(out.join("frames.ndjson"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn summary(out: &Path) -> Summary {
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn replay_survives_bad_files_gaps_and_grid_changes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    // 0, 1, 2 fine; 3 corrupt; 4 empty; 5 missing (gap); 6, 7 at another spacing.
+    for i in [0usize, 1, 2] {
+        write_volume(
+            &input.join(format!("frame_{i:04}.nii.gz")),
+            &mask(i as f64 / 8.0, 2.0),
+        )
+        .unwrap();
+    }
+    std::fs::write(input.join("frame_0003.nii.gz"), b"definitely not gzip").unwrap();
+    let mut empty = mask(0.0, 2.0);
+    empty.data.fill(0);
+    write_volume(&input.join("frame_0004.nii"), &empty).unwrap();
+    for i in [6usize, 7] {
+        write_volume(
+            &input.join(format!("frame_{i:04}.nii")),
+            &mask(i as f64 / 8.0, 2.5),
+        )
+        .unwrap();
+    }
+    std::fs::write(input.join("notes.txt"), "scanner log").unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&input, &out, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    // One record per NIfTI file, in natural order; times from the index.
+    assert_eq!(
+        recs.iter().map(|r| r.frame).collect::<Vec<_>>(),
+        vec![0, 1, 2, 3, 4, 6, 7]
+    );
+    assert_eq!(recs[5].time_s, 1.5);
+    assert_eq!(recs[3].status, Status::Error);
+    assert!(
+        recs[3]
+            .error
+            .as_deref()
+            .unwrap()
+            .contains("frame_0003.nii.gz"),
+        "{:?}",
+        recs[3].error
+    );
+    assert_eq!(recs[4].status, Status::Error);
+    assert!(
+        recs[4]
+            .error
+            .as_deref()
+            .unwrap()
+            .to_lowercase()
+            .contains("empty"),
+        "{:?}",
+        recs[4].error
+    );
+    // The grid change is followed in world coordinates.
+    assert_eq!(recs[5].status, Status::Ok, "{:?}", recs[5].error);
+    assert_eq!(recs[6].status, Status::Ok, "{:?}", recs[6].error);
+    let s = summary(&out);
+    assert_eq!((s.frames, s.ok, s.errors), (7, 5, 2));
+    let notes = s.notes.join("\n");
+    assert!(
+        notes.contains("notes.txt") && notes.contains("not a NIfTI"),
+        "{notes}"
+    );
+    assert!(notes.contains("numbering gap: frames 5..5"), "{notes}");
+    assert!(notes.contains("grid or spacing changed"), "{notes}");
+    assert_eq!(s.config.mesh.vertices, 100);
+}
+
+#[test]
+fn replay_empty_directory_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(tmp.path().join("readme.txt"), "no frames here").unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(tmp.path(), &out, &config_file(tmp.path()), &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no NIfTI frames"), "{err}");
+}
+
+#[test]
+fn replay_reads_a_4d_nifti_volume_by_volume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let vols: Vec<Mask> = (0..4).map(|i| mask(i as f64 / 8.0, 2.0)).collect();
+    // A 4D file: the 3D header with dim[0] = 4, dim[4] = 4, then the volumes in turn.
+    let first = encode_volume(&vols[0]);
+    let n3 = vols[0].data.len();
+    let mut bytes = first[..first.len() - n3].to_vec();
+    bytes[40..42].copy_from_slice(&4i16.to_le_bytes());
+    bytes[48..50].copy_from_slice(&4i16.to_le_bytes());
+    for v in &vols {
+        let e = encode_volume(v);
+        bytes.extend_from_slice(&e[e.len() - n3..]);
+    }
+    let file = tmp.path().join("seq.nii");
+    std::fs::write(&file, bytes).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&file, &out, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    assert_eq!(recs.len(), 4);
+    assert!(recs.iter().all(|r| r.status == Status::Ok), "{recs:?}");
+    // Volumes differ (breathing): the volume column follows them.
+    let v: Vec<f64> = recs.iter().map(|r| r.volume_ml.unwrap()).collect();
+    let want: Vec<f64> = vols.iter().map(|m| m.volume_ml()).collect();
+    for (a, b) in v.iter().zip(&want) {
+        assert!((a - b).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn sigint_mid_replay_leaves_a_valid_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    for i in 0..40 {
+        write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
+    }
+    let out = tmp.path().join("out");
+    let mut child = Command::new(BIN)
+        .arg("replay")
+        .arg(&input)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(config_file(tmp.path()))
+        .args(["--fps", "4", "--realtime", "--save-meshes", "none"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait for the first records, then interrupt (40 frames at 4 fps = 10 s).
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(30) {
+        let n = std::fs::read_to_string(out.join("frames.ndjson"))
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        if n >= 2 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit {status:?}");
+    let s = summary(&out);
+    assert!(s.interrupted);
+    assert!(s.frames >= 2 && s.frames < 40, "{} frames", s.frames);
+    assert_eq!(records(&out).len(), s.frames);
+}
+
+#[test]
+fn watch_takes_complete_files_in_order_until_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("incoming");
+    std::fs::create_dir(&dir).unwrap();
+    let out = tmp.path().join("out");
+    let mut child = Command::new(BIN)
+        .arg("watch")
+        .arg(&dir)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(config_file(tmp.path()))
+        .args([
+            "--fps",
+            "4",
+            "--idle-timeout",
+            "20",
+            "--save-meshes",
+            "none",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The host writes each frame under a temporary name and renames it into place.
+    for i in 0..3 {
+        let tmpname = dir.join(format!(".frame_{i:04}.part"));
+        write_volume(&tmpname.with_extension("nii"), &mask(i as f64 / 8.0, 2.5)).unwrap();
+        std::fs::rename(
+            tmpname.with_extension("nii"),
+            dir.join(format!("frame_{i:04}.nii")),
+        )
+        .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::fs::write(dir.join("END"), "").unwrap();
+    let status = child.wait().unwrap();
+    assert!(status.success());
+    let recs = records(&out);
+    assert_eq!(
+        recs.iter().map(|r| r.frame).collect::<Vec<_>>(),
+        vec![0, 1, 2]
+    );
+    assert!(recs.iter().all(|r| r.status == Status::Ok));
+    assert!(!summary(&out).interrupted);
+}
