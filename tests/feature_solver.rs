@@ -1,0 +1,157 @@
+//! The stateful solver: warm start, fixed R, tolerance, and bad inputs.
+
+mod feature_common;
+use feature_common::{ellipsoid_points, features, fib_dirs};
+use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicError, GeodesicSolver};
+use organflow::simulate::shapes::{rasterize, Shape};
+use organflow::volume::{Grid, Mask, Volume};
+use organflow::Vec3;
+
+const AX: [f64; 3] = [20.0, 14.0, 11.0];
+
+fn grid() -> Grid {
+    Grid::axis_aligned([50, 36, 30], [1.0; 3], Vec3::new(-24.5, -17.5, -14.5))
+}
+
+fn ellipsoid(ax: [f64; 3], centre: Vec3) -> Mask {
+    let s = Shape::Ellipsoid { semi_axes: ax };
+    rasterize(&grid(), |p| s.contains(p - centre))
+}
+
+#[test]
+fn warm_start_gives_the_same_feature_in_fewer_cycles() {
+    // Frame 2 is frame 1 slightly deformed and moved (as at 8 volumes/s).
+    let a = ellipsoid(AX, Vec3::zeros());
+    let ax_b = [AX[0] * 1.01, AX[1] * 0.995, AX[2] * 0.995];
+    let b = ellipsoid(ax_b, Vec3::new(0.6, -0.3, 0.2));
+    let mut solver = GeodesicSolver::new(GeodesicConfig::default());
+    let fa = solver.solve(&a).unwrap();
+    let r = solver.radius().unwrap();
+    assert_eq!(fa.radius_mm, r);
+    let warm = solver.solve(&b).unwrap();
+    assert!(warm.stats.warm_started);
+    assert_eq!(warm.radius_mm, r, "R is fixed at the first solve");
+    let mut cold_solver = GeodesicSolver::new(GeodesicConfig::default());
+    cold_solver.set_radius(r);
+    let cold = cold_solver.solve(&b).unwrap();
+    assert!(!cold.stats.warm_started);
+    assert!(
+        warm.stats.cycles < cold.stats.cycles,
+        "warm {} vs cold {} cycles",
+        warm.stats.cycles,
+        cold.stats.cycles
+    );
+    assert!(warm.stats.initial_residual < 0.2 * cold.stats.initial_residual);
+    let pts: Vec<Vec3> = ellipsoid_points(ax_b, &fib_dirs(300))
+        .iter()
+        .map(|p| p + Vec3::new(0.6, -0.3, 0.2))
+        .collect();
+    let (fw, fc) = (features(&warm, &pts), features(&cold, &pts));
+    let worst = fw
+        .iter()
+        .zip(&fc)
+        .map(|(w, c)| ((w - c) / c).abs())
+        .fold(0.0, f64::max);
+    // Both are converged to the default tolerance: <= 1e-4 relative (issue #2).
+    assert!(worst <= 1e-4, "warm vs cold feature differ by {worst}");
+}
+
+#[test]
+fn default_tolerance_is_tight_enough() {
+    // Tightening the tolerance 10x changes the feature by < 1e-4 relative.
+    let m = ellipsoid(AX, Vec3::new(0.3, 0.2, -0.1));
+    let pts: Vec<Vec3> = ellipsoid_points(AX, &fib_dirs(300))
+        .iter()
+        .map(|p| p + Vec3::new(0.3, 0.2, -0.1))
+        .collect();
+    let cfg = GeodesicConfig::default();
+    let tight = GeodesicConfig {
+        tolerance: cfg.tolerance / 10.0,
+        ..cfg.clone()
+    };
+    let f1 = features(&compute_feature(&m, &cfg).unwrap(), &pts);
+    let f2 = features(&compute_feature(&m, &tight).unwrap(), &pts);
+    let worst = f1
+        .iter()
+        .zip(&f2)
+        .map(|(a, b)| ((a - b) / b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 1e-4,
+        "10x tighter tolerance changes the feature by {worst}"
+    );
+}
+
+#[test]
+fn sphere_may_extend_past_the_image() {
+    // A ball cut by the image border: the solver grid is the sphere's box, not the image.
+    let g = Grid::axis_aligned([26, 40, 40], [1.0; 3], Vec3::new(-6.0, -19.5, -19.5));
+    let m = rasterize(&g, |p| p.norm() <= 15.0);
+    let f = compute_feature(&m, &GeodesicConfig::default()).unwrap();
+    let lo = f.grid.to_world(Vec3::zeros());
+    assert!(
+        lo.x < g.to_world(Vec3::zeros()).x - 10.0,
+        "grid starts at {lo:?}"
+    );
+    let s = f
+        .sample(&[Vec3::new(15.0, 0.0, 0.0), Vec3::new(0.0, 15.0, 0.0)])
+        .unwrap();
+    assert!(s.iter().all(|v| v.feature.is_finite() && v.feature > 0.0));
+}
+
+#[test]
+fn bad_inputs_are_errors_with_messages() {
+    let g = grid();
+    let empty = Volume::filled(g.clone(), 0u8);
+    let e = compute_feature(&empty, &GeodesicConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("empty"), "{e}");
+    // A slab two voxels thick erodes to nothing.
+    let slab = rasterize(&g, |p| {
+        p.z.abs() < 1.0 && p.x.abs() < 10.0 && p.y.abs() < 10.0
+    });
+    let e = compute_feature(&slab, &GeodesicConfig::default()).unwrap_err();
+    assert!(
+        matches!(e, GeodesicError::Volume(_)) && e.to_string().contains("erodes to nothing"),
+        "{e}"
+    );
+    let m = ellipsoid(AX, Vec3::zeros());
+    let small = GeodesicConfig {
+        radius_mm: Some(8.0),
+        ..Default::default()
+    };
+    let e = compute_feature(&m, &small).unwrap_err().to_string();
+    assert!(e.contains("beyond the sphere radius R = 8.00 mm"), "{e}");
+    let bad_tol = GeodesicConfig {
+        tolerance: 0.0,
+        ..Default::default()
+    };
+    assert!(compute_feature(&m, &bad_tol)
+        .unwrap_err()
+        .to_string()
+        .contains("tolerance"));
+
+    let f = compute_feature(&m, &GeodesicConfig::default()).unwrap();
+    let pts = [
+        Vec3::new(20.0, 0.0, 0.0),
+        Vec3::new(500.0, 0.0, 0.0),
+        Vec3::zeros(),
+    ];
+    let e = f.sample(&pts).unwrap_err().to_string();
+    assert!(
+        e.contains("point 1 (500.000, 0.000, 0.000)") && e.contains("outside the solver grid"),
+        "{e}"
+    );
+    let e = f
+        .sample(&[Vec3::new(20.0, 0.0, 0.0), Vec3::zeros()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("point 1") && e.contains("inside S_e"), "{e}");
+    let e = f
+        .sample(&[Vec3::new(f64::NAN, 0.0, 0.0)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a finite position"), "{e}");
+    assert!(f.implicit_curvature(&[Vec3::new(500.0, 0.0, 0.0)]).is_err());
+}
