@@ -24,8 +24,8 @@ pub struct Args {
     #[arg(
         long,
         value_delimiter = ',',
-        num_args = 3,
-        allow_negative_numbers = true
+        allow_negative_numbers = true,
+        value_name = "X,Y,Z"
     )]
     pub center: Option<Vec<f64>>,
     /// Sample at these world points (CSV with header `x,y,z`) instead of the

@@ -1,0 +1,276 @@
+//! `organflow feature` end to end: outputs, options and every bad input of
+//! issue #2 (message naming the file and the problem, non-zero exit, no panic).
+
+use organflow::simulate::shapes::{shape_mask, Shape};
+use organflow::volume::nifti_io::encode_volume;
+use organflow::volume::{read_image, write_volume, Grid, Volume};
+use organflow::Vec3;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .arg("feature")
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        stderr,
+    )
+}
+
+fn ball_file(dir: &Path) -> PathBuf {
+    let p = dir.join("ball.nii.gz");
+    write_volume(
+        &p,
+        &shape_mask(
+            &Shape::Ball { radius: 12.0 },
+            Vec3::new(1.0, 2.0, 3.0),
+            [1.0; 3],
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn writes_csv_json_and_fields() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = ball_file(dir.path());
+    let csv = dir.path().join("f.csv");
+    let fields = dir.path().join("fields");
+    let (ok, stdout, stderr) = run(&[
+        s(&mask),
+        "--out",
+        s(&csv),
+        "--json",
+        "--save-fields",
+        s(&fields),
+    ]);
+    assert!(ok, "{stderr}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("x,y,z,h,L0,L1,G,feature"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert!(rows.len() > 500, "{} rows", rows.len());
+    for r in &rows {
+        assert_eq!(r.len(), 8);
+        assert!((r[6] - (r[4] + r[5])).abs() < 1e-9, "G = L0 + L1");
+        assert!(r[7] > 0.0 && r[3] > 0.0 && r[3] < 1.0);
+    }
+    let j: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    for key in [
+        "radius_mm",
+        "center_mm",
+        "grid",
+        "domain_voxels",
+        "cycles",
+        "residual",
+        "ms",
+        "total_ms",
+    ] {
+        assert!(j.get(key).is_some(), "missing {key} in {j}");
+    }
+    for step in [
+        "read", "cleanup", "erosion", "pca", "laplace", "normals", "lengths", "sampling",
+    ] {
+        assert!(j["ms"][step].is_number(), "missing ms.{step}");
+    }
+    // Median centre of a ball centred at (1, 2, 3) on a lattice through it.
+    let c: Vec<f64> = j["center_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(
+        (c[0] - 1.0).abs() < 0.51 && (c[1] - 2.0).abs() < 0.51 && (c[2] - 3.0).abs() < 0.51,
+        "{c:?}"
+    );
+    let grid: Vec<usize> = j["grid"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    for name in ["h", "L0", "L1", "G"] {
+        let img = read_image(&fields.join(format!("{name}.nii.gz"))).unwrap();
+        assert_eq!(img.volume.grid.dims.to_vec(), grid);
+    }
+}
+
+#[test]
+fn given_points_radius_and_centre() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = ball_file(dir.path());
+    let pts = dir.path().join("p.csv");
+    std::fs::write(&pts, "x,y,z\n13.0,2.0,3.0\n1.0,2.0,-9.0\n").unwrap();
+    let csv = dir.path().join("f.csv");
+    let (ok, _, stderr) = run(&[
+        s(&mask),
+        "--out",
+        s(&csv),
+        "--points",
+        s(&pts),
+        "--radius",
+        "30",
+        "--center",
+        "1,2,3",
+        "--tol",
+        "1e-6",
+    ]);
+    assert!(ok, "{stderr}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        // L0 = R - |x - c| = 18 on a shell (0.5 voxel, as in the shell test).
+        assert!((r[4] - 18.0).abs() < 0.5, "L0 {}", r[4]);
+        assert!((r[7] - 30.0 / r[6]).abs() < 1e-9);
+    }
+    // A point outside the domain is an error naming it and the file.
+    std::fs::write(&pts, "x,y,z\n13.0,2.0,3.0\n400,0,0\n").unwrap();
+    let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--points", s(&pts)]);
+    assert!(
+        !ok && stderr.contains("p.csv") && stderr.contains("point 1 (400.000"),
+        "{stderr}"
+    );
+    std::fs::write(&pts, "a,b\n1,2\n").unwrap();
+    let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--points", s(&pts)]);
+    assert!(!ok && stderr.contains("header x,y,z"), "{stderr}");
+    std::fs::write(&pts, "x,y,z\n1,2\n").unwrap();
+    let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--points", s(&pts)]);
+    assert!(!ok && stderr.contains("line 2"), "{stderr}");
+}
+
+fn expect_error(file: &Path, words: &[&str]) {
+    let out = file.with_extension("csv");
+    let (ok, _, stderr) = run(&[s(file), "--out", s(&out)]);
+    assert!(!ok, "should fail: {}", file.display());
+    let name = file.file_name().unwrap().to_str().unwrap();
+    assert!(
+        stderr.contains(name),
+        "message should name {name}: {stderr}"
+    );
+    for w in words {
+        assert!(stderr.contains(w), "message should say {w:?}: {stderr}");
+    }
+}
+
+fn gz(bytes: &[u8]) -> Vec<u8> {
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    e.write_all(bytes).unwrap();
+    e.finish().unwrap()
+}
+
+#[test]
+fn bad_inputs_fail_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    expect_error(&d.join("missing.nii.gz"), &["No such file"]);
+
+    let ball = shape_mask(&Shape::Ball { radius: 8.0 }, Vec3::zeros(), [1.0; 3]);
+    let raw = encode_volume(&ball);
+    let z = gz(&raw);
+    std::fs::write(d.join("trunc.nii.gz"), &z[..z.len() / 2]).unwrap();
+    expect_error(&d.join("trunc.nii.gz"), &["gzip"]);
+    let mut corrupt = z.clone();
+    let n = corrupt.len();
+    corrupt[n / 2..n - 8].iter_mut().for_each(|b| *b ^= 0x33);
+    std::fs::write(d.join("corrupt.nii.gz"), &corrupt).unwrap();
+    expect_error(&d.join("corrupt.nii.gz"), &[]);
+    std::fs::write(d.join("plain.nii.gz"), &raw).unwrap();
+    expect_error(&d.join("plain.nii.gz"), &["not gzip"]);
+
+    let mut zero = raw.clone();
+    zero[42..44].copy_from_slice(&0i16.to_le_bytes());
+    std::fs::write(d.join("dim0.nii"), &zero).unwrap();
+    expect_error(&d.join("dim0.nii"), &["dim[1] is 0"]);
+    let mut huge = raw.clone();
+    for a in 0..3 {
+        huge[42 + 2 * a..44 + 2 * a].copy_from_slice(&2000i16.to_le_bytes());
+    }
+    std::fs::write(d.join("huge.nii"), &huge).unwrap();
+    expect_error(&d.join("huge.nii"), &["2^31"]);
+    std::fs::write(d.join("short.nii"), &raw[..raw.len() - 100]).unwrap();
+    expect_error(&d.join("short.nii"), &["data size does not match"]);
+    let mut cplx = raw.clone();
+    cplx[70..72].copy_from_slice(&32i16.to_le_bytes());
+    std::fs::write(d.join("complex.nii"), &cplx).unwrap();
+    expect_error(
+        &d.join("complex.nii"),
+        &["unsupported datatype", "complex64"],
+    );
+    let mut rgb = raw.clone();
+    rgb[70..72].copy_from_slice(&128i16.to_le_bytes());
+    std::fs::write(d.join("rgb.nii"), &rgb).unwrap();
+    expect_error(&d.join("rgb.nii"), &["RGB24"]);
+
+    let g = Grid::axis_aligned([20, 20, 20], [1.0; 3], Vec3::zeros());
+    write_volume(&d.join("empty.nii.gz"), &Volume::filled(g.clone(), 0u8)).unwrap();
+    expect_error(&d.join("empty.nii.gz"), &["empty"]);
+    let mut thin = Volume::filled(g.clone(), 0u8);
+    for i in 5..15 {
+        for j in 5..15 {
+            thin.data[[i, j, 10]] = 1;
+            thin.data[[i, j, 11]] = 1;
+        }
+    }
+    write_volume(&d.join("thin.nii.gz"), &thin).unwrap();
+    expect_error(&d.join("thin.nii.gz"), &["erodes to nothing"]);
+    let mut nan = ball.data.mapv(|v| v as f32);
+    nan[[3, 4, 5]] = f32::NAN;
+    write_volume(
+        &d.join("nan.nii.gz"),
+        &Volume {
+            grid: ball.grid.clone(),
+            data: nan,
+        },
+    )
+    .unwrap();
+    expect_error(&d.join("nan.nii.gz"), &["NaN"]);
+}
+
+#[test]
+fn four_d_uses_the_first_volume_with_a_warning_and_border_masks_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = shape_mask(&Shape::Ball { radius: 10.0 }, Vec3::zeros(), [1.0; 3]);
+    let mut raw = encode_volume(&ball);
+    raw[40..42].copy_from_slice(&4i16.to_le_bytes());
+    raw[48..50].copy_from_slice(&3i16.to_le_bytes());
+    let vol = raw[352..].to_vec();
+    raw.extend_from_slice(&vol);
+    raw.extend_from_slice(&vol);
+    let p = dir.path().join("four.nii");
+    std::fs::write(&p, &raw).unwrap();
+    let (ok, _, stderr) = run(&[s(&p), "--out", s(&dir.path().join("o.csv"))]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stderr.contains("4D image with 3 volumes; using the first"),
+        "{stderr}"
+    );
+
+    // A mask cut by the image border.
+    let g = Grid::axis_aligned([18, 30, 30], [1.0; 3], Vec3::new(-5.0, -14.5, -14.5));
+    let cut = organflow::simulate::shapes::rasterize(&g, |q| q.norm() <= 12.0);
+    let p = dir.path().join("cut.nii.gz");
+    write_volume(&p, &cut).unwrap();
+    let (ok, _, stderr) = run(&[s(&p), "--out", s(&dir.path().join("c.csv"))]);
+    assert!(ok, "{stderr}");
+}
