@@ -109,6 +109,13 @@ impl SurfaceDistance {
 
     /// The closest surface point to `p`; `None` for an empty surface.
     pub fn closest(&self, p: Vec3) -> Option<Closest> {
+        self.closest_with_hint(p, None)
+    }
+
+    /// As [`closest`](Self::closest), starting from triangle `hint` (e.g. the
+    /// previous answer for a point that moved a little): same exact result,
+    /// far fewer nodes visited.
+    pub fn closest_with_hint(&self, p: Vec3, hint: Option<usize>) -> Option<Closest> {
         if self.nodes.is_empty() {
             return None;
         }
@@ -119,6 +126,14 @@ impl SurfaceDistance {
             barycentric: [1.0, 0.0, 0.0],
         };
         let mut best_d2 = f64::INFINITY;
+        if let Some(t) = hint.filter(|&t| t < self.corners.len()) {
+            let [a, b, c] = self.corners[t];
+            let (q, bary) = closest_on_triangle(p, a, b, c);
+            best_d2 = (q - p).norm_squared();
+            best.point = q;
+            best.triangle = t;
+            best.barycentric = bary;
+        }
         let mut stack: Vec<(usize, f64)> = vec![(0, box_distance2(&self.nodes[0], p))];
         while let Some((n, d2)) = stack.pop() {
             if d2 >= best_d2 {
@@ -156,6 +171,15 @@ impl SurfaceDistance {
         }
         best.distance = best_d2.sqrt();
         Some(best)
+    }
+
+    /// Unit normal of triangle `t` (zero for a degenerate triangle).
+    pub fn triangle_normal(&self, t: usize) -> Vec3 {
+        let [a, b, c] = self.corners[t];
+        (b - a)
+            .cross(&(c - a))
+            .try_normalize(0.0)
+            .unwrap_or_else(Vec3::zeros)
     }
 
     /// Distance from `p` to the surface (infinite for an empty surface).

@@ -14,7 +14,6 @@
 use super::TriMesh;
 use crate::volume::{Grid, Mask};
 use crate::Vec3;
-use std::collections::HashMap;
 use std::sync::OnceLock;
 
 /// Offset of cube corner `c` (bit 0 = i, bit 1 = j, bit 2 = k).
@@ -204,19 +203,17 @@ pub fn marching_cubes(mask: &Mask) -> TriMesh {
     let pad = 2usize;
     let dims = [0, 1, 2].map(|a| hi[a] - lo[a] + 1 + 2 * pad);
     let mut field = ndarray::Array3::<f64>::zeros((dims[0], dims[1], dims[2]));
-    for ((i, j, k), v) in field.indexed_iter_mut() {
-        let idx = [i, j, k];
-        let src: Option<Vec<usize>> = (0..3).map(|a| (idx[a] + lo[a]).checked_sub(pad)).collect();
-        if let Some(src) = src {
-            if mask
-                .data
-                .get([src[0], src[1], src[2]])
-                .is_some_and(|&m| m != 0)
-            {
-                *v = 1.0;
-            }
-        }
-    }
+    // Copy the mask into the interior of the padded crop.
+    let crop = mask
+        .data
+        .slice(ndarray::s![lo[0]..=hi[0], lo[1]..=hi[1], lo[2]..=hi[2]]);
+    field
+        .slice_mut(ndarray::s![
+            pad..dims[0] - pad,
+            pad..dims[1] - pad,
+            pad..dims[2] - pad
+        ])
+        .zip_mut_with(&crop, |f, &m| *f = f64::from(m != 0));
     let inside = field.mapv(|v| v > 0.5);
     for axis in 0..3 {
         binomial_blur(&mut field, axis);
@@ -318,8 +315,10 @@ fn marching_cubes_with(
         }
     };
     let table = table();
-    let stride = [1u64, 1 << 21, 1 << 42];
-    let mut vertex_of_edge: HashMap<u64, u32> = HashMap::new();
+    // Vertex id of each crossed grid edge: 3 edges (x, y, z) per padded corner
+    // in the box [lo, hi + 2] (dense array: faster than hashing, 12 bytes/voxel).
+    let span = [0, 1, 2].map(|a| hi[a] - lo[a] + 3);
+    let mut vertex_of_edge: Vec<u32> = vec![u32::MAX; 3 * span[0] * span[1] * span[2]];
     let mut positions: Vec<Vec3> = Vec::new();
     let mut triangles: Vec<[u32; 3]> = Vec::new();
     let flip = grid.affine.fixed_view::<3, 3>(0, 0).determinant() < 0.0;
@@ -370,11 +369,10 @@ fn marching_cubes_with(
                         let (ca, cb) = EDGES[e as usize];
                         let oa = corner_offset(ca as usize);
                         let axis = (cb - ca).trailing_zeros() as usize;
-                        let key = (base[0] + oa[0]) as u64 * stride[0]
-                            + (base[1] + oa[1]) as u64 * stride[1]
-                            + (base[2] + oa[2]) as u64 * stride[2];
-                        let key = key * 3 + axis as u64;
-                        let id = *vertex_of_edge.entry(key).or_insert_with(|| {
+                        let r = [0, 1, 2].map(|a| base[a] + oa[a] - lo[a]);
+                        let key = 3 * ((r[2] * span[1] + r[1]) * span[0] + r[0]) + axis;
+                        let slot = &mut vertex_of_edge[key];
+                        if *slot == u32::MAX {
                             let (va, vb) = (v[ca as usize], v[cb as usize]);
                             let t = edge_fraction(va, vb, level);
                             let pa = corner_world(base, oa);
@@ -382,13 +380,17 @@ fn marching_cubes_with(
                             let pb = corner_world(base, ob);
                             let idx = pa + t * (pb - pa);
                             positions.push(grid.to_world(idx));
-                            (positions.len() - 1) as u32
-                        });
-                        ids[e as usize] = id;
+                            *slot = (positions.len() - 1) as u32;
+                        }
+                        ids[e as usize] = *slot;
                     }
                 }
                 for lp in loops {
-                    let l: Vec<u32> = lp.iter().map(|&e| ids[e as usize]).collect();
+                    let mut buf = [0u32; 12];
+                    for (b, &e) in buf.iter_mut().zip(lp) {
+                        *b = ids[e as usize];
+                    }
+                    let l = &buf[..lp.len()];
                     match l.len() {
                         3 => push_tri([l[0], l[1], l[2]], &mut triangles),
                         4 => {

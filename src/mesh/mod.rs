@@ -4,10 +4,14 @@
 pub mod distance;
 pub mod io;
 pub mod marching_cubes;
+pub mod quality;
+pub mod remesh;
 
 pub use distance::SurfaceDistance;
 pub use io::{read_mesh, write_mesh, PolyMesh};
 pub use marching_cubes::{marching_cubes, marching_cubes_field};
+pub use quality::MeshReport;
+pub use remesh::{quad_remesh, quad_remesh_surface, RemeshConfig};
 
 use crate::Vec3;
 use std::collections::HashMap;
@@ -351,56 +355,58 @@ impl<T: Clone> VertexMap<T> {
 /// initialisation helper with known geometry.
 pub fn cube_sphere(n: usize, radius: f64, centre: Vec3) -> QuadMesh {
     let n = n.max(1);
-    let mut index = std::collections::HashMap::new();
-    let mut positions = Vec::new();
-    let mut quads = Vec::with_capacity(6 * n * n);
-    // Each cube face: normal axis, sign; (u, v) axes chosen so u x v = outward normal.
-    let faces: [(usize, f64, usize, usize); 6] = [
-        (0, 1.0, 1, 2),
-        (0, -1.0, 2, 1),
-        (1, 1.0, 2, 0),
-        (1, -1.0, 0, 2),
-        (2, 1.0, 0, 1),
-        (2, -1.0, 1, 0),
-    ];
-    let mut vertex = |p: [i64; 3], positions: &mut Vec<Vec3>| -> u32 {
-        *index.entry(p).or_insert_with(|| {
-            let t =
-                |c: i64| (std::f64::consts::FRAC_PI_4 * (2.0 * c as f64 / n as f64 - 1.0)).tan();
-            let d = Vec3::new(t(p[0]), t(p[1]), t(p[2])).normalize();
-            positions.push(centre + radius * d);
-            (positions.len() - 1) as u32
-        })
-    };
-    let n_i = n as i64;
-    for &(axis, sign, u, v) in &faces {
-        let fixed = if sign > 0.0 { n_i } else { 0 };
-        for a in 0..n_i {
-            for b in 0..n_i {
-                let mut corner = |da: i64, db: i64, positions: &mut Vec<Vec3>| {
-                    let mut p = [0i64; 3];
-                    p[axis] = fixed;
-                    p[u] = a + da;
-                    p[v] = b + db;
-                    vertex(p, positions)
-                };
-                let q = [
-                    corner(0, 0, &mut positions),
-                    corner(1, 0, &mut positions),
-                    corner(1, 1, &mut positions),
-                    corner(0, 1, &mut positions),
-                ];
-                quads.push(q);
-            }
-        }
-    }
+    let (lattice, quads) = box_lattice([n; 3]);
+    let t = |c: i64| (std::f64::consts::FRAC_PI_4 * (2.0 * c as f64 / n as f64 - 1.0)).tan();
+    let positions = lattice
+        .iter()
+        .map(|p| centre + radius * Vec3::new(t(p[0]), t(p[1]), t(p[2])).normalize())
+        .collect::<Vec<_>>();
     let topology = Arc::new(
-        QuadTopology::new(positions.len(), quads).expect("cube-sphere connectivity is valid"),
+        QuadTopology::new(positions.len(), quads).expect("box lattice connectivity is valid"),
     );
     QuadMesh {
         topology,
         positions,
     }
+}
+
+/// The quad grid on the surface of an `a x b x c` box of unit cells: its
+/// integer lattice points (2(ab + bc + ca) + 2 of them) and quads,
+/// counter-clockwise seen from outside. Only the 8 box corners have valence 3.
+pub fn box_lattice(dims: [usize; 3]) -> (Vec<[i64; 3]>, Vec<[u32; 4]>) {
+    let mut index = HashMap::new();
+    let mut lattice = Vec::new();
+    let mut quads = Vec::new();
+    // Each box face: normal axis, side; (u, v) axes chosen so u x v = outward normal.
+    let faces: [(usize, bool, usize, usize); 6] = [
+        (0, true, 1, 2),
+        (0, false, 2, 1),
+        (1, true, 2, 0),
+        (1, false, 0, 2),
+        (2, true, 0, 1),
+        (2, false, 1, 0),
+    ];
+    let d = dims.map(|x| x.max(1) as i64);
+    for &(axis, top, u, v) in &faces {
+        let fixed = if top { d[axis] } else { 0 };
+        for a in 0..d[u] {
+            for b in 0..d[v] {
+                let mut q = [0u32; 4];
+                for (slot, (da, db)) in [(0, 0), (1, 0), (1, 1), (0, 1)].into_iter().enumerate() {
+                    let mut p = [0i64; 3];
+                    p[axis] = fixed;
+                    p[u] = a + da;
+                    p[v] = b + db;
+                    q[slot] = *index.entry(p).or_insert_with(|| {
+                        lattice.push(p);
+                        (lattice.len() - 1) as u32
+                    });
+                }
+                quads.push(q);
+            }
+        }
+    }
+    (lattice, quads)
 }
 
 #[cfg(test)]

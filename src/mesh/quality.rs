@@ -1,0 +1,128 @@
+//! Quality measures of a quad mesh against its dense surface (the fields of
+//! `organflow mesh --report`).
+
+use super::{QuadMesh, QuadTopology, SurfaceDistance, TriMesh};
+use serde::{Deserialize, Serialize};
+
+/// Quality of a quad mesh (issue #3 report).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeshReport {
+    /// Vertex count.
+    pub vertices: usize,
+    /// Face count.
+    pub faces: usize,
+    /// Every face is a quad and the mesh is a closed, oriented 2-manifold.
+    pub pure_quad: bool,
+    /// Fraction of vertices with exactly 4 neighbours.
+    pub valence4: f64,
+    /// Coefficient of variation (std / mean) of the edge lengths.
+    pub edge_cv: f64,
+    /// Mean distance of the vertices to the dense surface (point-to-triangle), mm.
+    pub mean_dist_mm: f64,
+    /// Largest such distance, mm.
+    pub max_dist_mm: f64,
+    /// Euler characteristic V - E + F.
+    pub euler: i64,
+    /// Genus (2 - euler) / 2 of the closed surface.
+    pub genus: i64,
+    /// Time taken to build the mesh, ms.
+    pub ms: f64,
+}
+
+impl MeshReport {
+    /// Measures `mesh` against the dense `surface` (distances via `distance`).
+    pub fn measure(mesh: &QuadMesh, distance: &SurfaceDistance, ms: f64) -> Self {
+        let topo = mesh.topology();
+        let (mean_dist_mm, max_dist_mm) = surface_distances(&mesh.positions, distance);
+        let euler = topo.euler();
+        MeshReport {
+            vertices: topo.n_vertices(),
+            faces: topo.quads().len(),
+            pure_quad: is_closed_quad_manifold(topo),
+            valence4: valence4(topo),
+            edge_cv: edge_cv(mesh),
+            mean_dist_mm,
+            max_dist_mm,
+            euler,
+            genus: (2 - euler) / 2,
+            ms,
+        }
+    }
+}
+
+/// Fraction of vertices of valence 4.
+pub fn valence4(topo: &QuadTopology) -> f64 {
+    let n = topo.n_vertices();
+    if n == 0 {
+        return 0.0;
+    }
+    (0..n).filter(|&v| topo.neighbours(v).len() == 4).count() as f64 / n as f64
+}
+
+/// Edge lengths of `mesh`, one per undirected edge.
+pub fn edge_lengths(mesh: &QuadMesh) -> Vec<f64> {
+    mesh.topology()
+        .edges()
+        .iter()
+        .map(|&[a, b]| (mesh.positions[a as usize] - mesh.positions[b as usize]).norm())
+        .collect()
+}
+
+/// std / mean of the edge lengths (population standard deviation).
+pub fn edge_cv(mesh: &QuadMesh) -> f64 {
+    cv(&edge_lengths(mesh))
+}
+
+pub(crate) fn cv(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    var.sqrt() / mean
+}
+
+/// Mean and max point-to-surface distance of `points`.
+pub fn surface_distances(points: &[crate::Vec3], distance: &SurfaceDistance) -> (f64, f64) {
+    if points.is_empty() {
+        return (0.0, 0.0);
+    }
+    let d: Vec<f64> = points.iter().map(|&p| distance.distance(p)).collect();
+    (
+        d.iter().sum::<f64>() / d.len() as f64,
+        d.iter().copied().fold(0.0, f64::max),
+    )
+}
+
+/// True when the quads form a closed, consistently oriented 2-manifold.
+pub fn is_closed_quad_manifold(topo: &QuadTopology) -> bool {
+    super::polygon_check_closed_manifold(topo.n_vertices(), topo.quads().iter().map(|q| &q[..]))
+        .is_ok()
+}
+
+/// Number of connected components of a triangle surface (by shared vertices).
+pub fn components(mesh: &TriMesh) -> usize {
+    let n = mesh.positions.len();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    let mut used = vec![false; n];
+    for t in &mesh.triangles {
+        for c in 0..3 {
+            used[t[c] as usize] = true;
+            let (a, b) = (find(&mut parent, t[c]), find(&mut parent, t[(c + 1) % 3]));
+            if a != b {
+                parent[a as usize] = b;
+            }
+        }
+    }
+    (0..n as u32)
+        .filter(|&v| used[v as usize] && find(&mut parent, v) == v)
+        .count()
+}

@@ -1,0 +1,638 @@
+//! Pure quad remeshing of a genus-0 organ surface (METHOD.md §1, route b).
+//!
+//! 1. Dense surface: marching cubes of the mask; its Euler characteristic
+//!    gives the genus (only genus 0 is meshed).
+//! 2. Parameterisation surface: marching cubes of the mask block-averaged by
+//!    an integer factor (a few thousand vertices), with the same topology.
+//! 3. Bijective map to the unit sphere by conformalized mean-curvature flow
+//!    (Kazhdan, Solomon & Ben-Chen 2012): (M_t + dt K_0) X_{t+1} = M_t X_t with
+//!    the cotangent stiffness K_0 of the initial surface and the lumped mass
+//!    M_t of the current one, re-centred and re-scaled each step, until the
+//!    surface is a sphere with no flipped triangle. Unlike radial projection
+//!    it does not fold on bent, non-star-shaped organs.
+//! 4. An a x b x c box quad grid (2(ab + bc + ca) + 2 vertices, only the 8
+//!    corners of valence 3) with proportions from the surface's principal
+//!    extents is laid on the sphere (equal-angle cube map, aligned with the
+//!    principal axes) and mapped back through the barycentrics of the
+//!    spherical triangles.
+//! 5. Tangential relaxation on the dense surface: each vertex moves in the
+//!    tangent plane towards the area-weighted centroid of its quads, plus an
+//!    edge-length equalising term, and is projected back onto the dense
+//!    surface (exact closest point), until the edge lengths even out.
+
+use super::distance::SurfaceDistance;
+use super::{box_lattice, marching_cubes, MeshError, QuadMesh, QuadTopology, TriMesh};
+use crate::volume::{Grid, Mask};
+use crate::Vec3;
+use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Mat, Side};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Settings of the quad remesher.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RemeshConfig {
+    /// Target vertex count N; the result is within +-10 % (a box grid count
+    /// 2(ab + bc + ca) + 2 near N). Default 350 (the paper: 342 vertices).
+    pub vertices: usize,
+    /// Tangential relaxation iterations per level of the coarse-to-fine box
+    /// grids on the dense surface (twice that on the coarsest; default 30).
+    pub relax_iterations: usize,
+    /// Maximum mean-curvature-flow steps for the spherical map (default 40).
+    pub flow_steps: usize,
+    /// Flow time step, in units where the surface has the area of the unit
+    /// sphere (default 0.5: backward Euler, unconditionally stable).
+    pub flow_step: f64,
+    /// Approximate vertex count of the surface the spherical map is computed
+    /// on (default 1,500; it only places the coarsest grid).
+    pub param_vertices: usize,
+}
+
+impl Default for RemeshConfig {
+    fn default() -> Self {
+        RemeshConfig {
+            vertices: 350,
+            relax_iterations: 30,
+            flow_steps: 40,
+            flow_step: 0.5,
+            param_vertices: 1500,
+        }
+    }
+}
+
+/// Largest vertex count accepted.
+pub const MAX_VERTICES: usize = 200_000;
+
+/// Pure quad mesh of the organ surface of `mask` (see the module doc).
+pub fn quad_remesh(mask: &Mask, cfg: &RemeshConfig) -> Result<QuadMesh, MeshError> {
+    let dense = marching_cubes(mask);
+    quad_remesh_surface(mask, &dense, cfg)
+}
+
+/// As [`quad_remesh`] with the dense surface `dense = marching_cubes(mask)`
+/// already computed (it is also the tracking target, so callers keep it).
+pub fn quad_remesh_surface(
+    mask: &Mask,
+    dense: &TriMesh,
+    cfg: &RemeshConfig,
+) -> Result<QuadMesh, MeshError> {
+    let n = cfg.vertices;
+    if n < 8 {
+        return Err(MeshError::Surface(format!(
+            "--vertices {n}: a closed quad mesh needs at least 8 vertices"
+        )));
+    }
+    if n > MAX_VERTICES {
+        return Err(MeshError::Surface(format!(
+            "--vertices {n} is absurdly large (at most {MAX_VERTICES})"
+        )));
+    }
+    if dense.triangles.is_empty() {
+        return Err(MeshError::Surface(
+            "the mask is empty: no surface to mesh".into(),
+        ));
+    }
+    let used = dense.positions.len();
+    if n > used / 2 {
+        return Err(MeshError::Surface(format!(
+            "--vertices {n} is more than half the {used} vertices of the dense surface \
+             (mask of {} voxels): too small an organ for that many vertices",
+            mask.count()
+        )));
+    }
+    let t0 = std::time::Instant::now();
+    let lap = |what: &str| tracing::debug!("{what}: {:.1} ms", t0.elapsed().as_secs_f64() * 1e3);
+    let topo = surface_topology(dense)?;
+    lap("topology");
+    if topo.components != 1 {
+        return Err(MeshError::Surface(format!(
+            "the mask has {} separate surfaces; keep the largest component first",
+            topo.components
+        )));
+    }
+    if topo.genus != 0 {
+        return Err(MeshError::Surface(format!(
+            "the surface has genus {} (Euler characteristic {}); only genus-0 organs \
+             (a sphere-like surface) can be quad meshed with one fixed chart",
+            topo.genus, topo.euler
+        )));
+    }
+    let param = parameterisation_surface(mask, dense, cfg)?;
+    lap("param");
+    let mut sphere = spherical_map(&param, cfg)?;
+    mobius_centre(
+        &mut sphere,
+        &vertex_areas(&param.positions, &param.triangles),
+    );
+    lap("sphere");
+    let frame = principal_frame(dense);
+    // Coarse-to-fine box grids: each level halves the cell counts, down to
+    // about COARSEST vertices; the sphere map places only the coarsest grid.
+    let mut chain = vec![box_dims(n, frame.extents)];
+    loop {
+        let last = chain[chain.len() - 1];
+        if box_count(last) <= COARSEST || last.iter().all(|&d| d == 1) {
+            break;
+        }
+        chain.push(last.map(|d| d.div_ceil(2)));
+    }
+    let dense_distance = SurfaceDistance::new(dense);
+    let mut dims = chain[chain.len() - 1];
+    let (mut lattice, mut quads) = box_lattice(dims);
+    let sphere_mesh = TriMesh {
+        positions: sphere.clone(),
+        triangles: param.triangles.clone(),
+    };
+    let locate = SurfaceDistance::new(&sphere_mesh);
+    let mut positions = Vec::with_capacity(lattice.len());
+    for p in &lattice {
+        let d = frame.axes * box_direction(*p, dims);
+        let hit = locate
+            .closest(d)
+            .ok_or_else(|| MeshError::Surface("empty parameterisation".into()))?;
+        let t = param.triangles[hit.triangle];
+        let w = hit.barycentric;
+        let q = w[0] * param.positions[t[0] as usize]
+            + w[1] * param.positions[t[1] as usize]
+            + w[2] * param.positions[t[2] as usize];
+        positions.push(project(&dense_distance, q).0);
+    }
+    lap("locate");
+    let mut topology = Arc::new(QuadTopology::new(positions.len(), quads.clone())?);
+    relax(
+        &topology,
+        &mut positions,
+        &dense_distance,
+        2 * cfg.relax_iterations,
+    );
+    for &fine in chain.iter().rev().skip(1) {
+        let (fine_lattice, fine_quads) = box_lattice(fine);
+        positions = upsample(&lattice, &positions, dims, &fine_lattice, fine)
+            .into_iter()
+            .map(|p| project(&dense_distance, p).0)
+            .collect();
+        (lattice, quads, dims) = (fine_lattice, fine_quads, fine);
+        topology = Arc::new(QuadTopology::new(positions.len(), quads.clone())?);
+        relax(
+            &topology,
+            &mut positions,
+            &dense_distance,
+            cfg.relax_iterations,
+        );
+    }
+    lap("relax");
+    QuadMesh::new(topology, positions)
+}
+
+/// Vertex count of the coarsest grid of the coarse-to-fine relaxation.
+const COARSEST: usize = 120;
+
+fn box_count(d: [usize; 3]) -> usize {
+    2 * (d[0] * d[1] + d[1] * d[2] + d[2] * d[0]) + 2
+}
+
+/// Positions of the `fine` box lattice by bilinear interpolation of the
+/// `coarse` lattice's positions over the same box faces.
+fn upsample(
+    coarse: &[[i64; 3]],
+    positions: &[Vec3],
+    coarse_dims: [usize; 3],
+    fine: &[[i64; 3]],
+    fine_dims: [usize; 3],
+) -> Vec<Vec3> {
+    let index: std::collections::HashMap<[i64; 3], usize> =
+        coarse.iter().enumerate().map(|(i, &p)| (p, i)).collect();
+    let dc = coarse_dims.map(|d| d as i64);
+    fine.iter()
+        .map(|p| {
+            let q: [f64; 3] =
+                [0, 1, 2].map(|a| p[a] as f64 * coarse_dims[a] as f64 / fine_dims[a] as f64);
+            let axis = (0..3)
+                .find(|&a| p[a] == 0 || p[a] == fine_dims[a] as i64)
+                .expect("lattice points lie on the box surface");
+            let fixed = if p[axis] == 0 { 0 } else { dc[axis] };
+            let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+            let cell = |a: usize| (q[a].floor() as i64).clamp(0, (dc[a] - 1).max(0));
+            let (iu, iv) = (cell(u), cell(v));
+            let (fu, fv) = (q[u] - iu as f64, q[v] - iv as f64);
+            let at = |du: i64, dv: i64| {
+                let mut c = [0i64; 3];
+                c[axis] = fixed;
+                c[u] = (iu + du).min(dc[u]);
+                c[v] = (iv + dv).min(dc[v]);
+                positions[index[&c]]
+            };
+            (1.0 - fu) * (1.0 - fv) * at(0, 0)
+                + fu * (1.0 - fv) * at(1, 0)
+                + fu * fv * at(1, 1)
+                + (1.0 - fu) * fv * at(0, 1)
+        })
+        .collect()
+}
+
+/// Euler characteristic, component count and genus of a closed surface.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceTopology {
+    /// V - E + F.
+    pub euler: i64,
+    /// Connected components.
+    pub components: usize,
+    /// Total genus sum(2 - chi_i) / 2 = components - euler / 2.
+    pub genus: i64,
+}
+
+/// Topology of a closed triangle surface such as [`marching_cubes`] gives
+/// (closed, so E = 3F / 2: no edge table needed; [`TriMesh::check_closed_manifold`]
+/// verifies the precondition in full).
+pub fn surface_topology(mesh: &TriMesh) -> Result<SurfaceTopology, MeshError> {
+    let f = mesh.triangles.len();
+    if f % 2 != 0 {
+        return Err(MeshError::Topology(format!(
+            "{f} triangles: an odd count cannot close a surface"
+        )));
+    }
+    let mut used = vec![false; mesh.positions.len()];
+    for t in &mesh.triangles {
+        for &i in t {
+            *used.get_mut(i as usize).ok_or_else(|| {
+                MeshError::Topology(format!("triangle uses vertex {i} out of range"))
+            })? = true;
+        }
+    }
+    let v = used.iter().filter(|&&u| u).count() as i64;
+    let euler = v - f as i64 / 2;
+    let components = super::quality::components(mesh);
+    Ok(SurfaceTopology {
+        euler,
+        components,
+        genus: components as i64 - euler / 2,
+    })
+}
+
+/// The surface the spherical map is computed on: marching cubes of the mask
+/// block-averaged by the largest factor that keeps about `param_vertices`
+/// vertices and the same topology; else `dense` itself.
+fn parameterisation_surface(
+    mask: &Mask,
+    dense: &TriMesh,
+    cfg: &RemeshConfig,
+) -> Result<TriMesh, MeshError> {
+    let want = cfg.param_vertices.max(100) as f64;
+    let mut factor = (dense.positions.len() as f64 / want).sqrt().floor() as usize;
+    while factor >= 2 {
+        let coarse = marching_cubes(&downsample(mask, factor));
+        if matches!(surface_topology(&coarse), Ok(t) if t.euler == 2 && t.components == 1) {
+            return Ok(coarse);
+        }
+        factor -= 1;
+    }
+    Ok(dense.clone())
+}
+
+/// Majority vote over `f^3` blocks (a block is inside when at least half its
+/// voxels are); the grid keeps world geometry (block centres).
+fn downsample(mask: &Mask, f: usize) -> Mask {
+    let d = mask.grid.dims;
+    let dims = d.map(|x| x.div_ceil(f));
+    let mut count = ndarray::Array3::<u32>::zeros((dims[0], dims[1], dims[2]));
+    for ((i, j, k), &v) in mask.data.indexed_iter() {
+        if v != 0 {
+            count[[i / f, j / f, k / f]] += 1;
+        }
+    }
+    let half = (f * f * f).div_ceil(2) as u32;
+    let data = count.mapv(|c| u8::from(c >= half));
+    let mut affine = mask.grid.affine;
+    let off = 0.5 * (f as f64 - 1.0);
+    let origin = mask.grid.to_world(Vec3::new(off, off, off));
+    for a in 0..3 {
+        for r in 0..3 {
+            affine[(r, a)] *= f as f64;
+        }
+        affine[(a, 3)] = origin[a];
+    }
+    crate::volume::Volume {
+        grid: Grid { dims, affine },
+        data,
+    }
+}
+
+/// Cotangent stiffness matrix K (positive semi-definite) as (row, col, value)
+/// entries, diagonal included; negative cotangents of obtuse marching-cubes
+/// slivers are clamped at 0 so M + dt K stays an M-matrix (no folding).
+fn cotan_stiffness(mesh: &TriMesh) -> Vec<(usize, usize, f64)> {
+    let n = mesh.positions.len();
+    let mut entries: Vec<(usize, usize, f64)> = Vec::with_capacity(mesh.triangles.len() * 6 + n);
+    let mut diag = vec![0.0; n];
+    for t in &mesh.triangles {
+        for c in 0..3 {
+            let (i, j, k) = (
+                t[c] as usize,
+                t[(c + 1) % 3] as usize,
+                t[(c + 2) % 3] as usize,
+            );
+            let (u, v) = (
+                mesh.positions[i] - mesh.positions[k],
+                mesh.positions[j] - mesh.positions[k],
+            );
+            let cross = u.cross(&v).norm();
+            let cot = if cross > 1e-12 {
+                u.dot(&v) / cross
+            } else {
+                0.0
+            };
+            let w = 0.5 * cot.clamp(0.0, 50.0);
+            entries.push((i, j, -w));
+            entries.push((j, i, -w));
+            diag[i] += w;
+            diag[j] += w;
+        }
+    }
+    entries.extend(diag.iter().enumerate().map(|(i, &d)| (i, i, d)));
+    entries
+}
+
+/// Lumped (barycentric) vertex areas.
+fn vertex_areas(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<f64> {
+    let mut m = vec![0.0; positions.len()];
+    for t in triangles {
+        let [a, b, c] = t.map(|i| positions[i as usize]);
+        let area = 0.5 * (b - a).cross(&(c - a)).norm();
+        for &i in t {
+            m[i as usize] += area / 3.0;
+        }
+    }
+    m
+}
+
+/// Translates to the area centroid and scales to the area of the unit sphere.
+fn normalise(positions: &mut [Vec3], triangles: &[[u32; 3]]) {
+    let m = vertex_areas(positions, triangles);
+    let total: f64 = m.iter().sum();
+    let c = positions.iter().zip(&m).map(|(p, w)| *w * p).sum::<Vec3>() / total;
+    let s = (4.0 * std::f64::consts::PI / total).sqrt();
+    for p in positions.iter_mut() {
+        *p = s * (*p - c);
+    }
+}
+
+/// Unit-sphere positions of the vertices of `mesh` (a closed genus-0 surface)
+/// by conformalized mean-curvature flow; an error if no fold-free sphere is
+/// reached.
+fn spherical_map(mesh: &TriMesh, cfg: &RemeshConfig) -> Result<Vec<Vec3>, MeshError> {
+    let mut x = mesh.positions.clone();
+    normalise(&mut x, &mesh.triangles);
+    let n = x.len();
+    let k = cotan_stiffness(&TriMesh {
+        positions: x.clone(),
+        triangles: mesh.triangles.clone(),
+    });
+    let solver_err = |e: String| MeshError::Surface(format!("spherical flow solve: {e}"));
+    // System M_t + dt K: K's entries plus the mass on the diagonal (the last n).
+    let system = |m: &[f64]| {
+        let dt = cfg.flow_step;
+        let diag0 = k.len() - n;
+        let triplets: Vec<Triplet<usize, usize, f64>> = k
+            .iter()
+            .enumerate()
+            .map(|(e, &(r, c, v))| {
+                let mass = if e >= diag0 { m[r] } else { 0.0 };
+                Triplet::new(r, c, mass + dt * v)
+            })
+            .collect();
+        SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
+            .map_err(|e| solver_err(format!("{e:?}")))
+    };
+    let a0 = system(&vertex_areas(&x, &mesh.triangles))?;
+    let symbolic = SymbolicLlt::try_new(a0.symbolic(), Side::Lower)
+        .map_err(|e| solver_err(format!("{e:?}")))?;
+    let (mut last_flips, mut last_spread) = (usize::MAX, f64::INFINITY);
+    for step in 0..cfg.flow_steps.max(1) {
+        let m = vertex_areas(&x, &mesh.triangles);
+        let a = system(&m)?;
+        let llt = Llt::try_new_with_symbolic(symbolic.clone(), a.as_ref(), Side::Lower)
+            .map_err(|e| solver_err(format!("{e:?}")))?;
+        let mut rhs = Mat::<f64>::from_fn(n, 3, |r, c| m[r] * x[r][c]);
+        llt.solve_in_place(rhs.as_mut());
+        for (r, p) in x.iter_mut().enumerate() {
+            *p = Vec3::new(rhs[(r, 0)], rhs[(r, 1)], rhs[(r, 2)]);
+        }
+        if !x.iter().all(|p| p.iter().all(|c| c.is_finite())) {
+            return Err(solver_err("non-finite positions".into()));
+        }
+        normalise(&mut x, &mesh.triangles);
+        let s: Vec<Vec3> = x.iter().map(|p| p.normalize()).collect();
+        let flips = mesh
+            .triangles
+            .iter()
+            .filter(|t| {
+                let [a, b, c] = t.map(|i| s[i as usize]);
+                a.dot(&b.cross(&c)) <= 0.0
+            })
+            .count();
+        let radii: Vec<f64> = x.iter().map(|p| p.norm()).collect();
+        let spread = super::quality::cv(&radii);
+        tracing::debug!(step, flips, spread, "spherical flow");
+        // Fold-free radial projection of a closed genus-0 surface is a
+        // bijection; keep flowing while it still rounds the surface out.
+        let stalled = spread > 0.98 * last_spread;
+        if flips == 0 && (spread < 0.02 || stalled || step + 1 == cfg.flow_steps) {
+            return Ok(s);
+        }
+        last_flips = flips;
+        last_spread = spread;
+    }
+    Err(MeshError::Surface(format!(
+        "the spherical parameterisation did not converge ({last_flips} folded triangles \
+         after {} flow steps)",
+        cfg.flow_steps
+    )))
+}
+
+/// Principal axes (columns, decreasing extent) and extents of a surface.
+struct Frame {
+    axes: nalgebra::Matrix3<f64>,
+    extents: [f64; 3],
+}
+
+/// Area-weighted principal axes of the surface; for an ellipsoid shell the
+/// standard deviations are proportional to the semi-axes.
+fn principal_frame(mesh: &TriMesh) -> Frame {
+    let areas = mesh.triangle_areas();
+    let total: f64 = areas.iter().sum();
+    let centroids: Vec<Vec3> = mesh
+        .triangles
+        .iter()
+        .map(|t| t.iter().map(|&i| mesh.positions[i as usize]).sum::<Vec3>() / 3.0)
+        .collect();
+    let c = centroids
+        .iter()
+        .zip(&areas)
+        .map(|(p, a)| *a * p)
+        .sum::<Vec3>()
+        / total;
+    let mut cov = nalgebra::Matrix3::zeros();
+    for (p, a) in centroids.iter().zip(&areas) {
+        let d = p - c;
+        cov += *a * d * d.transpose();
+    }
+    cov /= total;
+    let eig = cov.symmetric_eigen();
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let mut axes = nalgebra::Matrix3::zeros();
+    for (col, &i) in idx.iter().enumerate() {
+        axes.set_column(col, &eig.eigenvectors.column(i));
+    }
+    if axes.determinant() < 0.0 {
+        let c2 = -axes.column(2);
+        axes.set_column(2, &c2);
+    }
+    let extents = idx.map(|i| eig.eigenvalues[i].max(0.0).sqrt());
+    Frame { axes, extents }
+}
+
+/// Möbius centring (as in Kazhdan et al. 2012): conformal maps are defined
+/// up to Möbius transformations, and the flow can leave a lobe of the organ
+/// squeezed into a small cap. Ball isometries T_a(x) = ((1 - |a|^2)(x - a) -
+/// |x - a|^2 a) / |x - a|^2 move the surface-area-weighted centroid of the
+/// sphere points to the origin, so area is spread evenly over the sphere;
+/// they are conformal and orientation-preserving, so the map stays bijective.
+fn mobius_centre(sphere: &mut [Vec3], area: &[f64]) {
+    let total: f64 = area.iter().sum();
+    for _ in 0..50 {
+        let c = sphere.iter().zip(area).map(|(s, w)| *w * s).sum::<Vec3>() / total;
+        if c.norm() < 1e-4 {
+            break;
+        }
+        // Damped step towards the centroid (|a| < 1 keeps T_a well defined).
+        let a = 0.5 * c / (1.0 + c.norm());
+        let a2 = a.norm_squared();
+        for x in sphere.iter_mut() {
+            let d = *x - a;
+            let d2 = d.norm_squared();
+            *x = (((1.0 - a2) * d - d2 * a) / d2).normalize();
+        }
+    }
+}
+
+/// Box cell counts (a, b, c) whose vertex count 2(ab + bc + ca) + 2 is
+/// nearest N (within 3 % when possible) with proportions closest to the
+/// extents.
+fn box_dims(n: usize, extents: [f64; 3]) -> [usize; 3] {
+    let e = extents.map(|x| x.max(1e-9));
+    let count = |a: usize, b: usize, c: usize| 2 * (a * b + b * c + c * a) + 2;
+    let mut best = ([1, 1, 1], f64::INFINITY);
+    let amax = ((n as f64 / 2.0).sqrt() as usize * 3).max(2);
+    for a in 1..=amax {
+        for b in 1..=a {
+            // c from the count equation, and its neighbours.
+            let c0 = (n as f64 - 2.0 - 2.0 * (a * b) as f64) / (2.0 * (a + b) as f64);
+            if c0 < 0.5 {
+                break;
+            }
+            for c in [c0.floor() as usize, c0.ceil() as usize] {
+                if c == 0 || c > b {
+                    continue;
+                }
+                let rel = (count(a, b, c) as f64 / n as f64 - 1.0).abs();
+                // Cell aspect: log-ratios of cell sizes e_i / d_i along the axes.
+                let h = [e[0] / a as f64, e[1] / b as f64, e[2] / c as f64].map(f64::ln);
+                let mean = (h[0] + h[1] + h[2]) / 3.0;
+                let aspect = h.iter().map(|x| (x - mean).powi(2)).sum::<f64>();
+                let score = aspect + if rel > 0.03 { 10.0 + rel } else { rel };
+                if score < best.1 {
+                    best = ([a, b, c], score);
+                }
+            }
+        }
+    }
+    best.0
+}
+
+/// Direction on the unit sphere of box lattice point `p` (equal-angle cube map
+/// of the box scaled to a cube, in the principal frame).
+fn box_direction(p: [i64; 3], dims: [usize; 3]) -> Vec3 {
+    let t = |a: usize| {
+        let u = 2.0 * p[a] as f64 / dims[a] as f64 - 1.0;
+        (std::f64::consts::FRAC_PI_4 * u).tan()
+    };
+    Vec3::new(t(0), t(1), t(2)).normalize()
+}
+
+/// Closest point of the surface and the unit normal of its triangle.
+fn project(surface: &SurfaceDistance, p: Vec3) -> (Vec3, Vec3) {
+    match surface.closest(p) {
+        Some(c) => (c.point, surface.triangle_normal(c.triangle)),
+        None => (p, Vec3::zeros()),
+    }
+}
+
+const SPRING: f64 = 0.0;
+const STEP: f64 = 0.5;
+
+/// Tangential relaxation on the surface: move each vertex towards the
+/// area-weighted centroid of its quads' centroids, corrected so its edges
+/// approach the mean length, restricted to the tangent plane, then project.
+fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, iterations: usize) {
+    let n = pos.len();
+    let mut hints: Vec<Option<usize>> = vec![None; n];
+    let mut normals = vec![Vec3::zeros(); n];
+    for v in 0..n {
+        if let Some(c) = surface.closest(pos[v]) {
+            hints[v] = Some(c.triangle);
+            normals[v] = surface.triangle_normal(c.triangle);
+        }
+    }
+    let mut next = pos.to_vec();
+    let edges = topo.edges();
+    for _ in 0..iterations {
+        let mean_edge = {
+            let e = &edges;
+            e.iter()
+                .map(|&[a, b]| (pos[a as usize] - pos[b as usize]).norm())
+                .sum::<f64>()
+                / e.len().max(1) as f64
+        };
+        for v in 0..n {
+            let p = pos[v];
+            let mut target = Vec3::zeros();
+            let mut wsum = 0.0;
+            for &f in topo.faces_of(v) {
+                let q = topo.quads()[f as usize].map(|i| pos[i as usize]);
+                let area = 0.5 * (q[2] - q[0]).cross(&(q[3] - q[1])).norm();
+                target += area * (q[0] + q[1] + q[2] + q[3]) / 4.0;
+                wsum += area;
+            }
+            let mut delta = if wsum > 0.0 {
+                target / wsum - p
+            } else {
+                Vec3::zeros()
+            };
+            // Spring term: each edge pulls/pushes towards the mean length.
+            let nb = topo.neighbours(v);
+            let mut spring = Vec3::zeros();
+            for &w in nb {
+                let e = pos[w as usize] - p;
+                let l = e.norm();
+                if l > 0.0 {
+                    spring += (l - mean_edge) / l * e;
+                }
+            }
+            delta += SPRING * spring / nb.len().max(1) as f64;
+            let nv = normals[v];
+            delta -= delta.dot(&nv) * nv;
+            next[v] = p + STEP * delta;
+        }
+        for v in 0..n {
+            if let Some(c) = surface.closest_with_hint(next[v], hints[v]) {
+                pos[v] = c.point;
+                hints[v] = Some(c.triangle);
+                normals[v] = surface.triangle_normal(c.triangle);
+            }
+        }
+    }
+}

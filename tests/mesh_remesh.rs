@@ -1,0 +1,152 @@
+//! Quad remesher targets (issue #3) on generated masks, asserted from the
+//! mesh itself, and its refusals.
+
+use organflow::mesh::quality::{edge_cv, is_closed_quad_manifold, surface_distances, valence4};
+use organflow::mesh::{
+    marching_cubes, quad_remesh, quad_remesh_surface, QuadMesh, RemeshConfig, SurfaceDistance,
+};
+use organflow::simulate::shapes::{shape_mask, Shape};
+use organflow::volume::{Grid, Mask, Volume};
+use organflow::Vec3;
+
+/// Checks every target of the issue on `q` against the dense surface.
+fn assert_targets(what: &str, q: &QuadMesh, dense: &organflow::mesh::TriMesh, n: usize) {
+    let topo = q.topology();
+    let v = q.positions.len();
+    assert!(
+        (v as f64 - n as f64).abs() <= 0.1 * n as f64,
+        "{what}: {v} vertices for N = {n}"
+    );
+    assert!(
+        is_closed_quad_manifold(topo),
+        "{what}: not a closed quad 2-manifold"
+    );
+    assert_eq!(topo.euler(), 2, "{what}: Euler characteristic");
+    let val4 = valence4(topo);
+    assert!(val4 >= 0.97, "{what}: valence4 {val4}");
+    let cv = edge_cv(q);
+    assert!(cv <= 0.12, "{what}: edge_cv {cv}");
+    let sd = SurfaceDistance::new(dense);
+    let (mean, max) = surface_distances(&q.positions, &sd);
+    assert!(
+        mean <= 0.15 && max <= 0.5,
+        "{what}: distance mean {mean} max {max}"
+    );
+    // Quads face outwards like the surface under them (no fold-over).
+    for f in topo.quads() {
+        let p = f.map(|i| q.positions[i as usize]);
+        let normal = (p[2] - p[0]).cross(&(p[3] - p[1]));
+        let c = sd
+            .closest((p[0] + p[1] + p[2] + p[3]) / 4.0)
+            .expect("surface");
+        assert!(
+            normal.dot(&sd.triangle_normal(c.triangle)) > 0.0,
+            "{what}: a quad is folded over"
+        );
+    }
+    println!("{what}: V {v} valence4 {val4:.4} edge_cv {cv:.4} dist {mean:.2e}/{max:.2e}");
+}
+
+#[test]
+fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
+    for name in ["ball", "ellipsoid", "bladder"] {
+        let shape = Shape::by_name(name).expect("shape");
+        let mask = shape_mask(&shape, Vec3::new(0.2, -0.3, 0.1), [1.0; 3]);
+        let dense = marching_cubes(&mask);
+        for n in [350, 1400] {
+            let cfg = RemeshConfig {
+                vertices: n,
+                ..Default::default()
+            };
+            let q = quad_remesh_surface(&mask, &dense, &cfg).expect("remesh");
+            assert_targets(&format!("{name} N={n}"), &q, &dense, n);
+        }
+    }
+}
+
+#[test]
+fn concave_anisotropic_and_border_touching_masks_meet_the_targets() {
+    // A dent (concave cap, not convex) and the bladder on a 0.8 x 1 x 2.5 mm grid.
+    let dent = Shape::Bump {
+        radius: 30.0,
+        amplitude: -0.3,
+        width_rad: 0.5,
+    };
+    let cases = [
+        ("dent", shape_mask(&dent, Vec3::zeros(), [1.0; 3])),
+        (
+            "bladder 0.8x1x2.5 mm",
+            shape_mask(&Shape::Bladder, Vec3::zeros(), [0.8, 1.0, 2.5]),
+        ),
+    ];
+    for (name, mask) in cases {
+        let dense = marching_cubes(&mask);
+        let q = quad_remesh_surface(&mask, &dense, &RemeshConfig::default()).expect(name);
+        assert_targets(name, &q, &dense, 350);
+    }
+    // A ball cut by the image border: the padded surface is closed (a flat cap).
+    let grid = Grid::axis_aligned([60, 60, 45], [1.0; 3], Vec3::new(-29.5, -29.5, -29.5));
+    let mask = organflow::simulate::shapes::rasterize(&grid, |p| p.norm() <= 25.0);
+    let dense = marching_cubes(&mask);
+    let q = quad_remesh(&mask, &RemeshConfig::default()).expect("border ball");
+    assert!(is_closed_quad_manifold(q.topology()));
+    assert_eq!(q.topology().euler(), 2);
+    let sd = SurfaceDistance::new(&dense);
+    assert!(surface_distances(&q.positions, &sd).1 < 0.5);
+}
+
+fn err(mask: &Mask, n: usize) -> String {
+    let cfg = RemeshConfig {
+        vertices: n,
+        ..Default::default()
+    };
+    quad_remesh(mask, &cfg)
+        .expect_err("must be refused")
+        .to_string()
+}
+
+#[test]
+fn bad_inputs_are_refused_with_messages() {
+    let ball = shape_mask(&Shape::Ball { radius: 10.0 }, Vec3::zeros(), [1.0; 3]);
+    let torus = shape_mask(
+        &Shape::Torus {
+            major: 14.0,
+            minor: 6.0,
+        },
+        Vec3::zeros(),
+        [1.0; 3],
+    );
+    let e = err(&torus, 350);
+    assert!(e.contains("genus 1"), "{e}");
+    let e = err(&ball, 7);
+    assert!(e.contains("at least 8"), "{e}");
+    let e = err(&ball, 250_000);
+    assert!(e.contains("absurdly large"), "{e}");
+    let e = err(&ball, 5000);
+    assert!(e.contains("vertices of the dense surface"), "{e}");
+    let grid = Grid::axis_aligned([8, 8, 8], [1.0; 3], Vec3::zeros());
+    let empty: Mask = Volume::filled(grid.clone(), 0u8);
+    assert!(err(&empty, 350).contains("empty"));
+    let mut single = empty.clone();
+    single.data[[4, 4, 4]] = 1;
+    let e = err(&single, 8);
+    assert!(e.contains("mask of 1 voxels"), "{e}");
+    // Two separate blobs.
+    let grid = Grid::axis_aligned([40, 20, 20], [1.0; 3], Vec3::zeros());
+    let two = organflow::simulate::shapes::rasterize(&grid, |p| {
+        (p - Vec3::new(9.0, 10.0, 10.0)).norm() < 7.0
+            || (p - Vec3::new(30.0, 10.0, 10.0)).norm() < 7.0
+    });
+    let e = err(&two, 100);
+    assert!(e.contains("2 separate surfaces"), "{e}");
+    // Small but valid: N = 8 on a 10 mm ball is the 1 x 1 x 1 box (a cube).
+    let q = quad_remesh(
+        &ball,
+        &RemeshConfig {
+            vertices: 8,
+            ..Default::default()
+        },
+    )
+    .expect("cube");
+    assert_eq!(q.positions.len(), 8);
+}
