@@ -144,6 +144,11 @@ fn bad(name: &'static str, reason: String) -> SimError {
     SimError::Parameter { name, reason }
 }
 
+/// Finite and > 0 (rejects NaN and infinities).
+fn positive(x: f64) -> bool {
+    x.is_finite() && x > 0.0
+}
+
 /// Default region scalings (natural logs, each summing to 0), at depth 1.
 /// Breathing: abdominal pressure at inspiration flattens the dome and pushes
 /// the top lateral parts outwards (the paper's healthy finding); the floor
@@ -257,11 +262,10 @@ pub struct Simulator {
 fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
     let shape =
         Shape::by_name(&cfg.shape).ok_or_else(|| SimError::UnknownShape(cfg.shape.clone()))?;
-    // `!(x > 0.0)` also rejects NaN.
-    if !(cfg.fps > 0.0) || !cfg.fps.is_finite() {
+    if !positive(cfg.fps) {
         return Err(bad("fps", format!("must be positive, got {}", cfg.fps)));
     }
-    if !(cfg.breath_hz > 0.0) || !cfg.breath_hz.is_finite() {
+    if !positive(cfg.breath_hz) {
         return Err(bad(
             "breath-hz",
             format!("must be a positive frequency, got {}", cfg.breath_hz),
@@ -295,7 +299,7 @@ fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
             format!("is a probability in [0, 1], got {}", cfg.noise),
         ));
     }
-    if let Some(s) = cfg.spacing.iter().find(|s| !(**s > 0.0) || !s.is_finite()) {
+    if let Some(s) = cfg.spacing.iter().find(|s| !positive(**s)) {
         return Err(bad(
             "spacing",
             format!(
@@ -326,7 +330,7 @@ fn region_logs(cfg: &SimConfig) -> Result<Vec<(RegionKind, Vec3)>, SimError> {
     let mut out = Vec::new();
     for s in specs {
         let name = s.region.name();
-        if s.scaling.iter().any(|x| !(*x > 0.0) || !x.is_finite()) {
+        if s.scaling.iter().any(|x| !positive(*x)) {
             return Err(bad(
                 "regions",
                 format!(
@@ -724,25 +728,36 @@ impl Simulator {
     /// holds the other value) flips with probability `noise`, drawn from
     /// (seed, frame, voxel) so the result does not depend on evaluation order.
     fn add_noise(&self, mask: &mut Mask, index: usize) {
-        let src = mask.data.clone();
         let [ni, nj, nk] = self.grid.dims;
-        for ((i, j, k), v) in mask.data.indexed_iter_mut() {
-            let here = src[[i, j, k]];
-            let boundary = (i > 0 && src[[i - 1, j, k]] != here)
-                || (i + 1 < ni && src[[i + 1, j, k]] != here)
-                || (j > 0 && src[[i, j - 1, k]] != here)
-                || (j + 1 < nj && src[[i, j + 1, k]] != here)
-                || (k > 0 && src[[i, j, k - 1]] != here)
-                || (k + 1 < nk && src[[i, j, k + 1]] != here);
-            if boundary {
-                let voxel = ((i * nj + j) * nk + k) as u64;
-                let u =
-                    schedule::uniform(&[self.cfg.seed, schedule::TAG_NOISE, index as u64, voxel]);
-                if u < self.cfg.noise {
-                    *v = 1 - here;
+        let (si, sj) = (nj * nk, nk);
+        const LAYOUT: &str = "simulator masks are allocated in standard layout";
+        let src = mask.data.as_slice().expect(LAYOUT).to_vec();
+        let dst = mask.data.as_slice_mut().expect(LAYOUT);
+        dst.par_chunks_mut(si).enumerate().for_each(|(i, slab)| {
+            for j in 0..nj {
+                for k in 0..nk {
+                    let at = i * si + j * sj + k;
+                    let here = src[at];
+                    let boundary = (i > 0 && src[at - si] != here)
+                        || (i + 1 < ni && src[at + si] != here)
+                        || (j > 0 && src[at - sj] != here)
+                        || (j + 1 < nj && src[at + sj] != here)
+                        || (k > 0 && src[at - 1] != here)
+                        || (k + 1 < nk && src[at + 1] != here);
+                    if boundary {
+                        let u = schedule::uniform(&[
+                            self.cfg.seed,
+                            schedule::TAG_NOISE,
+                            index as u64,
+                            at as u64,
+                        ]);
+                        if u < self.cfg.noise {
+                            slab[j * sj + k] = 1 - here;
+                        }
+                    }
                 }
             }
-        }
+        });
     }
 }
 

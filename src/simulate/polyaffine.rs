@@ -103,10 +103,10 @@ impl Region {
     /// `x -> c + diag(exp(a l)) (x - c)`.
     pub fn affine(&self, amplitude: f64) -> [[f64; 4]; 4] {
         let mut m = [[0.0; 4]; 4];
-        for a in 0..3 {
+        for (a, row) in m.iter_mut().take(3).enumerate() {
             let s = (amplitude * self.log_scale[a]).exp();
-            m[a][a] = s;
-            m[a][3] = (1.0 - s) * self.centre[a];
+            row[a] = s;
+            row[3] = (1.0 - s) * self.centre[a];
         }
         m[3][3] = 1.0;
         m
