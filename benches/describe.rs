@@ -23,12 +23,12 @@ fn bench(c: &mut Criterion) {
         .with_positions(mesh.positions.iter().map(|p| 1.05 * p).collect())
         .expect("finite positions");
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
-    let reference = solver.compute(&mesh, None).expect("valid mesh");
+    let reference = solver.compute(&mesh, None, None).expect("valid mesh");
     let mut out = Descriptors::new(mesh.topology().clone());
     c.bench_function("describe_386_vertices_with_reference", |b| {
         b.iter(|| {
             solver
-                .compute_into(black_box(&frame), Some(&reference), &mut out)
+                .compute_into(black_box(&frame), Some(&reference), None, &mut out)
                 .expect("valid mesh");
             black_box(&out);
         })

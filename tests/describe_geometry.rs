@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 fn describe(mesh: &QuadMesh, reference: Option<&Descriptors>) -> Descriptors {
     DescriptorSolver::new(DescribeConfig::default())
-        .compute(mesh, reference)
+        .compute(mesh, reference, None)
         .expect("valid mesh")
 }
 

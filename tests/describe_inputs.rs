@@ -15,7 +15,7 @@ fn all_finite(d: &Descriptors) -> bool {
 fn collapsed_quad_is_counted_and_values_stay_finite() {
     let m = cube_sphere(6, 30.0, Vec3::zeros());
     let reference = DescriptorSolver::new(DescribeConfig::default())
-        .compute(&m, None)
+        .compute(&m, None, None)
         .unwrap();
     // Collapse quad 40 onto its centroid: it and its triangles have zero area.
     let q = m.topology().quads()[40];
@@ -26,7 +26,7 @@ fn collapsed_quad_is_counted_and_values_stay_finite() {
     }
     let bad = m.with_positions(pos).unwrap();
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
-    let d = solver.compute(&bad, Some(&reference)).unwrap();
+    let d = solver.compute(&bad, Some(&reference), None).unwrap();
     assert!(all_finite(&d));
     // Quad 40 itself, plus the 4 quads sharing an edge with it: that edge is
     // now a point, so one triangle of their split has zero area (the quads
@@ -46,10 +46,10 @@ fn fully_collapsed_mesh_gives_zeros_not_nan() {
         .with_positions(vec![Vec3::new(1.0, 2.0, 3.0); m.positions.len()])
         .unwrap();
     let reference = DescriptorSolver::new(DescribeConfig::default())
-        .compute(&point, None)
+        .compute(&point, None, None)
         .unwrap();
     let d = DescriptorSolver::new(DescribeConfig::default())
-        .compute(&point, Some(&reference))
+        .compute(&point, Some(&reference), None)
         .unwrap();
     assert_eq!(d.degenerate_faces, m.topology().quads().len());
     assert!(all_finite(&d));
@@ -63,8 +63,8 @@ fn reference_with_other_connectivity_is_a_clear_error_and_solver_survives() {
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
     let coarse = cube_sphere(5, 30.0, Vec3::zeros());
     let fine = cube_sphere(6, 30.0, Vec3::zeros());
-    let reference = solver.compute(&coarse, None).unwrap();
-    let err = solver.compute(&fine, Some(&reference)).unwrap_err();
+    let reference = solver.compute(&coarse, None, None).unwrap();
+    let err = solver.compute(&fine, Some(&reference), None).unwrap_err();
     assert!(matches!(err, DescribeError::ConnectivityMismatch { .. }));
     let msg = err.to_string();
     assert!(
@@ -80,9 +80,9 @@ fn reference_with_other_connectivity_is_a_clear_error_and_solver_survives() {
         organflow::mesh::QuadTopology::new(coarse.positions.len(), quads).unwrap(),
     );
     let other = organflow::mesh::QuadMesh::new(topo, coarse.positions.clone()).unwrap();
-    assert!(solver.compute(&other, Some(&reference)).is_err());
+    assert!(solver.compute(&other, Some(&reference), None).is_err());
     // The stream goes on: the next good frame works.
-    assert!(solver.compute(&coarse, Some(&reference)).is_ok());
+    assert!(solver.compute(&coarse, Some(&reference), None).is_ok());
 }
 
 #[test]
@@ -90,14 +90,16 @@ fn non_finite_position_and_bad_config_are_errors() {
     let mut m = cube_sphere(3, 30.0, Vec3::zeros());
     m.positions[7].y = f64::NAN;
     let err = DescriptorSolver::new(DescribeConfig::default())
-        .compute(&m, None)
+        .compute(&m, None, None)
         .unwrap_err();
     assert_eq!(err.to_string(), "vertex 7 has a non-finite position");
     let cfg = DescribeConfig {
         degenerate_tolerance: f64::NAN,
     };
     let ok = cube_sphere(3, 30.0, Vec3::zeros());
-    let err = DescriptorSolver::new(cfg).compute(&ok, None).unwrap_err();
+    let err = DescriptorSolver::new(cfg)
+        .compute(&ok, None, None)
+        .unwrap_err();
     assert!(err.to_string().contains("degenerate_tolerance"), "{err}");
     let parsed: DescribeConfig = toml::from_str("degenerate_tolerance = 1e-8").unwrap();
     assert_eq!(parsed.degenerate_tolerance, 1e-8);
@@ -108,9 +110,11 @@ fn non_finite_position_and_bad_config_are_errors() {
 fn compute_into_reuses_the_output_buffers() {
     let m = cube_sphere(7, 30.0, Vec3::zeros());
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
-    let reference = solver.compute(&m, None).unwrap();
+    let reference = solver.compute(&m, None, None).unwrap();
     let mut out = Descriptors::new(m.topology().clone());
-    solver.compute_into(&m, Some(&reference), &mut out).unwrap();
+    solver
+        .compute_into(&m, Some(&reference), None, &mut out)
+        .unwrap();
     let ptrs = |d: &Descriptors| -> Vec<*const f64> {
         d.columns().iter().map(|(_, v)| v.as_ptr()).collect()
     };
@@ -119,7 +123,7 @@ fn compute_into_reuses_the_output_buffers() {
         .with_positions(m.positions.iter().map(|p| 1.02 * p).collect())
         .unwrap();
     solver
-        .compute_into(&moved, Some(&reference), &mut out)
+        .compute_into(&moved, Some(&reference), None, &mut out)
         .unwrap();
     assert_eq!(ptrs(&out), before, "a new frame must reuse the maps");
     assert!(out

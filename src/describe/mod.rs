@@ -38,6 +38,10 @@ pub enum DescribeError {
     /// A vertex position is NaN or infinite.
     #[error("vertex {0} has a non-finite position")]
     NonFinite(usize),
+    /// Sampling the geodesic field at the vertices failed (e.g. a vertex
+    /// outside the field's domain: the mesh does not belong to that mask).
+    #[error("geodesic feature at the mesh vertices: {0}")]
+    Geodesic(#[from] crate::geodesic::GeodesicError),
     /// The configuration is unusable.
     #[error("invalid describe configuration: {0}")]
     Config(String),

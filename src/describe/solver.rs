@@ -5,6 +5,7 @@ use super::curvature::CurvatureEstimator;
 use super::dihedral::{max_dihedral_deg, quad_normals};
 use super::neighbour::{elongation, neighbour_distances};
 use super::{DescribeConfig, DescribeError, Descriptors};
+use crate::geodesic::GeodesicField;
 use crate::mesh::{QuadMesh, QuadTopology, VertexMap};
 use crate::Vec3;
 use std::sync::Arc;
@@ -33,23 +34,28 @@ impl DescriptorSolver {
     }
 
     /// Descriptors of `mesh`; with `reference` (the rest frame's descriptors,
-    /// same connectivity) also elongation and distortion.
+    /// same connectivity) also elongation and distortion; with `geodesic` (the
+    /// feature solve of this frame's mask) also the geodesic feature and the
+    /// implicit curvature sampled at the vertices.
     pub fn compute(
         &mut self,
         mesh: &QuadMesh,
         reference: Option<&Descriptors>,
+        geodesic: Option<&GeodesicField>,
     ) -> Result<Descriptors, DescribeError> {
         let mut out = Descriptors::new(mesh.topology().clone());
-        self.compute_into(mesh, reference, &mut out)?;
+        self.compute_into(mesh, reference, geodesic, &mut out)?;
         Ok(out)
     }
 
     /// As [`compute`](Self::compute), writing into `out`; no allocation when
-    /// `out` already holds maps on this connectivity (e.g. the last frame's).
+    /// `out` already holds maps on this connectivity (e.g. the last frame's),
+    /// apart from the sample vectors the geodesic field returns.
     pub fn compute_into(
         &mut self,
         mesh: &QuadMesh,
         reference: Option<&Descriptors>,
+        geodesic: Option<&GeodesicField>,
         out: &mut Descriptors,
     ) -> Result<(), DescribeError> {
         let tol = self.cfg.degenerate_tolerance;
@@ -107,6 +113,22 @@ impl DescriptorSolver {
             None => {
                 out.elongation = None;
                 out.distortion_deg = None;
+            }
+        }
+
+        match geodesic {
+            Some(field) => {
+                let samples = field.sample(&mesh.positions)?;
+                let f = on_optional(&mut out.geodesic_feature, topo);
+                for (f, s) in f.iter_mut().zip(&samples) {
+                    *f = s.feature;
+                }
+                let kappa = field.implicit_curvature(&mesh.positions)?;
+                on_optional(&mut out.implicit_curvature, topo).copy_from_slice(&kappa);
+            }
+            None => {
+                out.geodesic_feature = None;
+                out.implicit_curvature = None;
             }
         }
         Ok(())
