@@ -1,10 +1,130 @@
-//! `organflow describe` (issue #5).
+//! `organflow describe` (issue #5): per-vertex descriptors of one quad mesh,
+//! optionally against a reference mesh and with the geodesic feature of the
+//! frame's mask, written as CSV or as VTK point data.
+
+use crate::describe::{DescribeConfig, DescriptorSolver, Descriptors};
+use crate::geodesic::{compute_feature, GeodesicConfig};
+use crate::mesh::io::{read_mesh, write_vtk};
+use crate::mesh::QuadMesh;
+use crate::volume::{read_mask, MaskConfig};
+use anyhow::{bail, Context};
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `organflow describe`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Pure quad mesh to describe (.vtk, .obj or .ply).
+    pub mesh: PathBuf,
+    /// Rest-shape mesh with the same connectivity (e.g. frame 0 of the same
+    /// tracked sequence): adds the columns elongation and distortion_deg.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
+    /// The frame's organ mask (.nii or .nii.gz): adds geodesic_feature and
+    /// implicit_curvature from its harmonic field.
+    #[arg(long)]
+    pub mask: Option<PathBuf>,
+    /// Outer sphere radius R of the geodesic feature in mm (default 0.8 x the
+    /// mask's pole-to-pole length). Needs --mask.
+    #[arg(long, requires = "mask")]
+    pub radius: Option<f64>,
+    /// Output: .csv (header x,y,z,<descriptors>, one row per vertex) or .vtk
+    /// (the mesh with every descriptor as point data).
+    #[arg(long)]
+    pub out: PathBuf,
+}
 
 /// Runs `organflow describe`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("organflow describe is not built yet (issue #5)")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    // Check everything cheap before reading and solving.
+    let vtk = match args.out.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("csv") => false,
+        Some(e) if e.eq_ignore_ascii_case("vtk") => true,
+        _ => bail!("--out {}: use a .csv or .vtk file name", args.out.display()),
+    };
+    if let Some(r) = args.radius {
+        if !(r.is_finite() && r > 0.0) {
+            bail!("--radius must be a positive number of mm, got {r}");
+        }
+    }
+    let mesh = read_quad_mesh(&args.mesh)?;
+    let mut solver = DescriptorSolver::new(DescribeConfig::default());
+    let reference = match &args.reference {
+        Some(path) => {
+            let r = read_quad_mesh(path)?;
+            let d = solver
+                .compute(&r, None, None)
+                .with_context(|| format!("reference {}", path.display()))?;
+            Some(d)
+        }
+        None => None,
+    };
+    let field = match &args.mask {
+        Some(path) => {
+            let mask = read_mask(path, &MaskConfig::default())
+                .with_context(|| format!("mask {}", path.display()))?;
+            let cfg = GeodesicConfig {
+                radius_mm: args.radius,
+                ..GeodesicConfig::default()
+            };
+            let field = compute_feature(&mask, &cfg)
+                .with_context(|| format!("geodesic feature of {}", path.display()))?;
+            Some(field)
+        }
+        None => None,
+    };
+    let d = solver
+        .compute(&mesh, reference.as_ref(), field.as_ref())
+        .with_context(|| format!("describing {}", args.mesh.display()))?;
+    if d.degenerate_faces > 0 {
+        tracing::warn!(
+            "{}: {} degenerate (zero-area) face(s) left out of the dihedral angles and curvature",
+            args.mesh.display(),
+            d.degenerate_faces
+        );
+    }
+    if vtk {
+        write_vtk(&args.out, &mesh, &d.columns(), true)?;
+    } else {
+        write_csv(&args.out, &mesh, &d)?;
+    }
+    tracing::info!(
+        "{}: {} vertices, {} columns -> {}",
+        args.mesh.display(),
+        mesh.positions.len(),
+        d.columns().len() + 3,
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn read_quad_mesh(path: &Path) -> anyhow::Result<QuadMesh> {
+    let poly = read_mesh(path)?;
+    poly.to_quad_mesh()
+        .with_context(|| format!("{}: not a pure quad mesh", path.display()))
+}
+
+/// One row per vertex: x,y,z then the descriptor columns (shortest
+/// round-trip formatting, so values read back exactly).
+fn write_csv(path: &Path, mesh: &QuadMesh, d: &Descriptors) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    let cols = d.columns();
+    let write = |w: &mut std::io::BufWriter<std::fs::File>| -> std::io::Result<()> {
+        write!(w, "x,y,z")?;
+        for (name, _) in &cols {
+            write!(w, ",{name}")?;
+        }
+        writeln!(w)?;
+        for (v, p) in mesh.positions.iter().enumerate() {
+            write!(w, "{},{},{}", p.x, p.y, p.z)?;
+            for (_, values) in &cols {
+                write!(w, ",{}", values[v])?;
+            }
+            writeln!(w)?;
+        }
+        w.flush()
+    };
+    write(&mut w).with_context(|| format!("writing {}", path.display()))
 }
