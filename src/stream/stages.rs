@@ -1,0 +1,269 @@
+//! The stage calls of the pipeline, in one place: everything the runtime
+//! needs from the volume, geodesic, mesh, track and describe modules.
+//!
+//! TODO(integration): quad remeshing and LDDMM tracking are not on main yet;
+//! `standin` gives simplified versions with the API.md signatures (a
+//! cube-sphere projected onto the surface; closest-point "tracking") until
+//! `mesh::quad_remesh` and `track::Tracker` merge.
+
+use crate::analysis::PerDescriptor;
+use crate::describe::{DescriptorSolver, Descriptors};
+use crate::geodesic::GeodesicSolver;
+use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh, VertexMap};
+use crate::volume::{clean_mask, Mask};
+use std::path::Path;
+
+pub use crate::describe::DescribeConfig;
+pub use crate::geodesic::{GeodesicConfig, GeodesicField};
+pub use crate::volume::MaskConfig;
+pub use standin::{RemeshConfig, TrackConfig};
+
+use super::FramePayload;
+
+/// A cleaned frame: its mask, dense surface (tracking target) with its
+/// distance structure, and volume.
+pub(crate) struct Prepared {
+    pub mask: Mask,
+    pub surface: TriMesh,
+    pub distance: SurfaceDistance,
+    pub volume_ml: f64,
+}
+
+/// Mask cleanup and marching cubes of one frame.
+pub(crate) fn prepare(payload: FramePayload, cfg: &MaskConfig) -> Result<Prepared, String> {
+    let mask = match payload {
+        FramePayload::Image(img) => clean_mask(&img, cfg).map_err(|e| e.to_string())?,
+        FramePayload::Mask(m) => {
+            if m.count() == 0 {
+                return Err("empty mask (no voxel set)".into());
+            }
+            m
+        }
+        FramePayload::Failed(reason) => return Err(reason),
+    };
+    let surface = marching_cubes(&mask);
+    if surface.triangles.is_empty() {
+        return Err("mask has no surface".into());
+    }
+    let distance = SurfaceDistance::new(&surface);
+    let volume_ml = mask.volume_ml();
+    Ok(Prepared {
+        mask,
+        surface,
+        distance,
+        volume_ml,
+    })
+}
+
+/// The geodesic PDE of each frame (R fixed at the first solve, warm starts).
+pub(crate) struct GeodesicStage(GeodesicSolver);
+
+impl GeodesicStage {
+    pub fn new(cfg: &GeodesicConfig) -> Self {
+        GeodesicStage(GeodesicSolver::new(cfg.clone()))
+    }
+
+    pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, String> {
+        self.0.solve(mask).map_err(|e| e.to_string())
+    }
+}
+
+/// A tracked frame.
+pub(crate) struct Tracked {
+    pub mesh: QuadMesh,
+    pub mean_dist_mm: f64,
+}
+
+/// Frame 0 (the first good frame) builds the quad mesh; later frames are
+/// tracked from the last good mesh. A failure (error or mean distance above
+/// `max_dist_mm`) leaves the last good mesh in place and forgets the
+/// warm-start momenta, so the next frame is tracked from the last good mesh.
+pub(crate) struct TrackStage {
+    remesh: RemeshConfig,
+    tracker: standin::Tracker,
+    track_cfg: TrackConfig,
+    last_good: Option<QuadMesh>,
+    max_dist_mm: f64,
+}
+
+impl TrackStage {
+    pub fn new(remesh: &RemeshConfig, track: &TrackConfig, max_dist_mm: f64) -> Self {
+        TrackStage {
+            remesh: remesh.clone(),
+            tracker: standin::Tracker::new(track.clone()),
+            track_cfg: track.clone(),
+            last_good: None,
+            max_dist_mm,
+        }
+    }
+
+    pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
+        let mesh = match &self.last_good {
+            None => standin::quad_remesh(p, &self.remesh)?,
+            Some(prev) => {
+                let target = standin::Target::from_surface(p, &self.track_cfg)?;
+                match self.tracker.track(prev, &target) {
+                    Ok(r) => r.mesh,
+                    Err(e) => {
+                        self.tracker.reset();
+                        return Err(format!("tracking failed: {e}"));
+                    }
+                }
+            }
+        };
+        let mean_dist_mm = mesh
+            .positions
+            .iter()
+            .map(|&x| p.distance.distance(x))
+            .sum::<f64>()
+            / mesh.positions.len().max(1) as f64;
+        if self.last_good.is_some() && !(mean_dist_mm <= self.max_dist_mm) {
+            self.tracker.reset();
+            return Err(format!(
+                "tracking lost: mean vertex distance {mean_dist_mm:.2} mm to the surface \
+                 exceeds {:.2} mm; resuming from the last good mesh",
+                self.max_dist_mm
+            ));
+        }
+        self.last_good = Some(mesh.clone());
+        Ok(Tracked { mesh, mean_dist_mm })
+    }
+}
+
+/// The maps of one frame: those correlated (per descriptor) and every
+/// descriptor map for the VTK point data.
+pub(crate) struct Maps {
+    pub corr: PerDescriptor<Vec<f64>>,
+    pub point_data: Vec<(&'static str, Vec<f64>)>,
+}
+
+/// Descriptors of each tracked mesh plus the geodesic feature sampled at its
+/// vertices; the first frame described is the reference.
+pub(crate) struct DescribeStage {
+    solver: DescriptorSolver,
+    reference: Option<Descriptors>,
+}
+
+impl DescribeStage {
+    pub fn new(cfg: &DescribeConfig) -> Self {
+        DescribeStage {
+            solver: DescriptorSolver::new(cfg.clone()),
+            reference: None,
+        }
+    }
+
+    pub fn describe(&mut self, mesh: &QuadMesh, geo: &GeodesicField) -> Result<Maps, String> {
+        let mut d = self
+            .solver
+            .compute(mesh, self.reference.as_ref())
+            .map_err(|e| e.to_string())?;
+        let topo = mesh.topology().clone();
+        let feature: Vec<f64> = geo
+            .sample(&mesh.positions)
+            .map_err(|e| format!("geodesic feature: {e}"))?
+            .iter()
+            .map(|s| s.feature)
+            .collect();
+        d.geodesic_feature =
+            Some(VertexMap::new(topo.clone(), feature.clone()).map_err(|e| e.to_string())?);
+        // The implicit curvature is an extra map for the VTK output only.
+        d.implicit_curvature = geo
+            .implicit_curvature(&mesh.positions)
+            .ok()
+            .and_then(|v| VertexMap::new(topo, v).ok());
+        let point_data = d
+            .columns()
+            .into_iter()
+            .map(|(n, v)| (n, v.to_vec()))
+            .collect();
+        let corr = PerDescriptor {
+            geodesic: feature,
+            curvature: d.mean_curvature.values.clone(),
+            elongation: d.neighbour_distance.values.clone(),
+            distortion: d.max_dihedral_deg.values.clone(),
+        };
+        if self.reference.is_none() {
+            self.reference = Some(d);
+        }
+        Ok(Maps { corr, point_data })
+    }
+}
+
+/// Writes a quad mesh with point data as binary legacy VTK.
+pub(crate) fn write_mesh(
+    path: &Path,
+    mesh: &QuadMesh,
+    point_data: &[(&str, &[f64])],
+) -> Result<(), String> {
+    crate::mesh::io::write_vtk(path, mesh, point_data, true).map_err(|e| e.to_string())
+}
+
+/// TODO(integration): replaced by `mesh::quad_remesh` and `track::{Target, Tracker}`.
+mod standin {
+    use super::Prepared;
+    use crate::mesh::{cube_sphere, QuadMesh};
+    use crate::Vec3;
+    use serde::{Deserialize, Serialize};
+
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct RemeshConfig {
+        pub vertices: usize,
+    }
+    impl Default for RemeshConfig {
+        fn default() -> Self {
+            RemeshConfig { vertices: 350 }
+        }
+    }
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct TrackConfig {
+        pub kernel_width: f64,
+    }
+    impl Default for TrackConfig {
+        fn default() -> Self {
+            TrackConfig { kernel_width: 8.0 }
+        }
+    }
+
+    /// Closest-point projection of every vertex onto the surface.
+    fn project(p: &Prepared, pos: &[Vec3]) -> Vec<Vec3> {
+        pos.iter()
+            .map(|&x| p.distance.closest(x).map_or(x, |c| c.point))
+            .collect()
+    }
+
+    pub fn quad_remesh(p: &Prepared, cfg: &RemeshConfig) -> Result<QuadMesh, String> {
+        let s = &p.surface;
+        let n = (((cfg.vertices.max(8) - 2) as f64 / 6.0).sqrt().round() as usize).max(2);
+        let c = s.positions.iter().sum::<Vec3>() / s.positions.len().max(1) as f64;
+        let r = s.positions.iter().map(|q| (q - c).norm()).sum::<f64>()
+            / s.positions.len().max(1) as f64;
+        let sphere = cube_sphere(n, r, c);
+        let pos = project(p, &sphere.positions);
+        sphere.with_positions(pos).map_err(|e| e.to_string())
+    }
+
+    pub struct Target<'a>(&'a Prepared);
+    impl<'a> Target<'a> {
+        pub fn from_surface(p: &'a Prepared, _cfg: &TrackConfig) -> Result<Self, String> {
+            Ok(Target(p))
+        }
+    }
+    pub struct TrackResult {
+        pub mesh: QuadMesh,
+    }
+    pub struct Tracker;
+    impl Tracker {
+        pub fn new(_cfg: TrackConfig) -> Self {
+            Tracker
+        }
+        pub fn reset(&mut self) {}
+        pub fn track(&mut self, m: &QuadMesh, t: &Target) -> Result<TrackResult, String> {
+            let pos = project(t.0, &m.positions);
+            Ok(TrackResult {
+                mesh: m.with_positions(pos).map_err(|e| e.to_string())?,
+            })
+        }
+    }
+}
