@@ -336,3 +336,27 @@ fn sessions_beyond_the_bound_are_refused_and_later_ones_served() {
     }
     assert!(server.out_path().join("session_0002").is_dir());
 }
+
+#[test]
+fn a_panicking_consumer_ends_only_its_session() {
+    let server = TestServer::start(1, Duration::from_secs(5));
+    let mut img = small_image(DataType::UShort, [4, 4, 4]);
+    img.data[..2].copy_from_slice(&99u16.to_le_bytes());
+    let mut c = Client::connect(server.addr);
+    c.send_raw(&encoded(&Message::Image(img)));
+    let replies = c.replies();
+    assert!(!replies.contains(&Message::Close), "{replies:?}");
+    // The slot is released after the unwind; retry briefly.
+    let good = encoded(&Message::Image(small_image(DataType::UShort, [4, 4, 4])));
+    for attempt in 0..100 {
+        let mut c = Client::connect(server.addr);
+        c.send_raw(&good);
+        c.send_raw(&encoded(&Message::Close));
+        let (info, _, closed) = texts(&c.replies());
+        if closed && info.len() == 1 {
+            return;
+        }
+        assert!(attempt < 99, "server stopped serving");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}

@@ -79,6 +79,7 @@ pub fn grid_from_header(h: &ImageHeader) -> Result<Grid, String> {
 /// Sets `matrix_size`, `field_of_view`, `position` and the direction cosines of
 /// `h` to describe `grid` (the inverse of [`grid_from_header`]). Fails when a
 /// dimension exceeds u16 or the grid axes are not orthogonal (MRD cannot shear).
+#[allow(clippy::needless_range_loop)] // axis a indexes dims, spacing, columns and dirs together
 pub fn set_header_geometry(h: &mut ImageHeader, grid: &Grid) -> Result<(), String> {
     let lin = lps_flip() * grid.affine.fixed_view::<3, 3>(0, 0);
     let sp = grid.spacing();

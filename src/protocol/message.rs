@@ -309,6 +309,8 @@ pub struct MrdImage {
 }
 
 /// A decoded MRD message.
+// Messages are handled one at a time, so the inline image header costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
     /// CONFIG_FILE: name of a server-side configuration.

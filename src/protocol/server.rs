@@ -118,18 +118,26 @@ impl Server {
                 let (active, cfg) = (&active, &self.cfg.session);
                 scope.spawn(move || {
                     tracing::info!("session {} from {peer}", dir.display());
-                    let report = run_session(stream, consumer, cfg);
-                    match &report.error {
-                        Some(e) => tracing::warn!(
-                            "session {} ended after {} frames: {e}",
-                            dir.display(),
-                            report.frames
-                        ),
-                        None => tracing::info!(
-                            "session {} done: {} frames",
-                            dir.display(),
-                            report.frames
-                        ),
+                    // A panic in a consumer must not take the server down.
+                    let report = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        run_session(stream, consumer, cfg)
+                    }));
+                    match report {
+                        Ok(r) => match &r.error {
+                            Some(e) => tracing::warn!(
+                                "session {} ended after {} frames: {e}",
+                                dir.display(),
+                                r.frames
+                            ),
+                            None => {
+                                tracing::info!(
+                                    "session {} done: {} frames",
+                                    dir.display(),
+                                    r.frames
+                                )
+                            }
+                        },
+                        Err(_) => tracing::error!("session {} panicked", dir.display()),
                     }
                     active.fetch_sub(1, Ordering::AcqRel);
                 });

@@ -16,6 +16,9 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+/// The frames one session's consumer saw.
+pub type Frames = Arc<Mutex<Vec<SessionFrame>>>;
+
 /// The record the fake consumer makes of a frame: enough to check the decoding.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FakeRecord {
@@ -53,6 +56,10 @@ impl FrameConsumer for FakeConsumer {
                 .map(|im| im.volume.data.iter().filter(|&&v| v > 0.5).count()),
             error: frame.payload.as_ref().err().cloned(),
         };
+        if let Ok(im) = &frame.payload {
+            // Test hook: a first voxel of 99 makes this consumer panic.
+            assert!(im.volume.data[[0, 0, 0]] != 99.0, "fake consumer panic");
+        }
         self.pushed += 1;
         self.errors += frame.payload.is_err() as usize;
         if self.keep {
@@ -70,7 +77,7 @@ pub struct TestServer {
     pub addr: SocketAddr,
     pub out: tempfile::TempDir,
     /// Frames of every session, in session-creation order.
-    pub sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>>,
+    pub sessions: Arc<Mutex<Vec<Frames>>>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
@@ -95,7 +102,7 @@ impl TestServer {
         let server = Server::bind("127.0.0.1:0", cfg).unwrap();
         let addr = server.local_addr().unwrap();
         let stop = Arc::new(AtomicBool::new(false));
-        let sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>> = Default::default();
+        let sessions: Arc<Mutex<Vec<Frames>>> = Default::default();
         let thread = {
             let (stop, sessions) = (stop.clone(), sessions.clone());
             std::thread::spawn(move || {
