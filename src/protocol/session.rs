@@ -13,7 +13,7 @@ use std::io::{BufReader, Write};
 use std::net::{Shutdown, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// One decoded frame handed to the consumer (`payload` is `Err` for a frame
 /// that could not be decoded; the consumer records it as an error record).
@@ -25,6 +25,8 @@ pub struct SessionFrame {
     pub time_s: f64,
     /// The image, or why there is none.
     pub payload: Result<Image, String>,
+    /// When the whole message had arrived (latency is measured from here).
+    pub received: Instant,
 }
 
 /// What processes a session's frames: the streaming pipeline in `organflow
@@ -40,6 +42,8 @@ pub trait FrameConsumer: Send {
     fn push(&mut self, frame: SessionFrame) -> Result<(), String>;
     /// Processes what is pending and returns the summary.
     fn finish(self) -> Result<Self::Summary, String>;
+    /// Records a remark on the input for the summary (default: ignored).
+    fn note(&mut self, _note: String) {}
 }
 
 /// Settings of a session.
@@ -143,7 +147,9 @@ fn read_frames<C: FrameConsumer>(
     };
     let mut index = 0;
     let error = loop {
-        let msg = match read_message(&mut reader, &cfg.limits) {
+        let msg = read_message(&mut reader, &cfg.limits);
+        let received = Instant::now();
+        let msg = match msg {
             Ok(Some(m)) => m,
             Ok(None) => break Some("client disconnected without CLOSE".to_string()),
             Err(ProtocolError::Timeout { what }) => {
@@ -168,13 +174,19 @@ fn read_frames<C: FrameConsumer>(
                     index,
                     time_s,
                     payload,
+                    received,
                 }) {
                     return (index, Some(format!("frame consumer failed: {e}")));
                 }
                 index += 1;
             }
-            Message::ConfigFile(name) => tracing::info!("CONFIG_FILE {name:?} (ignored)"),
-            Message::ConfigText(t) => tracing::info!("CONFIG_TEXT of {} bytes (ignored)", t.len()),
+            // The pipeline's configuration is the server's (--config).
+            Message::ConfigFile(name) => {
+                consumer.note(format!("client CONFIG_FILE {name:?} ignored"))
+            }
+            Message::ConfigText(t) => {
+                consumer.note(format!("client CONFIG_TEXT ({} bytes) ignored", t.len()))
+            }
             Message::MetadataXml(t) => tracing::debug!("XML header of {} bytes", t.len()),
             Message::Text(t) => tracing::info!("client says: {t}"),
             Message::Acquisition { bytes } | Message::Waveform { bytes } => {
@@ -188,6 +200,7 @@ fn read_frames<C: FrameConsumer>(
             index,
             time_s,
             payload: Err(reason.clone()),
+            received: Instant::now(),
         };
         if consumer.push(frame).is_ok() {
             index += 1;
