@@ -360,3 +360,25 @@ fn a_panicking_consumer_ends_only_its_session() {
         std::thread::sleep(Duration::from_millis(20));
     }
 }
+
+#[test]
+fn stopping_the_server_ends_running_sessions_with_their_summary() {
+    // A 30 s read timeout: only the shutdown can end this session quickly.
+    let server = TestServer::start(2, Duration::from_secs(30));
+    let good = encoded(&Message::Image(small_image(DataType::UShort, [4, 4, 4])));
+    let mut c = Client::connect(server.addr);
+    c.send_raw(&good);
+    for _ in 0..500 {
+        if server.frames_of(0).len() == 1 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    server.request_stop();
+    let (info, other, closed) = texts(&c.replies());
+    assert!(closed);
+    assert_eq!(info.len(), 2, "{info:?}");
+    assert_eq!(other[0], "ERROR server shutting down");
+    let summary: serde_json::Value = serde_json::from_str(&other[1]).unwrap();
+    assert_eq!(summary["frames"], 2);
+}

@@ -4,10 +4,12 @@
 
 use super::message::{write_message, Message};
 use super::session::{run_session, FrameConsumer, SessionConfig};
+use std::collections::HashMap;
 use std::io::Write;
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
 use std::time::Duration;
 
 /// Settings of the server.
@@ -67,15 +69,19 @@ impl Server {
         self.listener.local_addr()
     }
 
-    /// Serves connections until `stop` is set, then waits for running sessions
-    /// (each ends at its client's CLOSE or its read timeout). `make` builds the
-    /// consumer of one session from its output folder.
+    /// Serves connections until `stop` is set, then ends the running sessions
+    /// (their reads are shut down: each records "server shutting down", replies
+    /// its summary and CLOSE) and waits for them. `make` builds the consumer of
+    /// one session from its output folder.
     pub fn run<C, F>(self, make: F, stop: &AtomicBool) -> std::io::Result<()>
     where
         C: FrameConsumer,
         F: Fn(&Path) -> Result<C, String> + Sync,
     {
         let active = AtomicUsize::new(0);
+        // Read halves of the running sessions' sockets, to end them on stop.
+        let open: Mutex<HashMap<u64, TcpStream>> = Mutex::new(HashMap::new());
+        let mut next_id = 0u64;
         std::thread::scope(|scope| {
             while !stop.load(Ordering::Acquire) {
                 let (stream, peer) = match self.listener.accept() {
@@ -115,12 +121,17 @@ impl Server {
                     }
                 };
                 active.fetch_add(1, Ordering::AcqRel);
-                let (active, cfg) = (&active, &self.cfg.session);
+                let id = next_id;
+                next_id += 1;
+                if let (Ok(clone), Ok(mut open)) = (stream.try_clone(), open.lock()) {
+                    open.insert(id, clone);
+                }
+                let (active, cfg, open) = (&active, &self.cfg.session, &open);
                 scope.spawn(move || {
                     tracing::info!("session {} from {peer}", dir.display());
                     // A panic in a consumer must not take the server down.
                     let report = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        run_session(stream, consumer, cfg)
+                        run_session(stream, consumer, cfg, stop)
                     }));
                     match report {
                         Ok(r) => match &r.error {
@@ -139,8 +150,16 @@ impl Server {
                         },
                         Err(_) => tracing::error!("session {} panicked", dir.display()),
                     }
+                    if let Ok(mut open) = open.lock() {
+                        open.remove(&id);
+                    }
                     active.fetch_sub(1, Ordering::AcqRel);
                 });
+            }
+            if let Ok(open) = open.lock() {
+                for s in open.values() {
+                    let _ = s.shutdown(Shutdown::Read);
+                }
             }
         });
         Ok(())

@@ -139,6 +139,7 @@ fn read_frames<C: FrameConsumer>(
     stream: &TcpStream,
     consumer: &mut C,
     cfg: &SessionConfig,
+    shutdown: &AtomicBool,
 ) -> (usize, Option<String>) {
     let mut reader = BufReader::with_capacity(1 << 16, stream);
     let mut clock = FrameClock {
@@ -149,6 +150,12 @@ fn read_frames<C: FrameConsumer>(
     let error = loop {
         let msg = read_message(&mut reader, &cfg.limits);
         let received = Instant::now();
+        if msg.is_err() || matches!(msg, Ok(None)) {
+            // The server shut this socket's reads down: say so rather than "truncated".
+            if shutdown.load(Ordering::Acquire) {
+                break Some("server shutting down".to_string());
+            }
+        }
         let msg = match msg {
             Ok(Some(m)) => m,
             Ok(None) => break Some("client disconnected without CLOSE".to_string()),
@@ -212,11 +219,13 @@ fn read_frames<C: FrameConsumer>(
 /// Runs one session on an accepted connection until CLOSE, an error or the
 /// read timeout; never panics on input. The reply sequence is: `INFO <record>`
 /// per frame, `ERROR <reason>` if the session ended early, the summary JSON,
-/// CLOSE.
+/// CLOSE. When `shutdown` is set and the socket's reads are shut down, the
+/// session ends with the reason "server shutting down".
 pub fn run_session<C: FrameConsumer>(
     stream: TcpStream,
     mut consumer: C,
     cfg: &SessionConfig,
+    shutdown: &AtomicBool,
 ) -> SessionReport {
     // Small replies must not wait for Nagle's algorithm (per-frame latency).
     let _ = stream.set_nodelay(true);
@@ -244,7 +253,7 @@ pub fn run_session<C: FrameConsumer>(
         let done = done.clone();
         std::thread::spawn(move || forward_records(records, out, done))
     };
-    let (frames, error) = read_frames(&stream, &mut consumer, cfg);
+    let (frames, error) = read_frames(&stream, &mut consumer, cfg, shutdown);
     let summary = consumer.finish();
     done.store(true, Ordering::Release);
     let (mut out, alive) = match writer.join() {

@@ -142,6 +142,11 @@ impl TestServer {
         panic!("session {n} never started");
     }
 
+    /// Asks the server to stop (running sessions are ended); `drop` joins it.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Release);
+    }
+
     pub fn session_count(&self) -> usize {
         self.sessions.lock().unwrap().len()
     }
