@@ -4,52 +4,11 @@
 
 mod serve_common;
 
-use nalgebra::{Matrix4, Rotation3, Vector3};
 use organflow::protocol::{mrd_from_volume, DataType, ImageHeader, Message, MrdImage};
-use organflow::simulate::shapes::{grid_around, rasterize, Shape};
 use organflow::volume::{read_image, write_volume, Grid, Mask, Volume};
 use organflow::Vec3;
-use serve_common::{texts, Client, FakeRecord, TestServer};
+use serve_common::{frame_mask, texts, Client, FakeRecord, TestServer, FPS};
 use std::time::Duration;
-
-const FPS: f64 = 8.0;
-
-/// An oblique grid (rotated 30 deg about z, 20 deg about x, about its centre)
-/// around a 12 mm ball, with anisotropic spacing.
-fn oblique_grid(centre: Vec3) -> Grid {
-    let shape = Shape::Ball { radius: 12.0 };
-    let g = grid_around(&shape, centre, [1.5, 1.25, 2.0], 4.0);
-    let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), 20f64.to_radians())
-        * Rotation3::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians());
-    let mid = Vec3::new(
-        (g.dims[0] - 1) as f64 / 2.0,
-        (g.dims[1] - 1) as f64 / 2.0,
-        (g.dims[2] - 1) as f64 / 2.0,
-    );
-    let c = g.to_world(mid);
-    let lin = rot.matrix() * g.affine.fixed_view::<3, 3>(0, 0);
-    let mut affine = Matrix4::identity();
-    affine.fixed_view_mut::<3, 3>(0, 0).copy_from(&lin);
-    affine
-        .fixed_view_mut::<3, 1>(0, 3)
-        .copy_from(&(c - lin * mid));
-    Grid {
-        dims: g.dims,
-        affine,
-    }
-}
-
-/// Frame `i` of a breathing ball: the centre moves 3 mm along z at 0.25 Hz.
-fn frame_mask(i: usize) -> Mask {
-    let t = i as f64 / FPS;
-    let centre = Vec3::new(
-        0.5,
-        -0.3,
-        3.0 * (2.0 * std::f64::consts::PI * 0.25 * t).sin(),
-    );
-    let grid = oblique_grid(Vec3::new(0.5, -0.3, 0.0));
-    rasterize(&grid, |p| (p - centre).norm() <= 12.0)
-}
 
 fn image_msg<T: Copy + Into<f64>>(v: &Volume<T>, dt: DataType, stamp: u32) -> Message {
     let h = ImageHeader {

@@ -3,10 +3,14 @@
 #![allow(dead_code)]
 
 use crossbeam_channel::{unbounded, Receiver, Sender};
+use nalgebra::{Matrix4, Rotation3, Vector3};
 use organflow::protocol::{
     read_message, write_message, FrameConsumer, Limits, Message, Server, ServerConfig,
     SessionConfig, SessionFrame,
 };
+use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::volume::{Grid, Mask};
+use organflow::Vec3;
 use serde::Serialize;
 use std::io::{BufReader, Write};
 use std::net::{Shutdown, SocketAddr, TcpStream};
@@ -226,4 +230,44 @@ pub fn texts(replies: &[Message]) -> (Vec<String>, Vec<String>, bool) {
         }
     }
     (info, other, replies.last() == Some(&Message::Close))
+}
+
+/// Frame rate of the simulated sequences.
+pub const FPS: f64 = 8.0;
+
+/// An oblique grid (rotated 30 deg about z, 20 deg about x, about its centre)
+/// around a 12 mm ball, with anisotropic spacing.
+pub fn oblique_grid(centre: Vec3) -> Grid {
+    let shape = Shape::Ball { radius: 12.0 };
+    let g = grid_around(&shape, centre, [1.5, 1.25, 2.0], 4.0);
+    let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), 20f64.to_radians())
+        * Rotation3::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians());
+    let mid = Vec3::new(
+        (g.dims[0] - 1) as f64 / 2.0,
+        (g.dims[1] - 1) as f64 / 2.0,
+        (g.dims[2] - 1) as f64 / 2.0,
+    );
+    let c = g.to_world(mid);
+    let lin = rot.matrix() * g.affine.fixed_view::<3, 3>(0, 0);
+    let mut affine = Matrix4::identity();
+    affine.fixed_view_mut::<3, 3>(0, 0).copy_from(&lin);
+    affine
+        .fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&(c - lin * mid));
+    Grid {
+        dims: g.dims,
+        affine,
+    }
+}
+
+/// Frame `i` of a breathing ball: the centre moves 3 mm along z at 0.25 Hz.
+pub fn frame_mask(i: usize) -> Mask {
+    let t = i as f64 / FPS;
+    let centre = Vec3::new(
+        0.5,
+        -0.3,
+        3.0 * (2.0 * std::f64::consts::PI * 0.25 * t).sin(),
+    );
+    let grid = oblique_grid(Vec3::new(0.5, -0.3, 0.0));
+    rasterize(&grid, |p| (p - centre).norm() <= 12.0)
 }
