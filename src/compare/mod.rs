@@ -10,10 +10,13 @@
 //! and [`matrices`] (depth and sphere matrices, run-directory I/O).
 
 pub mod eigen;
+pub mod heatmap;
 pub mod laplacian;
+pub mod matrices;
 pub mod resample;
 pub mod spherical;
 
+pub use matrices::{compare_subjects, CompareConfig, Comparison, Subject, SubjectReport};
 pub use spherical::{spherical_map, SphericalMap};
 
 use std::path::PathBuf;
