@@ -147,6 +147,12 @@ pub fn compare_subjects(
     if subjects.len() < 2 {
         return Err(CompareError::TooFewRuns(subjects.len()));
     }
+    if cfg.k == 0 {
+        return Err(CompareError::Data {
+            what: "--k".into(),
+            reason: "the resampling needs at least 1 neighbour".into(),
+        });
+    }
     let mut reports = Vec::with_capacity(subjects.len());
     for s in subjects {
         let t = Instant::now();
@@ -226,6 +232,13 @@ pub fn compare_subjects(
         let directed = sphere_matrix(&spheres, &maps, cfg.k)?;
         out.sphere.insert(name.clone(), symmetrise(&directed));
         out.sphere_directed.insert(name, directed);
+    }
+    if out.depth.is_empty() && out.sphere.is_empty() {
+        let reasons: Vec<&str> = out.skipped.values().map(String::as_str).collect();
+        return Err(CompareError::Data {
+            what: "comparison".into(),
+            reason: format!("nothing to compare: {}", reasons.join("; ")),
+        });
     }
     out.subjects = reports;
     Ok(out)

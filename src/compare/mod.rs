@@ -7,16 +7,19 @@
 //! a sparse Cholesky factor) -> [`spherical::spherical_map`] (nodal domains,
 //! selection, signs, normalisation). Between subjects:
 //! [`resample::Resampler`] (k-NN inverse-distance on the sphere, kiddo k-d tree)
-//! and [`matrices`] (depth and sphere matrices, run-directory I/O).
+//! and [`matrices`] (depth and sphere matrices, CSV/JSON/SVG outputs);
+//! [`rundir`] reads run directories.
 
 pub mod eigen;
 pub mod heatmap;
 pub mod laplacian;
 pub mod matrices;
 pub mod resample;
+pub mod rundir;
 pub mod spherical;
 
 pub use matrices::{compare_subjects, CompareConfig, Comparison, Subject, SubjectReport};
+pub use rundir::{compare_runs, read_run};
 pub use spherical::{spherical_map, SphericalMap};
 
 use std::path::PathBuf;

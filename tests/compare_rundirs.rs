@@ -1,0 +1,280 @@
+//! `organflow compare` on run directories: synthetic OUTDIRs (summary.json,
+//! reference.vtk, motion_pattern.vtk written with mesh::io) with known
+//! depths and maps, through the library and the binary; bad inputs.
+//!
+//! The pathology test uses synthetic run directories with known depths: the
+//! streaming pipeline that writes real ones was not on main when this was
+//! written (the end-to-end version belongs with the pipeline's own tests).
+
+use organflow::compare::{compare_runs, CompareConfig, CompareError};
+use organflow::mesh::io::write_vtk;
+use organflow::mesh::{cube_sphere, QuadMesh, QuadTopology};
+use organflow::Vec3;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+
+/// A bladder-like ellipsoid (semi-axes 40 x 30 x 25 mm) on an n x n cube-sphere grid.
+fn ellipsoid(n: usize) -> (QuadMesh, Vec<Vec3>) {
+    let s = cube_sphere(n, 1.0, Vec3::zeros());
+    let unit = s.positions.clone();
+    let pos = unit
+        .iter()
+        .map(|u| u.component_mul(&Vec3::new(40.0, 30.0, 25.0)))
+        .collect();
+    (s.with_positions(pos).unwrap(), unit)
+}
+
+/// Writes a run directory: `depth` per descriptor and motion patterns
+/// peaked around `focus` (a direction in the body frame).
+fn write_run(dir: &Path, mesh: &QuadMesh, unit: &[Vec3], depth: f64, focus: Vec3) {
+    std::fs::create_dir_all(dir).unwrap();
+    let summary = serde_json::json!({
+        "frames": 40,
+        "depth": {"geodesic": depth, "curvature": 0.5 * depth, "elongation": 0.3 * depth, "distortion": null},
+    });
+    std::fs::write(dir.join("summary.json"), summary.to_string()).unwrap();
+    write_vtk(&dir.join("reference.vtk"), mesh, &[], true).unwrap();
+    let f = focus.normalize();
+    let g: Vec<f64> = unit
+        .iter()
+        .map(|u| (-(u - f).norm_squared() / 0.4).exp())
+        .collect();
+    let c: Vec<f64> = g.iter().map(|v| v.sqrt()).collect();
+    let e: Vec<f64> = unit.iter().zip(&g).map(|(u, v)| v * (1.0 + u.x)).collect();
+    write_vtk(
+        &dir.join("motion_pattern.vtk"),
+        mesh,
+        &[("geodesic", &g), ("curvature", &c), ("elongation", &e)],
+        false,
+    )
+    .unwrap();
+}
+
+/// Three normal subjects (top lateral walls move, depths 0.30-0.36) and one
+/// with a sagging floor (bottom moves, depth 0.62), on different grids.
+fn cohort(root: &Path) -> Vec<PathBuf> {
+    let specs = [
+        ("normal1", 12, 0.30, Vec3::new(0.6, 0.2, 1.0)),
+        ("normal2", 13, 0.36, Vec3::new(-0.5, 0.3, 1.0)),
+        ("normal3", 11, 0.33, Vec3::new(0.1, -0.6, 1.0)),
+        ("sag", 12, 0.62, Vec3::new(0.0, 0.1, -1.0)),
+    ];
+    specs
+        .iter()
+        .map(|&(name, n, depth, focus)| {
+            let (mesh, unit) = ellipsoid(n);
+            let dir = root.join(name);
+            write_run(&dir, &mesh, &unit, depth, focus);
+            dir
+        })
+        .collect()
+}
+
+#[test]
+fn sagging_subject_has_the_largest_mean_distance() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let c = compare_runs(&dirs, None, &CompareConfig::default()).unwrap();
+    assert_eq!(c.labels, ["normal1", "normal2", "normal3", "sag"]);
+    let means = organflow::compare::matrices::mean_distances(&c.depth["geodesic"]);
+    // Depths 0.30, 0.36, 0.33, 0.62: max difference 0.32, sag's mean
+    // (0.32 + 0.26 + 0.29) / 3 / 0.32 = 0.906 against <= 0.281 for the others.
+    assert!((means[3] - 0.87 / 0.96).abs() < 1e-9, "{means:?}");
+    assert!(means[..3].iter().all(|&m| m < means[3]));
+    // Its motion happens elsewhere on the sphere: also the farthest there.
+    let sphere = organflow::compare::matrices::mean_distances(&c.sphere["geodesic"]);
+    assert!(sphere[..3].iter().all(|&m| m < sphere[3]), "{sphere:?}");
+    // Distortion: no depth (null) and no map in these runs: skipped, with the reason.
+    assert!(
+        c.skipped.contains_key("depth_distortion") && c.skipped.contains_key("sphere_distortion")
+    );
+}
+
+#[test]
+fn binary_writes_csv_svg_json_with_labels() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let out = root.path().join("cmp");
+    let res = Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .arg("compare")
+        .args(&dirs)
+        .args([
+            "--labels",
+            "A,B,C,S",
+            "--descriptor",
+            "geodesic",
+            "--k",
+            "3",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    assert!(stdout.contains("depth geodesic: mean distance"), "{stdout}");
+    for f in [
+        "depth_geodesic.csv",
+        "depth_geodesic.svg",
+        "sphere_geodesic.csv",
+        "sphere_geodesic.svg",
+        "compare.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert!(
+        !out.join("depth_curvature.csv").exists(),
+        "only the requested descriptor"
+    );
+    let csv = std::fs::read_to_string(out.join("sphere_geodesic.csv")).unwrap();
+    assert!(csv.starts_with(",A,B,C,S\nA,0,"), "{csv}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("compare.json")).unwrap()).unwrap();
+    assert_eq!(json["k"], 3);
+    assert_eq!(json["subjects"][3]["label"], "S");
+    assert!(json["subjects"][3]["sphere"]["used"][0].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn same_run_twice_is_zero() {
+    let root = tempfile::tempdir().unwrap();
+    let (mesh, unit) = ellipsoid(10);
+    let dir = root.path().join("one");
+    write_run(&dir, &mesh, &unit, 0.4, Vec3::new(0.3, 0.3, 1.0));
+    let c = compare_runs(
+        &[dir.clone(), dir],
+        Some(&["x".into(), "y".into()]),
+        &CompareConfig::default(),
+    )
+    .unwrap();
+    for m in c.depth.values().chain(c.sphere.values()) {
+        assert!(m.iter().flatten().all(|v| v.abs() < 1e-12), "{m:?}");
+    }
+}
+
+/// Runs the binary expecting failure; returns stderr.
+fn fails(args: &[&std::ffi::OsStr]) -> String {
+    let res = Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .arg("compare")
+        .args(args)
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(1), "expected a clean error exit");
+    String::from_utf8_lossy(&res.stderr).into_owned()
+}
+
+#[test]
+fn missing_file_is_named() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    std::fs::remove_file(dirs[2].join("motion_pattern.vtk")).unwrap();
+    let err = compare_runs(&dirs, None, &CompareConfig::default()).unwrap_err();
+    assert!(matches!(err, CompareError::MissingFile { .. }));
+    let msg = err.to_string();
+    assert!(
+        msg.contains("normal3") && msg.contains("is missing motion_pattern.vtk"),
+        "{msg}"
+    );
+    let out = root.path().join("o");
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[2].as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(stderr.contains("is missing motion_pattern.vtk"), "{stderr}");
+    // An empty directory: the first missing file is named.
+    let empty = root.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let msg = compare_runs(&[dirs[0].clone(), empty], None, &CompareConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.ends_with("empty is missing summary.json"), "{msg}");
+}
+
+#[test]
+fn fewer_than_two_runs_is_refused() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let out = root.path().join("o");
+    let stderr = fails(&[dirs[0].as_os_str(), "--out".as_ref(), out.as_os_str()]);
+    assert!(
+        stderr.contains("need at least two runs to compare, got 1"),
+        "{stderr}"
+    );
+    assert!(!out.exists(), "nothing written on error");
+}
+
+#[test]
+fn label_count_mismatch_is_refused() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let err = compare_runs(
+        &dirs,
+        Some(&["a".into(), "b".into()]),
+        &CompareConfig::default(),
+    )
+    .unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "2 labels given for 4 runs (need one label per run)"
+    );
+    let out = root.path().join("o");
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[1].as_os_str(),
+        "--labels".as_ref(),
+        "a,b,c".as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(stderr.contains("3 labels given for 2 runs"), "{stderr}");
+}
+
+#[test]
+fn genus_one_reference_is_refused_with_the_reason() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    // Replace normal2's reference and maps by a quad torus (Euler characteristic 0).
+    let (nu, nv) = (16usize, 8usize);
+    let mut pos = Vec::new();
+    let mut quads = Vec::new();
+    for i in 0..nu {
+        for j in 0..nv {
+            let (u, v) = (
+                i as f64 / nu as f64 * std::f64::consts::TAU,
+                j as f64 / nv as f64 * std::f64::consts::TAU,
+            );
+            pos.push(Vec3::new(
+                (30.0 + 10.0 * v.cos()) * u.cos(),
+                (30.0 + 10.0 * v.cos()) * u.sin(),
+                10.0 * v.sin(),
+            ));
+            let id = |a: usize, b: usize| ((a % nu) * nv + b % nv) as u32;
+            quads.push([id(i, j), id(i + 1, j), id(i + 1, j + 1), id(i, j + 1)]);
+        }
+    }
+    let torus = QuadMesh::new(Arc::new(QuadTopology::new(nu * nv, quads).unwrap()), pos).unwrap();
+    let g: Vec<f64> = (0..nu * nv).map(|i| i as f64).collect();
+    write_vtk(&dirs[1].join("reference.vtk"), &torus, &[], false).unwrap();
+    write_vtk(
+        &dirs[1].join("motion_pattern.vtk"),
+        &torus,
+        &[("geodesic", &g)],
+        false,
+    )
+    .unwrap();
+    let err = compare_runs(&dirs, None, &CompareConfig::default()).unwrap_err();
+    assert!(matches!(err, CompareError::NotGenusZero { .. }));
+    let msg = err.to_string();
+    assert!(
+        msg.contains("normal2") && msg.contains("Euler characteristic 0, genus 1"),
+        "{msg}"
+    );
+    assert!(msg.contains("not a closed genus-0 surface"), "{msg}");
+}
