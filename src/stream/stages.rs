@@ -155,7 +155,7 @@ impl DescribeStage {
     pub fn describe(&mut self, mesh: &QuadMesh, geo: &GeodesicField) -> Result<Maps, String> {
         let mut d = self
             .solver
-            .compute(mesh, self.reference.as_ref())
+            .compute(mesh, self.reference.as_ref(), None)
             .map_err(|e| e.to_string())?;
         let topo = mesh.topology().clone();
         let feature: Vec<f64> = geo
