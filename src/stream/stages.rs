@@ -1,23 +1,19 @@
 //! The stage calls of the pipeline, in one place: everything the runtime
 //! needs from the volume, geodesic, mesh, track and describe modules.
-//!
-//! TODO(integration): quad remeshing is not on main yet; `standin` gives a
-//! simplified version with the API.md signature (a cube-sphere projected onto
-//! the surface) until `mesh::quad_remesh` merges.
 
 use crate::analysis::PerDescriptor;
 use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
-use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh, VertexMap};
+use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{clean_mask, Mask};
 use std::path::Path;
 
 pub use crate::describe::DescribeConfig;
 pub use crate::geodesic::{GeodesicConfig, GeodesicField};
+pub use crate::mesh::RemeshConfig;
 pub use crate::track::TrackConfig;
 use crate::track::{Target, Tracker};
 pub use crate::volume::MaskConfig;
-pub use standin::RemeshConfig;
 
 use super::FramePayload;
 
@@ -104,7 +100,8 @@ impl TrackStage {
 
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
         let mesh = match &self.last_good {
-            None => standin::quad_remesh(p, &self.remesh)?,
+            None => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
             Some(prev) => {
                 let target = Target::from_surface(&p.surface, &self.track_cfg)
                     .map_err(|e| format!("tracking target: {e}"))?;
@@ -159,24 +156,15 @@ impl DescribeStage {
     }
 
     pub fn describe(&mut self, mesh: &QuadMesh, geo: &GeodesicField) -> Result<Maps, String> {
-        let mut d = self
+        let d = self
             .solver
-            .compute(mesh, self.reference.as_ref(), None)
+            .compute(mesh, self.reference.as_ref(), Some(geo))
             .map_err(|e| e.to_string())?;
-        let topo = mesh.topology().clone();
-        let feature: Vec<f64> = geo
-            .sample(&mesh.positions)
-            .map_err(|e| format!("geodesic feature: {e}"))?
-            .iter()
-            .map(|s| s.feature)
-            .collect();
-        d.geodesic_feature =
-            Some(VertexMap::new(topo.clone(), feature.clone()).map_err(|e| e.to_string())?);
-        // The implicit curvature is an extra map for the VTK output only.
-        d.implicit_curvature = geo
-            .implicit_curvature(&mesh.positions)
-            .ok()
-            .and_then(|v| VertexMap::new(topo, v).ok());
+        let feature = d
+            .geodesic_feature
+            .as_ref()
+            .map(|m| m.values.clone())
+            .ok_or("geodesic feature missing from the descriptors")?;
         let point_data = d
             .columns()
             .into_iter()
@@ -202,40 +190,4 @@ pub(crate) fn write_mesh(
     point_data: &[(&str, &[f64])],
 ) -> Result<(), String> {
     crate::mesh::io::write_vtk(path, mesh, point_data, true).map_err(|e| e.to_string())
-}
-
-/// TODO(integration): replaced by `mesh::quad_remesh`.
-mod standin {
-    use super::Prepared;
-    use crate::mesh::{cube_sphere, QuadMesh};
-    use crate::Vec3;
-    use serde::{Deserialize, Serialize};
-
-    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-    #[serde(default)]
-    pub struct RemeshConfig {
-        pub vertices: usize,
-    }
-    impl Default for RemeshConfig {
-        fn default() -> Self {
-            RemeshConfig { vertices: 350 }
-        }
-    }
-    /// Closest-point projection of every vertex onto the surface.
-    fn project(p: &Prepared, pos: &[Vec3]) -> Vec<Vec3> {
-        pos.iter()
-            .map(|&x| p.distance.closest(x).map_or(x, |c| c.point))
-            .collect()
-    }
-
-    pub fn quad_remesh(p: &Prepared, cfg: &RemeshConfig) -> Result<QuadMesh, String> {
-        let s = &p.surface;
-        let n = (((cfg.vertices.max(8) - 2) as f64 / 6.0).sqrt().round() as usize).max(2);
-        let c = s.positions.iter().sum::<Vec3>() / s.positions.len().max(1) as f64;
-        let r = s.positions.iter().map(|q| (q - c).norm()).sum::<f64>()
-            / s.positions.len().max(1) as f64;
-        let sphere = cube_sphere(n, r, c);
-        let pos = project(p, &sphere.positions);
-        sphere.with_positions(pos).map_err(|e| e.to_string())
-    }
 }
