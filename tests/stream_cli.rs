@@ -262,3 +262,34 @@ fn watch_takes_complete_files_in_order_until_end() {
     assert!(recs.iter().all(|r| r.status == Status::Ok));
     assert!(!summary(&out).interrupted);
 }
+
+/// Peak RSS of a 600-frame replay within 10 % of a 60-frame replay (small
+/// grid): nothing in memory grows with the number of frames. Ignored: 600
+/// tracked frames take minutes on 2 shared cores
+/// (`cargo test --release --test stream_cli -- --ignored`).
+#[test]
+#[ignore]
+fn peak_rss_does_not_grow_with_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config_file(tmp.path());
+    let mut rss = Vec::new();
+    for n in [60usize, 600] {
+        let input = tmp.path().join(format!("in{n}"));
+        std::fs::create_dir(&input).unwrap();
+        for i in 0..n {
+            write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
+        }
+        let out = tmp.path().join(format!("out{n}"));
+        let o = replay(&input, &out, &cfg, &[]);
+        assert!(o.status.success());
+        let s = summary(&out);
+        assert_eq!(s.ok, n);
+        rss.push(s.peak_rss_mb.unwrap());
+    }
+    assert!(
+        rss[1] <= 1.1 * rss[0],
+        "peak RSS {} MB (600) vs {} MB (60)",
+        rss[1],
+        rss[0]
+    );
+}

@@ -201,3 +201,39 @@ fn noise_free_periodic_sequence_revisits_rest() {
     assert!(er <= 0.01, "error ratio {er}");
     assert!(s.depth.geodesic.unwrap() > 0.0);
 }
+
+/// The frequency criterion on the simulator: 5 % period/depth jitter
+/// and boundary noise, 5 cycles -> within 2 % of the simulated truth.
+/// Fast breathing (1 Hz at 8 fps, 8 frames per cycle) keeps it to 41 frames;
+/// still ~1 min on 2 shared cores, hence ignored
+/// (`cargo test --release --test stream_pipeline -- --ignored`).
+#[test]
+#[ignore]
+fn simulated_frequency_with_jitter_and_noise_within_two_percent() {
+    use organflow::simulate::{SimConfig, Simulator};
+    let sim = Simulator::new(SimConfig {
+        shape: "bladder".into(),
+        cycles: 5,
+        fps: 8.0,
+        breath_hz: 1.0,
+        jitter: 0.05,
+        noise: 0.05,
+        spacing: [2.0; 3],
+        seed: 11,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let truth = sim.truth().true_hz;
+    let mut cfg = config(8.0);
+    cfg.analysis.peaks.min_spacing_s = 0.5;
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..sim.n_frames())
+        .map(|i| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(sim.frame(i).unwrap())));
+    let (_, s) = run(cfg, dir.path(), frames);
+    let hz = s.resp_hz.unwrap();
+    assert!(
+        (hz - truth).abs() / truth < 0.02,
+        "resp_hz {hz} truth {truth}"
+    );
+    assert!(s.depth.geodesic.unwrap() > 0.0);
+}

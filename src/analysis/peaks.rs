@@ -30,8 +30,9 @@ impl Default for PeakConfig {
 /// A confirmed maximum of the signal.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Peak {
-    /// Time of the maximum refined by a parabola through the three samples
-    /// around it (sub-frame precision), s.
+    /// Time of the maximum refined by a least-squares parabola through the
+    /// samples around it (up to two on each side: sub-frame precision that a
+    /// flat or noisy top does not throw off), s.
     pub time_s: f64,
     /// Time of the highest sample, s.
     pub sample_time_s: f64,
@@ -45,11 +46,32 @@ struct Sample {
     y: f64,
 }
 
+/// Samples kept on each side of a maximum for the refinement.
+const SIDE: usize = 2;
+
 #[derive(Debug, Clone, Copy)]
 struct Candidate {
     max: Sample,
-    left: Option<Sample>,
-    right: Option<Sample>,
+    /// Up to SIDE samples before the maximum, oldest first.
+    left: [Option<Sample>; SIDE],
+    /// Up to SIDE samples after it, in order.
+    right: [Option<Sample>; SIDE],
+}
+
+impl Candidate {
+    fn new(max: Sample, before: [Option<Sample>; SIDE]) -> Self {
+        Candidate {
+            max,
+            left: before,
+            right: [None; SIDE],
+        }
+    }
+
+    fn add_right(&mut self, s: Sample) {
+        if let Some(slot) = self.right.iter_mut().find(|r| r.is_none()) {
+            *slot = Some(s);
+        }
+    }
 }
 
 /// Online peak detector with prominence hysteresis and minimum spacing. Each
@@ -58,7 +80,8 @@ struct Candidate {
 #[derive(Debug, Clone)]
 pub struct PeakDetector {
     cfg: PeakConfig,
-    prev: Option<Sample>,
+    /// The last SIDE samples, oldest first.
+    recent: [Option<Sample>; SIDE],
     candidate: Option<Candidate>,
     /// Lowest value since the last confirmed peak; `None` while seeking a peak.
     trough: Option<f64>,
@@ -74,7 +97,7 @@ impl PeakDetector {
     pub fn new(cfg: PeakConfig) -> Self {
         PeakDetector {
             cfg,
-            prev: None,
+            recent: [None; SIDE],
             candidate: None,
             trough: None,
             last_trough: None,
@@ -107,47 +130,37 @@ impl PeakDetector {
         match self.trough {
             None => match &mut self.candidate {
                 Some(c) if y <= c.max.y => {
-                    if c.right.is_none() {
-                        c.right = Some(s);
-                    }
+                    c.add_right(s);
                     if y < c.max.y - prom {
                         let c = *c;
                         self.trough = Some(y);
                         self.candidate = None;
                         let peak = refine(&c);
+                        // Spacing on sample times: a coarse gate, independent of the fit.
                         let spaced = self
                             .last_peak_t
-                            .is_none_or(|lp| peak.time_s - lp >= self.cfg.min_spacing_s);
+                            .is_none_or(|lp| peak.sample_time_s - lp >= self.cfg.min_spacing_s);
                         if spaced {
-                            self.last_peak_t = Some(peak.time_s);
+                            self.last_peak_t = Some(peak.sample_time_s);
                             out = Some(peak);
                         }
                     }
                 }
-                _ => {
-                    self.candidate = Some(Candidate {
-                        max: s,
-                        left: self.prev,
-                        right: None,
-                    })
-                }
+                _ => self.candidate = Some(Candidate::new(s, self.recent)),
             },
             Some(lowest) => {
                 let lowest = lowest.min(y);
                 if y > lowest + prom {
                     self.last_trough = Some(lowest);
                     self.trough = None;
-                    self.candidate = Some(Candidate {
-                        max: s,
-                        left: self.prev,
-                        right: None,
-                    });
+                    self.candidate = Some(Candidate::new(s, self.recent));
                 } else {
                     self.trough = Some(lowest);
                 }
             }
         }
-        self.prev = Some(s);
+        self.recent.rotate_left(1);
+        self.recent[SIDE - 1] = Some(s);
         out
     }
 
@@ -166,26 +179,40 @@ impl PeakDetector {
     }
 }
 
-/// Vertex of the parabola through the samples around the maximum (any spacing),
-/// clamped between the neighbours; the sample time when a neighbour is missing.
+/// Vertex of the least-squares parabola through the maximum and its kept
+/// neighbours (any spacing), clamped to their time span; the sample time when
+/// fewer than one neighbour on each side is known or the fit is not concave.
 fn refine(c: &Candidate) -> Peak {
     let m = c.max;
-    let mut time_s = m.t;
-    if let (Some(a), Some(b)) = (c.left, c.right) {
-        let (d1, d2) = (m.t - a.t, b.t - m.t);
-        let s1 = (m.y - a.y) / d1;
-        let s2 = (b.y - m.y) / d2;
-        let curv = (s2 - s1) / (b.t - a.t);
-        if curv < 0.0 && d1 > 0.0 && d2 > 0.0 {
-            // Slope at the midpoint of [a, m] is s1; derivative is linear with slope 2 curv.
-            let t = 0.5 * (a.t + m.t) - s1 / (2.0 * curv);
-            time_s = t.clamp(a.t, b.t);
-        }
-    }
-    Peak {
-        time_s,
+    let sample = Peak {
+        time_s: m.t,
         sample_time_s: m.t,
         value: m.y,
+    };
+    let left: Vec<Sample> = c.left.iter().flatten().copied().collect();
+    let right: Vec<Sample> = c.right.iter().flatten().copied().collect();
+    if left.is_empty() || right.is_empty() {
+        return sample;
+    }
+    let pts: Vec<Sample> = left.iter().chain([&m]).chain(&right).copied().collect();
+    // Normal equations of y = a + b u + c u^2, u = t - t_max (well conditioned).
+    let mut n = nalgebra::Matrix3::<f64>::zeros();
+    let mut r = nalgebra::Vector3::<f64>::zeros();
+    for p in &pts {
+        let u = p.t - m.t;
+        let phi = nalgebra::Vector3::new(1.0, u, u * u);
+        n += phi * phi.transpose();
+        r += phi * p.y;
+    }
+    match n.lu().solve(&r) {
+        Some(k) if k[2] < 0.0 => {
+            let (lo, hi) = (pts[0].t, pts[pts.len() - 1].t);
+            Peak {
+                time_s: (m.t - k[1] / (2.0 * k[2])).clamp(lo, hi),
+                ..sample
+            }
+        }
+        _ => sample,
     }
 }
 
