@@ -203,9 +203,9 @@ fn noise_free_periodic_sequence_revisits_rest() {
 }
 
 /// The frequency criterion on the simulator: 5 % period/depth jitter
-/// and boundary noise, 5 cycles -> within 2 % of the simulated truth.
-/// Fast breathing (1 Hz at 8 fps, 8 frames per cycle) keeps it to 41 frames;
-/// still ~1 min on 2 shared cores, hence ignored
+/// and boundary noise, 4 cycles -> within 2 % of the simulated truth.
+/// Faster breathing than the paper's (0.5 Hz at 8 fps, 16 frames per cycle)
+/// keeps it to 65 frames; still ~2 min on 2 shared cores, hence ignored
 /// (`cargo test --release --test stream_pipeline -- --ignored`).
 #[test]
 #[ignore]
@@ -213,9 +213,9 @@ fn simulated_frequency_with_jitter_and_noise_within_two_percent() {
     use organflow::simulate::{SimConfig, Simulator};
     let sim = Simulator::new(SimConfig {
         shape: "bladder".into(),
-        cycles: 5,
+        cycles: 4,
         fps: 8.0,
-        breath_hz: 1.0,
+        breath_hz: 0.5,
         jitter: 0.05,
         noise: 0.05,
         spacing: [2.0; 3],
@@ -224,8 +224,7 @@ fn simulated_frequency_with_jitter_and_noise_within_two_percent() {
     })
     .unwrap();
     let truth = sim.truth().true_hz;
-    let mut cfg = config(8.0);
-    cfg.analysis.peaks.min_spacing_s = 0.5;
+    let cfg = config(8.0);
     let dir = tempfile::tempdir().unwrap();
     let frames = (0..sim.n_frames())
         .map(|i| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(sim.frame(i).unwrap())));
