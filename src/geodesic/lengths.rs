@@ -36,6 +36,32 @@ pub fn normals(
         .collect()
 }
 
+/// Domain nodes and their N in order of increasing h (contiguous, so that
+/// the upwind passes read them sequentially).
+pub struct Sorted {
+    /// Flat node indices.
+    pub nodes: Vec<u32>,
+    /// N at each (f32: a direction needs no more).
+    pub normals: Vec<[f32; 3]>,
+}
+
+impl Sorted {
+    /// Sorts `domain` (with its `normals`) by h.
+    pub fn new(h: &[f64], domain: &[u32], normals: &[[f64; 3]]) -> Sorted {
+        let order = order_by_h(h, domain);
+        Sorted {
+            nodes: order.iter().map(|&pos| domain[pos as usize]).collect(),
+            normals: order
+                .iter()
+                .map(|&pos| {
+                    let n = normals[pos as usize];
+                    [n[0] as f32, n[1] as f32, n[2] as f32]
+                })
+                .collect(),
+        }
+    }
+}
+
 /// Positions in `domain` ordered by increasing h: counting sort on h
 /// quantised into as many buckets as nodes (O(n)), then each bucket (about
 /// one node on average) sorted exactly.
@@ -60,8 +86,8 @@ pub fn order_by_h(h: &[f64], domain: &[u32]) -> Vec<u32> {
     }
     // start[b] is now the end of bucket b.
     let mut begin = 0usize;
-    for b in 0..n {
-        let end = start[b] as usize;
+    for &end in &start[..n] {
+        let end = end as usize;
         if end - begin > 1 {
             order[begin..end].sort_unstable_by(|&x, &y| {
                 h[domain[x as usize] as usize].total_cmp(&h[domain[y as usize] as usize])
@@ -82,14 +108,13 @@ pub fn order_by_h(h: &[f64], domain: &[u32]) -> Vec<u32> {
 /// of h), a term whose neighbour comes later is dropped, which keeps the pass
 /// causal and exact (and if all terms drop, the node takes its earliest
 /// neighbour's value plus the step). Returns the number of dropped terms.
+#[allow(clippy::too_many_arguments)]
 pub fn upwind_pass(
     l: &mut [f64],
     h: &[f64],
     dims: [usize; 3],
     spacing: [f64; 3],
-    domain: &[u32],
-    normals: &[[f64; 3]],
-    order: impl Iterator<Item = u32>,
+    sorted: &Sorted,
     side: f64,
 ) -> usize {
     let st = [dims[1] * dims[2], dims[2], 1];
@@ -98,17 +123,19 @@ pub fn upwind_pass(
     // "Earlier" = lower h for L0 (side +1), higher h for L1.
     let earlier = |q: usize, p: usize| side * (h[p] - h[q]) > 0.0;
     let mut dropped = 0;
-    for pos in order {
-        let pos = pos as usize;
-        let p = domain[pos] as usize;
-        let n = normals[pos];
+    let n_nodes = sorted.nodes.len();
+    for t in 0..n_nodes {
+        // L0 in increasing h, L1 in decreasing h.
+        let t = if side > 0.0 { t } else { n_nodes - 1 - t };
+        let p = sorted.nodes[t] as usize;
+        let n = sorted.normals[t];
         let (mut num, mut den) = (1.0, 0.0);
         for a in 0..3 {
-            let c = n[a].abs() * inv_s[a];
+            let c = n[a].abs() as f64 * inv_s[a];
             if c == 0.0 {
                 continue;
             }
-            let q = if n[a] * side > 0.0 {
+            let q = if n[a] as f64 * side > 0.0 {
                 p + st[a]
             } else {
                 p - st[a]

@@ -384,30 +384,12 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let order = lengths::order_by_h(h, &self.domain);
+        let sorted = lengths::Sorted::new(h, &self.domain, &normals);
         let mut l0 = vec![0.0; n];
         let mut l1 = vec![0.0; n];
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
-        st.upwind_dropped += lengths::upwind_pass(
-            &mut l0,
-            h,
-            dims,
-            spacing,
-            &self.domain,
-            &normals,
-            order.iter().copied(),
-            1.0,
-        );
-        st.upwind_dropped += lengths::upwind_pass(
-            &mut l1,
-            h,
-            dims,
-            spacing,
-            &self.domain,
-            &normals,
-            order.iter().rev().copied(),
-            -1.0,
-        );
+        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, &sorted, 1.0);
+        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, &sorted, -1.0);
         st.ms.lengths = ms(t);
 
         let t = Instant::now();

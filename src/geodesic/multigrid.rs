@@ -22,15 +22,16 @@ struct Level {
     /// Flat-index strides along i, j, k (C order).
     strides: [usize; 3],
     /// Stencil weights 1 / spacing_a^2 on this level.
-    w: [f64; 3],
-    inv_diag: f64,
-    diag: f64,
-    /// Unknown (h on level 0, the error correction below).
-    u: Vec<f64>,
-    /// Right-hand side (unused on level 0, where it is 0).
-    f: Vec<f64>,
+    w: [f32; 3],
+    inv_diag: f32,
+    diag: f32,
+    /// The preconditioner's correction (f32 halves the memory traffic; a
+    /// preconditioner needs no more precision, CG itself runs in f64).
+    u: Vec<f32>,
+    /// Right-hand side.
+    f: Vec<f32>,
     /// Residual (0 outside the domain).
-    r: Vec<f64>,
+    r: Vec<f32>,
     /// Domain nodes by colour (i + j + k even / odd).
     colour: [Vec<u32>; 2],
     /// Their (i, j, k), for the prolongation.
@@ -41,9 +42,9 @@ impl Level {
     fn new(dims: [usize; 3], spacing: [f64; 3]) -> Level {
         let n = dims[0] * dims[1] * dims[2];
         let w = [
-            1.0 / (spacing[0] * spacing[0]),
-            1.0 / (spacing[1] * spacing[1]),
-            1.0 / (spacing[2] * spacing[2]),
+            (1.0 / (spacing[0] * spacing[0])) as f32,
+            (1.0 / (spacing[1] * spacing[1])) as f32,
+            (1.0 / (spacing[2] * spacing[2])) as f32,
         ];
         let diag = 2.0 * (w[0] + w[1] + w[2]);
         Level {
@@ -61,11 +62,20 @@ impl Level {
     }
 
     #[inline(always)]
-    fn neighbour_sum(&self, u: &[f64], p: usize) -> f64 {
+    fn neighbour_sum(&self, u: &[f32], p: usize) -> f32 {
         let [si, sj, sk] = self.strides;
         self.w[0] * (u[p - si] + u[p + si])
             + self.w[1] * (u[p - sj] + u[p + sj])
             + self.w[2] * (u[p - sk] + u[p + sk])
+    }
+
+    /// The same stencil sum on an f64 field (the CG vectors).
+    #[inline(always)]
+    fn neighbour_sum64(&self, u: &[f64], p: usize) -> f64 {
+        let [si, sj, sk] = self.strides;
+        self.w[0] as f64 * (u[p - si] + u[p + si])
+            + self.w[1] as f64 * (u[p - sj] + u[p + sj])
+            + self.w[2] as f64 * (u[p - sk] + u[p + sk])
     }
 
     /// Red-black Gauss-Seidel sweeps on A u = f; `reverse` visits black
@@ -204,7 +214,7 @@ impl Multigrid {
             for i in 1..cx - 1 {
                 for j in 1..cy - 1 {
                     for k in 1..cz - 1 {
-                        let fp = ((i * fs[0] + j * fs[1] + k) << l) as usize;
+                        let fp = (i * fs[0] + j * fs[1] + k) << l;
                         if kind[fp] == DOMAIN {
                             let col = (i + j + k) & 1;
                             c.colour[col].push((i * c.strides[0] + j * c.strides[1] + k) as u32);
@@ -219,14 +229,10 @@ impl Multigrid {
         }
         let fine = &mut self.levels[0];
         // Off the domain every work array must be 0 (stencils read them).
-        for v in [
-            &mut fine.u,
-            &mut fine.f,
-            &mut fine.r,
-            &mut self.res,
-            &mut self.dir,
-            &mut self.adir,
-        ] {
+        for v in [&mut fine.u, &mut fine.f, &mut fine.r] {
+            v.iter_mut().for_each(|x| *x = 0.0);
+        }
+        for v in [&mut self.res, &mut self.dir, &mut self.adir] {
             v.iter_mut().for_each(|x| *x = 0.0);
         }
         // Boundary values; b = the residual of h = 0 on the domain.
@@ -245,10 +251,10 @@ impl Multigrid {
                 let mut b = 0.0;
                 for (a, s) in [si, sj, sk].into_iter().enumerate() {
                     if kind[p - s] == INNER {
-                        b += fine.w[a];
+                        b += fine.w[a] as f64;
                     }
                     if kind[p + s] == INNER {
-                        b += fine.w[a];
+                        b += fine.w[a] as f64;
                     }
                 }
                 b2 += b * b;
@@ -295,7 +301,7 @@ impl Multigrid {
         for c in 0..2 {
             for &p in &fine.colour[c] {
                 let p = p as usize;
-                let r = fine.neighbour_sum(&self.h, p) - fine.diag * self.h[p];
+                let r = fine.neighbour_sum64(&self.h, p) - fine.diag as f64 * self.h[p];
                 self.res[p] = r;
                 ss += r * r;
             }
@@ -309,7 +315,7 @@ impl Multigrid {
         for c in 0..2 {
             for &p in &fine.colour[c] {
                 let p = p as usize;
-                fine.f[p] = self.res[p];
+                fine.f[p] = self.res[p] as f32;
                 fine.u[p] = 0.0;
             }
         }
@@ -332,12 +338,12 @@ impl Multigrid {
             };
         }
         self.precondition();
-        let mut rz = self.fine_sum(|p| self.res[p] * self.levels[0].u[p]);
+        let mut rz = self.fine_sum(|p| self.res[p] * self.levels[0].u[p] as f64);
         {
             let z = &self.levels[0].u;
             for c in 0..2 {
                 for &p in &self.levels[0].colour[c] {
-                    self.dir[p as usize] = z[p as usize];
+                    self.dir[p as usize] = z[p as usize] as f64;
                 }
             }
         }
@@ -349,12 +355,13 @@ impl Multigrid {
             for c in 0..2 {
                 for &p in &fine.colour[c] {
                     let p = p as usize;
-                    let q = fine.diag * self.dir[p] - fine.neighbour_sum(&self.dir, p);
+                    let q = fine.diag as f64 * self.dir[p] - fine.neighbour_sum64(&self.dir, p);
                     self.adir[p] = q;
                     pq += self.dir[p] * q;
                 }
             }
-            if !(pq > 0.0) {
+            // A non-positive (or NaN) curvature p.Ap: nothing left to reduce.
+            if pq.is_nan() || pq <= 0.0 {
                 break;
             }
             let alpha = rz / pq;
@@ -371,14 +378,14 @@ impl Multigrid {
                 break;
             }
             self.precondition();
-            let rz_new = self.fine_sum(|p| self.res[p] * self.levels[0].u[p]);
+            let rz_new = self.fine_sum(|p| self.res[p] * self.levels[0].u[p] as f64);
             let beta = rz_new / rz;
             rz = rz_new;
             let fine = &self.levels[0];
             for c in 0..2 {
                 for &p in &fine.colour[c] {
                     let p = p as usize;
-                    self.dir[p] = fine.u[p] + beta * self.dir[p];
+                    self.dir[p] = fine.u[p] as f64 + beta * self.dir[p];
                 }
             }
         }
@@ -438,8 +445,8 @@ impl Multigrid {
             for (&p, &[i, j, k]) in f.colour[col].iter().zip(&f.coords[col]) {
                 let p = p as usize;
                 let (i, j, k) = (i as usize, j as usize, k as usize);
-                let axis = |x: usize| -> ([usize; 2], [f64; 2], usize) {
-                    if x % 2 == 0 {
+                let axis = |x: usize| -> ([usize; 2], [f32; 2], usize) {
+                    if x.is_multiple_of(2) {
                         ([x / 2, x / 2], [1.0, 0.0], 1)
                     } else {
                         ([x / 2, x / 2 + 1], [0.5, 0.5], 2)

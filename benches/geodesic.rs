@@ -1,0 +1,120 @@
+//! Geodesic feature speed (issue #2): a bladder-like mask of about 110 mL at
+//! 1 mm, cold (fresh solver) and warm-started from a neighbouring frame
+//! (targets <= 80 ms and <= 25 ms single-threaded), and the per-step times of
+//! /work/shared/data/sphere_example.nii.gz when that file exists.
+//!
+//! `cargo bench --bench geodesic -- --warm-up-time 1 --measurement-time 3`
+
+use criterion::{criterion_group, Criterion};
+use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver};
+use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::volume::{clean_mask, read_image, Mask, MaskConfig};
+use organflow::Vec3;
+use std::path::Path;
+use std::time::Instant;
+
+/// Two neighbouring frames on one image grid: the rest bladder and the same
+/// shape stretched by 1 % / squeezed by 0.5 % and moved 0.4 mm (about one
+/// frame of breathing at 8 volumes/s).
+fn frames() -> (Mask, Mask) {
+    let grid = grid_around(&Shape::Bladder, Vec3::zeros(), [1.0; 3], 5.0);
+    let a = rasterize(&grid, |p| Shape::Bladder.contains(p));
+    let b = rasterize(&grid, |p| {
+        Shape::Bladder.contains(Vec3::new(p.x / 1.01, p.y / 0.995, (p.z - 0.4) / 0.995))
+    });
+    (a, b)
+}
+
+fn bench_bladder(c: &mut Criterion) {
+    let (a, b) = frames();
+    eprintln!(
+        "bladder mask: {:?} voxels, {:.1} mL",
+        a.grid.dims,
+        a.volume_ml()
+    );
+    let cfg = GeodesicConfig::default();
+    let mut g = c.benchmark_group("geodesic");
+    g.sample_size(10);
+    g.bench_function("bladder_cold", |bch| {
+        bch.iter(|| compute_feature(&a, &cfg).expect("solve"))
+    });
+    let mut solver = GeodesicSolver::new(cfg.clone());
+    solver.solve(&a).expect("solve");
+    let mut flip = false;
+    g.bench_function("bladder_warm", |bch| {
+        bch.iter(|| {
+            flip = !flip;
+            let f = solver.solve(if flip { &b } else { &a }).expect("solve");
+            assert!(f.stats.warm_started);
+            f
+        })
+    });
+    g.finish();
+    let f = compute_feature(&a, &cfg).expect("solve");
+    eprintln!("bladder cold: {:?}", f.stats);
+    let f = solver.solve(&b).expect("solve");
+    eprintln!("bladder warm: {:?}", f.stats);
+}
+
+/// Per-step times of the large example (median of 3 runs), printed.
+fn sphere_example() {
+    let path = Path::new("/work/shared/data/sphere_example.nii.gz");
+    if !path.exists() {
+        eprintln!("{} absent: skipped", path.display());
+        return;
+    }
+    let mut rows = Vec::new();
+    for _ in 0..3 {
+        let t = Instant::now();
+        let image = read_image(path).expect("read");
+        let read = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let mask = clean_mask(&image, &MaskConfig::default()).expect("clean");
+        let cleanup = t.elapsed().as_secs_f64() * 1e3;
+        let f = compute_feature(&mask, &GeodesicConfig::default()).expect("solve");
+        let pts: Vec<Vec3> = organflow::cli::feature::boundary_voxel_centres(&mask);
+        let t = Instant::now();
+        f.sample(&pts).expect("sample");
+        let sampling = t.elapsed().as_secs_f64() * 1e3;
+        let s = f.stats;
+        rows.push([
+            read,
+            cleanup,
+            s.ms.erosion,
+            s.ms.pca,
+            s.ms.setup,
+            s.ms.laplace,
+            s.ms.normals,
+            s.ms.lengths,
+            s.ms.output,
+            sampling,
+            read + cleanup + s.ms.total + sampling,
+        ]);
+        eprintln!(
+            "sphere_example: image {:?}, grid {:?}, {} domain voxels, {} cycles, residual {:.2e}, {} points",
+            image.volume.grid.dims,
+            f.grid.dims,
+            s.domain_voxels,
+            s.cycles,
+            s.residual,
+            pts.len()
+        );
+    }
+    let names = [
+        "read", "cleanup", "erosion", "pca", "setup", "laplace", "normals", "L0/L1", "output",
+        "sampling", "total",
+    ];
+    for (i, n) in names.iter().enumerate() {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[i]).collect();
+        v.sort_by(f64::total_cmp);
+        eprintln!("sphere_example {n:>9}: {:8.1} ms (median of 3)", v[1]);
+    }
+}
+
+criterion_group!(benches, bench_bladder);
+
+fn main() {
+    benches();
+    sphere_example();
+    Criterion::default().configure_from_args().final_summary();
+}
