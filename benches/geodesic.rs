@@ -72,7 +72,7 @@ fn sphere_example() {
         let mask = clean_mask(&image, &MaskConfig::default()).expect("clean");
         let cleanup = t.elapsed().as_secs_f64() * 1e3;
         let f = compute_feature(&mask, &GeodesicConfig::default()).expect("solve");
-        let pts: Vec<Vec3> = organflow::cli::feature::boundary_voxel_centres(&mask);
+        let pts: Vec<Vec3> = organflow::mesh::marching_cubes(&mask).positions;
         let t = Instant::now();
         f.sample(&pts).expect("sample");
         let sampling = t.elapsed().as_secs_f64() * 1e3;
