@@ -22,7 +22,8 @@ fn ellipsoid_feature(
 ) -> Vec<f64> {
     let shape = Shape::Ellipsoid { semi_axes: ax };
     let ball = Shape::Ball { radius: ax[0] };
-    let grid = grid_around(&ball, centre, spacing, 4.0);
+    // The grid does not move with the shape: a moved shape is voxelised anew.
+    let grid = grid_around(&ball, Vec3::zeros(), spacing, 5.0);
     let inv = rot.inverse();
     let m = rasterize(&grid, |p| shape.contains(inv * (p - centre)));
     let f = compute_feature(&m, &GeodesicConfig::default()).unwrap();
@@ -49,12 +50,14 @@ fn translation_rotation_and_scale_invariance() {
         &pts,
     );
     let r = pearson(&base, &shifted);
+    eprintln!("translation: Pearson {r:.4}");
     assert!(r >= 0.98, "translation: Pearson {r}");
 
     let axis = Unit::new_normalize(Vec3::new(1.0, 1.0, 1.0));
     let rot = Rotation3::from_axis_angle(&axis, 30f64.to_radians());
     let rotated = ellipsoid_feature(AX, Vec3::new(0.2, 0.1, -0.3), rot, [1.0; 3], &pts);
     let r = pearson(&base, &rotated);
+    eprintln!("rotation: Pearson {r:.4}");
     assert!(r >= 0.98, "rotation: Pearson {r}");
 
     // x1.5: the feature R / G is a ratio of lengths, so it is unchanged.
@@ -68,6 +71,7 @@ fn translation_rotation_and_scale_invariance() {
         &scaled_pts,
     );
     let r = pearson(&base, &scaled);
+    eprintln!("scale: Pearson {r:.4}");
     assert!(r >= 0.98, "scale: Pearson {r}");
     // Values too (not only the pattern): mean within 3 % (voxelisation at two sizes).
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
@@ -90,5 +94,6 @@ fn anisotropic_spacing_matches_isotropic() {
         &pts,
     );
     let r = pearson(&iso, &aniso);
+    eprintln!("anisotropy: Pearson {r:.4}");
     assert!(r >= 0.97, "anisotropy: Pearson {r}");
 }

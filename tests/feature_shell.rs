@@ -86,18 +86,22 @@ fn shell_lengths_and_harmonic_function() {
     assert_eq!(f.radius_mm, R_OUT);
     let pts: Vec<Vec3> = fib_dirs(300).iter().map(|d| c + d * R_BALL).collect();
     let s = f.sample(&pts).unwrap();
+    let mut worst_l0: f64 = 0.0;
     // L0 = R - |x - c| (radial trajectories): within 0.5 voxel, the bound
     // (the outer boundary is a voxel staircase).
     for (p, v) in pts.iter().zip(&s) {
         let want = R_OUT - (p - c).norm();
+        worst_l0 = worst_l0.max((v.l0 - want).abs());
         assert!((v.l0 - want).abs() < 0.5, "L0 {} vs {want} at {p:?}", v.l0);
         // L0 >> L1 at the surface, as the paper states.
         assert!(v.l0 > 5.0 * v.l1, "L0 {} L1 {}", v.l0, v.l1);
     }
+    eprintln!("max |L0 - (R - |x - c|)| = {worst_l0:.3} mm");
     // G constant over the surface: coefficient of variation < 2 %.
     let g: Vec<f64> = s.iter().map(|v| v.g).collect();
     let mean = g.iter().sum::<f64>() / g.len() as f64;
     let sd = (g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / g.len() as f64).sqrt();
+    eprintln!("G mean {mean:.3} cv {:.4}", sd / mean);
     assert!(sd / mean < 0.02, "G cv {}", sd / mean);
     // G = R - r_e in the continuum (r_e = r - 1 after one erosion step); the
     // staircase boundaries allow one voxel.

@@ -53,6 +53,10 @@ fn warm_start_gives_the_same_feature_in_fewer_cycles() {
         .map(|(w, c)| ((w - c) / c).abs())
         .fold(0.0, f64::max);
     // Both are converged to the default tolerance: <= 1e-4 relative (issue #2).
+    eprintln!(
+        "warm {} cycles (initial residual {:.1e}), cold {} cycles; max rel diff {worst:.1e}",
+        warm.stats.cycles, warm.stats.initial_residual, cold.stats.cycles
+    );
     assert!(worst <= 1e-4, "warm vs cold feature differ by {worst}");
 }
 
