@@ -7,7 +7,7 @@
 mod lengths;
 mod multigrid;
 
-use crate::volume::{erode, median_centre, pca_poles, Grid, Mask, VolumeError};
+use crate::volume::{crop_to_content, erode, median_centre, pca_poles, Grid, Mask, VolumeError};
 use crate::Vec3;
 use multigrid::{Multigrid, DOMAIN, INNER, OUTSIDE};
 use nalgebra::{Matrix3, Matrix4};
@@ -243,6 +243,9 @@ impl GeodesicSolver {
         }
         let mut st = SolveStats::default();
         let t = Instant::now();
+        // Only the organ's box matters (the solver grid is built around the sphere).
+        let cropped = crop_to_content(mask);
+        let mask = &cropped;
         let eroded = erode(mask, cfg.erosion_steps);
         let eroded_count = eroded.count();
         if mask.count() == 0 {

@@ -46,17 +46,18 @@ pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> 
 fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
     let vol = &image.volume;
     let dims = vol.grid.dims;
-    let mut bad = 0usize;
-    let mut first = [0usize; 3];
-    for ((i, j, k), &v) in vol.data.indexed_iter() {
-        if !v.is_finite() {
-            if bad == 0 {
-                first = [i, j, k];
-            }
-            bad += 1;
-        }
-    }
+    // Count in memory order (fast); locate the first bad voxel only if any.
+    let bad = match vol.data.as_slice_memory_order() {
+        Some(sl) => sl.iter().filter(|v| !v.is_finite()).count(),
+        None => vol.data.iter().filter(|v| !v.is_finite()).count(),
+    };
     if bad > 0 {
+        let first = vol
+            .data
+            .indexed_iter()
+            .find(|(_, v)| !v.is_finite())
+            .map(|((i, j, k), _)| [i, j, k])
+            .unwrap_or_default();
         return Err(VolumeError::NonFinite {
             source_name: name.to_string(),
             count: bad,
@@ -64,19 +65,22 @@ fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, Volu
         });
     }
     let float = image.voxel_type.is_float();
-    // Logical (C) order: flat index = (i * ny + j) * nz + k.
-    let mut m: Vec<u8> = vol
-        .data
-        .iter()
-        .map(|&v| {
-            let on = match cfg.label {
-                Some(l) => v.round() == l as f64 && (v - v.round()).abs() < 1e-6,
-                None if float => v > 0.5,
-                None => v != 0.0,
-            };
-            on as u8
-        })
-        .collect();
+    let on = |v: f64| -> u8 {
+        let on = match cfg.label {
+            Some(l) => v.round() == l as f64 && (v - v.round()).abs() < 1e-6,
+            None if float => v > 0.5,
+            None => v != 0.0,
+        };
+        on as u8
+    };
+    // Threshold in memory order (NIfTI data are x-fastest), then reorder the
+    // u8 result to C order: flat index = (i * ny + j) * nz + k.
+    let bits = vol.data.map(|&v| on(v));
+    let mut m: Vec<u8> = if bits.is_standard_layout() {
+        bits.into_raw_vec_and_offset().0
+    } else {
+        bits.as_standard_layout().iter().copied().collect()
+    };
     if !m.contains(&1) {
         return Err(VolumeError::EmptyMask(name.to_string()));
     }
@@ -268,6 +272,27 @@ fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
             *v = 1;
         }
     }
+}
+
+/// The mask cut to the bounding box of its set voxels grown by one voxel
+/// (clipped to the image), with the grid origin moved accordingly: the same
+/// voxels on the same lattice, so erosion, PCA and the median are unchanged
+/// while costing the box instead of the image. An empty mask is returned as is.
+pub fn crop_to_content(mask: &Mask) -> Mask {
+    let dims = mask.grid.dims;
+    let m: Vec<u8> = mask.data.iter().map(|&v| (v != 0) as u8).collect();
+    if !m.contains(&1) {
+        return mask.clone();
+    }
+    let (lo, hi) = bounding_box(&m, dims);
+    let sub = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let mut grid = mask.grid.clone();
+    let o = grid.to_world(crate::Vec3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64));
+    for a in 0..3 {
+        grid.affine[(a, 3)] = o[a];
+    }
+    grid.dims = sub;
+    from_flat(grid, copy_box(&m, dims, lo, sub))
 }
 
 /// Erodes the mask `steps` times with the 6-connected cross: a voxel stays
