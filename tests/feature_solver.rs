@@ -159,3 +159,51 @@ fn bad_inputs_are_errors_with_messages() {
     assert!(e.contains("not a finite position"), "{e}");
     assert!(f.implicit_curvature(&[Vec3::new(500.0, 0.0, 0.0)]).is_err());
 }
+
+#[test]
+fn oblique_anisotropic_affine_is_honoured() {
+    // A ball on a grid rotated 30 degrees about (1, 2, 3) with 0.9 x 1.1 x 1.6 mm
+    // voxels: the solver works on that lattice, and L0 = R - |x - c| still holds
+    // within one coarse voxel (1.6 mm: the staircase along the coarse axis).
+    let rot = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(Vec3::new(1.0, 2.0, 3.0)),
+        30f64.to_radians(),
+    );
+    let sp = [0.9, 1.1, 1.6];
+    let mut affine = nalgebra::Matrix4::identity();
+    for i in 0..3 {
+        for j in 0..3 {
+            affine[(i, j)] = rot[(i, j)] * sp[j];
+        }
+    }
+    let dims = [44, 36, 26];
+    let centre_index = Vec3::new(21.5, 17.5, 12.5);
+    let origin = -(rot
+        * Vec3::new(
+            centre_index.x * sp[0],
+            centre_index.y * sp[1],
+            centre_index.z * sp[2],
+        ));
+    for a in 0..3 {
+        affine[(a, 3)] = origin[a] + 0.3;
+    }
+    let g = Grid { dims, affine };
+    let c = Vec3::new(0.3, 0.3, 0.3);
+    let m = rasterize(&g, |p| (p - c).norm() <= 15.0);
+    let cfg = GeodesicConfig {
+        radius_mm: Some(30.0),
+        centre_mm: Some([c.x, c.y, c.z]),
+        ..Default::default()
+    };
+    let f = compute_feature(&m, &cfg).unwrap();
+    assert!(
+        (f.grid.affine.fixed_view::<3, 3>(0, 0) - g.affine.fixed_view::<3, 3>(0, 0))
+            .abs()
+            .max()
+            < 1e-12
+    );
+    let pts: Vec<Vec3> = fib_dirs(200).iter().map(|d| c + d * 15.0).collect();
+    for (p, s) in pts.iter().zip(f.sample(&pts).unwrap()) {
+        assert!((s.l0 - 15.0).abs() < 1.6, "L0 {} at {p:?}", s.l0);
+    }
+}
