@@ -91,11 +91,13 @@ pub fn pca_poles(mask: &Mask) -> Result<Poles, VolumeError> {
     }
     let median = median_of(&pts);
     let sp = g.spacing();
-    let step = 0.1 * sp[0].min(sp[1]).min(sp[2]);
     let diag: f64 = (0..3)
         .map(|a| (g.dims[a] as f64 * sp[a]).powi(2))
         .sum::<f64>()
         .sqrt();
+    // A tenth of a voxel, but at most 1e5 steps over the image diagonal
+    // (extreme spacing ratios must not make this walk endless).
+    let step = (0.1 * sp[0].min(sp[1]).min(sp[2])).max(diag * 1e-5);
     let inv = g
         .affine
         .try_inverse()
