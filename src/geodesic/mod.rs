@@ -7,7 +7,7 @@
 mod lengths;
 mod multigrid;
 
-use crate::volume::{erode, median_centre, pca_poles, Grid, Mask, VolumeError};
+use crate::volume::{crop_to_content, erode, median_centre, pca_poles, Grid, Mask, VolumeError};
 use crate::Vec3;
 use multigrid::{Multigrid, DOMAIN, INNER, OUTSIDE};
 use nalgebra::{Matrix3, Matrix4};
@@ -243,6 +243,9 @@ impl GeodesicSolver {
         }
         let mut st = SolveStats::default();
         let t = Instant::now();
+        // Only the organ's box matters (the solver grid is built around the sphere).
+        let cropped = crop_to_content(mask);
+        let mask = &cropped;
         let eroded = erode(mask, cfg.erosion_steps);
         let eroded_count = eroded.count();
         if mask.count() == 0 {
@@ -384,30 +387,12 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let order = lengths::order_by_h(h, &self.domain);
+        let sorted = lengths::Sorted::new(h, &self.domain, &normals);
         let mut l0 = vec![0.0; n];
         let mut l1 = vec![0.0; n];
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
-        st.upwind_dropped += lengths::upwind_pass(
-            &mut l0,
-            h,
-            dims,
-            spacing,
-            &self.domain,
-            &normals,
-            order.iter().copied(),
-            1.0,
-        );
-        st.upwind_dropped += lengths::upwind_pass(
-            &mut l1,
-            h,
-            dims,
-            spacing,
-            &self.domain,
-            &normals,
-            order.iter().rev().copied(),
-            -1.0,
-        );
+        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, &sorted, 1.0);
+        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, &sorted, -1.0);
         st.ms.lengths = ms(t);
 
         let t = Instant::now();
