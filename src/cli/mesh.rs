@@ -1,10 +1,97 @@
-//! `organflow mesh` (issue #3).
+//! `organflow mesh` (issue #3): the pure quad surface mesh of one mask.
+
+use crate::mesh::{
+    marching_cubes, quad_remesh_surface, write_mesh, MeshReport, RemeshConfig, SurfaceDistance,
+};
+use crate::volume::{read_mask, MaskConfig};
+use anyhow::{bail, Context};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Arguments of `organflow mesh`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Organ mask (NIfTI-1 `.nii` or `.nii.gz`; binary, labelled or
+    /// probabilistic: thresholded, largest component kept, holes filled).
+    pub mask: PathBuf,
+    /// Target vertex count N (the result is within +-10 %).
+    #[arg(long, default_value_t = 350)]
+    pub vertices: usize,
+    /// Output mesh: `.vtk` (legacy POLYDATA), `.obj` or `.ply` (binary little-endian).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Write the quality report (JSON) here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Write VTK as ASCII instead of binary.
+    #[arg(long)]
+    pub ascii: bool,
+}
 
 /// Runs `organflow mesh`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("organflow mesh is not built yet (issue #3)")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    // Fail on unusable outputs before the work.
+    match args
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .as_deref()
+    {
+        Some("vtk" | "obj" | "ply") => {}
+        _ => bail!(
+            "--out {}: unknown mesh format (use .vtk, .obj or .ply)",
+            args.out.display()
+        ),
+    }
+    check_writable(&args.out)?;
+    if let Some(r) = &args.report {
+        check_writable(r)?;
+    }
+    let mask = read_mask(&args.mask, &MaskConfig::default())?;
+    let cfg = RemeshConfig {
+        vertices: args.vertices,
+        ..RemeshConfig::default()
+    };
+    let t = Instant::now();
+    let dense = marching_cubes(&mask);
+    let quad = quad_remesh_surface(&mask, &dense, &cfg)
+        .with_context(|| format!("{}: cannot quad mesh", args.mask.display()))?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    write_mesh(&args.out, &quad, &[], !args.ascii)?;
+    let report = MeshReport::measure(&quad, &SurfaceDistance::new(&dense), ms);
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(r) = &args.report {
+        std::fs::write(r, format!("{json}\n"))
+            .with_context(|| format!("cannot write the report {}", r.display()))?;
+    }
+    eprintln!(
+        "{}: {} vertices, {} quads, valence4 {:.3}, edge_cv {:.3}, {:.0} ms -> {}",
+        args.mask.display(),
+        report.vertices,
+        report.faces,
+        report.valence4,
+        report.edge_cv,
+        report.ms,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Errors clearly when `path` cannot be created (missing directory, a
+/// directory itself, no permission); leaves an existing file untouched.
+fn check_writable(path: &Path) -> anyhow::Result<()> {
+    if path.is_dir() {
+        bail!("{} is a directory, not a file", path.display());
+    }
+    let existed = path.exists();
+    std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    if !existed {
+        std::fs::remove_file(path).ok();
+    }
+    Ok(())
 }

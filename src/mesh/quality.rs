@@ -126,3 +126,34 @@ pub fn components(mesh: &TriMesh) -> usize {
         .filter(|&v| used[v as usize] && find(&mut parent, v) == v)
         .count()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::cube_sphere;
+    use crate::Vec3;
+
+    #[test]
+    fn report_of_a_cube_sphere_on_its_own_surface() {
+        // 6 n^2 + 2 vertices, 8 of valence 3; vertices lie on their own
+        // triangulation, so the distances are zero.
+        let m = cube_sphere(6, 20.0, Vec3::new(1.0, 2.0, 3.0));
+        let sd = SurfaceDistance::new(&m.triangulate());
+        let r = MeshReport::measure(&m, &sd, 1.5);
+        assert_eq!(r.vertices, 218);
+        assert_eq!(r.faces, 216);
+        assert!(r.pure_quad);
+        assert!((r.valence4 - (1.0 - 8.0 / 218.0)).abs() < 1e-12);
+        assert_eq!((r.euler, r.genus), (2, 0));
+        assert!(r.max_dist_mm < 1e-12 && r.mean_dist_mm < 1e-12);
+        // Equal-angle cube sphere: edges vary by cos of the angle from the
+        // face centre line, a few percent, not zero.
+        assert!(r.edge_cv > 0.01 && r.edge_cv < 0.15, "{}", r.edge_cv);
+        assert_eq!(r.ms, 1.5);
+        // Scaling the mesh scales the edges but not their coefficient of variation.
+        let big = m
+            .with_positions(m.positions.iter().map(|p| 3.0 * p).collect())
+            .unwrap();
+        assert!((edge_cv(&big) - r.edge_cv).abs() < 1e-12);
+    }
+}
