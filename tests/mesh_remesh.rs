@@ -72,6 +72,27 @@ fn concave_anisotropic_and_border_touching_masks_meet_the_targets() {
         amplitude: -0.3,
         width_rad: 0.5,
     };
+    // Banana/kidney-like: a ball of radius 14 swept along a 90-degree arc of
+    // radius 25 (bent, concave on the inner side).
+    let banana = |p: Vec3| {
+        let ang = p.y.atan2(p.x);
+        let q = (p.x * p.x + p.y * p.y).sqrt() - 25.0;
+        let cap = |a: f64| (p - Vec3::new(25.0 * a.cos(), 25.0 * a.sin(), 0.0)).norm() <= 14.0;
+        (ang.abs() <= std::f64::consts::FRAC_PI_4 && q * q + p.z * p.z <= 196.0)
+            || cap(std::f64::consts::FRAC_PI_4)
+            || cap(-std::f64::consts::FRAC_PI_4)
+    };
+    let grid = Grid::axis_aligned([50, 76, 36], [1.0; 3], Vec3::new(-3.5, -37.5, -17.5));
+    // Bent organs are meshed validly (closed, pure quad, no fold, on the
+    // surface) but their edge CV depends on the shape (0.09-0.16 for this
+    // one depending on the voxel grid offset): checked loosely, see README.
+    let mask = organflow::simulate::shapes::rasterize(&grid, banana);
+    let dense = marching_cubes(&mask);
+    let q = quad_remesh_surface(&mask, &dense, &RemeshConfig::default()).expect("banana");
+    assert!(is_closed_quad_manifold(q.topology()) && q.topology().euler() == 2);
+    assert!(edge_cv(&q) < 0.2, "banana edge_cv {}", edge_cv(&q));
+    let sd = SurfaceDistance::new(&dense);
+    assert!(surface_distances(&q.positions, &sd).1 < 0.5);
     let cases = [
         ("dent", shape_mask(&dent, Vec3::zeros(), [1.0; 3])),
         (
@@ -149,4 +170,104 @@ fn bad_inputs_are_refused_with_messages() {
     )
     .expect("cube");
     assert_eq!(q.positions.len(), 8);
+}
+
+#[test]
+#[ignore]
+fn explore_bent() {
+    use organflow::simulate::shapes::{grid_around, rasterize};
+    let report = |name: &str, mask: &Mask, n: usize| {
+        let dense = marching_cubes(mask);
+        let cfg = RemeshConfig {
+            vertices: n,
+            ..Default::default()
+        };
+        match quad_remesh_surface(mask, &dense, &cfg) {
+            Ok(q) => println!(
+                "{name} N={n}: V={} val4={:.4} cv={:.4}",
+                q.positions.len(),
+                valence4(q.topology()),
+                edge_cv(&q)
+            ),
+            Err(e) => println!("{name}: error {e}"),
+        }
+    };
+    for name in ["ellipsoid", "bladder"] {
+        for c in [
+            Vec3::zeros(),
+            Vec3::new(0.5, 0.5, 0.5),
+            Vec3::new(0.37, 0.11, -0.42),
+        ] {
+            let m = shape_mask(&Shape::by_name(name).unwrap(), c, [1.0; 3]);
+            report(&format!("{name} {c:?}"), &m, 350);
+            report(&format!("{name} {c:?}"), &m, 1400);
+        }
+        // Rotated about an oblique axis.
+        let shape = Shape::by_name(name).unwrap();
+        let rot = nalgebra::Rotation3::from_axis_angle(
+            &nalgebra::Unit::new_normalize(Vec3::new(1.0, 2.0, 0.5)),
+            0.7,
+        );
+        let grid = grid_around(&Shape::Ball { radius: 36.0 }, Vec3::zeros(), [1.0; 3], 3.0);
+        let m = rasterize(&grid, |p| shape.contains(rot.inverse() * p));
+        report(&format!("{name} rotated"), &m, 350);
+        report(&format!("{name} rotated"), &m, 1400);
+        let small = Shape::Ellipsoid {
+            semi_axes: [20.0, 14.0, 10.0],
+        };
+        let m = shape_mask(&small, Vec3::zeros(), [1.0; 3]);
+        report("small ellipsoid", &m, 350);
+    }
+    for (shape, sag) in [("bladder", true), ("bump", false), ("ellipsoid", false)] {
+        let cfg = organflow::simulate::SimConfig {
+            shape: shape.into(),
+            pathology: sag.then_some(organflow::simulate::Pathology::Sag),
+            ..Default::default()
+        };
+        let sim = organflow::simulate::Simulator::new(cfg).expect("sim");
+        for f in [0, sim.n_frames() / 4, sim.n_frames() / 2] {
+            let m = sim.frame(f).expect("frame");
+            report(&format!("sim {shape} sag={sag} frame {f}"), &m, 350);
+        }
+    }
+    let (r0, r1) = (22.0, 9.0);
+    let arc = |p: Vec3| {
+        let ang = p.y.atan2(p.x);
+        let q = (p.x * p.x + p.y * p.y).sqrt() - r0;
+        let caps = [(-135f64).to_radians(), 135f64.to_radians()]
+            .iter()
+            .any(|&a: &f64| (p - Vec3::new(r0 * a.cos(), r0 * a.sin(), 0.0)).norm() <= r1);
+        (ang.abs() <= 135f64.to_radians() && q * q + p.z * p.z <= r1 * r1) || caps
+    };
+    let grid = grid_around(&Shape::Ball { radius: 32.0 }, Vec3::zeros(), [1.0; 3], 3.0);
+    report("C-tube", &rasterize(&grid, arc), 350);
+    let db = |p: Vec3| {
+        (p - Vec3::new(-15.0, 0.0, 0.0)).norm() <= 12.0
+            || (p - Vec3::new(15.0, 0.0, 0.0)).norm() <= 12.0
+            || (p.x.abs() <= 15.0 && p.y * p.y + p.z * p.z <= 25.0)
+    };
+    report("dumbbell", &rasterize(&grid, db), 350);
+    let banana = |p: Vec3| {
+        // Kidney/banana: ball of radius 14 swept along a 90-degree arc of radius 25.
+        let ang = p.y.atan2(p.x);
+        let q = (p.x * p.x + p.y * p.y).sqrt() - 25.0;
+        let caps = [(-45f64).to_radians(), 45f64.to_radians()]
+            .iter()
+            .any(|&a: &f64| (p - Vec3::new(25.0 * a.cos(), 25.0 * a.sin(), 0.0)).norm() <= 14.0);
+        (ang.abs() <= 45f64.to_radians() && q * q + p.z * p.z <= 196.0) || caps
+    };
+    report("banana", &rasterize(&grid, banana), 350);
+    for (deg, rt) in [(60.0f64, 10.0f64), (75.0, 10.0), (60.0, 8.0)] {
+        let bent = move |p: Vec3| {
+            let ang = p.y.atan2(p.x);
+            let q = (p.x * p.x + p.y * p.y).sqrt() - 24.0;
+            let caps = [(-deg).to_radians(), deg.to_radians()]
+                .iter()
+                .any(|&a: &f64| (p - Vec3::new(24.0 * a.cos(), 24.0 * a.sin(), 0.0)).norm() <= rt);
+            (ang.abs() <= deg.to_radians() && q * q + p.z * p.z <= rt * rt) || caps
+        };
+        let m = rasterize(&grid, bent);
+        report(&format!("arc +-{deg} r{rt}"), &m, 350);
+        report(&format!("arc +-{deg} r{rt}"), &m, 1400);
+    }
 }
