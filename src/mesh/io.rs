@@ -276,7 +276,7 @@ pub fn write_vtk<M: Polygons + ?Sized>(
         Ok::<(), std::io::Error>(())
     };
     doubles(&mut w, &mut pts.iter().flat_map(|p| [p.x, p.y, p.z])).map_err(&e)?;
-    write!(w, "POLYGONS {nf} {size}\n").map_err(&e)?;
+    writeln!(w, "POLYGONS {nf} {size}").map_err(&e)?;
     for f in 0..nf {
         let face = mesh.face(f);
         if binary {

@@ -95,8 +95,8 @@ fn build_loops(config: usize, join: usize) -> Vec<Vec<u8>> {
                 // Segment (i-1, i) cuts off corner q[i]. Joined: cut off the
                 // outside corners; separated: cut off the inside corners.
                 let joined = join >> f & 1 == 1;
-                for i in 0..4 {
-                    if inside(q[i]) != joined {
+                for (i, &c) in q.iter().enumerate() {
+                    if inside(c) != joined {
                         segments.push(((i + 3) % 4, i));
                     }
                 }

@@ -258,7 +258,7 @@ pub struct SurfaceTopology {
 /// verifies the precondition in full).
 pub fn surface_topology(mesh: &TriMesh) -> Result<SurfaceTopology, MeshError> {
     let f = mesh.triangles.len();
-    if f % 2 != 0 {
+    if !f.is_multiple_of(2) {
         return Err(MeshError::Topology(format!(
             "{f} triangles: an odd count cannot close a surface"
         )));
