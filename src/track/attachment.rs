@@ -14,6 +14,7 @@
 
 use super::config::{Attachment, TrackConfig};
 use super::field::BlurredField;
+use super::kernel::{blk, blk_mut, block_kernel, L};
 use super::TrackError;
 use crate::mesh::{QuadTopology, TriMesh};
 use crate::Vec3;
@@ -211,18 +212,26 @@ fn sym6_quad(grad: &[Vec3], axis: usize, n: &Vec3) -> f64 {
         + 2.0 * (g(3) * n.x * n.y + g(4) * n.x * n.z + g(5) * n.y * n.z)
 }
 
-/// Per-vertex samples of the moved quad mesh and their cotangents.
+/// Phong shape factor: 1/2 puts a bilinear point back on a sphere through
+/// the vertices to second order (alpha = 1 overshoots by the sag).
+const PHONG: f64 = 0.5;
+
+/// Gauss-Legendre 2-point abscissae on [0, 1].
+const GAUSS: [f64; 2] = [0.211_324_865_405_187_1, 0.788_675_134_594_812_9];
+
+/// Source samples of the moved quad mesh and their cotangents (SoA, padded).
 #[derive(Debug, Default)]
 pub(crate) struct SourceBuffers {
-    face_n: Vec<Vec3>,
-    face_a: Vec<f64>,
     m: Vec<Vec3>,
     u: Vec<Vec3>,
-    area: Vec<f64>,
-    gp: Vec<Vec3>,
     gu: Vec<Vec3>,
+    /// Per sample: Phong position, patch normal (unit), raw area, |a|.
+    p: [Vec<f64>; 3],
+    nu: [Vec<f64>; 3],
+    area: Vec<f64>,
+    gp: [Vec<f64>; 3],
+    gnu: [Vec<f64>; 3],
     ga: Vec<f64>,
-    gface_n: Vec<Vec3>,
 }
 
 /// The terms of the attachment at one evaluation.
@@ -248,13 +257,107 @@ impl DataTerms {
     }
 }
 
+/// Bilinear weights of corners (0,0), (1,0), (1,1), (0,1) at (s, t).
+#[inline]
+fn bilinear(s: f64, t: f64) -> [f64; 4] {
+    [(1.0 - s) * (1.0 - t), s * (1.0 - t), s * t, (1.0 - s) * t]
+}
+
+/// <S, S> over sample pairs with its gradients (positions, unit normals, masses).
+#[inline(always)]
+fn self_term_body(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
+    let n = buf.area.len();
+    let a2 = 2.0 * inv;
+    let SourceBuffers {
+        p,
+        nu,
+        area,
+        gp,
+        gnu,
+        ga,
+        ..
+    } = buf;
+    let (px, py, pz) = (&p[0][..], &p[1][..], &p[2][..]);
+    let (nx, ny, nz) = (&nu[0][..], &nu[1][..], &nu[2][..]);
+    let [gpx, gpy, gpz] = gp;
+    let [gnx, gny, gnz] = gnu;
+    let mut ss = 0.0;
+    for i in 0..n {
+        let (xi, yi, zi, ai) = (px[i], py[i], pz[i], area[i]);
+        let (uxi, uyi, uzi) = (nx[i], ny[i], nz[i]);
+        ss += ai * ai;
+        let mut acc = [[0.0; L]; 8];
+        let jb = (i + 1) / L * L;
+        for b in (jb..n).step_by(L) {
+            let (pxj, pyj, pzj) = (blk(px, b), blk(py, b), blk(pz, b));
+            let (nxj, nyj, nzj) = (blk(nx, b), blk(ny, b), blk(nz, b));
+            let aj_ = blk(area, b);
+            let (gpxj, gpyj, gpzj) = (blk_mut(gpx, b), blk_mut(gpy, b), blk_mut(gpz, b));
+            let (gnxj, gnyj, gnzj) = (blk_mut(gnx, b), blk_mut(gny, b), blk_mut(gnz, b));
+            let gaj = blk_mut(ga, b);
+            let (dxs, dys, dzs, mut ks) = block_kernel([xi, yi, zi], pxj, pyj, pzj, inv);
+            for (l, k) in ks.iter_mut().enumerate() {
+                *k *= if b + l > i { 2.0 } else { 0.0 };
+            }
+            for l in 0..L {
+                let (dx, dy, dz, k) = (dxs[l], dys[l], dzs[l], ks[l]);
+                let aj = aj_[l];
+                let dot = uxi * nxj[l] + uyi * nyj[l] + uzi * nzj[l];
+                let c = if varifold { dot * dot } else { 1.0 };
+                let kc = k * c;
+                let e = kc * ai * aj;
+                acc[0][l] += e;
+                let g = -a2 * e;
+                acc[1][l] += g * dx;
+                acc[2][l] += g * dy;
+                acc[3][l] += g * dz;
+                gpxj[l] -= g * dx;
+                gpyj[l] -= g * dy;
+                gpzj[l] -= g * dz;
+                acc[4][l] += kc * aj;
+                gaj[l] += kc * ai;
+                if varifold {
+                    let kd = 2.0 * k * ai * aj * dot;
+                    acc[5][l] += kd * nxj[l];
+                    acc[6][l] += kd * nyj[l];
+                    acc[7][l] += kd * nzj[l];
+                    gnxj[l] += kd * uxi;
+                    gnyj[l] += kd * uyi;
+                    gnzj[l] += kd * uzi;
+                }
+            }
+        }
+        let s = acc.map(|v| v.iter().sum::<f64>());
+        ss += s[0];
+        gpx[i] += s[1];
+        gpy[i] += s[2];
+        gpz[i] += s[3];
+        ga[i] += s[4] + 2.0 * ai;
+        gnx[i] += s[5];
+        gny[i] += s[6];
+        gnz[i] += s[7];
+    }
+    ss
+}
+
+/// Runs [`self_term_body`] with the best instruction set.
+fn self_term(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
+    dispatch!(run, self_term_body, (buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64);
+    run(buf, inv, varifold)
+}
+
 /// d(S(x), T) and, when `grad` is given, its gradient with respect to the
 /// vertex positions `x`, times `scale`, added to `grad`.
 ///
-/// The source measure sits on the vertices (which lie on the organ surface;
-/// face centres lie inside it by the quads' sagitta, ~0.2 mm at 350
-/// vertices): vertex v carries its area A_v = 1/4 sum of its quads' areas and
-/// the unit normal of m_v = sum of its quads' area vectors.
+/// The source measure is the quad mesh as a continuous surface: each quad is
+/// a Phong-tessellated bilinear patch (vertex tangent planes blended
+/// bilinearly, shape factor 1/2, which restores the surface's bulge between the vertices to
+/// second order — flat quads sit ~0.1 mm inside a curved organ), integrated
+/// with 2 x 2 Gauss points; each sample carries its patch area and unit
+/// normal. Masses are normalised to 1 like the target's. Vertex-only samples
+/// (one per vertex, quarter-quad areas) are too coarse for an 8 mm kernel at
+/// 350 vertices: their quadrature error made self-registration slide
+/// vertices by 0.7 mm.
 pub(crate) fn attachment(
     target: &Target,
     topo: &QuadTopology,
@@ -264,23 +367,15 @@ pub(crate) fn attachment(
 ) -> DataTerms {
     let quads = topo.quads();
     let nv = x.len();
-    let inv_area = 1.0 / target.area;
-    buf.face_n.clear();
-    buf.face_a.clear();
-    for q in quads {
-        let [p0, p1, p2, p3] = q.map(|i| x[i as usize]);
-        let n = (0.5 * inv_area) * (p2 - p0).cross(&(p3 - p1));
-        buf.face_n.push(n);
-        buf.face_a.push(n.norm());
-    }
+    let varifold = target.kind == Attachment::Varifold;
+    // Vertex normals (unit sum of the adjacent quads' area vectors).
     buf.m.clear();
     buf.m.resize(nv, Vec3::zeros());
-    buf.area.clear();
-    buf.area.resize(nv, 0.0);
-    for (q, (n, a)) in quads.iter().zip(buf.face_n.iter().zip(&buf.face_a)) {
+    for q in quads {
+        let [p0, p1, p2, p3] = q.map(|i| x[i as usize]);
+        let n = (p2 - p0).cross(&(p3 - p1));
         for &v in q {
             buf.m[v as usize] += n;
-            buf.area[v as usize] += 0.25 * a;
         }
     }
     buf.u.clear();
@@ -292,59 +387,66 @@ pub(crate) fn attachment(
             Vec3::zeros()
         }
     }));
-    for g in [&mut buf.gp, &mut buf.gu] {
-        g.clear();
-        g.resize(nv, Vec3::zeros());
+    // Samples.
+    let ns = (4 * quads.len()).div_ceil(L) * L;
+    for c in 0..3 {
+        buf.p[c].clear();
+        buf.nu[c].clear();
     }
-    buf.ga.clear();
-    buf.ga.resize(nv, 0.0);
-    let a2 = 2.0 * target.inv_w2;
-    let varifold = target.kind == Attachment::Varifold;
-    // <S, S>, exact over vertex pairs.
-    let mut ss = 0.0;
-    for i in 0..nv {
-        let (pi, ui, ai) = (x[i], buf.u[i], buf.area[i]);
-        ss += ai * ai;
-        let (mut gpi, mut gui, mut gai) = (Vec3::zeros(), Vec3::zeros(), 2.0 * ai);
-        for j in i + 1..nv {
-            let d = pi - x[j];
-            let k = (-d.norm_squared() * target.inv_w2).exp();
-            let aj = buf.area[j];
-            // Pair term 2 k a_i a_j c with c = 1 or (u_i . u_j)^2.
-            let (c, dc) = if varifold {
-                let dot = ui.dot(&buf.u[j]);
-                (dot * dot, 2.0 * dot)
-            } else {
-                (1.0, 0.0)
-            };
-            let kc = 2.0 * k * c;
-            ss += kc * ai * aj;
-            let gpair = (-a2 * kc * ai * aj) * d;
-            gpi += gpair;
-            buf.gp[j] -= gpair;
-            gai += kc * aj;
-            buf.ga[j] += kc * ai;
-            if varifold {
-                let kd = 2.0 * k * ai * aj * dc;
-                gui += kd * buf.u[j];
-                buf.gu[j] += kd * ui;
+    buf.area.clear();
+    for q in quads {
+        let xs = q.map(|i| x[i as usize]);
+        let us = q.map(|i| buf.u[i as usize]);
+        for &t in &GAUSS {
+            for &s in &GAUSS {
+                let w = bilinear(s, t);
+                let p: Vec3 = (0..4).map(|v| w[v] * xs[v]).sum();
+                let ps = p - PHONG
+                    * (0..4)
+                        .map(|v| w[v] * (p - xs[v]).dot(&us[v]) * us[v])
+                        .sum::<Vec3>();
+                let ds = (1.0 - t) * (xs[1] - xs[0]) + t * (xs[2] - xs[3]);
+                let dt = (1.0 - s) * (xs[3] - xs[0]) + s * (xs[2] - xs[1]);
+                let a = ds.cross(&dt);
+                let an = a.norm();
+                let nu = if an > 0.0 { a / an } else { Vec3::zeros() };
+                for c in 0..3 {
+                    buf.p[c].push(ps[c]);
+                    buf.nu[c].push(nu[c]);
+                }
+                buf.area.push(0.25 * an);
             }
         }
-        buf.gp[i] += gpi;
-        buf.gu[i] += gui;
-        buf.ga[i] += gai;
     }
+    let total: f64 = buf.area.iter().sum();
+    let norm = if total > 0.0 { 1.0 / total } else { 0.0 };
+    buf.area.iter_mut().for_each(|a| *a *= norm);
+    for c in 0..3 {
+        buf.p[c].resize(ns, 1e6);
+        buf.nu[c].resize(ns, 0.0);
+        for g in [&mut buf.gp[c], &mut buf.gnu[c]] {
+            g.clear();
+            g.resize(ns, 0.0);
+        }
+    }
+    buf.area.resize(ns, 0.0);
+    buf.ga.clear();
+    buf.ga.resize(ns, 0.0);
+    let ss = self_term(buf, target.inv_w2, varifold);
     // <S, T> from the target grid.
     let ch = target.field.channels();
     let mut val = [0.0; 6];
     let mut gv = [Vec3::zeros(); 6];
     let mut st = 0.0;
-    for i in 0..nv {
-        let (v, gp, gu, ga) =
-            target.cross_term(x[i], &buf.u[i], buf.area[i], &mut val[..ch], &mut gv[..ch]);
+    for i in 0..4 * quads.len() {
+        let p = Vec3::new(buf.p[0][i], buf.p[1][i], buf.p[2][i]);
+        let u = Vec3::new(buf.nu[0][i], buf.nu[1][i], buf.nu[2][i]);
+        let (v, gp, gu, ga) = target.cross_term(p, &u, buf.area[i], &mut val[..ch], &mut gv[..ch]);
         st += v;
-        buf.gp[i] -= 2.0 * gp;
-        buf.gu[i] -= 2.0 * gu;
+        for c in 0..3 {
+            buf.gp[c][i] -= 2.0 * gp[c];
+            buf.gnu[c][i] -= 2.0 * gu[c];
+        }
         buf.ga[i] -= 2.0 * ga;
     }
     let terms = DataTerms {
@@ -352,41 +454,74 @@ pub(crate) fn attachment(
         st,
         tt: target.tt,
     };
-    if let Some((g, scale)) = grad {
-        // Back through u_v = m_v / |m_v|, A_v, then the quads' area vectors.
-        buf.gface_n.clear();
-        buf.gface_n.resize(quads.len(), Vec3::zeros());
-        for (f, q) in quads.iter().enumerate() {
-            let (n, a) = (buf.face_n[f], buf.face_a[f]);
-            let mut gn = Vec3::zeros();
-            for &v in q {
-                let v = v as usize;
-                let l = buf.m[v].norm();
-                if varifold && l > 0.0 {
-                    let (u, gu) = (buf.u[v], buf.gu[v]);
-                    gn += (gu - gu.dot(&u) * u) / l;
+    let Some((g, scale)) = grad else {
+        return terms;
+    };
+    // Back through the normalisation A = A_raw / sum A_raw.
+    let n_s = 4 * quads.len();
+    let mean_ga: f64 = (0..n_s).map(|i| buf.area[i] * buf.ga[i]).sum();
+    buf.gu.clear();
+    buf.gu.resize(nv, Vec3::zeros());
+    let mut i = 0;
+    for q in quads {
+        let idx = q.map(|v| v as usize);
+        let xs = idx.map(|v| x[v]);
+        for &t in &GAUSS {
+            for &s in &GAUSS {
+                let w = bilinear(s, t);
+                let ga_raw = scale * norm * (buf.ga[i] - mean_ga);
+                let gps = scale * Vec3::new(buf.gp[0][i], buf.gp[1][i], buf.gp[2][i]);
+                let gnu = scale * Vec3::new(buf.gnu[0][i], buf.gnu[1][i], buf.gnu[2][i]);
+                // Area vector a = ds x dt: mass 1/4 |a|, normal a / |a|.
+                let ds = (1.0 - t) * (xs[1] - xs[0]) + t * (xs[2] - xs[3]);
+                let dt = (1.0 - s) * (xs[3] - xs[0]) + s * (xs[2] - xs[1]);
+                let a = ds.cross(&dt);
+                let an = a.norm();
+                if an > 0.0 {
+                    let nu = a / an;
+                    let g_a = (0.25 * ga_raw) * nu + (gnu - gnu.dot(&nu) * nu) / an;
+                    let (g_ds, g_dt) = (dt.cross(&g_a), g_a.cross(&ds));
+                    g[idx[1]] += (1.0 - t) * g_ds - s * g_dt;
+                    g[idx[0]] -= (1.0 - t) * g_ds + (1.0 - s) * g_dt;
+                    g[idx[2]] += t * g_ds + s * g_dt;
+                    g[idx[3]] += (1.0 - s) * g_dt - t * g_ds;
                 }
-                if a > 0.0 {
-                    gn += (0.25 * buf.ga[v] / a) * n;
+                // Phong: p* = p - alpha sum_v w_v ((p - x_v) . u_v) u_v, p = sum_v w_v x_v.
+                let p: Vec3 = (0..4).map(|v| w[v] * xs[v]).sum();
+                let mut gp_lin = gps;
+                for v in 0..4 {
+                    let u = buf.u[idx[v]];
+                    let r = p - xs[v];
+                    let (delta, gu_dot) = (r.dot(&u), gps.dot(&u));
+                    let wv = PHONG * w[v];
+                    gp_lin -= (wv * gu_dot) * u;
+                    g[idx[v]] += (wv * gu_dot) * u;
+                    buf.gu[idx[v]] -= wv * (delta * gps + gu_dot * r);
                 }
+                for v in 0..4 {
+                    g[idx[v]] += w[v] * gp_lin;
+                }
+                i += 1;
             }
-            buf.gface_n[f] = gn;
         }
-        for (gi, gpi) in g.iter_mut().zip(&buf.gp) {
-            *gi += scale * gpi;
+    }
+    // Back through u_v = m_v / |m_v| and m_v = sum of the quads' e02 x e13.
+    for q in quads {
+        let idx = q.map(|v| v as usize);
+        let mut gn = Vec3::zeros();
+        for &v in &idx {
+            let l = buf.m[v].norm();
+            if l > 0.0 {
+                let (u, gu) = (buf.u[v], buf.gu[v]);
+                gn += (gu - gu.dot(&u) * u) / l;
+            }
         }
-        for (f, q) in quads.iter().enumerate() {
-            let [i0, i1, i2, i3] = q.map(|i| i as usize);
-            let gn = (0.5 * inv_area * scale) * buf.gface_n[f];
-            let (e02, e13) = (x[i2] - x[i0], x[i3] - x[i1]);
-            // n = 1/2 e02 x e13: dL/de02 = e13 x gn, dL/de13 = gn x e02.
-            let ga = e13.cross(&gn);
-            let gb = gn.cross(&e02);
-            g[i0] -= ga;
-            g[i1] -= gb;
-            g[i2] += ga;
-            g[i3] += gb;
-        }
+        let (e02, e13) = (x[idx[2]] - x[idx[0]], x[idx[3]] - x[idx[1]]);
+        let (ga, gb) = (e13.cross(&gn), gn.cross(&e02));
+        g[idx[0]] -= ga;
+        g[idx[1]] -= gb;
+        g[idx[2]] += ga;
+        g[idx[3]] += gb;
     }
     terms
 }

@@ -44,7 +44,9 @@ pub struct TrackConfig {
     /// Stop when an iteration lowers the cost by less than this fraction.
     pub tolerance: f64,
     /// Spacing of the grid onto which the target measure is blurred, mm
-    /// (`None` = attachment_width / 4).
+    /// (`None` = attachment_width / 8 = 1 mm: at w/4 the grid kernel's
+    /// small shape error made self-registration slide vertices 0.14 mm
+    /// instead of 0.05 mm).
     pub field_spacing: Option<f64>,
     /// Warm-start each frame from the previous frame's momenta.
     pub warm_start: bool,
@@ -111,6 +113,6 @@ impl TrackConfig {
 
     /// Target field grid spacing actually used, mm.
     pub fn grid_spacing(&self) -> f64 {
-        self.field_spacing.unwrap_or(0.25 * self.attachment_width)
+        self.field_spacing.unwrap_or(0.125 * self.attachment_width)
     }
 }

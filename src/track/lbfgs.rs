@@ -130,6 +130,7 @@ pub(crate) fn minimize(
         x.copy_from_slice(&x_new);
         g.copy_from_slice(&g_new);
         let decrease = f - fnew;
+        tracing::trace!(iteration = it, cost = fnew, step = t, "lbfgs");
         let f_old = f;
         f = fnew;
         if sy > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {

@@ -7,9 +7,37 @@
 //! area-weighted kernel (point-cloud) or varifold attachment whose target half
 //! is blurred onto a grid once per frame.
 
+/// Defines `fn $name(args) -> ret` that runs `$body` compiled for AVX-512 or
+/// AVX2+FMA when the CPU has them (the kernel loops vectorise), else plainly.
+macro_rules! dispatch {
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn avx512($($arg: $ty),*) -> $ret { $body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret { $body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the enabled features (checked above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
 mod attachment;
 mod config;
 mod field;
+mod kernel;
 mod lbfgs;
 mod shooting;
 mod solver;

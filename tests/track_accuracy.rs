@@ -1,0 +1,138 @@
+//! Tracking accuracy against known truth (issue #4): self-registration, a
+//! known affine scaling, chained tracking over a half breathing cycle.
+
+mod track_common;
+
+use organflow::mesh::QuadMesh;
+use organflow::simulate::shapes::Shape;
+use organflow::track::{Attachment, Target, TrackConfig, Tracker};
+use organflow::Vec3;
+use track_common::*;
+
+fn cfg(kind: Attachment) -> TrackConfig {
+    TrackConfig {
+        attachment: kind,
+        ..Default::default()
+    }
+}
+
+fn bladder() -> Shape {
+    Shape::Bladder
+}
+
+/// A 386-vertex quad mesh of the bladder tracked onto its own dense surface
+/// (27,648 triangles, a different and non-uniform sampling) moves by
+/// <= 0.1 mm on average (Deformetrica with 1/N weights: 1.26 mm).
+#[test]
+fn self_registration_barely_moves_vertices() {
+    let shape = bladder();
+    let src = quad_on(&shape, 8);
+    let dense = dense_on(&shape, 48, |p| p);
+    for kind in [Attachment::PointCloud, Attachment::Varifold] {
+        let target = Target::from_surface(&dense, &cfg(kind)).unwrap();
+        let mut tr = Tracker::new(cfg(kind)).unwrap();
+        let r = tr.track(&src, &target).unwrap();
+        let moved: Vec<f64> = r
+            .mesh
+            .positions
+            .iter()
+            .zip(&src.positions)
+            .map(|(a, b)| (a - b).norm())
+            .collect();
+        let d = distances(&r.mesh.positions, &dense);
+        eprintln!(
+            "self {kind:?}: moved mean {:.4} max {:.4} mm, dist mean {:.4} mm, it {}, {} cp, {:.0} ms",
+            mean(&moved),
+            moved.iter().cloned().fold(0.0, f64::max),
+            mean(&d),
+            r.iterations,
+            r.control_points,
+            r.ms
+        );
+        assert!(mean(&moved) <= 0.1, "{kind:?}: mean move {}", mean(&moved));
+        assert_eq!(flips(&src, &r.mesh), 0);
+    }
+}
+
+fn scaled(p: Vec3) -> Vec3 {
+    Vec3::new(1.08 * p.x, 0.96 * p.y, 0.97 * p.z)
+}
+
+/// Known affine scaling (1.08, 0.96, 0.97) about the centre: vertices end
+/// <= 0.1 mm from the target surface (Deformetrica 0.20) and <= 0.6 mm from
+/// their true scaled positions (Deformetrica 1.27).
+#[test]
+fn known_scaling_is_recovered() {
+    let shape = bladder();
+    let src = quad_on(&shape, 8);
+    let dense = dense_on(&shape, 48, scaled);
+    for kind in [Attachment::PointCloud, Attachment::Varifold] {
+        let target = Target::from_surface(&dense, &cfg(kind)).unwrap();
+        let mut tr = Tracker::new(cfg(kind)).unwrap();
+        let r = tr.track(&src, &target).unwrap();
+        let err: Vec<f64> = r
+            .mesh
+            .positions
+            .iter()
+            .zip(&src.positions)
+            .map(|(a, b)| (a - scaled(*b)).norm())
+            .collect();
+        let d = distances(&r.mesh.positions, &dense);
+        eprintln!(
+            "affine {kind:?}: dist mean {:.4} max {:.4} mm, error vs truth mean {:.4} mm, it {}, {:.0} ms",
+            mean(&d),
+            d.iter().cloned().fold(0.0, f64::max),
+            mean(&err),
+            r.iterations,
+            r.ms
+        );
+        assert!(mean(&d) <= 0.1, "{kind:?}: mean distance {}", mean(&d));
+        assert!(mean(&err) <= 0.6, "{kind:?}: mean error {}", mean(&err));
+        assert_eq!(flips(&src, &r.mesh), 0);
+    }
+}
+
+/// Smooth analytic breathing deformation at phase s in [0, 1]: anisotropic
+/// scaling plus a bend of the dome (a diffeomorphism for these amplitudes).
+fn breathe(p: Vec3, s: f64) -> Vec3 {
+    let bend = 0.08 * s * (p.x / 33.0).powi(2) * p.z.max(0.0);
+    Vec3::new(
+        p.x * (1.0 + 0.06 * s),
+        p.y * (1.0 - 0.03 * s),
+        p.z * (1.0 - 0.04 * s) - bend,
+    )
+}
+
+/// Chained tracking over a 16-frame half-cycle (M_{t+1} = Phi(M_t), warm
+/// started): final mean distance to the last surface <= 0.15 mm
+/// (Deformetrica 0.205 mm), no quad flips.
+#[test]
+fn chained_tracking_over_a_half_cycle() {
+    let shape = bladder();
+    let mut mesh: QuadMesh = quad_on(&shape, 8);
+    let first = mesh.clone();
+    let kind = TrackConfig::default().attachment;
+    let mut tr = Tracker::new(cfg(kind)).unwrap();
+    let mut last = None;
+    let (mut iters, mut ms) = (Vec::new(), Vec::new());
+    for t in 1..16 {
+        let s = 0.5 - 0.5 * (std::f64::consts::PI * t as f64 / 15.0).cos();
+        let dense = dense_on(&shape, 40, |p| breathe(p, s));
+        let target = Target::from_surface(&dense, &cfg(kind)).unwrap();
+        let r = tr.track(&mesh, &target).unwrap();
+        assert_eq!(r.flipped_faces, 0, "frame {t}");
+        iters.push(r.iterations);
+        ms.push(r.ms);
+        mesh = r.mesh;
+        last = Some(dense);
+    }
+    let d = distances(&mesh.positions, &last.unwrap());
+    eprintln!(
+        "chained {kind:?}: final dist mean {:.4} max {:.4} mm; iterations {iters:?}; ms {:?}",
+        mean(&d),
+        d.iter().cloned().fold(0.0, f64::max),
+        ms.iter().map(|m| m.round()).collect::<Vec<_>>()
+    );
+    assert!(mean(&d) <= 0.15, "final mean distance {}", mean(&d));
+    assert_eq!(flips(&first, &mesh), 0);
+}
