@@ -59,6 +59,8 @@ fn main() {
         .map(|(a, b)| (a - b).norm())
         .collect();
     let d = distances(&r.mesh.positions, &dense);
+    let err: Vec<f64> = r.mesh.positions.iter().zip(&src.positions).map(|(a, b)| (a - Vec3::new(sx * b.x, b.y, b.z)).norm()).collect();
+    println!("error vs truth {:.4}", mean(&err));
     println!(
         "moved {:.4} dist {:.4} it {} ev {} cp {} ms {:.0} data {:.4e} reg {:.4e} stop {}",
         mean(&moved),

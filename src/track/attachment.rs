@@ -19,6 +19,9 @@ use super::TrackError;
 use crate::mesh::{QuadTopology, TriMesh};
 use crate::Vec3;
 
+/// Largest target grid (nodes); 742k at 1 mm for a 110 mL bladder.
+const MAX_NODES: f64 = 4.0e6;
+
 /// One frame's tracking target: the dense surface's measure, pre-blurred.
 #[derive(Debug, Clone)]
 pub struct Target {
@@ -93,7 +96,20 @@ impl Target {
             ),
         };
         let w = cfg.attachment_width;
-        let field = BlurredField::build(&centres, &weights, ch, w, cfg.grid_spacing(), 2.0 * w);
+        // Bound the grid (an organ 10x too large, or cm read as mm, would
+        // otherwise ask for gigabytes): coarsen it to at most MAX_NODES.
+        let mut lo_c = Vec3::repeat(f64::INFINITY);
+        let mut hi_c = Vec3::repeat(f64::NEG_INFINITY);
+        for c in &centres {
+            lo_c = lo_c.inf(c);
+            hi_c = hi_c.sup(c);
+        }
+        let box_mm3: f64 = (hi_c - lo_c + Vec3::repeat(4.0 * w)).iter().product();
+        let h = cfg
+            .grid_spacing()
+            .max((box_mm3 / MAX_NODES).cbrt())
+            .min(0.5 * w);
+        let field = BlurredField::build(&centres, &weights, ch, w, h, 2.0 * w);
         let mut lo = Vec3::repeat(f64::INFINITY);
         let mut hi = Vec3::repeat(f64::NEG_INFINITY);
         for p in &surface.positions {

@@ -12,10 +12,9 @@
 //! not truncated: at this size (a few hundred points within ~8 sigma) a
 //! cutoff would skip few pairs and make the cost non-smooth.
 
-use super::kernel::{blk, blk_mut, block_kernel, exp_neg};
+use super::kernel::{exp_neg, L};
 use crate::Vec3;
 
-use super::kernel::L;
 /// Position of the padding control points (K to any real point underflows to 0).
 const FAR: f64 = 1e6;
 
@@ -110,86 +109,139 @@ impl State {
     }
 }
 
+/// Scratch rows of one pass over the control points (length n each).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Rows {
+    d: [Vec<f64>; 3],
+    k: Vec<f64>,
+    c: Vec<f64>,
+    e: Vec<f64>,
+    g: [Vec<f64>; 3],
+}
+
+impl Rows {
+    fn resize(&mut self, n: usize) {
+        for v in self.d.iter_mut().chain(self.g.iter_mut()) {
+            v.resize(n, 0.0);
+        }
+        for v in [&mut self.k, &mut self.c, &mut self.e] {
+            v.resize(n, 0.0);
+        }
+    }
+}
+
+/// sum a_j b_j with 8 independent accumulators (vectorises; fixed order).
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    let mut acc = [0.0; L];
+    for (x, y) in ca.zip(cb) {
+        for l in 0..L {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f64>() + ra.iter().zip(rb).map(|(x, y)| x * y).sum::<f64>()
+}
+
+/// sum a_j.
+#[inline(always)]
+fn total(a: &[f64]) -> f64 {
+    let c = a.chunks_exact(L);
+    let r = c.remainder();
+    let mut acc = [0.0; L];
+    for x in c {
+        for l in 0..L {
+            acc[l] += x[l];
+        }
+    }
+    acc.iter().sum::<f64>() + r.iter().sum::<f64>()
+}
+
+/// y_j += s x_j.
+#[inline(always)]
+fn axpy(y: &mut [f64], s: f64, x: &[f64]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += s * x;
+    }
+}
+
+/// Differences d = p - q_j and kernel values k_j over the rows `range` of q.
+#[inline(always)]
+fn kernel_row(p: [f64; 3], q: &Soa, lo: usize, inv: f64, rows: &mut Rows) -> usize {
+    let m = q.x.len() - lo;
+    let [dx, dy, dz] = &mut rows.d;
+    let (dx, dy, dz, k) = (&mut dx[..m], &mut dy[..m], &mut dz[..m], &mut rows.k[..m]);
+    let (qx, qy, qz) = (&q.x[lo..], &q.y[lo..], &q.z[lo..]);
+    for j in 0..m {
+        dx[j] = p[0] - qx[j];
+        dy[j] = p[1] - qy[j];
+        dz[j] = p[2] - qz[j];
+        k[j] = exp_neg(-(dx[j] * dx[j] + dy[j] * dy[j] + dz[j] * dz[j]) * inv);
+    }
+    m
+}
+
+/// mu_i . mu_j over rows (into `out`).
+#[inline(always)]
+fn dot_rows(v: [f64; 3], s: &Soa, lo: usize, out: &mut [f64]) {
+    let (x, y, z) = (&s.x[lo..], &s.y[lo..], &s.z[lo..]);
+    let m = x.len();
+    let out = &mut out[..m];
+    for j in 0..m {
+        out[j] = v[0] * x[j] + v[1] * y[j] + v[2] * z[j];
+    }
+}
+
 /// Right-hand side f(y) of the shooting system, written into `out`.
 #[inline(always)]
-fn rhs_body(y: &State, inv: f64, out: &mut State) {
+fn rhs_body(y: &State, inv: f64, out: &mut State, rows: &mut Rows) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
-    let (qx, qy, qz) = (&y.q.x[..], &y.q.y[..], &y.q.z[..]);
-    let (mx, my, mz) = (&y.mu.x[..], &y.mu.y[..], &y.mu.z[..]);
-    out.q.x.copy_from_slice(mx); // K_ii = 1
-    out.q.y.copy_from_slice(my);
-    out.q.z.copy_from_slice(mz);
+    out.q.x.copy_from_slice(&y.mu.x); // K_ii = 1
+    out.q.y.copy_from_slice(&y.mu.y);
+    out.q.z.copy_from_slice(&y.mu.z);
     out.mu.fill(0.0);
-    let State {
-        q: oq,
-        mu: om,
-        x: ox,
-    } = out;
     for i in 0..n {
-        let (qxi, qyi, qzi, mxi, myi, mzi) = (qx[i], qy[i], qz[i], mx[i], my[i], mz[i]);
-        let mut acc = [[0.0; L]; 6];
-        let jb = (i + 1) / L * L;
-        for b in (jb..n).step_by(L) {
-            let (qxj, qyj, qzj) = (blk(qx, b), blk(qy, b), blk(qz, b));
-            let (mxj, myj, mzj) = (blk(mx, b), blk(my, b), blk(mz, b));
-            let (oqx, oqy, oqz) = (
-                blk_mut(&mut oq.x, b),
-                blk_mut(&mut oq.y, b),
-                blk_mut(&mut oq.z, b),
-            );
-            let (omx, omy, omz) = (
-                blk_mut(&mut om.x, b),
-                blk_mut(&mut om.y, b),
-                blk_mut(&mut om.z, b),
-            );
-            let (dxs, dys, dzs, mut ks) = block_kernel([qxi, qyi, qzi], qxj, qyj, qzj, inv);
-            for (l, k) in ks.iter_mut().enumerate() {
-                if b + l <= i {
-                    *k = 0.0;
-                }
-            }
-            for l in 0..L {
-                let (dx, dy, dz, k) = (dxs[l], dys[l], dzs[l], ks[l]);
-                acc[0][l] += k * mxj[l];
-                acc[1][l] += k * myj[l];
-                acc[2][l] += k * mzj[l];
-                oqx[l] += k * mxi;
-                oqy[l] += k * myi;
-                oqz[l] += k * mzi;
-                let c = a * k * (mxi * mxj[l] + myi * myj[l] + mzi * mzj[l]);
-                acc[3][l] += c * dx;
-                acc[4][l] += c * dy;
-                acc[5][l] += c * dz;
-                omx[l] -= c * dx;
-                omy[l] -= c * dy;
-                omz[l] -= c * dz;
+        let lo = i + 1;
+        if lo >= n {
+            break;
+        }
+        let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
+        let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
+        let m = kernel_row(qi, &y.q, lo, inv, rows);
+        dot_rows(mi, &y.mu, lo, &mut rows.e);
+        let (k, c, e) = (&rows.k[..m], &mut rows.c[..m], &rows.e[..m]);
+        for j in 0..m {
+            c[j] = a * k[j] * e[j];
+        }
+        let c = &rows.c[..m];
+        out.q.x[i] += dot(k, &y.mu.x[lo..]);
+        out.q.y[i] += dot(k, &y.mu.y[lo..]);
+        out.q.z[i] += dot(k, &y.mu.z[lo..]);
+        axpy(&mut out.q.x[lo..], mi[0], k);
+        axpy(&mut out.q.y[lo..], mi[1], k);
+        axpy(&mut out.q.z[lo..], mi[2], k);
+        for (ax, (o, d)) in [&mut out.mu.x, &mut out.mu.y, &mut out.mu.z]
+            .into_iter()
+            .zip(rows.d.iter())
+            .enumerate()
+        {
+            let d = &d[..m];
+            let _ = ax;
+            o[i] += dot(c, d);
+            for j in 0..m {
+                o[lo + j] -= c[j] * d[j];
             }
         }
-        let s = acc.map(|v| v.iter().sum::<f64>());
-        oq.x[i] += s[0];
-        oq.y[i] += s[1];
-        oq.z[i] += s[2];
-        om.x[i] += s[3];
-        om.y[i] += s[4];
-        om.z[i] += s[5];
     }
-    for k in 0..y.x.x.len() {
-        let (xk, yk, zk) = (y.x.x[k], y.x.y[k], y.x.z[k]);
-        let mut acc = [[0.0; L]; 3];
-        for b in (0..n).step_by(L) {
-            let (qxj, qyj, qzj) = (blk(qx, b), blk(qy, b), blk(qz, b));
-            let (mxj, myj, mzj) = (blk(mx, b), blk(my, b), blk(mz, b));
-            let (_, _, _, gs) = block_kernel([xk, yk, zk], qxj, qyj, qzj, inv);
-            for l in 0..L {
-                let g = gs[l];
-                acc[0][l] += g * mxj[l];
-                acc[1][l] += g * myj[l];
-                acc[2][l] += g * mzj[l];
-            }
-        }
-        let s = acc.map(|v| v.iter().sum::<f64>());
-        (ox.x[k], ox.y[k], ox.z[k]) = (s[0], s[1], s[2]);
+    for kx in 0..y.x.x.len() {
+        let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
+        let m = kernel_row(p, &y.q, 0, inv, rows);
+        let g = &rows.k[..m];
+        out.x.x[kx] = dot(g, &y.mu.x);
+        out.x.y[kx] = dot(g, &y.mu.y);
+        out.x.z[kx] = dot(g, &y.mu.z);
     }
 }
 
@@ -199,135 +251,109 @@ fn rhs_body(y: &State, inv: f64, out: &mut State) {
 /// (dq, dmu, dx): term A = sum K_ij alpha_i.mu_j, term B = a sum K_ij
 /// (mu_i.mu_j) beta_i.d_ij, term C = sum G_kj gamma_k.mu_j (G = K(x, q)).
 #[inline(always)]
-fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State) {
+fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, rows: &mut Rows) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
-    let (qx, qy, qz) = (&y.q.x[..], &y.q.y[..], &y.q.z[..]);
-    let (mx, my, mz) = (&y.mu.x[..], &y.mu.y[..], &y.mu.z[..]);
-    let (ax, ay, az) = (&w.q.x[..], &w.q.y[..], &w.q.z[..]);
-    let (bx, by, bz) = (&w.mu.x[..], &w.mu.y[..], &w.mu.z[..]);
-    let State {
-        q: gq,
-        mu: gm,
-        x: gx,
-    } = acc;
+    // Diagonal of term A (K_ii = 1).
+    axpy(&mut acc.mu.x, t, &w.q.x);
+    axpy(&mut acc.mu.y, t, &w.q.y);
+    axpy(&mut acc.mu.z, t, &w.q.z);
     for i in 0..n {
-        // Diagonal of term A (K_ii = 1).
-        gm.x[i] += t * ax[i];
-        gm.y[i] += t * ay[i];
-        gm.z[i] += t * az[i];
-    }
-    for i in 0..n {
-        let (qxi, qyi, qzi) = (qx[i], qy[i], qz[i]);
-        let (mxi, myi, mzi) = (mx[i], my[i], mz[i]);
-        let (axi, ayi, azi) = (ax[i], ay[i], az[i]);
-        let (bxi, byi, bzi) = (bx[i], by[i], bz[i]);
-        let mut s = [[0.0; L]; 6];
-        let jb = (i + 1) / L * L;
-        for b in (jb..n).step_by(L) {
-            let (qxj, qyj, qzj) = (blk(qx, b), blk(qy, b), blk(qz, b));
-            let (mxj, myj, mzj) = (blk(mx, b), blk(my, b), blk(mz, b));
-            let (axj, ayj, azj) = (blk(ax, b), blk(ay, b), blk(az, b));
-            let (bxj, byj, bzj) = (blk(bx, b), blk(by, b), blk(bz, b));
-            let (gqxj, gqyj, gqzj) = (
-                blk_mut(&mut gq.x, b),
-                blk_mut(&mut gq.y, b),
-                blk_mut(&mut gq.z, b),
-            );
-            let (gmxj, gmyj, gmzj) = (
-                blk_mut(&mut gm.x, b),
-                blk_mut(&mut gm.y, b),
-                blk_mut(&mut gm.z, b),
-            );
-            let (dxs, dys, dzs, mut ks) = block_kernel([qxi, qyi, qzi], qxj, qyj, qzj, inv);
-            for (l, k) in ks.iter_mut().enumerate() {
-                if b + l <= i {
-                    *k = 0.0;
-                }
-            }
-            for l in 0..L {
-                let (dx, dy, dz, k) = (dxs[l], dys[l], dzs[l], ks[l]);
-                // Term A.
-                let s_a = axi * mxj[l]
-                    + ayi * myj[l]
-                    + azi * mzj[l]
-                    + axj[l] * mxi
-                    + ayj[l] * myi
-                    + azj[l] * mzi;
-                // Term B.
-                let (ex, ey, ez) = (bxi - bxj[l], byi - byj[l], bzi - bzj[l]);
-                let dbd = ex * dx + ey * dy + ez * dz;
-                let m = mxi * mxj[l] + myi * myj[l] + mzi * mzj[l];
-                let amk = a * m * k;
-                let cd = -a * k * s_a - amk * a * dbd;
-                let gqx = cd * dx + amk * ex;
-                let gqy = cd * dy + amk * ey;
-                let gqz = cd * dz + amk * ez;
-                let c = a * k * dbd;
-                s[0][l] += gqx;
-                s[1][l] += gqy;
-                s[2][l] += gqz;
-                s[3][l] += k * axj[l] + c * mxj[l];
-                s[4][l] += k * ayj[l] + c * myj[l];
-                s[5][l] += k * azj[l] + c * mzj[l];
-                gqxj[l] -= t * gqx;
-                gqyj[l] -= t * gqy;
-                gqzj[l] -= t * gqz;
-                gmxj[l] += t * (k * axi + c * mxi);
-                gmyj[l] += t * (k * ayi + c * myi);
-                gmzj[l] += t * (k * azi + c * mzi);
+        let lo = i + 1;
+        if lo >= n {
+            break;
+        }
+        let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
+        let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
+        let al = [w.q.x[i], w.q.y[i], w.q.z[i]];
+        let be = [w.mu.x[i], w.mu.y[i], w.mu.z[i]];
+        let m = kernel_row(qi, &y.q, lo, inv, rows);
+        // e_j = mu_i . mu_j; c_j = alpha_i . mu_j + alpha_j . mu_i (term A).
+        dot_rows(mi, &y.mu, lo, &mut rows.e);
+        dot_rows(al, &y.mu, lo, &mut rows.c);
+        {
+            let c = &mut rows.c[..m];
+            let (ax, ay, az) = (&w.q.x[lo..], &w.q.y[lo..], &w.q.z[lo..]);
+            for j in 0..m {
+                c[j] += ax[j] * mi[0] + ay[j] * mi[1] + az[j] * mi[2];
             }
         }
-        let s = s.map(|v| v.iter().sum::<f64>());
-        gq.x[i] += t * s[0];
-        gq.y[i] += t * s[1];
-        gq.z[i] += t * s[2];
-        gm.x[i] += t * s[3];
-        gm.y[i] += t * s[4];
-        gm.z[i] += t * s[5];
+        // g = -a k s_a d - a^2 m k dbd d + a m k (beta_i - beta_j);
+        // c <- a k dbd (term B's mu coefficient).
+        {
+            let [dx, dy, dz] = &rows.d;
+            let (dx, dy, dz) = (&dx[..m], &dy[..m], &dz[..m]);
+            let (k, e, c) = (&rows.k[..m], &rows.e[..m], &mut rows.c[..m]);
+            let [gx, gy, gz] = &mut rows.g;
+            let (gx, gy, gz) = (&mut gx[..m], &mut gy[..m], &mut gz[..m]);
+            let (bx, by, bz) = (&w.mu.x[lo..], &w.mu.y[lo..], &w.mu.z[lo..]);
+            for j in 0..m {
+                let (ex, ey, ez) = (be[0] - bx[j], be[1] - by[j], be[2] - bz[j]);
+                let dbd = ex * dx[j] + ey * dy[j] + ez * dz[j];
+                let amk = a * e[j] * k[j];
+                let cd = -a * k[j] * c[j] - amk * a * dbd;
+                gx[j] = cd * dx[j] + amk * ex;
+                gy[j] = cd * dy[j] + amk * ey;
+                gz[j] = cd * dz[j] + amk * ez;
+                c[j] = a * k[j] * dbd;
+            }
+        }
+        let (k, c) = (&rows.k[..m], &rows.c[..m]);
+        let [gx, gy, gz] = &rows.g;
+        acc.q.x[i] += t * total(&gx[..m]);
+        acc.q.y[i] += t * total(&gy[..m]);
+        acc.q.z[i] += t * total(&gz[..m]);
+        axpy(&mut acc.q.x[lo..], -t, &gx[..m]);
+        axpy(&mut acc.q.y[lo..], -t, &gy[..m]);
+        axpy(&mut acc.q.z[lo..], -t, &gz[..m]);
+        acc.mu.x[i] += t * (dot(k, &w.q.x[lo..]) + dot(c, &y.mu.x[lo..]));
+        acc.mu.y[i] += t * (dot(k, &w.q.y[lo..]) + dot(c, &y.mu.y[lo..]));
+        acc.mu.z[i] += t * (dot(k, &w.q.z[lo..]) + dot(c, &y.mu.z[lo..]));
+        for (o, (ai, mi)) in [&mut acc.mu.x, &mut acc.mu.y, &mut acc.mu.z]
+            .into_iter()
+            .zip(al.iter().zip(&mi))
+        {
+            let o = &mut o[lo..lo + m];
+            for j in 0..m {
+                o[j] += t * (k[j] * ai + c[j] * mi);
+            }
+        }
     }
     // Term C.
-    for k in 0..y.x.x.len() {
-        let (xk, yk, zk) = (y.x.x[k], y.x.y[k], y.x.z[k]);
-        let (cx, cy, cz) = (w.x.x[k], w.x.y[k], w.x.z[k]);
-        let mut s = [[0.0; L]; 3];
-        for b in (0..n).step_by(L) {
-            let (qxj, qyj, qzj) = (blk(qx, b), blk(qy, b), blk(qz, b));
-            let (mxj, myj, mzj) = (blk(mx, b), blk(my, b), blk(mz, b));
-            let (gqxj, gqyj, gqzj) = (
-                blk_mut(&mut gq.x, b),
-                blk_mut(&mut gq.y, b),
-                blk_mut(&mut gq.z, b),
-            );
-            let (gmxj, gmyj, gmzj) = (
-                blk_mut(&mut gm.x, b),
-                blk_mut(&mut gm.y, b),
-                blk_mut(&mut gm.z, b),
-            );
-            let (exs, eys, ezs, gs) = block_kernel([xk, yk, zk], qxj, qyj, qzj, inv);
-            for l in 0..L {
-                let (ex, ey, ez, g) = (exs[l], eys[l], ezs[l], gs[l]);
-                let c = a * g * (cx * mxj[l] + cy * myj[l] + cz * mzj[l]);
-                gmxj[l] += t * g * cx;
-                gmyj[l] += t * g * cy;
-                gmzj[l] += t * g * cz;
-                s[0][l] += c * ex;
-                s[1][l] += c * ey;
-                s[2][l] += c * ez;
-                gqxj[l] += t * c * ex;
-                gqyj[l] += t * c * ey;
-                gqzj[l] += t * c * ez;
+    for kx in 0..y.x.x.len() {
+        let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
+        let gam = [w.x.x[kx], w.x.y[kx], w.x.z[kx]];
+        let m = kernel_row(p, &y.q, 0, inv, rows);
+        dot_rows(gam, &y.mu, 0, &mut rows.c);
+        let g = &rows.k[..m];
+        {
+            let c = &mut rows.c[..m];
+            for j in 0..m {
+                c[j] *= a * g[j];
             }
         }
-        let s = s.map(|v| v.iter().sum::<f64>());
-        gx.x[k] -= t * s[0];
-        gx.y[k] -= t * s[1];
-        gx.z[k] -= t * s[2];
+        let c = &rows.c[..m];
+        axpy(&mut acc.mu.x, t * gam[0], g);
+        axpy(&mut acc.mu.y, t * gam[1], g);
+        axpy(&mut acc.mu.z, t * gam[2], g);
+        let [ex, ey, ez] = &rows.d;
+        let (ex, ey, ez) = (&ex[..m], &ey[..m], &ez[..m]);
+        acc.x.x[kx] -= t * dot(c, ex);
+        acc.x.y[kx] -= t * dot(c, ey);
+        acc.x.z[kx] -= t * dot(c, ez);
+        for (o, e) in [&mut acc.q.x, &mut acc.q.y, &mut acc.q.z]
+            .into_iter()
+            .zip([ex, ey, ez])
+        {
+            for j in 0..m {
+                o[j] += t * c[j] * e[j];
+            }
+        }
     }
 }
 
-dispatch!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State) -> ());
-dispatch!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State) -> ());
+dispatch!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, rows: &mut Rows) -> ());
+dispatch!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, rows: &mut Rows) -> ());
 
 /// Hamiltonian 1/2 mu^T K(q, q) mu (= the regularity at s = 0).
 pub(crate) fn hamiltonian(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
@@ -366,6 +392,7 @@ pub(crate) struct Shooter {
     f: State,
     adj: State,
     adj_m: State,
+    rows: Rows,
     out: Vec<Vec3>,
 }
 
@@ -389,6 +416,7 @@ impl Shooter {
             s.resize(n, m);
         }
         self.f.resize(n, m);
+        self.rows.resize(n);
         let s0 = &mut self.states[0];
         for i in 0..n {
             if i < q0.len() {
@@ -403,9 +431,9 @@ impl Shooter {
             s0.x.set(k, *p);
         }
         for k in 0..self.steps {
-            rhs(&self.states[k], self.inv, &mut self.f);
+            rhs(&self.states[k], self.inv, &mut self.f, &mut self.rows);
             self.mids[k].axpy_from(&self.states[k], 0.5 * h, &self.f);
-            rhs(&self.mids[k], self.inv, &mut self.f);
+            rhs(&self.mids[k], self.inv, &mut self.f, &mut self.rows);
             let (done, rest) = self.states.split_at_mut(k + 1);
             rest[0].axpy_from(&done[k], h, &self.f);
         }
@@ -435,7 +463,8 @@ impl Shooter {
         for k in (0..self.steps).rev() {
             // y' = y + h f(y_m): adj_m = h J(y_m)^T adj; adj += adj_m + h/2 J(y)^T adj_m.
             self.adj_m.fill_zero();
-            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m);
+            let rows = &mut self.rows;
+            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m, rows);
             self.adj.add_from(&self.adj_m);
             rhs_vjp(
                 &self.states[k],
@@ -443,6 +472,7 @@ impl Shooter {
                 self.inv,
                 0.5 * h,
                 &mut self.adj,
+                rows,
             );
         }
         for (i, g) in grad_mu0.iter_mut().enumerate() {

@@ -1,0 +1,100 @@
+//! Frame-pair tracking benchmark (issue #4): a 386-vertex quad mesh of the
+//! bladder-like shape, a dense target of ~17,500 vertices (35k triangles; an
+//! analytic stand-in for the marching-cubes surface of a 98^3 frame), the
+//! paper's parameters. Prints target build time, cold and warm-started frame
+//! pairs (ms, iterations) and peak memory (VmHWM). Single-threaded.
+//!
+//! `cargo bench --bench track` (set TRACK_PRUNE=1.5 to prune control points).
+
+use organflow::mesh::{cube_sphere, QuadMesh, TriMesh};
+use organflow::simulate::shapes::Shape;
+use organflow::track::{Target, TrackConfig, Tracker};
+use organflow::Vec3;
+use std::time::Instant;
+
+fn on_shape(shape: &Shape, p: Vec3) -> Vec3 {
+    let d = p.normalize();
+    let (mut lo, mut hi) = (0.0, 200.0);
+    for _ in 0..60 {
+        let m = 0.5 * (lo + hi);
+        if shape.contains(m * d) {
+            lo = m;
+        } else {
+            hi = m;
+        }
+    }
+    0.5 * (lo + hi) * d
+}
+
+/// Breathing phase s: anisotropic scaling and a bend of the dome.
+fn breathe(p: Vec3, s: f64) -> Vec3 {
+    let bend = 0.08 * s * (p.x / 33.0).powi(2) * p.z.max(0.0);
+    Vec3::new(
+        p.x * (1.0 + 0.06 * s),
+        p.y * (1.0 - 0.03 * s),
+        p.z * (1.0 - 0.04 * s) - bend,
+    )
+}
+
+fn dense(shape: &Shape, s: f64) -> TriMesh {
+    let mut t = cube_sphere(54, 1.0, Vec3::zeros()).triangulate();
+    t.positions
+        .iter_mut()
+        .for_each(|p| *p = breathe(on_shape(shape, *p), s));
+    t
+}
+
+fn peak_mem_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn main() {
+    let shape = Shape::Bladder;
+    let src0 = cube_sphere(8, 1.0, Vec3::zeros());
+    let p = src0
+        .positions
+        .iter()
+        .map(|&p| on_shape(&shape, p))
+        .collect();
+    let mut mesh: QuadMesh = src0.with_positions(p).expect("finite positions");
+    let prune = std::env::var("TRACK_PRUNE")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    let cfg = TrackConfig {
+        prune_factor: prune,
+        ..Default::default()
+    };
+    let frames = 5;
+    let surfaces: Vec<TriMesh> = (0..frames)
+        .map(|t| dense(&shape, 0.04 * t as f64))
+        .collect();
+    println!(
+        "source {} vertices, target {} vertices / {} triangles",
+        mesh.positions.len(),
+        surfaces[0].positions.len(),
+        surfaces[0].triangles.len()
+    );
+    let mut tracker = Tracker::new(cfg.clone()).expect("valid config");
+    for (t, surface) in surfaces.iter().enumerate().skip(1) {
+        let t0 = Instant::now();
+        let target = Target::from_surface(surface, &cfg).expect("target");
+        let build = t0.elapsed().as_secs_f64() * 1e3;
+        let r = tracker.track(&mesh, &target).expect("tracked");
+        println!(
+            "frame {t}: {} target {build:.1} ms + track {:.1} ms, {} iterations ({} evaluations), {} control points, stop {}",
+            if r.warm_started { "warm" } else { "cold" },
+            r.ms,
+            r.iterations,
+            r.evaluations,
+            r.control_points,
+            r.stop
+        );
+        mesh = r.mesh;
+    }
+    if let Some(mb) = peak_mem_mb() {
+        println!("peak memory (VmHWM) {mb:.1} MB");
+    }
+}

@@ -1,0 +1,133 @@
+//! Bad inputs of the tracker (issue #4) and a fast small tracking case; each
+//! error names its cause and the tracker stays usable afterwards.
+
+mod track_common;
+
+use organflow::mesh::{cube_sphere, QuadMesh, QuadTopology, TriMesh};
+use organflow::track::{Target, TrackConfig, TrackError, Tracker};
+use organflow::Vec3;
+use std::sync::Arc;
+use track_common::*;
+
+fn sphere_target(r: f64, centre: Vec3, cfg: &TrackConfig) -> Target {
+    let t = cube_sphere(24, r, centre).triangulate();
+    Target::from_surface(&t, cfg).unwrap()
+}
+
+fn small_cfg() -> TrackConfig {
+    TrackConfig {
+        max_iter: 30,
+        ..Default::default()
+    }
+}
+
+/// A 152-vertex ball of radius 15 tracked onto a 16 mm ball: the vertices end
+/// on the target surface (mean |r - 16| <= 0.05 mm; 1 mm to go at the start).
+#[test]
+fn small_ball_is_tracked_onto_a_larger_ball() {
+    let cfg = small_cfg();
+    let src = cube_sphere(5, 15.0, Vec3::zeros());
+    let dense = cube_sphere(24, 16.0, Vec3::zeros()).triangulate();
+    let target = Target::from_surface(&dense, &cfg).unwrap();
+    let mut tr = Tracker::new(cfg).unwrap();
+    let r = tr.track(&src, &target).unwrap();
+    let d = distances(&r.mesh.positions, &dense);
+    assert!(mean(&d) <= 0.05, "mean distance {}", mean(&d));
+    assert_eq!(r.flipped_faces, 0);
+    assert!(r
+        .mesh
+        .positions
+        .iter()
+        .all(|p| p.iter().all(|c| c.is_finite())));
+    // The tracker keeps working after a bad frame (next test cases) and here
+    // warm-starts the next call from these momenta.
+    let r2 = tr.track(&r.mesh, &target).unwrap();
+    assert!(r2.warm_started);
+}
+
+#[test]
+fn empty_target_is_reported() {
+    let err = Target::from_surface(&TriMesh::default(), &TrackConfig::default()).unwrap_err();
+    assert!(matches!(err, TrackError::EmptyTarget));
+    assert!(err.to_string().contains("empty"), "{err}");
+}
+
+#[test]
+fn non_finite_target_is_reported() {
+    let mut t = cube_sphere(4, 10.0, Vec3::zeros()).triangulate();
+    t.positions[3].x = f64::NAN;
+    let err = Target::from_surface(&t, &TrackConfig::default()).unwrap_err();
+    assert!(err.to_string().contains("non-finite"), "{err}");
+}
+
+#[test]
+fn empty_and_non_finite_sources_are_reported() {
+    let cfg = small_cfg();
+    let target = sphere_target(15.0, Vec3::zeros(), &cfg);
+    let mut tr = Tracker::new(cfg).unwrap();
+    let empty = QuadMesh::new(Arc::new(QuadTopology::new(0, vec![]).unwrap()), vec![]).unwrap();
+    let err = tr.track(&empty, &target).unwrap_err();
+    assert!(matches!(err, TrackError::EmptySource), "{err}");
+    let mut bad = cube_sphere(4, 15.0, Vec3::zeros());
+    bad.positions[5].y = f64::INFINITY;
+    let err = tr.track(&bad, &target).unwrap_err();
+    assert!(err.to_string().contains("vertex 5"), "{err}");
+    // Still usable.
+    assert!(tr
+        .track(&cube_sphere(4, 15.0, Vec3::zeros()), &target)
+        .is_ok());
+}
+
+/// Source and target 200 mm apart: a clear failure, no optimisation, no NaN.
+#[test]
+fn far_apart_surfaces_fail_clearly() {
+    let cfg = small_cfg();
+    let target = sphere_target(15.0, Vec3::new(200.0, 0.0, 0.0), &cfg);
+    let mut tr = Tracker::new(cfg).unwrap();
+    let err = tr
+        .track(&cube_sphere(4, 15.0, Vec3::zeros()), &target)
+        .unwrap_err();
+    assert!(matches!(err, TrackError::TooFar { .. }), "{err}");
+    assert!(err.to_string().contains("too far apart"), "{err}");
+}
+
+/// A target 10x the size (e.g. cm read as mm): explained, not attempted.
+#[test]
+fn ten_times_larger_target_is_explained() {
+    let cfg = small_cfg();
+    let target = sphere_target(150.0, Vec3::zeros(), &cfg);
+    let mut tr = Tracker::new(cfg).unwrap();
+    let err = tr
+        .track(&cube_sphere(4, 15.0, Vec3::zeros()), &target)
+        .unwrap_err();
+    assert!(matches!(err, TrackError::ScaleMismatch { .. }), "{err}");
+    assert!(err.to_string().contains("units"), "{err}");
+}
+
+#[test]
+fn bad_config_is_rejected() {
+    let cfg = TrackConfig {
+        kernel_width: 0.0,
+        ..Default::default()
+    };
+    assert!(Tracker::new(cfg)
+        .unwrap_err()
+        .to_string()
+        .contains("kernel_width"));
+    let cfg = TrackConfig {
+        noise_std: f64::NAN,
+        ..Default::default()
+    };
+    assert!(Tracker::new(cfg).is_err());
+}
+
+/// The config reads from TOML with the paper's defaults filled in.
+#[test]
+fn config_defaults_are_the_papers() {
+    let cfg: TrackConfig = toml::from_str("attachment = \"varifold\"").unwrap();
+    assert_eq!(cfg.kernel_width, 8.0);
+    assert_eq!(cfg.attachment_width, 8.0);
+    assert_eq!(cfg.noise_std, 1e-4);
+    assert_eq!(cfg.timepoints, 15);
+    assert_eq!(cfg.max_iter, 100);
+}
