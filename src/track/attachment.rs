@@ -3,11 +3,11 @@
 //! its area element), so that two samplings of one surface are at distance ~0
 //! (METHOD.md §2, the 1/N-weight bias to avoid).
 //!
-//! Source: the quad mesh's vertices (area A_v = 1/4 of its quads' areas, unit
-//! normal of the summed quad area vectors). Target: the dense triangles
-//! (centres, areas, unit normals).
-//! All weights are divided by the target's total area (total mass 1, the scale
-//! of Deformetrica's 1/N weights, so `noise_std` keeps its meaning).
+//! Source: the quad mesh as a continuous surface, 4 Gauss samples per quad on
+//! Phong-tessellated bilinear patches (see [`attachment`]). Target: the dense
+//! triangles (centres, areas, unit normals). Both measures are normalised to
+//! total mass 1 (the scale of Deformetrica's 1/N weights, so `noise_std`
+//! keeps its meaning).
 //! - PointCloud: d = |S - T|^2 in the RKHS of k(x, y) = exp(-|x - y|^2 / w^2).
 //! - Varifold: the same with k(x, y) (u . u')^2 on (position, unit normal).
 //!   The target half <S, T> is read from a grid (see `field`), <S, S> is exact.
@@ -33,7 +33,7 @@ pub struct Target {
     centroid: Vec3,
     lo: Vec3,
     hi: Vec3,
-    triangles: usize,
+    samples: usize,
 }
 
 impl Target {
@@ -54,34 +54,71 @@ impl Target {
                 "triangle {t} refers to a vertex beyond the {n} positions"
             )));
         }
-        if surface
-            .positions
-            .iter()
-            .any(|p| !p.iter().all(|c| c.is_finite()))
-        {
-            return Err(TrackError::BadTarget(
-                "target surface has non-finite vertex positions".into(),
-            ));
-        }
+        check_finite(&surface.positions)?;
         let mut centres = Vec::with_capacity(surface.triangles.len());
         let mut normals = Vec::with_capacity(surface.triangles.len());
-        let mut area = 0.0;
-        let mut centroid = Vec3::zeros();
         for t in &surface.triangles {
             let [a, b, c] = t.map(|i| surface.positions[i as usize]);
             let nv = 0.5 * (b - a).cross(&(c - a));
-            let ar = nv.norm();
-            if ar > 0.0 {
+            if nv.norm() > 0.0 {
                 centres.push((a + b + c) / 3.0);
                 normals.push(nv);
-                area += ar;
-                centroid += ar * (a + b + c) / 3.0;
             }
         }
+        Target::build(centres, normals, cfg)
+    }
+
+    /// A point-cloud target from sample points with the surface area each
+    /// represents (mm^2); `None` gives every point the same weight — the
+    /// 1/N measure whose sampling bias METHOD.md §2 warns about (use areas).
+    /// Not available for the varifold (no normals).
+    pub fn from_points(
+        points: &[Vec3],
+        areas: Option<&[f64]>,
+        cfg: &TrackConfig,
+    ) -> Result<Target, TrackError> {
+        cfg.validate()?;
+        if cfg.attachment == Attachment::Varifold {
+            return Err(TrackError::Config(
+                "the varifold attachment needs a target surface (normals), not points".into(),
+            ));
+        }
+        if points.is_empty() {
+            return Err(TrackError::EmptyTarget);
+        }
+        check_finite(points)?;
+        let weights: Vec<f64> = match areas {
+            Some(a) if a.len() != points.len() => {
+                return Err(TrackError::BadTarget(format!(
+                    "{} points but {} areas",
+                    points.len(),
+                    a.len()
+                )))
+            }
+            Some(a) if a.iter().any(|w| !(w.is_finite() && *w >= 0.0)) => {
+                return Err(TrackError::BadTarget(
+                    "point areas must be finite and >= 0".into(),
+                ))
+            }
+            Some(a) => a.to_vec(),
+            None => vec![1.0; points.len()],
+        };
+        // A point-cloud target only uses |n| as the weight.
+        let normals = weights.iter().map(|&w| Vec3::new(0.0, 0.0, w)).collect();
+        Target::build(points.to_vec(), normals, cfg)
+    }
+
+    fn build(centres: Vec<Vec3>, normals: Vec<Vec3>, cfg: &TrackConfig) -> Result<Target, TrackError> {
+        let area: f64 = normals.iter().map(|n| n.norm()).sum();
         if area <= 0.0 {
             return Err(TrackError::EmptyTarget);
         }
-        centroid /= area;
+        let centroid = centres
+            .iter()
+            .zip(&normals)
+            .map(|(c, n)| n.norm() * c)
+            .sum::<Vec3>()
+            / area;
         let (ch, weights): (usize, Vec<f64>) = match cfg.attachment {
             Attachment::PointCloud => (1, normals.iter().map(|nv| nv.norm() / area).collect()),
             Attachment::Varifold => (
@@ -110,12 +147,7 @@ impl Target {
             .max((box_mm3 / MAX_NODES).cbrt())
             .min(0.5 * w);
         let field = BlurredField::build(&centres, &weights, ch, w, h, 2.0 * w);
-        let mut lo = Vec3::repeat(f64::INFINITY);
-        let mut hi = Vec3::repeat(f64::NEG_INFINITY);
-        for p in &surface.positions {
-            lo = lo.inf(p);
-            hi = hi.sup(p);
-        }
+        let (lo, hi) = (lo_c, hi_c);
         let mut target = Target {
             kind: cfg.attachment,
             inv_w2: 1.0 / (w * w),
@@ -125,7 +157,7 @@ impl Target {
             centroid,
             lo,
             hi,
-            triangles: surface.triangles.len(),
+            samples: centres.len(),
         };
         // <T, T> through the same grid field (a constant of the frame).
         let mut val = [0.0; 6];
@@ -133,6 +165,9 @@ impl Target {
         let mut tt = 0.0;
         for (c, nv) in centres.iter().zip(&normals) {
             let a = nv.norm();
+            if a <= 0.0 {
+                continue;
+            }
             let (v, ..) =
                 target.cross_term(*c, &(nv / a), a / area, &mut val[..ch], &mut grad[..ch]);
             tt += v;
@@ -156,9 +191,9 @@ impl Target {
         (self.lo, self.hi)
     }
 
-    /// Triangles of the dense surface.
-    pub fn triangles(&self) -> usize {
-        self.triangles
+    /// Target samples (non-degenerate triangles, or points).
+    pub fn samples(&self) -> usize {
+        self.samples
     }
 
     /// Nodes of the blurred target grid.
@@ -205,6 +240,15 @@ impl Target {
             }
         }
     }
+}
+
+fn check_finite(p: &[Vec3]) -> Result<(), TrackError> {
+    if p.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
+        return Err(TrackError::BadTarget(
+            "target surface has non-finite vertex positions".into(),
+        ));
+    }
+    Ok(())
 }
 
 /// Upper-triangle products (xx, yy, zz, xy, xz, yz) of a b^T.
