@@ -60,3 +60,45 @@ fn remeshed_ball_curvature_meets_issue_targets() {
     let (_, err, _) = remeshed_ball(1400, 1.0);
     assert!(err <= 0.015, "1400: mean |H r - 1| {err}");
 }
+
+/// Closed-form mean curvature of the ellipsoid with semi-axes `ax` at the
+/// point where the ray from the centre through `p` meets it (the remeshed
+/// vertices lie within a voxel of the surface). Formula checked in
+/// tests/describe_geometry.rs.
+fn ellipsoid_h(ax: [f64; 3], p: &Vec3) -> f64 {
+    let s = ((p.x / ax[0]).powi(2) + (p.y / ax[1]).powi(2) + (p.z / ax[2]).powi(2)).sqrt();
+    let q = p / s;
+    let [a, b, c] = ax;
+    let w = q.x.powi(2) / a.powi(4) + q.y.powi(2) / b.powi(4) + q.z.powi(2) / c.powi(4);
+    (q.norm_squared() - a * a - b * b - c * c).abs() / (2.0 * (a * b * c).powi(2) * w.powf(1.5))
+}
+
+#[test]
+fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
+    // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
+    // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
+    // at the default 350 vertices we measure 0.970 (0.979 at 406, 0.959 at
+    // 702, 0.895 at 1,388: the terracing scatter of the module doc); the
+    // bound 0.95 leaves room for remesher changes while still catching a
+    // broken estimator.
+    let ax = [34.0, 24.0, 17.0];
+    let mask = shape_mask(&Shape::Ellipsoid { semi_axes: ax }, Vec3::zeros(), [1.0; 3]);
+    let mesh = quad_remesh(&mask, &RemeshConfig::default()).unwrap();
+    let h = DescriptorSolver::new(DescribeConfig::default())
+        .compute(&mesh, None, None)
+        .unwrap()
+        .mean_curvature
+        .values;
+    let truth: Vec<f64> = mesh.positions.iter().map(|p| ellipsoid_h(ax, p)).collect();
+    let n = h.len() as f64;
+    let (mh, mt) = (h.iter().sum::<f64>() / n, truth.iter().sum::<f64>() / n);
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (x, y) in h.iter().zip(&truth) {
+        sxy += (x - mh) * (y - mt);
+        sxx += (x - mh).powi(2);
+        syy += (y - mt).powi(2);
+    }
+    let r = sxy / (sxx * syy).sqrt();
+    println!("remeshed ellipsoid, {} vertices: Pearson {r:.4}", h.len());
+    assert!(r >= 0.95, "Pearson {r}");
+}
