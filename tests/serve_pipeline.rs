@@ -56,9 +56,13 @@ impl Drop for ServeProcess {
 
 /// A short simulated bladder sequence (2 mm voxels keep the pipeline quick).
 fn sequence() -> Vec<Mask> {
+    sequence_at(2.0)
+}
+
+fn sequence_at(spacing_mm: f64) -> Vec<Mask> {
     let sim = Simulator::new(SimConfig {
         frames: Some(FRAMES),
-        spacing: [2.0; 3],
+        spacing: [spacing_mm; 3],
         ..SimConfig::default()
     })
     .unwrap();
@@ -185,4 +189,47 @@ fn a_silent_client_gets_an_error_record_and_the_summary() {
     let (info, _, closed) = texts(&c.replies());
     assert!(closed && info.len() == 1);
     assert!(tmp.path().join("session_0002/frames.ndjson").is_file());
+}
+
+/// Measurement, not a check (timings are load-dependent): per frame, the
+/// client's send-to-INFO round trip minus the pipeline's own latency_ms, i.e.
+/// what the protocol adds (transfer, decode before arrival stamp, reply).
+/// Run: `cargo test --release --test serve_pipeline -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn loopback_overhead_over_the_pipeline() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = ServeProcess::start(tmp.path(), &["--save-meshes", "none"]);
+    let masks: Vec<Mask> = [2.0, 1.0].into_iter().flat_map(sequence_at).collect();
+    let mut c = Client::connect(server.addr);
+    let mut reader = BufReader::new(c.stream.try_clone().unwrap());
+    let limits = organflow::protocol::Limits::default();
+    let mut added = Vec::new();
+    for m in &masks {
+        let img = mrd_from_volume(m, DataType::UShort, ImageHeader::default()).unwrap();
+        let t = std::time::Instant::now();
+        c.send(&Message::Image(img));
+        let Some(Message::Text(reply)) =
+            organflow::protocol::read_message(&mut reader, &limits).unwrap()
+        else {
+            panic!("no INFO reply");
+        };
+        let round_ms = t.elapsed().as_secs_f64() * 1e3;
+        let rec: serde_json::Value =
+            serde_json::from_str(reply.strip_prefix("INFO ").unwrap()).unwrap();
+        let pipeline_ms = rec["latency_ms"].as_f64().unwrap();
+        eprintln!(
+            "grid {:?}: round trip {round_ms:.2} ms, pipeline {pipeline_ms:.2} ms, added {:.2} ms",
+            m.grid.dims,
+            round_ms - pipeline_ms
+        );
+        added.push(round_ms - pipeline_ms);
+    }
+    added.sort_by(f64::total_cmp);
+    eprintln!(
+        "added latency median {:.2} ms, max {:.2} ms",
+        added[added.len() / 2],
+        added[added.len() - 1]
+    );
+    c.send(&Message::Close);
 }
