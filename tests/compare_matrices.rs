@@ -4,7 +4,7 @@
 use organflow::analysis::PerDescriptor;
 use organflow::compare::matrices::{mean_distances, write_outputs};
 use organflow::compare::{compare_subjects, CompareConfig, CompareError, Subject};
-use organflow::mesh::{cube_sphere, QuadMesh};
+use organflow::mesh::cube_sphere;
 use organflow::Vec3;
 
 const AXES: [f64; 3] = [45.0, 32.0, 24.0];
@@ -26,7 +26,7 @@ fn subject(label: &str, n: usize, rot: nalgebra::Rotation3<f64>, depth: f64) -> 
         .map(|u| rot * u.component_mul(&axes))
         .collect();
     let map: Vec<f64> = s.positions.iter().map(pattern).collect();
-    let reference: QuadMesh = s.with_positions(positions).unwrap();
+    let reference = s.with_positions(positions).unwrap().triangulate();
     Subject {
         label: label.into(),
         source: format!("mem:{label}"),

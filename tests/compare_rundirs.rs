@@ -26,8 +26,16 @@ fn ellipsoid(n: usize) -> (QuadMesh, Vec<Vec3>) {
 }
 
 /// Writes a run directory: `depth` per descriptor and motion patterns
-/// peaked around `focus` (a direction in the body frame).
-fn write_run(dir: &Path, mesh: &QuadMesh, unit: &[Vec3], depth: f64, focus: Vec3) {
+/// peaked around `focus` (a direction in the body frame); `stream_names` picks the array names the streaming
+/// pipeline writes (geodesic_feature, mean_curvature) instead of the short ones.
+fn write_run(
+    dir: &Path,
+    mesh: &QuadMesh,
+    unit: &[Vec3],
+    depth: f64,
+    focus: Vec3,
+    stream_names: bool,
+) {
     std::fs::create_dir_all(dir).unwrap();
     let summary = serde_json::json!({
         "frames": 40,
@@ -45,7 +53,19 @@ fn write_run(dir: &Path, mesh: &QuadMesh, unit: &[Vec3], depth: f64, focus: Vec3
     write_vtk(
         &dir.join("motion_pattern.vtk"),
         mesh,
-        &[("geodesic", &g), ("curvature", &c), ("elongation", &e)],
+        &if stream_names {
+            [
+                ("geodesic_feature", &g[..]),
+                ("mean_curvature", &c[..]),
+                ("elongation", &e[..]),
+            ]
+        } else {
+            [
+                ("geodesic", &g[..]),
+                ("curvature", &c[..]),
+                ("elongation", &e[..]),
+            ]
+        },
         false,
     )
     .unwrap();
@@ -65,7 +85,7 @@ fn cohort(root: &Path) -> Vec<PathBuf> {
         .map(|&(name, n, depth, focus)| {
             let (mesh, unit) = ellipsoid(n);
             let dir = root.join(name);
-            write_run(&dir, &mesh, &unit, depth, focus);
+            write_run(&dir, &mesh, &unit, depth, focus, name == "normal2");
             dir
         })
         .collect()
@@ -85,6 +105,8 @@ fn sagging_subject_has_the_largest_mean_distance() {
     // Its motion happens elsewhere on the sphere: also the farthest there.
     let sphere = organflow::compare::matrices::mean_distances(&c.sphere["geodesic"]);
     assert!(sphere[..3].iter().all(|&m| m < sphere[3]), "{sphere:?}");
+    // normal2's arrays carry the pipeline's names (geodesic_feature, mean_curvature).
+    assert!(c.sphere.contains_key("curvature") && c.sphere.contains_key("elongation"));
     // Distortion: no depth (null) and no map in these runs: skipped, with the reason.
     assert!(
         c.skipped.contains_key("depth_distortion") && c.skipped.contains_key("sphere_distortion")
@@ -145,7 +167,7 @@ fn same_run_twice_is_zero() {
     let root = tempfile::tempdir().unwrap();
     let (mesh, unit) = ellipsoid(10);
     let dir = root.path().join("one");
-    write_run(&dir, &mesh, &unit, 0.4, Vec3::new(0.3, 0.3, 1.0));
+    write_run(&dir, &mesh, &unit, 0.4, Vec3::new(0.3, 0.3, 1.0), false);
     let c = compare_runs(
         &[dir.clone(), dir],
         Some(&["x".into(), "y".into()]),

@@ -53,7 +53,9 @@ pub fn write_heatmap(
             .min(24) as i32;
     let (x0, y0) = (label_w + 10, 70);
     let grid = cell * n as i32;
-    let (width, height) = (x0 + grid + 120, y0 + grid + 40);
+    // Wide enough for the title too (~8 px per character at 18 px).
+    let width = (x0 + grid + 120).max(20 + 8 * title.chars().count() as i32);
+    let height = y0 + grid + 40;
     let max = matrix
         .iter()
         .flatten()

@@ -7,13 +7,13 @@
 //!   compare.json as `sphere_directed`).
 
 use crate::analysis::{Descriptor, PerDescriptor};
-use crate::mesh::QuadMesh;
+use crate::mesh::TriMesh;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
 use super::resample::Resampler;
-use super::spherical::{pearson, spherical_map, SphericalMap};
+use super::spherical::{pearson, spherical_map_of_triangles, SphericalMap};
 use super::CompareError;
 
 /// What the comparison needs of one subject (one run directory).
@@ -25,8 +25,9 @@ pub struct Subject {
     pub source: String,
     /// Deformation depth per descriptor (`None` when the run has none).
     pub depth: PerDescriptor<Option<f64>>,
-    /// The reference (rest-shape) quad mesh.
-    pub reference: QuadMesh,
+    /// The reference (rest-shape) surface, triangulated (a quad mesh through
+    /// `QuadMesh::triangulate`).
+    pub reference: TriMesh,
     /// Motion-pattern map per descriptor, one value per reference vertex.
     pub patterns: PerDescriptor<Option<Vec<f64>>>,
 }
@@ -156,7 +157,7 @@ pub fn compare_subjects(
     let mut reports = Vec::with_capacity(subjects.len());
     for s in subjects {
         let t = Instant::now();
-        let sphere = spherical_map(&s.reference).map_err(|e| match e {
+        let sphere = spherical_map_of_triangles(&s.reference).map_err(|e| match e {
             CompareError::NotGenusZero { reason, .. } => CompareError::NotGenusZero {
                 what: format!("reference mesh of {}", s.source),
                 reason,

@@ -1,10 +1,10 @@
 //! Reading run directories (the OUTDIRs of `replay`, `watch`, `serve`, `demo`)
 //! into [`Subject`]s: `summary.json` (its `depth` object), `reference.vtk`
-//! (the reference quad mesh) and `motion_pattern.vtk` (the same mesh with one
-//! per-vertex array per descriptor, named `geodesic`, `curvature`,
-//! `elongation`, `distortion`).
+//! (the reference quad mesh; other polygon meshes are fan-triangulated) and
+//! `motion_pattern.vtk` (the same mesh with one per-vertex array per
+//! descriptor, named as in [`ARRAY_NAMES`]).
 
-use crate::analysis::PerDescriptor;
+use crate::analysis::{Descriptor, PerDescriptor};
 use crate::mesh::read_mesh;
 use std::path::{Path, PathBuf};
 
@@ -17,6 +17,16 @@ pub const SUMMARY: &str = "summary.json";
 pub const REFERENCE: &str = "reference.vtk";
 /// The reference mesh with the motion-pattern maps.
 pub const MOTION_PATTERN: &str = "motion_pattern.vtk";
+
+/// Accepted names of each descriptor's motion-pattern array in
+/// motion_pattern.vtk, first match wins: the descriptor name, or the name the
+/// streaming pipeline's writer uses.
+pub const ARRAY_NAMES: [(Descriptor, &[&str]); 4] = [
+    (Descriptor::Geodesic, &["geodesic", "geodesic_feature"]),
+    (Descriptor::Curvature, &["curvature", "mean_curvature"]),
+    (Descriptor::Elongation, &["elongation"]),
+    (Descriptor::Distortion, &["distortion", "distortion_deg"]),
+];
 
 /// Reads one run directory; `label` names it in the matrices.
 pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
@@ -42,9 +52,15 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
         .ok_or_else(|| file_err(SUMMARY, "no \"depth\" object".into()))?;
     let depth = PerDescriptor::from_fn(|d| depth_obj.get(d.name()).and_then(|v| v.as_f64()));
 
-    let reference = read_mesh(&dir.join(REFERENCE))
-        .and_then(|m| m.to_quad_mesh())
-        .map_err(|e| file_err(REFERENCE, e.to_string()))?;
+    let poly = read_mesh(&dir.join(REFERENCE)).map_err(|e| file_err(REFERENCE, e.to_string()))?;
+    // Quads split along their shorter diagonal, as everywhere else in organflow.
+    let reference = if poly.faces.iter().all(|f| f.len() == 4) {
+        poly.to_quad_mesh()
+            .map_err(|e| file_err(REFERENCE, e.to_string()))?
+            .triangulate()
+    } else {
+        poly.to_tri_mesh()
+    };
     let pattern_mesh = read_mesh(&dir.join(MOTION_PATTERN))
         .map_err(|e| file_err(MOTION_PATTERN, e.to_string()))?;
     if pattern_mesh.positions.len() != reference.positions.len() {
@@ -57,8 +73,16 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
             ),
         ));
     }
-    let patterns: PerDescriptor<Option<Vec<f64>>> =
-        PerDescriptor::from_fn(|d| pattern_mesh.scalar(d.name()).map(|v| v.to_vec()));
+    let patterns: PerDescriptor<Option<Vec<f64>>> = PerDescriptor::from_fn(|d| {
+        let names = ARRAY_NAMES
+            .iter()
+            .find(|(e, _)| *e == d)
+            .map_or(&[][..], |(_, n)| *n);
+        names
+            .iter()
+            .find_map(|n| pattern_mesh.scalar(n))
+            .map(|v| v.to_vec())
+    });
     Ok(Subject {
         label: label.to_string(),
         source: dir.display().to_string(),
