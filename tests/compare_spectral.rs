@@ -45,30 +45,20 @@ fn sphere_eigenvalues_are_l_l_plus_1_over_r2() {
     }
 }
 
-/// Kabsch/orthogonal Procrustes: the rotation best aligning `a` onto `b`.
-fn best_rotation(a: &[Vec3], b: &[Vec3]) -> nalgebra::Matrix3<f64> {
-    let h: nalgebra::Matrix3<f64> = a.iter().zip(b).map(|(p, q)| q * p.transpose()).sum();
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let d = (u * vt).determinant().signum();
-    u * nalgebra::Matrix3::from_diagonal(&Vec3::new(1.0, 1.0, d)) * vt
-}
-
 #[test]
 fn sphere_map_is_the_radial_projection() {
     let c = Vec3::new(10.0, 0.0, -5.0);
     let mesh = cube_sphere(12, 30.0, c);
     let map = spherical_map(&mesh).unwrap();
     let radial: Vec<Vec3> = mesh.positions.iter().map(|p| (p - c).normalize()).collect();
-    // The l = 1 eigenspace of a round sphere is 3-fold degenerate: any rotation of
-    // (x, y, z) is an eigenbasis, so the map is defined up to that rotation.
-    let rot = best_rotation(&map.points, &radial);
-    assert!(rot.determinant() > 0.0, "map reflects the sphere");
+    // The l = 1 eigenspace of a round sphere is 3-fold degenerate: the map rotates
+    // it onto x, y, z, so it must match the radial projection itself (no fitting).
+    assert!(map.degenerate);
     let mean_deg = map
         .points
         .iter()
         .zip(&radial)
-        .map(|(p, q)| (rot * p).dot(q).clamp(-1.0, 1.0).acos().to_degrees())
+        .map(|(p, q)| p.dot(q).clamp(-1.0, 1.0).acos().to_degrees())
         .sum::<f64>()
         / radial.len() as f64;
     println!(
@@ -77,6 +67,24 @@ fn sphere_map_is_the_radial_projection() {
     );
     assert!(mean_deg < 5.0, "mean angle {mean_deg} deg");
     assert_eq!(map.inverted_triangles, 0);
+}
+
+#[test]
+fn body_of_revolution_gets_its_transverse_modes_aligned_with_x_and_y() {
+    // Semi-axes 30, 30, 45: the two transverse modes share an eigenvalue, so
+    // without the in-eigenspace alignment they would come out at an arbitrary angle.
+    let rot = nalgebra::Rotation3::identity();
+    let mesh = ellipsoid(12, Vec3::new(30.0, 30.0, 45.0), rot);
+    let map = spherical_map(&mesh).unwrap();
+    assert!(map.degenerate);
+    assert_eq!(map.inverted_triangles, 0);
+    // Each final coordinate follows its own axis (a linear function's correlation
+    // with the eigenfunction of an ellipsoid is ~0.99; a 45-degree mix gives 0.71).
+    assert!(
+        map.correlation.iter().all(|&c| c > 0.98),
+        "{:?}",
+        map.correlation
+    );
 }
 
 /// The cube-sphere's vertices pushed onto an ellipsoid with these semi-axes, rotated.

@@ -28,8 +28,11 @@ pub struct SphericalMap {
     pub used: [usize; 3],
     /// Whether the sign rule negated each of them.
     pub negated: [bool; 3],
-    /// |Pearson correlation| of each used eigenfunction with its coordinate.
+    /// |Pearson correlation| of each final coordinate function with its coordinate.
     pub correlation: [f64; 3],
+    /// Whether used eigenfunctions shared an eigenvalue (within 1 %) and were
+    /// rotated within their eigenspace to match the coordinates.
+    pub degenerate: bool,
     /// The first six non-trivial eigenvalues (mm^-2).
     pub eigenvalues: Vec<f64>,
     /// Nodal domains of each of those six eigenfunctions.
@@ -83,15 +86,18 @@ pub fn spherical_map_of_triangles(mesh: &TriMesh) -> Result<SphericalMap, Compar
             }
         }
     }
-    let mut columns: [Vec<f64>; 3] = Default::default();
+    let selected: [usize; 3] = best.0.map(|c| candidates[c]);
+    let mut columns: [Vec<f64>; 3] = std::array::from_fn(|a| functions[selected[a]].clone());
+    let lambdas = selected.map(|i| pairs.values[i + 1]);
+    let degenerate = align_degenerate(&mut columns, lambdas, &lb.mass, &coords);
     let mut negated = [false; 3];
-    for a in 0..3 {
-        let f = &functions[candidates[best.0[a]]];
+    for (a, column) in columns.iter_mut().enumerate() {
         // Sign rule: the maximum of the function lies at a larger coordinate than its minimum.
-        let (imax, imin) = extremes(f);
+        let (imax, imin) = extremes(column);
         negated[a] = mesh.positions[imax][a] < mesh.positions[imin][a];
-        let s = if negated[a] { -1.0 } else { 1.0 };
-        columns[a] = f.iter().map(|v| s * v).collect();
+        if negated[a] {
+            column.iter_mut().for_each(|v| *v = -*v);
+        }
     }
     let mut points = Vec::with_capacity(mesh.positions.len());
     for v in 0..mesh.positions.len() {
@@ -107,14 +113,78 @@ pub fn spherical_map_of_triangles(mesh: &TriMesh) -> Result<SphericalMap, Compar
     }
     let inverted_triangles = inverted_triangles(mesh, &points);
     Ok(SphericalMap {
-        used: best.0.map(|c| candidates[c] + 1),
+        used: selected.map(|i| i + 1),
         negated,
-        correlation: std::array::from_fn(|a| corr[best.0[a]][a]),
+        correlation: std::array::from_fn(|a| pearson(&columns[a], &coords[a]).abs()),
+        degenerate,
         eigenvalues: pairs.values[1..].to_vec(),
         nodal_domains,
         inverted_triangles,
         points,
     })
+}
+
+/// Relative eigenvalue difference below which two used eigenfunctions count
+/// as one (degenerate) eigenspace.
+const DEGENERATE: f64 = 0.01;
+
+/// Within each group of the selected functions whose eigenvalues coincide
+/// (within [`DEGENERATE`]), any rotation of the group is an equally valid
+/// eigenbasis (a round sphere's x, y, z; a body of revolution's two
+/// transverse modes): replace the group by the rotation that best matches
+/// its assigned coordinates (orthogonal Procrustes on the mass-weighted
+/// cross-covariance). Non-degenerate functions are left untouched, keeping the
+/// map intrinsic (pose-invariant). Returns whether a group was rotated.
+fn align_degenerate(
+    columns: &mut [Vec<f64>; 3],
+    lambdas: [f64; 3],
+    mass: &[f64],
+    coords: &[Vec<f64>; 3],
+) -> bool {
+    let close = |a: usize, b: usize| {
+        (lambdas[a] - lambdas[b]).abs() <= DEGENERATE * lambdas[a].abs().max(lambdas[b].abs())
+    };
+    let mut group = [0usize, 1, 2];
+    for a in 0..3 {
+        for b in 0..a {
+            if close(a, b) {
+                let (ga, gb) = (group[a], group[b]);
+                group.iter_mut().filter(|g| **g == ga).for_each(|g| *g = gb);
+            }
+        }
+    }
+    let mut rotated = false;
+    for g in 0..3 {
+        let axes: Vec<usize> = (0..3).filter(|&a| group[a] == g).collect();
+        if axes.len() < 2 {
+            continue;
+        }
+        let k = axes.len();
+        let total: f64 = mass.iter().sum();
+        let means: Vec<f64> = axes
+            .iter()
+            .map(|&a| coords[a].iter().zip(mass).map(|(x, m)| x * m).sum::<f64>() / total)
+            .collect();
+        let c = nalgebra::DMatrix::from_fn(k, k, |i, j| {
+            let (f, x) = (&columns[axes[i]], &coords[axes[j]]);
+            (0..mass.len())
+                .map(|v| mass[v] * f[v] * (x[v] - means[j]))
+                .sum::<f64>()
+        });
+        let svd = c.svd(true, true);
+        let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+            continue;
+        };
+        let r = u * vt;
+        let old: Vec<Vec<f64>> = axes.iter().map(|&a| columns[a].clone()).collect();
+        for (j, &a) in axes.iter().enumerate() {
+            for v in 0..mass.len() {
+                columns[a][v] = (0..k).map(|i| old[i][v] * r[(i, j)]).sum();
+            }
+        }
+        rotated = true;
+    }
+    rotated
 }
 
 /// Triangles whose image on the unit sphere faces inwards (signed volume with
