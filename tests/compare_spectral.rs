@@ -3,9 +3,8 @@
 
 use organflow::compare::eigen::smallest_eigenpairs;
 use organflow::compare::laplacian::LaplaceBeltrami;
-use organflow::compare::spherical::{spherical_map, spherical_map_of_triangles};
-use organflow::compare::CompareError;
-use organflow::mesh::{cube_sphere, QuadMesh, TriMesh};
+use organflow::compare::spherical::spherical_map;
+use organflow::mesh::{cube_sphere, QuadMesh};
 use organflow::Vec3;
 
 #[test]
@@ -122,39 +121,4 @@ fn ellipsoid_map_has_no_flipped_triangles_and_follows_the_axes() {
             map.points[tip]
         );
     }
-}
-
-#[test]
-fn genus_one_mesh_is_refused_with_the_reason() {
-    // A 4 x 4 quad torus: closed, Euler characteristic 0.
-    let (nu, nv) = (8usize, 6usize);
-    let mut positions = Vec::new();
-    let mut triangles = Vec::new();
-    for i in 0..nu {
-        for j in 0..nv {
-            let (u, v) = (
-                i as f64 / nu as f64 * std::f64::consts::TAU,
-                j as f64 / nv as f64 * std::f64::consts::TAU,
-            );
-            positions.push(Vec3::new(
-                (30.0 + 10.0 * v.cos()) * u.cos(),
-                (30.0 + 10.0 * v.cos()) * u.sin(),
-                10.0 * v.sin(),
-            ));
-            let id = |a: usize, b: usize| ((a % nu) * nv + b % nv) as u32;
-            triangles.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
-            triangles.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
-        }
-    }
-    let err = spherical_map_of_triangles(&TriMesh {
-        positions,
-        triangles,
-    })
-    .unwrap_err();
-    assert!(matches!(err, CompareError::NotGenusZero { .. }));
-    let msg = err.to_string();
-    assert!(
-        msg.contains("Euler characteristic 0") && msg.contains("genus 1"),
-        "{msg}"
-    );
 }

@@ -318,3 +318,50 @@ pub fn pearson(a: &[f64], b: &[f64]) -> f64 {
         0.0
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::cube_sphere;
+
+    #[test]
+    fn open_and_disconnected_meshes_are_refused() {
+        let closed = cube_sphere(4, 10.0, Vec3::zeros()).triangulate();
+        assert!(check_genus_zero(&closed).is_ok());
+        let mut open = closed.clone();
+        open.triangles.truncate(open.triangles.len() - 2);
+        let msg = check_genus_zero(&open).unwrap_err().to_string();
+        assert!(
+            msg.contains("4 edges not shared by exactly two triangles"),
+            "{msg}"
+        );
+        // Two spheres: Euler characteristic 4, two components.
+        let mut two = closed.clone();
+        let n = closed.positions.len() as u32;
+        two.positions.extend(
+            closed
+                .positions
+                .iter()
+                .map(|p| p + Vec3::new(50.0, 0.0, 0.0)),
+        );
+        two.triangles
+            .extend(closed.triangles.iter().map(|t| t.map(|i| i + n)));
+        let msg = check_genus_zero(&two).unwrap_err().to_string();
+        assert!(msg.contains("2 connected components"), "{msg}");
+    }
+
+    #[test]
+    fn nodal_domains_count_sign_regions() {
+        let m = cube_sphere(6, 10.0, Vec3::zeros()).triangulate();
+        let edges = undirected_edges(&m);
+        let n = m.positions.len();
+        let f = |g: &dyn Fn(&Vec3) -> f64| m.positions.iter().map(g).collect::<Vec<f64>>();
+        // x: two hemispheres; a cubic in z: four bands; x^2 - 0.3 r^2: two caps + a belt.
+        // (Crossing nodal lines are avoided: there, vertex signs cannot tell whether
+        // two same-sign regions touch through a triangle diagonal.)
+        assert_eq!(nodal_domain_count(n, &edges, &f(&|p| p.x + 0.1)), 2);
+        let cubic = |p: &Vec3| (p.z - 5.1) * (p.z - 0.1) * (p.z + 5.1);
+        assert_eq!(nodal_domain_count(n, &edges, &f(&cubic)), 4);
+        assert_eq!(nodal_domain_count(n, &edges, &f(&|p| p.x * p.x - 30.0)), 3);
+    }
+}
