@@ -398,13 +398,13 @@ mod tests {
         );
         // Both solve the same discrete problem: agreement to ~1e-8 relative
         // (the Ritz residual tolerance), far below the gaps between eigenvalues.
-        for k in 1..count {
-            let rel = (pairs.values[k] - exact[k]).abs() / exact[k];
+        for (k, &ex) in exact.iter().enumerate().take(count).skip(1) {
+            let rel = (pairs.values[k] - ex).abs() / ex;
             assert!(
                 rel < 1e-7,
                 "lambda_{k}: {} vs dense {}",
                 pairs.values[k],
-                exact[k]
+                ex
             );
         }
         assert!(pairs.values[0].abs() < 1e-9 * exact[1]);

@@ -245,21 +245,6 @@ pub fn compare_subjects(
     Ok(out)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn depth_matrix_is_normalised_absolute_difference() {
-        let d = depth_matrix(&[0.1, 0.3, 0.5]);
-        // |0.1 - 0.5| = 0.4 is the maximum.
-        assert!((d[0][1] - 0.5).abs() < 1e-12 && (d[0][2] - 1.0).abs() < 1e-12);
-        assert!((d[2][1] - 0.5).abs() < 1e-12 && d[1][1] == 0.0);
-        assert_eq!(depth_matrix(&[0.2, 0.2]), vec![vec![0.0; 2]; 2]);
-        assert_eq!(mean_distances(&d), vec![0.75, 0.5, 0.75]);
-    }
-}
-
 /// Quotes a CSV field when it needs it.
 fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n', '\r']) {
@@ -321,4 +306,19 @@ pub fn write_outputs(
     std::fs::write(&json, text).map_err(|e| fail(&json, &e))?;
     written.push(json);
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_matrix_is_normalised_absolute_difference() {
+        let d = depth_matrix(&[0.1, 0.3, 0.5]);
+        // |0.1 - 0.5| = 0.4 is the maximum.
+        assert!((d[0][1] - 0.5).abs() < 1e-12 && (d[0][2] - 1.0).abs() < 1e-12);
+        assert!((d[2][1] - 0.5).abs() < 1e-12 && d[1][1] == 0.0);
+        assert_eq!(depth_matrix(&[0.2, 0.2]), vec![vec![0.0; 2]; 2]);
+        assert_eq!(mean_distances(&d), vec![0.75, 0.5, 0.75]);
+    }
 }

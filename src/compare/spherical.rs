@@ -100,10 +100,11 @@ pub fn spherical_map_of_triangles(mesh: &TriMesh) -> Result<SphericalMap, Compar
         }
     }
     let mut points = Vec::with_capacity(mesh.positions.len());
-    for v in 0..mesh.positions.len() {
-        let p = Vec3::new(columns[0][v], columns[1][v], columns[2][v]);
+    let xyz = columns[0].iter().zip(&columns[1]).zip(&columns[2]);
+    for (v, ((&x, &y), &z)) in xyz.enumerate() {
+        let p = Vec3::new(x, y, z);
         let norm = p.norm();
-        if !(norm > 0.0 && norm.is_finite()) {
+        if norm <= 0.0 || !norm.is_finite() {
             return Err(CompareError::Data {
                 what: "spherical map".into(),
                 reason: format!("the three eigenfunctions all vanish at vertex {v}"),
