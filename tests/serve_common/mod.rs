@@ -3,10 +3,14 @@
 #![allow(dead_code)]
 
 use crossbeam_channel::{unbounded, Receiver, Sender};
+use nalgebra::{Matrix4, Rotation3, Vector3};
 use organflow::protocol::{
     read_message, write_message, FrameConsumer, Limits, Message, Server, ServerConfig,
     SessionConfig, SessionFrame,
 };
+use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::volume::{Grid, Mask};
+use organflow::Vec3;
 use serde::Serialize;
 use std::io::{BufReader, Write};
 use std::net::{Shutdown, SocketAddr, TcpStream};
@@ -15,6 +19,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+
+/// The frames one session's consumer saw.
+pub type Frames = Arc<Mutex<Vec<SessionFrame>>>;
 
 /// The record the fake consumer makes of a frame: enough to check the decoding.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -53,6 +60,10 @@ impl FrameConsumer for FakeConsumer {
                 .map(|im| im.volume.data.iter().filter(|&&v| v > 0.5).count()),
             error: frame.payload.as_ref().err().cloned(),
         };
+        if let Ok(im) = &frame.payload {
+            // Test hook: a first voxel of 99 makes this consumer panic.
+            assert!(im.volume.data[[0, 0, 0]] != 99.0, "fake consumer panic");
+        }
         self.pushed += 1;
         self.errors += frame.payload.is_err() as usize;
         if self.keep {
@@ -70,7 +81,7 @@ pub struct TestServer {
     pub addr: SocketAddr,
     pub out: tempfile::TempDir,
     /// Frames of every session, in session-creation order.
-    pub sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>>,
+    pub sessions: Arc<Mutex<Vec<Frames>>>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
@@ -95,7 +106,7 @@ impl TestServer {
         let server = Server::bind("127.0.0.1:0", cfg).unwrap();
         let addr = server.local_addr().unwrap();
         let stop = Arc::new(AtomicBool::new(false));
-        let sessions: Arc<Mutex<Vec<Arc<Mutex<Vec<SessionFrame>>>>>> = Default::default();
+        let sessions: Arc<Mutex<Vec<Frames>>> = Default::default();
         let thread = {
             let (stop, sessions) = (stop.clone(), sessions.clone());
             std::thread::spawn(move || {
@@ -133,6 +144,11 @@ impl TestServer {
             std::thread::sleep(Duration::from_millis(10));
         }
         panic!("session {n} never started");
+    }
+
+    /// Asks the server to stop (running sessions are ended); `drop` joins it.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Release);
     }
 
     pub fn session_count(&self) -> usize {
@@ -214,4 +230,44 @@ pub fn texts(replies: &[Message]) -> (Vec<String>, Vec<String>, bool) {
         }
     }
     (info, other, replies.last() == Some(&Message::Close))
+}
+
+/// Frame rate of the simulated sequences.
+pub const FPS: f64 = 8.0;
+
+/// An oblique grid (rotated 30 deg about z, 20 deg about x, about its centre)
+/// around a 12 mm ball, with anisotropic spacing.
+pub fn oblique_grid(centre: Vec3) -> Grid {
+    let shape = Shape::Ball { radius: 12.0 };
+    let g = grid_around(&shape, centre, [1.5, 1.25, 2.0], 4.0);
+    let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), 20f64.to_radians())
+        * Rotation3::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians());
+    let mid = Vec3::new(
+        (g.dims[0] - 1) as f64 / 2.0,
+        (g.dims[1] - 1) as f64 / 2.0,
+        (g.dims[2] - 1) as f64 / 2.0,
+    );
+    let c = g.to_world(mid);
+    let lin = rot.matrix() * g.affine.fixed_view::<3, 3>(0, 0);
+    let mut affine = Matrix4::identity();
+    affine.fixed_view_mut::<3, 3>(0, 0).copy_from(&lin);
+    affine
+        .fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&(c - lin * mid));
+    Grid {
+        dims: g.dims,
+        affine,
+    }
+}
+
+/// Frame `i` of a breathing ball: the centre moves 3 mm along z at 0.25 Hz.
+pub fn frame_mask(i: usize) -> Mask {
+    let t = i as f64 / FPS;
+    let centre = Vec3::new(
+        0.5,
+        -0.3,
+        3.0 * (2.0 * std::f64::consts::PI * 0.25 * t).sin(),
+    );
+    let grid = oblique_grid(Vec3::new(0.5, -0.3, 0.0));
+    rasterize(&grid, |p| (p - centre).norm() <= 12.0)
 }
