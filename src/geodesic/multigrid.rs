@@ -181,6 +181,24 @@ impl Multigrid {
                 v.resize(n, 0.0);
             }
             self.h.resize(n, 0.0);
+        } else {
+            // Work arrays are written only at domain nodes, so zeroing the
+            // previous domain restores "0 off the domain" without a full memset.
+            for (l, lev) in self.levels.iter_mut().enumerate() {
+                for c in 0..2 {
+                    for &p in &lev.colour[c] {
+                        let p = p as usize;
+                        lev.u[p] = 0.0;
+                        lev.f[p] = 0.0;
+                        lev.r[p] = 0.0;
+                        if l == 0 {
+                            self.res[p] = 0.0;
+                            self.dir[p] = 0.0;
+                            self.adir[p] = 0.0;
+                        }
+                    }
+                }
+            }
         }
         // Fine lists.
         let fine = &mut self.levels[0];
@@ -223,18 +241,8 @@ impl Multigrid {
                     }
                 }
             }
-            c.u.iter_mut().for_each(|x| *x = 0.0);
-            c.f.iter_mut().for_each(|x| *x = 0.0);
-            c.r.iter_mut().for_each(|x| *x = 0.0);
         }
         let fine = &mut self.levels[0];
-        // Off the domain every work array must be 0 (stencils read them).
-        for v in [&mut fine.u, &mut fine.f, &mut fine.r] {
-            v.iter_mut().for_each(|x| *x = 0.0);
-        }
-        for v in [&mut self.res, &mut self.dir, &mut self.adir] {
-            v.iter_mut().for_each(|x| *x = 0.0);
-        }
         // Boundary values; b = the residual of h = 0 on the domain.
         let mut b2 = 0.0;
         for (p, &k) in kind.iter().enumerate() {
