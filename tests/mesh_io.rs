@@ -182,6 +182,14 @@ fn readers_reject_bad_files_with_messages() {
     let huge_ply = "ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\n\
                     property double x\nproperty double y\nproperty double z\nend_header\n";
     expect_err(&d.join("huge.ply"), huge_ply.as_bytes(), "does not fit");
+    // A face list claiming 4 billion indices in a tiny file.
+    let mut list = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n\
+                     property float y\nproperty float z\nelement face 1\n\
+                     property list uint int vertex_indices\nend_header\n"
+        .to_vec();
+    list.extend(std::iter::repeat_n(0u8, 36));
+    list.extend(u32::MAX.to_le_bytes());
+    expect_err(&d.join("list.ply"), &list, "does not fit");
     let inf = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
                property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n\
                0 0 inf\n1 0 0\n0 1 0\n3 0 1 2\n";

@@ -791,6 +791,7 @@ fn read_vtk_cells(c: &mut Cursor, w: &[&str], enc: Encoding) -> R<Vec<Vec<u32>>>
     let mut used = 0usize;
     for _ in 0..a {
         let k = as_index(read_num(c, Num::I32, enc, "cell size")?, "cell size")? as usize;
+        c.fits(k, min, "cell")?;
         used += 1 + k;
         if used > b {
             return Err("cells hold more indices than the section size says".into());
@@ -1016,6 +1017,8 @@ fn parse_ply(b: &[u8]) -> R<PolyMesh> {
                         }
                         PlyProp::List(n, tc, ti) => {
                             let k = as_index(read_num(&mut c, *tc, enc, n)?, "list length")?;
+                            let min = if enc == Encoding::Ascii { 2 } else { ti.size() };
+                            c.fits(k as usize, min, n)?;
                             let idx = (0..k)
                                 .map(|_| as_index(read_num(&mut c, *ti, enc, n)?, "vertex index"))
                                 .collect::<R<Vec<u32>>>()?;
