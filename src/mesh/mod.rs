@@ -1,7 +1,20 @@
 //! Surface meshes: the dense triangle surface of a mask (marching cubes) and the
 //! quasi-regular pure quad mesh M_t whose connectivity is fixed for a sequence.
 
+pub mod distance;
+pub mod io;
+pub mod marching_cubes;
+pub mod quality;
+pub mod remesh;
+
+pub use distance::SurfaceDistance;
+pub use io::{read_mesh, write_mesh, PolyMesh};
+pub use marching_cubes::{marching_cubes, marching_cubes_field};
+pub use quality::MeshReport;
+pub use remesh::{quad_remesh, quad_remesh_surface, RemeshConfig};
+
 use crate::Vec3;
+use std::collections::HashMap;
 use std::sync::Arc;
 
 /// Errors of mesh construction, remeshing and mesh I/O.
@@ -55,6 +68,93 @@ impl TriMesh {
             })
             .collect()
     }
+
+    /// Total area (mm^2).
+    pub fn area(&self) -> f64 {
+        self.triangle_areas().iter().sum()
+    }
+
+    /// Signed enclosed volume (mm^3; positive when the triangles face outwards).
+    pub fn signed_volume(&self) -> f64 {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| self.positions[i as usize]);
+                a.dot(&b.cross(&c)) / 6.0
+            })
+            .sum()
+    }
+
+    /// Euler characteristic V - E + F (V counts vertices used by a triangle).
+    pub fn euler(&self) -> i64 {
+        let mut used = vec![false; self.positions.len()];
+        let mut edges = std::collections::HashSet::new();
+        for t in &self.triangles {
+            for c in 0..3 {
+                used[t[c] as usize] = true;
+                let (a, b) = (t[c], t[(c + 1) % 3]);
+                edges.insert((a.min(b), a.max(b)));
+            }
+        }
+        let v = used.iter().filter(|&&u| u).count() as i64;
+        v - edges.len() as i64 + self.triangles.len() as i64
+    }
+
+    /// Checks that the surface is a closed, consistently oriented 2-manifold:
+    /// every directed edge occurs once and its reverse once, and the triangles
+    /// around each vertex form a single fan. Returns what is wrong otherwise.
+    pub fn check_closed_manifold(&self) -> Result<(), MeshError> {
+        polygon_check_closed_manifold(self.positions.len(), self.triangles.iter().map(|t| &t[..]))
+    }
+}
+
+/// [`TriMesh::check_closed_manifold`] for any polygons (faces as index slices).
+pub fn polygon_check_closed_manifold<'a>(
+    n_vertices: usize,
+    faces: impl Iterator<Item = &'a [u32]> + Clone,
+) -> Result<(), MeshError> {
+    let bad = |m: String| Err(MeshError::Topology(m));
+    // Directed edge (a, b) -> the vertex before a in its face.
+    let mut prev_of: HashMap<(u32, u32), u32> = HashMap::new();
+    let mut n_out = vec![0usize; n_vertices];
+    for f in faces {
+        let n = f.len();
+        for c in 0..n {
+            let (a, b, p) = (f[c], f[(c + 1) % n], f[(c + n - 1) % n]);
+            if a as usize >= n_vertices || b as usize >= n_vertices {
+                return bad(format!("vertex index out of range ({n_vertices} vertices)"));
+            }
+            if prev_of.insert((a, b), p).is_some() {
+                return bad(format!("edge {a}-{b} used twice in one direction"));
+            }
+            n_out[a as usize] += 1;
+        }
+    }
+    let mut first_out: Vec<Option<u32>> = vec![None; n_vertices];
+    for &(a, b) in prev_of.keys() {
+        if !prev_of.contains_key(&(b, a)) {
+            return bad(format!("edge {a}-{b} is a boundary edge"));
+        }
+        first_out[a as usize].get_or_insert(b);
+    }
+    // Fan around v: the face holding spoke v->w has p->v before it, so v->p
+    // (in the neighbouring face) is the next spoke; one cycle must visit all.
+    for (v, start) in first_out.iter().enumerate() {
+        let Some(start) = *start else { continue };
+        let v = v as u32;
+        let (mut w, mut steps) = (start, 0);
+        loop {
+            w = prev_of[&(v, w)];
+            steps += 1;
+            if w == start || steps > n_out[v as usize] {
+                break;
+            }
+        }
+        if steps != n_out[v as usize] {
+            return bad(format!("vertex {v} is non-manifold (several fans)"));
+        }
+    }
+    Ok(())
 }
 
 /// Fixed connectivity of a pure quad mesh (the cubical complex K of the paper):
@@ -255,56 +355,58 @@ impl<T: Clone> VertexMap<T> {
 /// initialisation helper with known geometry.
 pub fn cube_sphere(n: usize, radius: f64, centre: Vec3) -> QuadMesh {
     let n = n.max(1);
-    let mut index = std::collections::HashMap::new();
-    let mut positions = Vec::new();
-    let mut quads = Vec::with_capacity(6 * n * n);
-    // Each cube face: normal axis, sign; (u, v) axes chosen so u x v = outward normal.
-    let faces: [(usize, f64, usize, usize); 6] = [
-        (0, 1.0, 1, 2),
-        (0, -1.0, 2, 1),
-        (1, 1.0, 2, 0),
-        (1, -1.0, 0, 2),
-        (2, 1.0, 0, 1),
-        (2, -1.0, 1, 0),
-    ];
-    let mut vertex = |p: [i64; 3], positions: &mut Vec<Vec3>| -> u32 {
-        *index.entry(p).or_insert_with(|| {
-            let t =
-                |c: i64| (std::f64::consts::FRAC_PI_4 * (2.0 * c as f64 / n as f64 - 1.0)).tan();
-            let d = Vec3::new(t(p[0]), t(p[1]), t(p[2])).normalize();
-            positions.push(centre + radius * d);
-            (positions.len() - 1) as u32
-        })
-    };
-    let n_i = n as i64;
-    for &(axis, sign, u, v) in &faces {
-        let fixed = if sign > 0.0 { n_i } else { 0 };
-        for a in 0..n_i {
-            for b in 0..n_i {
-                let mut corner = |da: i64, db: i64, positions: &mut Vec<Vec3>| {
-                    let mut p = [0i64; 3];
-                    p[axis] = fixed;
-                    p[u] = a + da;
-                    p[v] = b + db;
-                    vertex(p, positions)
-                };
-                let q = [
-                    corner(0, 0, &mut positions),
-                    corner(1, 0, &mut positions),
-                    corner(1, 1, &mut positions),
-                    corner(0, 1, &mut positions),
-                ];
-                quads.push(q);
-            }
-        }
-    }
+    let (lattice, quads) = box_lattice([n; 3]);
+    let t = |c: i64| (std::f64::consts::FRAC_PI_4 * (2.0 * c as f64 / n as f64 - 1.0)).tan();
+    let positions = lattice
+        .iter()
+        .map(|p| centre + radius * Vec3::new(t(p[0]), t(p[1]), t(p[2])).normalize())
+        .collect::<Vec<_>>();
     let topology = Arc::new(
-        QuadTopology::new(positions.len(), quads).expect("cube-sphere connectivity is valid"),
+        QuadTopology::new(positions.len(), quads).expect("box lattice connectivity is valid"),
     );
     QuadMesh {
         topology,
         positions,
     }
+}
+
+/// The quad grid on the surface of an `a x b x c` box of unit cells: its
+/// integer lattice points (2(ab + bc + ca) + 2 of them) and quads,
+/// counter-clockwise seen from outside. Only the 8 box corners have valence 3.
+pub fn box_lattice(dims: [usize; 3]) -> (Vec<[i64; 3]>, Vec<[u32; 4]>) {
+    let mut index = HashMap::new();
+    let mut lattice = Vec::new();
+    let mut quads = Vec::new();
+    // Each box face: normal axis, side; (u, v) axes chosen so u x v = outward normal.
+    let faces: [(usize, bool, usize, usize); 6] = [
+        (0, true, 1, 2),
+        (0, false, 2, 1),
+        (1, true, 2, 0),
+        (1, false, 0, 2),
+        (2, true, 0, 1),
+        (2, false, 1, 0),
+    ];
+    let d = dims.map(|x| x.max(1) as i64);
+    for &(axis, top, u, v) in &faces {
+        let fixed = if top { d[axis] } else { 0 };
+        for a in 0..d[u] {
+            for b in 0..d[v] {
+                let mut q = [0u32; 4];
+                for (slot, (da, db)) in [(0, 0), (1, 0), (1, 1), (0, 1)].into_iter().enumerate() {
+                    let mut p = [0i64; 3];
+                    p[axis] = fixed;
+                    p[u] = a + da;
+                    p[v] = b + db;
+                    q[slot] = *index.entry(p).or_insert_with(|| {
+                        lattice.push(p);
+                        (lattice.len() - 1) as u32
+                    });
+                }
+                quads.push(q);
+            }
+        }
+    }
+    (lattice, quads)
 }
 
 #[cfg(test)]

@@ -108,7 +108,11 @@ impl Target {
         Target::build(points.to_vec(), normals, cfg)
     }
 
-    fn build(centres: Vec<Vec3>, normals: Vec<Vec3>, cfg: &TrackConfig) -> Result<Target, TrackError> {
+    fn build(
+        centres: Vec<Vec3>,
+        normals: Vec<Vec3>,
+        cfg: &TrackConfig,
+    ) -> Result<Target, TrackError> {
         let area: f64 = normals.iter().map(|n| n.norm()).sum();
         if area <= 0.0 {
             return Err(TrackError::EmptyTarget);
