@@ -1,0 +1,91 @@
+//! `organflow track` end to end: a quad mesh and a voxelised ball on disk.
+
+use organflow::mesh::{cube_sphere, write_mesh};
+use organflow::simulate::shapes::{shape_mask, Shape};
+use organflow::volume::{write_volume, Volume};
+use organflow::Vec3;
+use std::process::Command;
+
+fn organflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_organflow"))
+}
+
+/// A 152-vertex sphere of radius 14 tracked onto a voxelised 15 mm ball (1 mm
+/// voxels): the report's exact point-to-triangle mean distance to the
+/// marching-cubes surface is <= 0.1 mm (1 mm to go at the start).
+#[test]
+fn track_command_writes_mesh_and_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]);
+    let mask_path = dir.path().join("ball.nii.gz");
+    write_volume(&mask_path, &mask).unwrap();
+    let src_path = dir.path().join("src.vtk");
+    write_mesh(&src_path, &cube_sphere(5, 14.0, Vec3::zeros()), &[], true).unwrap();
+    let out = dir.path().join("out.vtk");
+    let report = dir.path().join("report.json");
+    let st = organflow()
+        .args([
+            "track",
+            src_path.to_str().unwrap(),
+            mask_path.to_str().unwrap(),
+        ])
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+        ])
+        .args(["--max-iter", "40"])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    for key in [
+        "iterations",
+        "cost",
+        "mean_dist_mm",
+        "max_dist_mm",
+        "control_points",
+        "ms",
+    ] {
+        assert!(r.get(key).is_some(), "report lacks {key}: {r}");
+    }
+    let mean = r["mean_dist_mm"].as_f64().unwrap();
+    assert!(mean <= 0.1, "mean distance {mean}");
+    let moved = organflow::mesh::read_mesh(&out)
+        .unwrap()
+        .to_quad_mesh()
+        .unwrap();
+    assert_eq!(moved.positions.len(), 152);
+}
+
+/// An empty target mask: exit code 1 and a message naming the problem.
+#[test]
+fn empty_target_mask_fails_with_a_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]);
+    let empty = Volume::filled(mask.grid.clone(), 0u8);
+    let mask_path = dir.path().join("empty.nii");
+    write_volume(&mask_path, &empty).unwrap();
+    let src_path = dir.path().join("src.vtk");
+    write_mesh(&src_path, &cube_sphere(4, 14.0, Vec3::zeros()), &[], true).unwrap();
+    let out = dir.path().join("out.vtk");
+    let st = organflow()
+        .args([
+            "track",
+            src_path.to_str().unwrap(),
+            mask_path.to_str().unwrap(),
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("empty"), "{err}");
+    assert!(!out.exists(), "no mesh written on failure");
+}
