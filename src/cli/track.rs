@@ -82,11 +82,18 @@ fn read_points(path: &Path) -> anyhow::Result<(Vec<Vec3>, Option<Vec<f64>>)> {
                     areas.push(vals[3]);
                 }
             }
-            n => bail!("{}:{}: expected 3 or 4 numbers, got {n}", path.display(), i + 1),
+            n => bail!(
+                "{}:{}: expected 3 or 4 numbers, got {n}",
+                path.display(),
+                i + 1
+            ),
         }
     }
     if !areas.is_empty() && areas.len() != pts.len() {
-        bail!("{}: some lines have an area column and some do not", path.display());
+        bail!(
+            "{}: some lines have an area column and some do not",
+            path.display()
+        );
     }
     Ok((pts, (!areas.is_empty()).then_some(areas)))
 }
