@@ -341,3 +341,27 @@ fn stopping_the_server_ends_running_sessions_with_their_summary() {
     let summary: serde_json::Value = serde_json::from_str(&other[1]).unwrap();
     assert_eq!(summary["frames"], 2);
 }
+
+#[test]
+fn an_image_with_invalid_geometry_is_an_error_record_and_the_session_goes_on() {
+    let server = TestServer::start(1, Duration::from_secs(5));
+    let mut bad = small_image(DataType::UShort, [4, 4, 4]);
+    bad.header.field_of_view = [0.0, 4.0, 4.0];
+    let mut c = Client::connect(server.addr);
+    c.send(&Message::Image(bad));
+    c.send(&Message::Image(small_image(DataType::UShort, [4, 4, 4])));
+    c.send(&Message::Close);
+    let (info, other, closed) = texts(&c.replies());
+    assert!(closed);
+    assert_eq!(info.len(), 2);
+    let first: serde_json::Value = serde_json::from_str(&info[0]).unwrap();
+    assert!(
+        first["error"].as_str().unwrap().contains("field_of_view"),
+        "{first}"
+    );
+    let second: serde_json::Value = serde_json::from_str(&info[1]).unwrap();
+    assert_eq!(second["voxels_set"], 64);
+    assert_eq!(other.len(), 1, "no ERROR reply: {other:?}");
+    let summary: serde_json::Value = serde_json::from_str(&other[0]).unwrap();
+    assert_eq!(summary["errors"], 1);
+}
