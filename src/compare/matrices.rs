@@ -162,7 +162,11 @@ pub fn compare_subjects(
                 what: format!("reference mesh of {}", s.source),
                 reason,
             },
-            other => other,
+            // Name the subject whose map failed (eigensolver, nodal domains, data).
+            other => CompareError::Data {
+                what: format!("spherical map of {}", s.source),
+                reason: other.to_string(),
+            },
         })?;
         tracing::info!(
             subject = %s.label,
