@@ -2,7 +2,7 @@
 //! sampled at surface points and written as CSV.
 
 use crate::geodesic::{GeodesicConfig, GeodesicField, GeodesicSolver};
-use crate::volume::{clean_mask, read_image, write_volume, Mask, MaskConfig, Volume};
+use crate::volume::{clean_mask, read_image, write_volume, MaskConfig, Volume};
 use crate::Vec3;
 use anyhow::{bail, Context};
 use std::io::Write;
@@ -29,7 +29,7 @@ pub struct Args {
     )]
     pub center: Option<Vec<f64>>,
     /// Sample at these world points (CSV with header `x,y,z`) instead of the
-    /// centres of the mask's boundary voxels.
+    /// vertices of the mask's marching-cubes surface (level 0.5).
     #[arg(long)]
     pub points: Option<PathBuf>,
     /// Relative residual tolerance of the Laplace solve (default 1e-5).
@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let t = Instant::now();
     let (points, default_points) = match points {
         Some(p) => (p, false),
-        None => (boundary_voxel_centres(&mask), true),
+        None => (crate::mesh::marching_cubes(&mask).positions, true),
     };
     let samples = field.sample(&points).map_err(|e| match &args.points {
         Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
@@ -120,7 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "cycles": s.cycles,
             "residual": s.residual,
             "points": points.len(),
-            "points_source": if default_points { "boundary_voxel_centres" } else { "file" },
+            "points_source": if default_points { "marching_cubes" } else { "file" },
             "ms": {
                 "read": read_ms,
                 "cleanup": cleanup_ms,
@@ -148,41 +148,6 @@ fn ms(t: Instant) -> f64 {
 /// Library errors about an unnamed mask start with "mask: "; the CLI names the file instead.
 fn strip_name(msg: &str) -> &str {
     msg.strip_prefix("mask: ").unwrap_or(msg)
-}
-
-/// Centres of the mask voxels with a face neighbour outside the mask (or on
-/// the image border), in world mm: the default sample points until the
-/// marching-cubes surface is wired in. TODO(integration): mesh::marching_cubes vertices.
-pub fn boundary_voxel_centres(mask: &Mask) -> Vec<Vec3> {
-    let d = mask.grid.dims;
-    let m = &mask.data;
-    let mut out = Vec::new();
-    for ((i, j, k), &v) in m.indexed_iter() {
-        if v == 0 {
-            continue;
-        }
-        let off = |a: usize, x: usize, delta: isize| -> Option<usize> {
-            let y = x as isize + delta;
-            (y >= 0 && (y as usize) < d[a]).then_some(y as usize)
-        };
-        let mut boundary = false;
-        for (a, delta) in [(0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)] {
-            let mut ijk = [i, j, k];
-            match off(a, ijk[a], delta) {
-                Some(y) => {
-                    ijk[a] = y;
-                    if m[ijk] == 0 {
-                        boundary = true;
-                    }
-                }
-                None => boundary = true,
-            }
-        }
-        if boundary {
-            out.push(mask.grid.to_world(Vec3::new(i as f64, j as f64, k as f64)));
-        }
-    }
-    out
 }
 
 /// Reads a points CSV with header `x,y,z`.

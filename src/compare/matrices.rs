@@ -7,13 +7,13 @@
 //!   compare.json as `sphere_directed`).
 
 use crate::analysis::{Descriptor, PerDescriptor};
-use crate::mesh::QuadMesh;
+use crate::mesh::TriMesh;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
 use super::resample::Resampler;
-use super::spherical::{pearson, spherical_map, SphericalMap};
+use super::spherical::{pearson, spherical_map_of_triangles, SphericalMap};
 use super::CompareError;
 
 /// What the comparison needs of one subject (one run directory).
@@ -25,8 +25,9 @@ pub struct Subject {
     pub source: String,
     /// Deformation depth per descriptor (`None` when the run has none).
     pub depth: PerDescriptor<Option<f64>>,
-    /// The reference (rest-shape) quad mesh.
-    pub reference: QuadMesh,
+    /// The reference (rest-shape) surface, triangulated (a quad mesh through
+    /// `QuadMesh::triangulate`).
+    pub reference: TriMesh,
     /// Motion-pattern map per descriptor, one value per reference vertex.
     pub patterns: PerDescriptor<Option<Vec<f64>>>,
 }
@@ -156,12 +157,16 @@ pub fn compare_subjects(
     let mut reports = Vec::with_capacity(subjects.len());
     for s in subjects {
         let t = Instant::now();
-        let sphere = spherical_map(&s.reference).map_err(|e| match e {
+        let sphere = spherical_map_of_triangles(&s.reference).map_err(|e| match e {
             CompareError::NotGenusZero { reason, .. } => CompareError::NotGenusZero {
                 what: format!("reference mesh of {}", s.source),
                 reason,
             },
-            other => other,
+            // Name the subject whose map failed (eigensolver, nodal domains, data).
+            other => CompareError::Data {
+                what: format!("spherical map of {}", s.source),
+                reason: other.to_string(),
+            },
         })?;
         tracing::info!(
             subject = %s.label,
@@ -244,21 +249,6 @@ pub fn compare_subjects(
     Ok(out)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn depth_matrix_is_normalised_absolute_difference() {
-        let d = depth_matrix(&[0.1, 0.3, 0.5]);
-        // |0.1 - 0.5| = 0.4 is the maximum.
-        assert!((d[0][1] - 0.5).abs() < 1e-12 && (d[0][2] - 1.0).abs() < 1e-12);
-        assert!((d[2][1] - 0.5).abs() < 1e-12 && d[1][1] == 0.0);
-        assert_eq!(depth_matrix(&[0.2, 0.2]), vec![vec![0.0; 2]; 2]);
-        assert_eq!(mean_distances(&d), vec![0.75, 0.5, 0.75]);
-    }
-}
-
 /// Quotes a CSV field when it needs it.
 fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n', '\r']) {
@@ -320,4 +310,19 @@ pub fn write_outputs(
     std::fs::write(&json, text).map_err(|e| fail(&json, &e))?;
     written.push(json);
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_matrix_is_normalised_absolute_difference() {
+        let d = depth_matrix(&[0.1, 0.3, 0.5]);
+        // |0.1 - 0.5| = 0.4 is the maximum.
+        assert!((d[0][1] - 0.5).abs() < 1e-12 && (d[0][2] - 1.0).abs() < 1e-12);
+        assert!((d[2][1] - 0.5).abs() < 1e-12 && d[1][1] == 0.0);
+        assert_eq!(depth_matrix(&[0.2, 0.2]), vec![vec![0.0; 2]; 2]);
+        assert_eq!(mean_distances(&d), vec![0.75, 0.5, 0.75]);
+    }
 }
