@@ -15,7 +15,17 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
 const BIN: &str = env!("CARGO_BIN_EXE_organflow");
-const FRAMES: usize = 6;
+const FRAMES: usize = 4;
+
+/// Light stages (as tests/stream_cli.rs) so each run takes seconds: the
+/// protocol's agreement with replay is under test, not the stages.
+const CONFIG: &str = "[mesh]\nvertices = 100\n[track]\ntimepoints = 5\nmax_iter = 8\n";
+
+fn config_file(dir: &Path) -> String {
+    let p = dir.join("light.toml");
+    std::fs::write(&p, CONFIG).unwrap();
+    p.to_str().unwrap().to_string()
+}
 
 /// `organflow serve` on a free loopback port; killed on drop.
 struct ServeProcess {
@@ -95,20 +105,24 @@ fn replies_equal_replay_records_for_the_same_frames() {
     for (i, m) in masks.iter().enumerate() {
         write_volume(&frames_dir.join(format!("frame_{i:04}.nii")), m).unwrap();
     }
+    let cfg = config_file(tmp.path());
     let replay_out = tmp.path().join("replay");
     let st = Command::new(BIN)
         .args(["replay"])
         .arg(&frames_dir)
         .arg("--out")
         .arg(&replay_out)
-        .args(["--fps", "8", "--save-meshes", "none"])
+        .args(["--fps", "8", "--save-meshes", "none", "--config", &cfg])
         .stdout(Stdio::null())
         .status()
         .unwrap();
     assert!(st.success());
 
     let serve_out = tmp.path().join("serve");
-    let server = ServeProcess::start(&serve_out, &["--fps", "8", "--save-meshes", "none"]);
+    let server = ServeProcess::start(
+        &serve_out,
+        &["--fps", "8", "--save-meshes", "none", "--config", &cfg],
+    );
     let mut c = Client::connect(server.addr);
     c.send(&Message::ConfigFile("organflow".into()));
     for m in &masks {
@@ -160,9 +174,18 @@ fn replies_equal_replay_records_for_the_same_frames() {
 #[test]
 fn a_silent_client_gets_an_error_record_and_the_summary() {
     let tmp = tempfile::tempdir().unwrap();
+    let cfg = config_file(tmp.path());
+    let out = tmp.path().join("out");
     let server = ServeProcess::start(
-        tmp.path(),
-        &["--read-timeout-s", "0.3", "--save-meshes", "none"],
+        &out,
+        &[
+            "--read-timeout-s",
+            "0.3",
+            "--save-meshes",
+            "none",
+            "--config",
+            &cfg,
+        ],
     );
     let mut c = Client::connect(server.addr);
     let masks = sequence();
@@ -188,7 +211,7 @@ fn a_silent_client_gets_an_error_record_and_the_summary() {
     c.send(&Message::Close);
     let (info, _, closed) = texts(&c.replies());
     assert!(closed && info.len() == 1);
-    assert!(tmp.path().join("session_0002/frames.ndjson").is_file());
+    assert!(out.join("session_0002/frames.ndjson").is_file());
 }
 
 /// Measurement, not a check (timings are load-dependent): per frame, the
@@ -199,7 +222,9 @@ fn a_silent_client_gets_an_error_record_and_the_summary() {
 #[ignore]
 fn loopback_overhead_over_the_pipeline() {
     let tmp = tempfile::tempdir().unwrap();
-    let server = ServeProcess::start(tmp.path(), &["--save-meshes", "none"]);
+    let cfg = config_file(tmp.path());
+    let out = tmp.path().join("out");
+    let server = ServeProcess::start(&out, &["--save-meshes", "none", "--config", &cfg]);
     let masks: Vec<Mask> = [2.0, 1.0].into_iter().flat_map(sequence_at).collect();
     let mut c = Client::connect(server.addr);
     let mut reader = BufReader::new(c.stream.try_clone().unwrap());

@@ -169,7 +169,8 @@ impl Drop for TestServer {
     }
 }
 
-/// A blocking MRD client; every read gives up after 10 s so a test cannot hang.
+/// A blocking MRD client; every read gives up after 60 s so a test cannot hang
+/// (the real pipeline on a loaded 2-core machine can take seconds per frame).
 pub struct Client {
     pub stream: TcpStream,
 }
@@ -178,7 +179,7 @@ impl Client {
     pub fn connect(addr: SocketAddr) -> Client {
         let stream = TcpStream::connect(addr).unwrap();
         stream
-            .set_read_timeout(Some(Duration::from_secs(10)))
+            .set_read_timeout(Some(Duration::from_secs(60)))
             .unwrap();
         stream.set_nodelay(true).unwrap();
         Client { stream }
