@@ -51,9 +51,6 @@ fn ball_geodesic_feature_at_the_vertices() {
 }
 
 #[test]
-#[ignore = "fails until geodesic::GeodesicField::implicit_curvature handles stencils \
-            reaching into S_e (mean |kappa r - 1| = 0.73 at r = 30 mm; the mean of \
-            kappa r is within 0.5 % of 1 from r = 32 mm)"]
 fn ball_implicit_curvature_is_one_over_r() {
     let (_, d) = ball();
     let kappa = d.implicit_curvature.unwrap().values;

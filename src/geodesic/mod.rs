@@ -552,18 +552,23 @@ pub fn compute_feature(mask: &Mask, cfg: &GeodesicConfig) -> Result<GeodesicFiel
 }
 
 impl GeodesicField {
-    /// Trilinear stencil of `p`: flat node indices and weights, or why not.
+    /// Trilinear stencil of world point `p`: flat node indices and weights, or why not.
     fn stencil(&self, p: Vec3) -> Result<([usize; 8], [f64; 8]), &'static str> {
         if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
             return Err("not a finite position");
         }
         let q = self.grid.to_index(p).ok_or("singular grid")?;
+        self.stencil_index(q)
+    }
+
+    /// Trilinear stencil of the continuous voxel index `q`.
+    fn stencil_index(&self, q: Vec3) -> Result<([usize; 8], [f64; 8]), &'static str> {
         let d = self.grid.dims;
         let mut base = [0usize; 3];
         let mut frac = [0.0; 3];
         for a in 0..3 {
             let f = q[a].floor();
-            if f < 0.0 || f + 1.0 > (d[a] - 1) as f64 {
+            if !(f >= 0.0 && f + 1.0 <= (d[a] - 1) as f64) {
                 return Err("outside the solver grid");
             }
             base[a] = f as usize;
@@ -645,23 +650,34 @@ impl GeodesicField {
     /// Implicit mean curvature kappa = 1/2 div N, N = -grad h / |grad h|, of the
     /// isosurfaces of h at world points (the paper's 1/2 div(grad h/|grad h|)
     /// with the sign chosen so that a convex surface is positive: 1/r on a
-    /// sphere of radius r). Central differences with spacing at the stencil's
-    /// domain nodes, interpolated like [`sample`](Self::sample).
+    /// sphere of radius r).
+    ///
+    /// A surface point lies about one voxel from the staircase S_e, where the
+    /// nested central differences would reach into S_e (h = 1, grad h = 0)
+    /// and the isosurfaces still follow the staircase. So kappa is evaluated
+    /// at q = x + delta N(x), `CURVATURE_OFFSET_VOXELS` (3) voxels further out,
+    /// from nodes whose whole stencil is in the domain, and moved back to x
+    /// as if the isosurfaces were parallel surfaces: kappa(x) = kappa(q) /
+    /// (1 - delta kappa(q)) (exact for concentric spheres; first order in
+    /// delta otherwise, where it smooths the curvature slightly).
     pub fn implicit_curvature(&self, points: &[Vec3]) -> Result<Vec<f64>, GeodesicError> {
-        let h = self
-            .h
-            .as_slice()
-            .ok_or_else(|| GeodesicError::Config("fields are not contiguous".into()))?;
+        let (h, kind) = match (self.h.as_slice(), self.kind.as_slice()) {
+            (Some(h), Some(k)) => (h, k),
+            _ => return Err(GeodesicError::Config("fields are not contiguous".into())),
+        };
         let d = self.grid.dims;
         let sp = self.grid.spacing();
         let st = [d[1] * d[2], d[2], 1];
-        let n = h.len();
-        let unit = |q: usize, a: usize| -> f64 {
+        // -grad h at node q (central differences; h is defined on the boundaries too).
+        let grad = |q: usize| -> [f64; 3] {
             let mut g = [0.0; 3];
             for b in 0..3 {
-                let (lo, hi) = (q.saturating_sub(st[b]), (q + st[b]).min(n - 1));
-                g[b] = -(h[hi] - h[lo]) / (2.0 * sp[b]);
+                g[b] = -(h[q + st[b]] - h[q - st[b]]) / (2.0 * sp[b]);
             }
+            g
+        };
+        let unit = |q: usize, a: usize| -> f64 {
+            let g = grad(q);
             let m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
             if m > 1e-300 {
                 g[a] / m
@@ -669,25 +685,64 @@ impl GeodesicField {
                 0.0
             }
         };
+        // Nodes with N defined at all six neighbours (all in the domain).
+        let clean = |p: usize| {
+            kind[p] == DOMAIN
+                && (0..3).all(|a| kind[p - st[a]] == DOMAIN && kind[p + st[a]] == DOMAIN)
+        };
         let kappa = |p: usize| -> f64 {
             (0..3)
                 .map(|a| (unit(p + st[a], a) - unit(p - st[a], a)) / (2.0 * sp[a]))
                 .sum::<f64>()
                 * 0.5
         };
+        let delta_mm = CURVATURE_OFFSET_VOXELS * sp.iter().copied().fold(0.0, f64::max);
+        let none = "no domain voxel around it (inside S_e or outside the sphere)";
         points
             .iter()
             .enumerate()
             .map(|(i, &p)| {
                 let (idx, w) = self.stencil(p).map_err(|r| Self::outside(i, p, r))?;
-                self.domain_interp(&idx, &w, kappa).ok_or_else(|| {
-                    Self::outside(
-                        i,
-                        p,
-                        "no domain voxel around it (inside S_e or outside the sphere)",
-                    )
-                })
+                // N(x) from the domain nodes of the stencil.
+                let mut n = [0.0; 3];
+                for (a, na) in n.iter_mut().enumerate() {
+                    *na = self
+                        .domain_interp(&idx, &w, |q| grad(q)[a])
+                        .ok_or_else(|| Self::outside(i, p, none))?;
+                }
+                let m = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                if !(m > 0.0) {
+                    return Err(Self::outside(i, p, "the gradient of h vanishes there"));
+                }
+                let q0 = self
+                    .grid
+                    .to_index(p)
+                    .ok_or_else(|| Self::outside(i, p, "singular grid"))?;
+                let q = q0 + Vec3::new(n[0] / sp[0], n[1] / sp[1], n[2] / sp[2]) * (delta_mm / m);
+                let (idx, w) = self.stencil_index(q).map_err(|r| Self::outside(i, p, r))?;
+                let (mut s, mut ws) = (0.0, 0.0);
+                for c in 0..8 {
+                    if clean(idx[c]) {
+                        s += w[c] * kappa(idx[c]);
+                        ws += w[c];
+                    }
+                }
+                if ws <= 1e-9 {
+                    return Err(Self::outside(i, p, "no clean curvature stencil beyond it"));
+                }
+                let kq = s / ws;
+                // Parallel-surface transport back to x; the guard only matters
+                // for radii of curvature below ~delta (below the voxel scale).
+                Ok(kq / (1.0 - delta_mm * kq).max(0.1))
             })
             .collect()
     }
 }
+
+/// Offset (voxels, along N) at which [`GeodesicField::implicit_curvature`]
+/// evaluates the curvature of the isosurfaces, clear of the staircase S_e.
+/// Measured (1 mm voxels): 2 gives a mean error of 7 % on a 30 mm ball, 3
+/// gives 3.9 % (16 mm ball: 4.0 %) with a Pearson correlation of 0.949 with
+/// the closed form on a (34, 24, 17) mm ellipsoid; 5 gives 2.4 % on the ball,
+/// but concave detail is smoothed away (a 0.3 r dent reads convex from 4 on).
+const CURVATURE_OFFSET_VOXELS: f64 = 3.0;
