@@ -50,10 +50,42 @@ fn bench_bladder(c: &mut Criterion) {
         })
     });
     g.finish();
+    // CPU time (the machine is shared: wall times are inflated by the load).
+    let reps = 10;
+    let t0 = cpu_ms();
+    for _ in 0..reps {
+        compute_feature(&a, &cfg).expect("solve");
+    }
+    let cold = (cpu_ms() - t0) / reps as f64;
+    let t0 = cpu_ms();
+    for i in 0..reps {
+        solver
+            .solve(if i % 2 == 0 { &b } else { &a })
+            .expect("solve");
+    }
+    let warm = (cpu_ms() - t0) / reps as f64;
+    eprintln!("bladder CPU per solve: cold {cold:.1} ms, warm {warm:.1} ms");
     let f = compute_feature(&a, &cfg).expect("solve");
     eprintln!("bladder cold: {:?}", f.stats);
     let f = solver.solve(&b).expect("solve");
     eprintln!("bladder warm: {:?}", f.stats);
+}
+
+/// User + system CPU time of this process (ms), from /proc/self/stat
+/// (clock ticks; averaged over several solves); NaN where unavailable.
+fn cpu_ms() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime, stime are 14 and 15.
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (tick(11) + tick(12)) * 10.0
 }
 
 /// Per-step times of the large example (median of 3 runs), printed.

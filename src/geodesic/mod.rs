@@ -113,7 +113,7 @@ pub struct StepTimes {
     pub setup: f64,
     /// Laplace V-cycles.
     pub laplace: f64,
-    /// N = -grad h / |grad h|.
+    /// Ordering the domain by h and N = -grad h / |grad h| in that order.
     pub normals: f64,
     /// L0 and L1 upwind passes.
     pub lengths: f64,
@@ -192,6 +192,8 @@ pub struct GeodesicSolver {
     kind: Vec<u8>,
     domain: Vec<u32>,
     scratch: Vec<f64>,
+    /// Domain nodes in h order with their N (kept between frames).
+    sorted: lengths::Sorted,
 }
 
 /// Coarse multigrid levels at most (coarsest spacing 8 voxels: little
@@ -213,6 +215,7 @@ impl GeodesicSolver {
             kind: Vec::new(),
             domain: Vec::new(),
             scratch: Vec::new(),
+            sorted: lengths::Sorted::default(),
         }
     }
 
@@ -383,16 +386,17 @@ impl GeodesicSolver {
         let t = Instant::now();
         let h = self.mg.solution();
         let c_idx = grid.to_index(centre).unwrap_or_default();
-        let normals = lengths::normals(h, dims, spacing, &self.domain, [c_idx.x, c_idx.y, c_idx.z]);
+        self.sorted
+            .fill(h, &self.domain, dims, spacing, [c_idx.x, c_idx.y, c_idx.z]);
+        let sorted = &self.sorted;
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let sorted = lengths::Sorted::new(h, &self.domain, &normals);
         let mut l0 = vec![0.0; n];
         let mut l1 = vec![0.0; n];
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
-        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, &sorted, 1.0);
-        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, &sorted, -1.0);
+        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
+        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
         st.ms.lengths = ms(t);
 
         let t = Instant::now();
