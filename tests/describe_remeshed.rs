@@ -1,10 +1,12 @@
 //! Mean curvature on quad meshes remeshed from a voxelised ball (the kind of
 //! mesh the pipeline describes), against 1/r. Unlike the analytic cube
-//! sphere (tests/describe_geometry.rs), these vertices lie on the marching-
-//! cubes surface of a 1 mm mask, which follows the voxel terraces (about
-//! 0.1 mm rms radially); a one-ring estimator turns that into per-vertex
-//! scatter that grows as the edges shrink (measured, 1 mm voxels: 3.1 % at
-//! 354 vertices, 11.5 % at 1,412; 1.5 % and 4.6 % with 0.5 mm voxels).
+//! sphere (tests/describe_geometry.rs), these vertices come from the
+//! marching-cubes surface of a 1 mm mask, which follows the voxel terraces
+//! (about 0.1 mm rms radially); a one-ring estimator turns that into
+//! per-vertex scatter that grows as the edges shrink (3.1 % at 354 vertices,
+//! 11.5 % at 1,412 with the vertices on the dense surface). The remesher's
+//! final curvature diffusion takes them off the terraces (measured: 1.3 % at
+//! 354 and 1.35 % at 1,412 vertices).
 
 use organflow::describe::{DescribeConfig, DescriptorSolver};
 use organflow::mesh::{quad_remesh, RemeshConfig};
@@ -39,9 +41,10 @@ fn remeshed_ball(vertices: usize, spacing: f64) -> (usize, f64, f64) {
 
 #[test]
 fn remeshed_ball_curvature_is_unbiased() {
-    // The scatter averages out: the mean of H is 1/r within 1 % (measured
-    // 0.2 %) at both resolutions. At ~350 vertices the per-vertex error is
-    // at the issue's 3 % (measured 3.1 %; bound 3.5 % for the terracing).
+    // The mean of H is 1/r within 1 % (measured 0.25 % and 0.17 %) at both
+    // resolutions: the remesher's smoothing does not shrink the ball. (The
+    // looser 3.5 % per-vertex bound predates it; the issue's bounds are
+    // asserted below.)
     let (n, err, mean) = remeshed_ball(350, 1.0);
     assert!((n as f64 / 350.0 - 1.0).abs() <= 0.1, "{n} vertices");
     assert!((mean - 1.0).abs() <= 0.01, "mean H r {mean}");
@@ -51,10 +54,9 @@ fn remeshed_ball_curvature_is_unbiased() {
 }
 
 #[test]
-#[ignore = "the issue's per-vertex targets on the remeshed 1 mm ball are not met: \
-            3.1 % at 354 vertices and 11.5 % at 1,412 (voxel terracing of the input, \
-            see the module doc); met on the analytic sphere (describe_geometry)"]
 fn remeshed_ball_curvature_meets_issue_targets() {
+    // Issue #5: <= 3 % at 350 and <= 1.5 % at 1,400 vertices (measured
+    // 1.30 % and 1.35 %; 1.2-1.4 % at other grid offsets of the ball).
     let (_, err, _) = remeshed_ball(350, 1.0);
     assert!(err <= 0.03, "350: mean |H r - 1| {err}");
     let (_, err, _) = remeshed_ball(1400, 1.0);
@@ -77,10 +79,9 @@ fn ellipsoid_h(ax: [f64; 3], p: &Vec3) -> f64 {
 fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
     // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
     // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
-    // at the default 350 vertices we measure 0.970 (0.979 at 406, 0.959 at
-    // 702, 0.895 at 1,388: the terracing scatter of the module doc); the
-    // bound 0.95 leaves room for remesher changes while still catching a
-    // broken estimator.
+    // at the default 350 vertices we measure 0.971 (0.992 at 1,388
+    // vertices; 0.970 / 0.895 with the vertices on the terraced dense
+    // surface).
     let ax = [34.0, 24.0, 17.0];
     let mask = shape_mask(&Shape::Ellipsoid { semi_axes: ax }, Vec3::zeros(), [1.0; 3]);
     let mesh = quad_remesh(&mask, &RemeshConfig::default()).unwrap();
@@ -100,5 +101,5 @@ fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
     }
     let r = sxy / (sxx * syy).sqrt();
     println!("remeshed ellipsoid, {} vertices: Pearson {r:.4}", h.len());
-    assert!(r >= 0.95, "Pearson {r}");
+    assert!(r >= 0.97, "Pearson {r}");
 }

@@ -19,6 +19,12 @@
 //!    tangent plane towards the area-weighted centroid of its quads, plus an
 //!    edge-length equalising term, and is projected back onto the dense
 //!    surface (exact closest point), until the edge lengths even out.
+//! 6. Curvature diffusion along the normals (`diffuse_curvature`): the dense
+//!    surface follows the voxel terraces (~0.1 mm rms at 1 mm voxels), which
+//!    one-ring curvature estimators on the quad mesh turn into H scatter
+//!    growing as 1 / edge^2 (11 % at 1,400 vertices on a 30 mm ball). The
+//!    vertices move off the terraces, at most 0.3 voxel from the dense
+//!    surface, which stays the tracking target.
 
 use super::distance::SurfaceDistance;
 use super::{box_lattice, marching_cubes, MeshError, QuadMesh, QuadTopology, TriMesh};
@@ -49,6 +55,12 @@ pub struct RemeshConfig {
     /// Approximate vertex count of the surface the spherical map is computed
     /// on (default 1,500; it only places the coarsest grid).
     pub param_vertices: usize,
+    /// Final curvature-diffusion iterations along the normals (see
+    /// `diffuse_curvature`): they take the vertices off the voxel terraces
+    /// of the dense surface, which would otherwise scatter curvature from
+    /// normal differences, without shrinking the organ. Default 100; 0 keeps
+    /// the vertices exactly on the dense surface.
+    pub smooth_iterations: usize,
 }
 
 impl Default for RemeshConfig {
@@ -59,6 +71,7 @@ impl Default for RemeshConfig {
             flow_steps: 40,
             flow_step: 0.5,
             param_vertices: 1500,
+            smooth_iterations: 100,
         }
     }
 }
@@ -185,6 +198,15 @@ pub fn quad_remesh_surface(
         );
     }
     lap("relax");
+    if cfg.smooth_iterations > 0 {
+        diffuse_curvature(
+            &topology,
+            &mut positions,
+            cfg.smooth_iterations,
+            mask.grid.spacing(),
+        );
+        lap("curvature diffusion");
+    }
     let mesh = QuadMesh::new(topology, positions)?;
     let cv = super::quality::edge_cv(&mesh);
     if cv > 0.2 {
@@ -195,6 +217,10 @@ pub fn quad_remesh_surface(
     }
     Ok(mesh)
 }
+
+/// Largest distance of a smoothed vertex from the dense surface, in voxels
+/// (the terraces are ~0.1 voxel rms; issue #3 allows 0.5 mm at 1 mm voxels).
+const MAX_SMOOTH_SHIFT: f64 = 0.3;
 
 /// Vertex count of the coarsest grid of the coarse-to-fine relaxation.
 const COARSEST: usize = 120;
@@ -709,3 +735,80 @@ fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, itera
         }
     }
 }
+
+/// Curvature diffusion along the vertex normals. At each vertex the discrete
+/// mean curvature H_v = 2 mean_i(n . (p - q_i)) / mean_i |q_i - p|^2 over its
+/// edge neighbours q_i is exactly 1/r for any sampling of a sphere of radius
+/// r (a chord's sagitta is |e|^2 / 2r), so moving p along n towards the
+/// neighbours' mean H is a fourth-order smoothing that removes vertex-scale
+/// bumps (the voxel terraces) but leaves constant-curvature parts in place:
+/// no shrinkage, unlike Laplacian or Taubin smoothing. On its own it would
+/// converge to constant H (a sphere), so a pull back to the dense surface
+/// (weight `beta`, see [`CUTOFF`]) keeps the organ's shape at wavelengths
+/// above the cut-off, and every vertex stays within [`MAX_SMOOTH_SHIFT`]
+/// voxels of its start `pos` on the dense surface.
+fn diffuse_curvature(topo: &QuadTopology, pos: &mut [Vec3], iterations: usize, spacing: [f64; 3]) {
+    let n = pos.len();
+    let cap = MAX_SMOOTH_SHIFT * spacing.iter().copied().fold(f64::INFINITY, f64::min);
+    let voxel = (spacing[0] * spacing[1] * spacing[2]).cbrt();
+    let edges = topo.edges();
+    let mean_edge = edges
+        .iter()
+        .map(|&[a, b]| (pos[a as usize] - pos[b as usize]).norm())
+        .sum::<f64>()
+        / edges.len().max(1) as f64;
+    let beta = (mean_edge / (CUTOFF * voxel)).powi(4).min(1.0);
+    let mut normals = vec![Vec3::zeros(); n];
+    let mut h = vec![0.0; n];
+    let mut scale = vec![0.0; n];
+    let start = pos.to_vec();
+    for _ in 0..iterations {
+        normals.iter_mut().for_each(|x| *x = Vec3::zeros());
+        for q in topo.quads() {
+            let p = q.map(|i| pos[i as usize]);
+            let a = (p[2] - p[0]).cross(&(p[3] - p[1]));
+            for &i in q {
+                normals[i as usize] += a;
+            }
+        }
+        for v in 0..n {
+            let nv = normals[v].try_normalize(1e-300).unwrap_or_else(Vec3::zeros);
+            normals[v] = nv;
+            let nb = topo.neighbours(v);
+            let (mut sag, mut e2) = (0.0, 0.0);
+            for &w in nb {
+                let d = pos[v] - pos[w as usize];
+                sag += nv.dot(&d);
+                e2 += d.norm_squared();
+            }
+            scale[v] = e2 / nb.len().max(1) as f64;
+            h[v] = if e2 > 0.0 { 2.0 * sag / e2 } else { 0.0 };
+        }
+        for v in 0..n {
+            let nb = topo.neighbours(v);
+            if nb.is_empty() {
+                continue;
+            }
+            let target = nb.iter().map(|&w| h[w as usize]).sum::<f64>() / nb.len() as f64;
+            // Pull towards and clamp around the start on the dense surface:
+            // |p - start| bounds the distance to it without a query.
+            let pull = beta * (start[v] - pos[v]).dot(&normals[v]);
+            let p =
+                pos[v] + DIFFUSION_STEP * (0.5 * (target - h[v]) * scale[v] + pull) * normals[v];
+            let d = p - start[v];
+            let l = d.norm();
+            pos[v] = if l > cap { start[v] + cap / l * d } else { p };
+        }
+    }
+}
+
+/// Jacobi step of the diffusion (a checkerboard bump is amplified by
+/// 1 - 4 step per iteration: stable below 0.5).
+const DIFFUSION_STEP: f64 = 0.4;
+/// Smoothing scale of the diffusion, in voxels: the pull back to the dense
+/// surface has weight (mean edge / (CUTOFF voxel))^4, so the filter's
+/// cut-off wavelength is a fixed physical length whatever the mesh
+/// resolution (the bi-Laplacian scales as edge^-4). 9 was tuned on the
+/// 30 mm ball (H scatter) against the (34, 24, 17) ellipsoid at 350
+/// vertices (closed-form H correlation, distance to the dense surface).
+const CUTOFF: f64 = 9.0;
