@@ -52,6 +52,10 @@ fn peak_mem_mb() -> Option<f64> {
 }
 
 fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let shape = Shape::Bladder;
     let src0 = cube_sphere(8, 1.0, Vec3::zeros());
     let p = src0

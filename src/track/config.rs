@@ -43,6 +43,11 @@ pub struct TrackConfig {
     pub prune_factor: Option<f64>,
     /// Stop when an iteration lowers the cost by less than this fraction.
     pub tolerance: f64,
+    /// Stop when an iteration moves the mesh vertices by less than this on
+    /// average, mm (0 disables). The cost's floor (~35 at noise 1e-4, set by
+    /// the discretisation) makes a relative-decrease rule alone run on for
+    /// dozens of iterations that change the vertices by microns.
+    pub step_tolerance_mm: f64,
     /// Spacing of the grid onto which the target measure is blurred, mm
     /// (`None` = attachment_width / 8 = 1 mm: at w/4 the grid kernel's
     /// small shape error made self-registration slide vertices 0.14 mm
@@ -65,6 +70,7 @@ impl Default for TrackConfig {
             control_margin: 0.0,
             prune_factor: None,
             tolerance: 1e-5,
+            step_tolerance_mm: 1e-3,
             field_spacing: None,
             warm_start: true,
         }
@@ -102,6 +108,9 @@ impl TrackConfig {
         }
         if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
             return bad("tolerance must be >= 0");
+        }
+        if !(self.step_tolerance_mm.is_finite() && self.step_tolerance_mm >= 0.0) {
+            return bad("step_tolerance_mm must be >= 0");
         }
         Ok(())
     }

@@ -158,16 +158,28 @@ impl BlurredField {
                 let src = s + m * stride;
                 line[m * ch..(m + 1) * ch].copy_from_slice(&self.data[src..src + ch]);
             }
+            // Scatter from the non-zero nodes only: the splatted shell is a
+            // few nodes thick, so the first passes touch a small part of the box.
             out.iter_mut().for_each(|v| *v = 0.0);
             for m in 0..n as i64 {
+                let l = &line[m as usize * ch..(m as usize + 1) * ch];
+                if l.iter().all(|&v| v == 0.0) {
+                    continue;
+                }
                 let lo = (m - r).max(0);
                 let hi = (m + r).min(n as i64 - 1);
-                let o = &mut out[m as usize * ch..(m as usize + 1) * ch];
-                for p in lo..=hi {
-                    let kv = kernel[(p - m + r) as usize];
-                    let l = &line[p as usize * ch..(p as usize + 1) * ch];
-                    for (ov, lv) in o.iter_mut().zip(l) {
-                        *ov += kv * lv;
+                let taps = &kernel[(lo - m + r) as usize..=(hi - m + r) as usize];
+                if ch == 1 {
+                    let lv = l[0];
+                    for (o, kv) in out[lo as usize..=hi as usize].iter_mut().zip(taps) {
+                        *o += kv * lv;
+                    }
+                } else {
+                    for (p, kv) in (lo..=hi).zip(taps) {
+                        let o = &mut out[p as usize * ch..(p as usize + 1) * ch];
+                        for (ov, lv) in o.iter_mut().zip(l) {
+                            *ov += kv * lv;
+                        }
                     }
                 }
             }

@@ -6,6 +6,8 @@
 pub(crate) enum Stop {
     /// The relative decrease fell below the tolerance.
     Converged,
+    /// The objective reported that its output stopped moving ([`Objective::settled`]).
+    Settled,
     /// The gradient vanished.
     Stationary,
     /// The iteration limit was reached.
@@ -29,11 +31,28 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Minimises `fg` (returns the cost and writes the gradient) from `x`, in place.
-/// `first_step` bounds the largest coordinate change of the first iteration.
+/// A cost with its gradient, and a stopping test in the problem's own units.
+pub(crate) trait Objective {
+    /// Cost at `x`; writes the gradient into `g`.
+    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64;
+    /// Called after each evaluation the optimiser keeps (the start, then each
+    /// accepted step, which is always the latest evaluation): true stops.
+    fn settled(&mut self) -> bool {
+        false
+    }
+}
+
+impl<F: FnMut(&[f64], &mut [f64]) -> f64> Objective for F {
+    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64 {
+        self(x, g)
+    }
+}
+
+/// Minimises `obj` from `x`, in place. `first_step` bounds the largest
+/// coordinate change of the first iteration.
 pub(crate) fn minimize(
     x: &mut [f64],
-    mut fg: impl FnMut(&[f64], &mut [f64]) -> f64,
+    obj: &mut impl Objective,
     max_iter: usize,
     tol: f64,
     first_step: f64,
@@ -41,7 +60,8 @@ pub(crate) fn minimize(
     const M: usize = 8;
     let n = x.len();
     let mut g = vec![0.0; n];
-    let mut f = fg(x, &mut g);
+    let mut f = obj.eval(x, &mut g);
+    obj.settled();
     let mut evaluations = 1;
     let out = |f: f64, it: usize, ev: usize, stop: Stop| Outcome {
         f,
@@ -104,7 +124,7 @@ pub(crate) fn minimize(
             for ((xn, xi), di) in x_new.iter_mut().zip(x.iter()).zip(&d) {
                 *xn = xi + t * di;
             }
-            let fnew = fg(&x_new, &mut g_new);
+            let fnew = obj.eval(&x_new, &mut g_new);
             evaluations += 1;
             if fnew.is_finite() && fnew <= f + 1e-4 * t * slope {
                 if g_new.iter().any(|v| !v.is_finite()) {
@@ -143,6 +163,9 @@ pub(crate) fn minimize(
             y_hist.push(y);
             rho.push(1.0 / sy);
         }
+        if obj.settled() {
+            return out(f, it + 1, evaluations, Stop::Settled);
+        }
         if decrease <= tol * f_old.abs() {
             return out(f, it + 1, evaluations, Stop::Converged);
         }
@@ -160,7 +183,7 @@ mod tests {
         let mut x = vec![-1.2, 1.0];
         let o = minimize(
             &mut x,
-            |x, g| {
+            &mut |x: &[f64], g: &mut [f64]| {
                 let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
                 g[0] = -2.0 * a - 400.0 * x[0] * b;
                 g[1] = 200.0 * b;

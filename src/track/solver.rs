@@ -1,9 +1,9 @@
 //! The stateful frame-to-frame tracker: control-point grid, L-BFGS on the
 //! initial momenta, warm start from the previous frame's momenta.
 
-use super::attachment::{attachment, SourceBuffers, Target};
+use super::attachment::{attachment, DataTerms, SourceBuffers, Target};
 use super::config::TrackConfig;
-use super::lbfgs::{minimize, Stop};
+use super::lbfgs::{minimize, Objective, Stop};
 use super::shooting::{hamiltonian, kernel_times, Shooter};
 use super::TrackError;
 use crate::mesh::{QuadMesh, QuadTopology};
@@ -103,6 +103,9 @@ pub(crate) struct Scratch {
     gmu: Vec<Vec3>,
     kmu: Vec<Vec3>,
     gx: Vec<Vec3>,
+    /// Moved vertices and attachment terms of the latest evaluation.
+    x1: Vec<Vec3>,
+    terms: DataTerms,
 }
 
 /// One frame pair's cost f(mu0) = 1/2 d(Phi(M_t), T) / noise^2 + 1/2 mu0^T K mu0.
@@ -134,6 +137,8 @@ impl Problem<'_> {
             *m = Vec3::new(c[0], c[1], c[2]);
         }
         let x1 = shooter.forward(self.q0, &s.mu, self.x0);
+        s.x1.clear();
+        s.x1.extend_from_slice(x1);
         s.gx.clear();
         s.gx.resize(self.x0.len(), Vec3::zeros());
         let terms = attachment(
@@ -143,6 +148,7 @@ impl Problem<'_> {
             buf,
             Some((&mut s.gx, self.data_scale)),
         );
+        s.terms = terms;
         shooter.backward(&s.gx, &mut s.gmu);
         kernel_times(self.q0, &s.mu, self.inv, &mut s.kmu);
         let reg: f64 = 0.5 * s.mu.iter().zip(&s.kmu).map(|(a, b)| a.dot(b)).sum::<f64>();
@@ -151,6 +157,43 @@ impl Problem<'_> {
             gc.copy_from_slice(&[t.x, t.y, t.z]);
         }
         self.data_scale * terms.distance() + reg
+    }
+}
+
+/// One frame pair's optimisation: the problem, its buffers, and the moved
+/// vertices at the last kept point (the stopping rule and the result).
+struct Run<'p, 'a> {
+    problem: &'p Problem<'a>,
+    shooter: &'p mut Shooter,
+    buf: &'p mut SourceBuffers,
+    s: Scratch,
+    kept: Vec<Vec3>,
+    kept_terms: DataTerms,
+    tol_mm: f64,
+}
+
+impl Objective for Run<'_, '_> {
+    fn eval(&mut self, v: &[f64], g: &mut [f64]) -> f64 {
+        self.problem.eval(self.shooter, self.buf, &mut self.s, v, g)
+    }
+
+    /// Mean vertex motion since the previous kept point below `tol_mm`.
+    fn settled(&mut self) -> bool {
+        let moved = if self.kept.len() == self.s.x1.len() {
+            let sum: f64 = self
+                .kept
+                .iter()
+                .zip(&self.s.x1)
+                .map(|(a, b)| (a - b).norm())
+                .sum();
+            sum / self.kept.len().max(1) as f64
+        } else {
+            f64::INFINITY
+        };
+        self.kept.clone_from(&self.s.x1);
+        self.kept_terms = self.s.terms;
+        tracing::trace!(moved_mm = moved, "kept point");
+        moved < self.tol_mm
     }
 }
 
@@ -264,7 +307,6 @@ impl Tracker {
         let mut flat: Vec<f64> = carry.mu.iter().flat_map(|m| [m.x, m.y, m.z]).collect();
         let shooter = &mut self.shooter;
         let buf = &mut self.buf;
-        let mut scratch = Scratch::default();
         let problem = Problem {
             target,
             topo,
@@ -273,8 +315,17 @@ impl Tracker {
             inv,
             data_scale,
         };
-        let fg = |v: &[f64], g: &mut [f64]| problem.eval(shooter, buf, &mut scratch, v, g);
-        let outcome = minimize(&mut flat, fg, cfg.max_iter, cfg.tolerance, 0.2);
+        let mut run = Run {
+            problem: &problem,
+            shooter,
+            buf,
+            s: Scratch::default(),
+            kept: Vec::new(),
+            kept_terms: DataTerms::default(),
+            tol_mm: cfg.step_tolerance_mm,
+        };
+        let outcome = minimize(&mut flat, &mut run, cfg.max_iter, cfg.tolerance, 0.2);
+        let (x1, terms) = (std::mem::take(&mut run.kept), run.kept_terms);
         if outcome.stop == Stop::NonFinite || !outcome.f.is_finite() {
             self.carry = None;
             return Err(TrackError::NonFinite {
@@ -286,14 +337,12 @@ impl Tracker {
         }
         carry.lo = lo;
         carry.hi = hi;
-        let x1 = self.shooter.forward(&q0, &carry.mu, x0).to_vec();
         if x1.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
             self.carry = None;
             return Err(TrackError::NonFinite {
                 iteration: outcome.iterations,
             });
         }
-        let terms = attachment(target, source.topology(), &x1, &mut self.buf, None);
         let cost_reg = hamiltonian(&q0, &carry.mu, inv);
         let mesh = source.with_positions(x1)?;
         let flipped_faces = area_vectors(&mesh)
@@ -310,6 +359,7 @@ impl Tracker {
         }
         let stop = match outcome.stop {
             Stop::Converged => "converged",
+            Stop::Settled => "settled",
             Stop::Stationary => "stationary",
             Stop::MaxIter => "max_iter",
             Stop::LineSearch => "line_search",
