@@ -67,8 +67,13 @@ fn main() {
     let prune = std::env::var("TRACK_PRUNE")
         .ok()
         .and_then(|v| v.parse().ok());
+    let timepoints = std::env::var("TRACK_TIMEPOINTS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(TrackConfig::default().timepoints);
     let cfg = TrackConfig {
         prune_factor: prune,
+        timepoints,
         ..Default::default()
     };
     let frames = 5;
@@ -88,9 +93,10 @@ fn main() {
         let build = t0.elapsed().as_secs_f64() * 1e3;
         let r = tracker.track(&mesh, &target).expect("tracked");
         println!(
-            "frame {t}: {} target {build:.1} ms + track {:.1} ms, {} iterations ({} evaluations), {} control points, stop {}",
+            "frame {t}: {} target {build:.1} ms + track {:.1} ms ({:.1} ms per evaluation), {} iterations ({} evaluations), {} control points, stop {}",
             if r.warm_started { "warm" } else { "cold" },
             r.ms,
+            r.ms / r.evaluations as f64,
             r.iterations,
             r.evaluations,
             r.control_points,

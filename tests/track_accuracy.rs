@@ -16,8 +16,11 @@ use organflow::Vec3;
 use track_common::*;
 
 fn cfg(kind: Attachment) -> TrackConfig {
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     TrackConfig {
         attachment: kind,
+        prune_factor: env("TRACK_PRUNE"),
+        timepoints: env("TRACK_TIMEPOINTS").map(|t| t as usize).unwrap_or(15),
         ..Default::default()
     }
 }

@@ -31,6 +31,24 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// The L-BFGS curvature pairs (s, y, 1 / s.y), oldest first. Kept between
+/// neighbouring frames, whose Hessians are alike, so that a warm start's first
+/// step is already a quasi-Newton step.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct History {
+    s: Vec<Vec<f64>>,
+    y: Vec<Vec<f64>>,
+    rho: Vec<f64>,
+}
+
+impl History {
+    fn clear(&mut self) {
+        self.s.clear();
+        self.y.clear();
+        self.rho.clear();
+    }
+}
+
 /// A cost with its gradient, and a stopping test in the problem's own units.
 pub(crate) trait Objective {
     /// Cost at `x`; writes the gradient into `g`.
@@ -48,11 +66,13 @@ impl<F: FnMut(&[f64], &mut [f64]) -> f64> Objective for F {
     }
 }
 
-/// Minimises `obj` from `x`, in place. `first_step` bounds the largest
+/// Minimises `obj` from `x`, in place, starting from (and updating) the
+/// curvature pairs `hist`. `first_step` bounds the largest
 /// coordinate change of the first iteration.
 pub(crate) fn minimize(
     x: &mut [f64],
     obj: &mut impl Objective,
+    hist: &mut History,
     max_iter: usize,
     tol: f64,
     first_step: f64,
@@ -72,9 +92,14 @@ pub(crate) fn minimize(
     if !f.is_finite() || g.iter().any(|v| !v.is_finite()) {
         return out(f, 0, evaluations, Stop::NonFinite);
     }
-    let mut s_hist: Vec<Vec<f64>> = Vec::new();
-    let mut y_hist: Vec<Vec<f64>> = Vec::new();
-    let mut rho: Vec<f64> = Vec::new();
+    if hist.s.first().is_some_and(|v| v.len() != n) {
+        hist.clear();
+    }
+    let History {
+        s: s_hist,
+        y: y_hist,
+        rho,
+    } = hist;
     let mut d = vec![0.0; n];
     let mut x_new = vec![0.0; n];
     let mut g_new = vec![0.0; n];
@@ -183,6 +208,7 @@ mod tests {
         let mut x = vec![-1.2, 1.0];
         let o = minimize(
             &mut x,
+            &mut History::default(),
             &mut |x: &[f64], g: &mut [f64]| {
                 let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
                 g[0] = -2.0 * a - 400.0 * x[0] * b;

@@ -3,7 +3,7 @@
 
 use super::attachment::{attachment, DataTerms, SourceBuffers, Target};
 use super::config::TrackConfig;
-use super::lbfgs::{minimize, Objective, Stop};
+use super::lbfgs::{minimize, History, Objective, Stop};
 use super::shooting::{hamiltonian, kernel_times, Shooter};
 use super::TrackError;
 use crate::mesh::{QuadMesh, QuadTopology};
@@ -44,6 +44,8 @@ struct Carry {
     mu: Vec<Vec3>,
     lo: Vec3,
     hi: Vec3,
+    /// The last frame's L-BFGS curvature pairs.
+    hist: History,
 }
 
 /// Frame-to-frame tracker (one per sequence): keeps its buffers, its control
@@ -245,6 +247,7 @@ impl Tracker {
             mu: vec![Vec3::zeros(); n],
             lo,
             hi,
+            hist: History::default(),
         }
     }
 
@@ -324,7 +327,14 @@ impl Tracker {
             kept_terms: DataTerms::default(),
             tol_mm: cfg.step_tolerance_mm,
         };
-        let outcome = minimize(&mut flat, &mut run, cfg.max_iter, cfg.tolerance, 0.2);
+        let outcome = minimize(
+            &mut flat,
+            &mut run,
+            &mut carry.hist,
+            cfg.max_iter,
+            cfg.tolerance,
+            0.2,
+        );
         let (x1, terms) = (std::mem::take(&mut run.kept), run.kept_terms);
         if outcome.stop == Stop::NonFinite || !outcome.f.is_finite() {
             self.carry = None;
