@@ -208,13 +208,13 @@ mod tests {
         let mut x = vec![-1.2, 1.0];
         let o = minimize(
             &mut x,
-            &mut History::default(),
             &mut |x: &[f64], g: &mut [f64]| {
                 let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
                 g[0] = -2.0 * a - 400.0 * x[0] * b;
                 g[1] = 200.0 * b;
                 a * a + 100.0 * b * b
             },
+            &mut History::default(),
             200,
             0.0,
             0.5,
