@@ -4,7 +4,8 @@
 //! paper's parameters. Prints target build time, cold and warm-started frame
 //! pairs (ms, iterations) and peak memory (VmHWM). Single-threaded.
 //!
-//! `cargo bench --bench track` (set TRACK_PRUNE=1.5 to prune control points).
+//! `cargo bench --bench track` (TRACK_PRUNE=f sets the pruning, 0 = the full
+//! grid; TRACK_TIMEPOINTS=n compares n time points against the default).
 
 use organflow::mesh::{cube_sphere, QuadMesh, TriMesh};
 use organflow::simulate::shapes::Shape;
@@ -64,18 +65,18 @@ fn main() {
         .map(|&p| on_shape(&shape, p))
         .collect();
     let mut mesh: QuadMesh = src0.with_positions(p).expect("finite positions");
-    let prune = std::env::var("TRACK_PRUNE")
-        .ok()
-        .and_then(|v| v.parse().ok());
-    let timepoints = std::env::var("TRACK_TIMEPOINTS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(TrackConfig::default().timepoints);
-    let cfg = TrackConfig {
-        prune_factor: prune,
-        timepoints,
-        ..Default::default()
-    };
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    let mut cfg = TrackConfig::default();
+    if let Some(f) = env("TRACK_PRUNE") {
+        cfg.prune_factor = (f > 0.0).then_some(f);
+    }
+    // With TRACK_TIMEPOINTS, a reference tracker at the default timepoints
+    // tracks the same sources: the printed difference is the preset's error.
+    let reference = env("TRACK_TIMEPOINTS").map(|t| {
+        cfg.timepoints = t as usize;
+        Tracker::new(TrackConfig::default()).expect("valid config")
+    });
+    let mut reference = reference;
     let frames = 5;
     let surfaces: Vec<TriMesh> = (0..frames)
         .map(|t| dense(&shape, 0.04 * t as f64))
@@ -92,6 +93,22 @@ fn main() {
         let target = Target::from_surface(surface, &cfg).expect("target");
         let build = t0.elapsed().as_secs_f64() * 1e3;
         let r = tracker.track(&mesh, &target).expect("tracked");
+        if let Some(rt) = reference.as_mut() {
+            let full = rt.track(&mesh, &target).expect("tracked");
+            let diff: f64 = full
+                .mesh
+                .positions
+                .iter()
+                .zip(&r.mesh.positions)
+                .map(|(a, b)| (a - b).norm())
+                .sum::<f64>()
+                / mesh.positions.len() as f64;
+            println!(
+                "frame {t}: {} timepoints vs {}: mean vertex difference {diff:.4} mm",
+                cfg.timepoints,
+                TrackConfig::default().timepoints
+            );
+        }
         println!(
             "frame {t}: {} target {build:.1} ms + track {:.1} ms ({:.1} ms per evaluation), {} iterations ({} evaluations), {} control points, stop {}",
             if r.warm_started { "warm" } else { "cold" },

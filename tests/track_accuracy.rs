@@ -16,11 +16,8 @@ use organflow::Vec3;
 use track_common::*;
 
 fn cfg(kind: Attachment) -> TrackConfig {
-    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     TrackConfig {
         attachment: kind,
-        prune_factor: env("TRACK_PRUNE"),
-        timepoints: env("TRACK_TIMEPOINTS").map(|t| t as usize).unwrap_or(15),
         ..Default::default()
     }
 }
@@ -155,4 +152,49 @@ fn chained_tracking_over_a_half_cycle() {
     );
     assert!(mean(&d) <= 0.15, "final mean distance {}", mean(&d));
     assert_eq!(flips(&first, &mesh), 0);
+}
+
+/// The live preset (5 time points) against the default 15 on the largest
+/// motion here (the known scaling, up to ~3 mm, cold) and on a small
+/// frame-to-frame step: mean vertex difference < 0.05 mm (the bar for a
+/// faster preset), so it changes none of the accuracy figures above.
+#[test]
+#[ignore = "full-size problem, tens of seconds on 2 shared cores"]
+fn live_preset_matches_the_default() {
+    let shape = bladder();
+    let src = quad_on(&shape, 8);
+    for (name, f) in [
+        ("scaling", scaled as fn(Vec3) -> Vec3),
+        ("step", |p| breathe(p, 0.1)),
+    ] {
+        let dense = dense_on(&shape, 40, f);
+        let mut moved = Vec::new();
+        for cfg in [TrackConfig::default(), TrackConfig::live()] {
+            let target = Target::from_surface(&dense, &cfg).unwrap();
+            let r = Tracker::new(cfg.clone())
+                .unwrap()
+                .track(&src, &target)
+                .unwrap();
+            eprintln!(
+                "{name}, {} time points: it {}, {:.0} ms",
+                cfg.timepoints, r.iterations, r.ms
+            );
+            moved.push(r.mesh.positions);
+        }
+        let diff: Vec<f64> = moved[0]
+            .iter()
+            .zip(&moved[1])
+            .map(|(a, b)| (a - b).norm())
+            .collect();
+        eprintln!(
+            "{name}: live vs default mean {:.4} mm max {:.4} mm",
+            mean(&diff),
+            diff.iter().cloned().fold(0.0, f64::max)
+        );
+        assert!(
+            mean(&diff) < 0.05,
+            "{name}: live preset differs by {}",
+            mean(&diff)
+        );
+    }
 }

@@ -328,8 +328,11 @@ fn bilinear(s: f64, t: f64) -> [f64; 4] {
 }
 
 /// <S, S> over sample pairs with its gradients (positions, unit normals, masses).
+/// `VARIFOLD` is a constant so that the point-cloud loop has no branch
+/// (a run-time flag kept it from vectorising: 3x slower per pair).
 #[inline(always)]
-fn self_term_body(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
+fn self_term_body<const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f64 {
+    let varifold = VARIFOLD;
     let n = buf.area.len();
     let a2 = 2.0 * inv;
     let SourceBuffers {
@@ -404,10 +407,25 @@ fn self_term_body(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
     ss
 }
 
+#[inline(always)]
+fn self_term_pointcloud(buf: &mut SourceBuffers, inv: f64) -> f64 {
+    self_term_body::<false>(buf, inv)
+}
+
+#[inline(always)]
+fn self_term_varifold(buf: &mut SourceBuffers, inv: f64) -> f64 {
+    self_term_body::<true>(buf, inv)
+}
+
 /// Runs [`self_term_body`] with the best instruction set.
 fn self_term(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
-    dispatch!(run, self_term_body, (buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64);
-    run(buf, inv, varifold)
+    dispatch!(run_pc, self_term_pointcloud, (buf: &mut SourceBuffers, inv: f64) -> f64);
+    dispatch!(run_vf, self_term_varifold, (buf: &mut SourceBuffers, inv: f64) -> f64);
+    if varifold {
+        run_vf(buf, inv)
+    } else {
+        run_pc(buf, inv)
+    }
 }
 
 /// d(S(x), T) and, when `grad` is given, its gradient with respect to the

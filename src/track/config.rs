@@ -39,7 +39,10 @@ pub struct TrackConfig {
     /// control-point grid, mm.
     pub control_margin: f64,
     /// Drop control points farther than this many kernel widths from every
-    /// source vertex (a documented approximation; `None` keeps the full grid).
+    /// source vertex (a documented approximation; `None` keeps the full grid,
+    /// as the paper). Default 1.0: on the 386-vertex bladder 504 -> 312
+    /// points, evaluations 1.7x cheaper, and every accuracy figure unchanged
+    /// within 0.002 mm (README).
     pub prune_factor: Option<f64>,
     /// Stop when an iteration lowers the cost by less than this fraction.
     pub tolerance: f64,
@@ -57,6 +60,9 @@ pub struct TrackConfig {
     pub warm_start: bool,
 }
 
+/// Time points of [`TrackConfig::live`].
+pub const LIVE_TIMEPOINTS: usize = 5;
+
 impl Default for TrackConfig {
     fn default() -> Self {
         TrackConfig {
@@ -68,7 +74,7 @@ impl Default for TrackConfig {
             attachment: Attachment::PointCloud,
             control_spacing: None,
             control_margin: 0.0,
-            prune_factor: None,
+            prune_factor: Some(1.0),
             tolerance: 1e-5,
             step_tolerance_mm: 1e-3,
             field_spacing: None,
@@ -78,6 +84,17 @@ impl Default for TrackConfig {
 }
 
 impl TrackConfig {
+    /// The live preset: the defaults with 5 time points instead of 15. Between
+    /// neighbouring frames the geodesics are nearly straight, so RK2 over 4
+    /// steps lands within 0.05 mm of 15 time points (measured: see the
+    /// `live_preset_matches_the_default` test and README) at ~half the cost.
+    pub fn live() -> TrackConfig {
+        TrackConfig {
+            timepoints: LIVE_TIMEPOINTS,
+            ..Default::default()
+        }
+    }
+
     /// Checks that every parameter is usable.
     pub fn validate(&self) -> Result<(), super::TrackError> {
         let bad = |m: &str| Err(super::TrackError::Config(m.to_string()));
@@ -93,6 +110,9 @@ impl TrackConfig {
         }
         if self.timepoints < 2 {
             return bad("timepoints must be at least 2");
+        }
+        if self.prune_factor.is_some_and(|f| !pos(f)) {
+            return bad("prune_factor must be a positive number of kernel widths");
         }
         if self.control_spacing.is_some_and(|s| !pos(s)) {
             return bad("control_spacing must be positive");
