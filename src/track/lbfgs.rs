@@ -6,6 +6,8 @@
 pub(crate) enum Stop {
     /// The relative decrease fell below the tolerance.
     Converged,
+    /// The objective reported that its output stopped moving ([`Objective::settled`]).
+    Settled,
     /// The gradient vanished.
     Stationary,
     /// The iteration limit was reached.
@@ -29,11 +31,48 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Minimises `fg` (returns the cost and writes the gradient) from `x`, in place.
-/// `first_step` bounds the largest coordinate change of the first iteration.
+/// The L-BFGS curvature pairs (s, y, 1 / s.y), oldest first. Kept between
+/// neighbouring frames, whose Hessians are alike, so that a warm start's first
+/// step is already a quasi-Newton step.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct History {
+    s: Vec<Vec<f64>>,
+    y: Vec<Vec<f64>>,
+    rho: Vec<f64>,
+}
+
+impl History {
+    fn clear(&mut self) {
+        self.s.clear();
+        self.y.clear();
+        self.rho.clear();
+    }
+}
+
+/// A cost with its gradient, and a stopping test in the problem's own units.
+pub(crate) trait Objective {
+    /// Cost at `x`; writes the gradient into `g`.
+    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64;
+    /// Called after each evaluation the optimiser keeps (the start, then each
+    /// accepted step, which is always the latest evaluation): true stops.
+    fn settled(&mut self) -> bool {
+        false
+    }
+}
+
+impl<F: FnMut(&[f64], &mut [f64]) -> f64> Objective for F {
+    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64 {
+        self(x, g)
+    }
+}
+
+/// Minimises `obj` from `x`, in place, starting from (and updating) the
+/// curvature pairs `hist`. `first_step` bounds the largest
+/// coordinate change of the first iteration.
 pub(crate) fn minimize(
     x: &mut [f64],
-    mut fg: impl FnMut(&[f64], &mut [f64]) -> f64,
+    obj: &mut impl Objective,
+    hist: &mut History,
     max_iter: usize,
     tol: f64,
     first_step: f64,
@@ -41,7 +80,8 @@ pub(crate) fn minimize(
     const M: usize = 8;
     let n = x.len();
     let mut g = vec![0.0; n];
-    let mut f = fg(x, &mut g);
+    let mut f = obj.eval(x, &mut g);
+    obj.settled();
     let mut evaluations = 1;
     let out = |f: f64, it: usize, ev: usize, stop: Stop| Outcome {
         f,
@@ -52,9 +92,14 @@ pub(crate) fn minimize(
     if !f.is_finite() || g.iter().any(|v| !v.is_finite()) {
         return out(f, 0, evaluations, Stop::NonFinite);
     }
-    let mut s_hist: Vec<Vec<f64>> = Vec::new();
-    let mut y_hist: Vec<Vec<f64>> = Vec::new();
-    let mut rho: Vec<f64> = Vec::new();
+    if hist.s.first().is_some_and(|v| v.len() != n) {
+        hist.clear();
+    }
+    let History {
+        s: s_hist,
+        y: y_hist,
+        rho,
+    } = hist;
     let mut d = vec![0.0; n];
     let mut x_new = vec![0.0; n];
     let mut g_new = vec![0.0; n];
@@ -104,7 +149,7 @@ pub(crate) fn minimize(
             for ((xn, xi), di) in x_new.iter_mut().zip(x.iter()).zip(&d) {
                 *xn = xi + t * di;
             }
-            let fnew = fg(&x_new, &mut g_new);
+            let fnew = obj.eval(&x_new, &mut g_new);
             evaluations += 1;
             if fnew.is_finite() && fnew <= f + 1e-4 * t * slope {
                 if g_new.iter().any(|v| !v.is_finite()) {
@@ -143,6 +188,9 @@ pub(crate) fn minimize(
             y_hist.push(y);
             rho.push(1.0 / sy);
         }
+        if obj.settled() {
+            return out(f, it + 1, evaluations, Stop::Settled);
+        }
         if decrease <= tol * f_old.abs() {
             return out(f, it + 1, evaluations, Stop::Converged);
         }
@@ -160,12 +208,13 @@ mod tests {
         let mut x = vec![-1.2, 1.0];
         let o = minimize(
             &mut x,
-            |x, g| {
+            &mut |x: &[f64], g: &mut [f64]| {
                 let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
                 g[0] = -2.0 * a - 400.0 * x[0] * b;
                 g[1] = 200.0 * b;
                 a * a + 100.0 * b * b
             },
+            &mut History::default(),
             200,
             0.0,
             0.5,
