@@ -17,7 +17,7 @@ fn normal(
         g[a] = -(h[p + st[a]] - h[p - st[a]]) / (2.0 * spacing[a]);
     }
     let mut n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-    if !(n > 1e-300) {
+    if n.is_nan() || n <= 1e-300 {
         let ijk = [p / st[0], (p / st[1]) % dims[1], p % dims[2]];
         for a in 0..3 {
             g[a] = (ijk[a] as f64 - centre_index[a]) * spacing[a];

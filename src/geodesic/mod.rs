@@ -715,7 +715,7 @@ impl GeodesicField {
                         .ok_or_else(|| Self::outside(i, p, none))?;
                 }
                 let m = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-                if !(m > 0.0) {
+                if m.is_nan() || m <= 0.0 {
                     return Err(Self::outside(i, p, "the gradient of h vanishes there"));
                 }
                 let q0 = self

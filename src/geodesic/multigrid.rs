@@ -116,9 +116,11 @@ pub struct Multigrid {
     b_norm: f64,
     /// The solution h on the fine grid, boundary values included.
     h: Vec<f64>,
-    /// CG residual, search direction and A p (0 off the domain).
-    res: Vec<f64>,
+    /// CG search direction on the grid (0 off the domain).
     dir: Vec<f64>,
+    /// CG residual and A dir, compact: entry t is the t-th fine domain node
+    /// (red list, then black list), so these passes stream sequentially.
+    res: Vec<f64>,
     adir: Vec<f64>,
 }
 
@@ -176,10 +178,8 @@ impl Multigrid {
             }
             self.spacing = spacing;
             let n = dims[0] * dims[1] * dims[2];
-            for v in [&mut self.res, &mut self.dir, &mut self.adir] {
-                v.clear();
-                v.resize(n, 0.0);
-            }
+            self.dir.clear();
+            self.dir.resize(n, 0.0);
             self.h.resize(n, 0.0);
         } else {
             // Work arrays are written only at domain nodes, so zeroing the
@@ -192,9 +192,7 @@ impl Multigrid {
                         lev.f[p] = 0.0;
                         lev.r[p] = 0.0;
                         if l == 0 {
-                            self.res[p] = 0.0;
                             self.dir[p] = 0.0;
-                            self.adir[p] = 0.0;
                         }
                     }
                 }
@@ -291,28 +289,35 @@ impl Multigrid {
         }
     }
 
-    /// Applies `f(p)` to every fine domain node and sums the results.
-    fn fine_sum(&self, mut f: impl FnMut(usize) -> f64) -> f64 {
-        let mut s = 0.0;
-        for c in 0..2 {
-            for &p in &self.levels[0].colour[c] {
-                s += f(p as usize);
-            }
-        }
-        s
+    /// The fine domain nodes in compact order: (t, flat index).
+    fn fine_nodes(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let f = &self.levels[0];
+        f.colour[0]
+            .iter()
+            .chain(&f.colour[1])
+            .map(|&p| p as usize)
+            .enumerate()
+    }
+
+    /// res . z (z = levels[0].u, the preconditioned residual).
+    fn res_dot_z(&self) -> f64 {
+        let u = &self.levels[0].u;
+        self.fine_nodes()
+            .map(|(t, p)| self.res[t] * u[p] as f64)
+            .sum()
     }
 
     /// res = b - A h (b enters through the boundary values held in h); returns |res|^2.
     fn residual_of_h(&mut self) -> f64 {
         let fine = &self.levels[0];
+        let n = fine.colour[0].len() + fine.colour[1].len();
+        self.res.resize(n, 0.0);
         let mut ss = 0.0;
-        for c in 0..2 {
-            for &p in &fine.colour[c] {
-                let p = p as usize;
-                let r = fine.neighbour_sum64(&self.h, p) - fine.diag as f64 * self.h[p];
-                self.res[p] = r;
-                ss += r * r;
-            }
+        for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
+            let p = p as usize;
+            let r = fine.neighbour_sum64(&self.h, p) - fine.diag as f64 * self.h[p];
+            self.res[t] = r;
+            ss += r * r;
         }
         ss
     }
@@ -320,12 +325,10 @@ impl Multigrid {
     /// Preconditioner z = M res: one V-cycle on A z = res from z = 0; z is levels[0].u.
     fn precondition(&mut self) {
         let fine = &mut self.levels[0];
-        for c in 0..2 {
-            for &p in &fine.colour[c] {
-                let p = p as usize;
-                fine.f[p] = self.res[p] as f32;
-                fine.u[p] = 0.0;
-            }
+        for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
+            let p = p as usize;
+            fine.f[p] = self.res[t] as f32;
+            fine.u[p] = 0.0;
         }
         self.v_cycle(0);
     }
@@ -346,7 +349,8 @@ impl Multigrid {
             };
         }
         self.precondition();
-        let mut rz = self.fine_sum(|p| self.res[p] * self.levels[0].u[p] as f64);
+        let mut rz = self.res_dot_z();
+        self.adir.resize(self.res.len(), 0.0);
         {
             let z = &self.levels[0].u;
             for c in 0..2 {
@@ -360,13 +364,11 @@ impl Multigrid {
             // adir = A dir (dir is 0 off the domain: homogeneous boundaries).
             let fine = &self.levels[0];
             let mut pq = 0.0;
-            for c in 0..2 {
-                for &p in &fine.colour[c] {
-                    let p = p as usize;
-                    let q = fine.diag as f64 * self.dir[p] - fine.neighbour_sum64(&self.dir, p);
-                    self.adir[p] = q;
-                    pq += self.dir[p] * q;
-                }
+            for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
+                let p = p as usize;
+                let q = fine.diag as f64 * self.dir[p] - fine.neighbour_sum64(&self.dir, p);
+                self.adir[t] = q;
+                pq += self.dir[p] * q;
             }
             // A non-positive (or NaN) curvature p.Ap: nothing left to reduce.
             if pq.is_nan() || pq <= 0.0 {
@@ -374,19 +376,17 @@ impl Multigrid {
             }
             let alpha = rz / pq;
             rr = 0.0;
-            for c in 0..2 {
-                for &p in &fine.colour[c] {
-                    let p = p as usize;
-                    self.h[p] += alpha * self.dir[p];
-                    self.res[p] -= alpha * self.adir[p];
-                    rr += self.res[p] * self.res[p];
-                }
+            for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
+                let p = p as usize;
+                self.h[p] += alpha * self.dir[p];
+                self.res[t] -= alpha * self.adir[t];
+                rr += self.res[t] * self.res[t];
             }
             if rel(rr, b) <= tol {
                 break;
             }
             self.precondition();
-            let rz_new = self.fine_sum(|p| self.res[p] * self.levels[0].u[p] as f64);
+            let rz_new = self.res_dot_z();
             let beta = rz_new / rz;
             rz = rz_new;
             let fine = &self.levels[0];
