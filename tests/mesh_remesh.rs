@@ -66,7 +66,8 @@ fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
 
 #[test]
 fn concave_anisotropic_and_border_touching_masks_meet_the_targets() {
-    // A dent (concave cap, not convex) and the bladder on a 0.8 x 1 x 2.5 mm grid.
+    // A dent (concave cap, not convex), the bladder on a 0.8 x 1 x 2.5 mm
+    // grid and an obliquely rotated ellipsoid.
     let dent = Shape::Bump {
         radius: 30.0,
         amplitude: -0.3,
@@ -93,7 +94,23 @@ fn concave_anisotropic_and_border_touching_masks_meet_the_targets() {
     assert!(edge_cv(&q) < 0.2, "banana edge_cv {}", edge_cv(&q));
     let sd = SurfaceDistance::new(&dense);
     assert!(surface_distances(&q.positions, &sd).1 < 0.5);
+    // The ellipsoid rotated about an oblique axis (terraces not aligned
+    // with its principal axes).
+    let rot = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(Vec3::new(1.0, 2.0, 0.5)),
+        0.7,
+    );
+    let ellipsoid = Shape::by_name("ellipsoid").expect("shape");
+    let around = organflow::simulate::shapes::grid_around(
+        &Shape::Ball { radius: 36.0 },
+        Vec3::zeros(),
+        [1.0; 3],
+        3.0,
+    );
+    let oblique =
+        organflow::simulate::shapes::rasterize(&around, |p| ellipsoid.contains(rot.inverse() * p));
     let cases = [
+        ("ellipsoid oblique", oblique),
         ("dent", shape_mask(&dent, Vec3::zeros(), [1.0; 3])),
         (
             "bladder 0.8x1x2.5 mm",

@@ -812,3 +812,42 @@ const DIFFUSION_STEP: f64 = 0.4;
 /// 30 mm ball (H scatter) against the (34, 24, 17) ellipsoid at 350
 /// vertices (closed-form H correlation, distance to the dense surface).
 const CUTOFF: f64 = 9.0;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// rms of |p| - r over the vertices.
+    fn radial_rms(pos: &[Vec3], r: f64) -> f64 {
+        (pos.iter().map(|p| (p.norm() - r).powi(2)).sum::<f64>() / pos.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn curvature_diffusion_keeps_a_sphere_and_removes_vertex_scale_bumps() {
+        let r = 30.0;
+        let sphere = super::super::cube_sphere(15, r, Vec3::zeros()); // 1,352 vertices
+        let topo = sphere.topology().clone();
+        // An exact sphere is (nearly) a fixed point: no shrinkage.
+        let mut pos = sphere.positions.clone();
+        diffuse_curvature(&topo, &mut pos, 100, [1.0; 3]);
+        let mean = pos.iter().map(|p| p.norm()).sum::<f64>() / pos.len() as f64;
+        assert!((mean - r).abs() < 0.01, "mean radius {mean}");
+        assert!(radial_rms(&pos, r) < 0.01, "rms {}", radial_rms(&pos, r));
+        // Radial bumps of +-0.1 mm (a deterministic pseudo-random pattern,
+        // like terraces at vertex scale) are mostly removed, and no vertex
+        // moves more than 0.3 voxel.
+        let mut noisy = sphere.positions.clone();
+        for (i, p) in noisy.iter_mut().enumerate() {
+            let s = ((i as f64 * 12.9898).sin() * 43_758.545).fract().abs();
+            *p *= 1.0 + 0.1 * (2.0 * s - 1.0) / r;
+        }
+        let before = radial_rms(&noisy, r);
+        let mut pos = noisy.clone();
+        diffuse_curvature(&topo, &mut pos, 100, [1.0; 3]);
+        let after = radial_rms(&pos, r);
+        assert!(after < 0.4 * before, "rms {before} -> {after}");
+        for (a, b) in pos.iter().zip(&noisy) {
+            assert!((a - b).norm() <= MAX_SMOOTH_SHIFT + 1e-12);
+        }
+    }
+}
