@@ -79,7 +79,7 @@ fn ellipsoid_h(ax: [f64; 3], p: &Vec3) -> f64 {
 fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
     // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
     // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
-    // at the default 350 vertices we measure 0.971 (0.992 at 1,388
+    // at the default 350 vertices we measure 0.973 (0.992 at 1,388
     // vertices; 0.970 / 0.895 with the vertices on the terraced dense
     // surface).
     let ax = [34.0, 24.0, 17.0];
