@@ -52,6 +52,15 @@ fn peak_mem_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// CPU time of this thread, ms (/proc schedstat: ns on CPU), so that the
+/// figures mean something on a loaded machine, where wall time does not.
+fn cpu_ms() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(f64::NAN, |ns| ns * 1e-6)
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
@@ -89,10 +98,11 @@ fn main() {
     );
     let mut tracker = Tracker::new(cfg.clone()).expect("valid config");
     for (t, surface) in surfaces.iter().enumerate().skip(1) {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), cpu_ms());
         let target = Target::from_surface(surface, &cfg).expect("target");
-        let build = t0.elapsed().as_secs_f64() * 1e3;
+        let (build, c1) = (t0.elapsed().as_secs_f64() * 1e3, cpu_ms());
         let r = tracker.track(&mesh, &target).expect("tracked");
+        let (build_cpu, track_cpu) = (c1 - c0, cpu_ms() - c1);
         if let Some(rt) = reference.as_mut() {
             let full = rt.track(&mesh, &target).expect("tracked");
             let diff: f64 = full
@@ -110,10 +120,10 @@ fn main() {
             );
         }
         println!(
-            "frame {t}: {} target {build:.1} ms + track {:.1} ms ({:.1} ms per evaluation), {} iterations ({} evaluations), {} control points, stop {}",
+            "frame {t}: {} target {build_cpu:.1} ms CPU ({build:.1} wall) + track {track_cpu:.1} ms CPU ({:.1} wall; {:.1} ms CPU per evaluation), {} iterations ({} evaluations), {} control points, stop {}",
             if r.warm_started { "warm" } else { "cold" },
             r.ms,
-            r.ms / r.evaluations as f64,
+            track_cpu / r.evaluations as f64,
             r.iterations,
             r.evaluations,
             r.control_points,
