@@ -156,6 +156,14 @@ fn skip_policy_still_records_every_frame() {
         .all(|r| r.error.as_deref().unwrap().starts_with("skipped")));
 }
 
+/// "t:c" of the geodesic c(t), for failure messages.
+fn geodesic_series(recs: &[organflow::stream::FrameRecord]) -> String {
+    recs.iter()
+        .map(|r| format!("{:.2}:{:.4}", r.time_s, r.corr.geodesic.unwrap_or(f64::NAN)))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// 4 fps, period 2 s (8 frames per cycle), `cycles` cycles, ends at rest.
 fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::FrameRecord>, Summary) {
     let dir = tempfile::tempdir().unwrap();
@@ -170,17 +178,23 @@ fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::Frame
 }
 
 /// Frequency (within 2 %) and depth through the whole pipeline with a light
-/// tracker. Ignored: with the tracker on main at 11:40 UTC and these light
-/// settings the correspondence drifts (geodesic c at rest decays from 0.99 to
-/// 0.95 over 4 cycles), the later maxima flatten and the estimate is 10 % off
-/// (0.548 Hz); it passed (0.5 Hz within 2 %) with the tracker of 11:25 UTC.
+/// tracker. Ignored: the descriptors drift, not the detector. With the tracker
+/// on main at 12:00 UTC and these light settings the correspondence drifts:
+/// geodesic c at the rests t = 0, 2, 4, 6, 8 s is 1.000, 0.993, 0.964, 0.940,
+/// 0.935 and the breath amplitude (rest - trough) shrinks 0.059, 0.037, 0.02,
+/// 0.015, with the later maxima of c moved by up to 0.5 s off the rests; no
+/// detector recovers the rests from that. Passed with the tracker of 11:25 UTC.
 #[test]
 #[ignore]
 fn periodic_sequence_frequency_and_depth() {
-    let (_, s) = periodic(config(4.0), 4);
+    let (recs, s) = periodic(config(4.0), 4);
+    let c = geodesic_series(&recs);
     // Exactly periodic at 0.5 Hz: within 2 % (the tolerance).
-    let hz = s.resp_hz.unwrap();
-    assert!((hz - 0.5).abs() / 0.5 < 0.02, "resp_hz {hz}");
+    let hz = s.resp_hz.unwrap_or(f64::NAN);
+    assert!(
+        (hz - 0.5).abs() / 0.5 < 0.02,
+        "resp_hz {hz}; geodesic c(t) {c}"
+    );
     assert!(s.cycles >= 2);
     for d in organflow::analysis::Descriptor::ALL {
         assert!(s.depth.get(d).unwrap() > 0.0, "{d:?}");

@@ -4,22 +4,28 @@ use ringbuf::traits::{Consumer, Observer, RingBuffer};
 use ringbuf::HeapRb;
 use serde::{Deserialize, Serialize};
 
+/// Relative distance to the median interval within which an interval is a
+/// regular breath (breath-to-breath variability is 5-15 %; a split or missed
+/// peak changes an interval by 50 % or more).
+const INLIER: f64 = 0.25;
+
 /// The current frequency estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FrequencyEstimate {
     /// f_r = 1 / T, Hz.
     pub hz: f64,
-    /// T = median interval between successive peaks, s.
+    /// T = mean of the intervals between successive peaks that lie within
+    /// 25 % of their median (robust to a spurious or missed peak), s.
     pub period_s: f64,
     /// Spread of the intervals: 1.4826 x their median absolute deviation
     /// (a robust standard deviation), s.
     pub period_spread_s: f64,
-    /// Number of intervals (cycles) the estimate uses.
+    /// Number of intervals (cycles) the estimate uses (the inliers).
     pub cycles: usize,
 }
 
 /// Keeps the last K peak times in a ring buffer (bounded memory) and gives
-/// f_r = 1 / median successive interval (METHOD.md §4).
+/// f_r = 1 / T, T the median-gated mean successive interval (METHOD.md §4).
 pub struct FrequencyEstimator {
     times: HeapRb<f64>,
     min_cycles: usize,
@@ -61,16 +67,27 @@ impl FrequencyEstimator {
         if iv.len() < self.min_cycles || self.times.is_empty() {
             return None;
         }
-        let period_s = median(&mut iv);
-        if period_s <= 0.0 {
+        let med = median(&mut iv);
+        if med <= 0.0 {
             return None;
         }
-        let mut dev: Vec<f64> = iv.iter().map(|x| (x - period_s).abs()).collect();
+        let mut dev: Vec<f64> = iv.iter().map(|x| (x - med).abs()).collect();
+        let spread = 1.4826 * median(&mut dev);
+        // T: mean of the intervals within INLIER of the median. The median
+        // rejects a spurious or missed peak (METHOD.md §4); averaging the
+        // consistent intervals then gives the mean rate, which the median of a
+        // few jittered intervals misses by up to the jitter.
+        let inliers: Vec<f64> = iv
+            .iter()
+            .copied()
+            .filter(|x| (x - med).abs() <= INLIER * med)
+            .collect();
+        let period_s = inliers.iter().sum::<f64>() / inliers.len() as f64;
         Some(FrequencyEstimate {
             hz: 1.0 / period_s,
             period_s,
-            period_spread_s: 1.4826 * median(&mut dev),
-            cycles: iv.len(),
+            period_spread_s: spread,
+            cycles: inliers.len(),
         })
     }
 }
@@ -98,21 +115,22 @@ mod tests {
         f.push(0.0);
         f.push(4.0);
         assert!(f.estimate().is_none(), "one interval < min_cycles");
-        // Intervals 4, 4, 1 (a spurious early peak), 3: median 3.5.
+        // Intervals 4, 4, 1 (a spurious early peak), 3: median 3.5; the
+        // inliers (within 25 %) 4, 4, 3 average 11 / 3.
         for t in [8.0, 9.0, 12.0] {
             f.push(t);
         }
         let e = f.estimate().unwrap();
-        assert_eq!(e.cycles, 4);
-        assert!((e.period_s - 3.5).abs() < 1e-12);
-        // Capacity 5: pushing two more drops 0 and 4; intervals 1, 3, 4, 4 -> 3.5 again,
-        // then 3, 4, 4, 4 -> 4.
+        assert_eq!(e.cycles, 3);
+        assert!((e.period_s - 11.0 / 3.0).abs() < 1e-12, "{e:?}");
+        // Capacity 5: pushing two more drops 0 and 4; intervals 1, 3, 4, 4,
+        // then 3, 4, 4, 4 -> mean 15 / 4.
         f.push(16.0);
         f.push(20.0);
         assert_eq!(f.peak_times(), vec![8.0, 9.0, 12.0, 16.0, 20.0]);
         f.push(24.0);
         let e = f.estimate().unwrap();
-        assert!((e.hz - 0.25).abs() < 1e-12, "{e:?}");
+        assert!((e.period_s - 3.75).abs() < 1e-12, "{e:?}");
         assert_eq!(e.cycles, 4);
     }
 }

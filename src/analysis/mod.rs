@@ -245,7 +245,9 @@ impl MotionAnalysis {
             let c = ch.pearson.as_ref().and_then(|p| p.correlate(m));
             if let Some(c) = c {
                 ch.min_c = Some(ch.min_c.map_or(c, |m: f64| m.min(c)));
-                if let Some(pk) = ch.detector.push(time_s, c) {
+                if self.frames == 1 {
+                    ch.detector.push_reference(time_s, c);
+                } else if let Some(pk) = ch.detector.push(time_s, c) {
                     if pk.sample_time_s > self.reference_time {
                         ch.last_peak_c = Some(pk.value);
                     }

@@ -1,28 +1,35 @@
 //! Online detection of the maxima of c(t) (the revisits of the rest shape).
 
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 
 /// Thresholds of the peak detector.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PeakConfig {
-    /// Prominence as a fraction of the range of c seen so far: a maximum is
-    /// confirmed once c has fallen this far below it, and a new maximum is only
-    /// sought once c has risen this far above the last trough (hysteresis, so
-    /// segmentation noise on c does not split one breath into several).
+    /// Prominence as a fraction of the range of c over the last
+    /// `range_window_s`: a maximum is confirmed once c has fallen this far
+    /// below it, and a new maximum is only sought once c has risen this far
+    /// above the last trough (hysteresis, so segmentation noise on c does not
+    /// split one breath into several). A recent range, not the range since the
+    /// start: a slow drift of c (tracking drift) must not outgrow the breaths.
     pub prominence: f64,
     /// Absolute floor of the prominence (noise level of c).
     pub min_prominence: f64,
     /// Minimum time between two peaks, s (1 s: faster than 60 breaths/min is not breathing).
     pub min_spacing_s: f64,
+    /// Window of the range the prominence is relative to, s (10 s: two to
+    /// three breaths at the usual 0.2-0.3 Hz).
+    pub range_window_s: f64,
 }
 
 impl Default for PeakConfig {
     fn default() -> Self {
         PeakConfig {
-            prominence: 0.25,
+            prominence: 0.3,
             min_prominence: 0.005,
             min_spacing_s: 1.0,
+            range_window_s: 10.0,
         }
     }
 }
@@ -30,9 +37,12 @@ impl Default for PeakConfig {
 /// A confirmed maximum of the signal.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Peak {
-    /// Time of the maximum refined by a least-squares parabola through the
-    /// samples around it (up to two on each side: sub-frame precision that a
-    /// flat or noisy top does not throw off), s.
+    /// Time of the maximum: the centre of the interval where c stays above
+    /// (maximum - prominence), its ends interpolated linearly. The crossings lie
+    /// on the steep flanks, so a flat top, noise on it or a slow drift of c
+    /// barely move it (a parabola through the top samples does move), s.
+    /// The highest sample's time when the rising crossing is not known (the
+    /// reference frame).
     pub time_s: f64,
     /// Time of the highest sample, s.
     pub sample_time_s: f64,
@@ -46,49 +56,27 @@ struct Sample {
     y: f64,
 }
 
-/// Samples kept on each side of a maximum for the refinement.
-const SIDE: usize = 2;
-
-#[derive(Debug, Clone, Copy)]
-struct Candidate {
-    max: Sample,
-    /// Up to SIDE samples before the maximum, oldest first.
-    left: [Option<Sample>; SIDE],
-    /// Up to SIDE samples after it, in order.
-    right: [Option<Sample>; SIDE],
-}
-
-impl Candidate {
-    fn new(max: Sample, before: [Option<Sample>; SIDE]) -> Self {
-        Candidate {
-            max,
-            left: before,
-            right: [None; SIDE],
-        }
-    }
-
-    fn add_right(&mut self, s: Sample) {
-        if let Some(slot) = self.right.iter_mut().find(|r| r.is_none()) {
-            *slot = Some(s);
-        }
-    }
-}
+/// Cap on the kept samples (window and current cycle): bounded memory even
+/// at a high frame rate; beyond it the oldest are forgotten.
+const MAX_SAMPLES: usize = 4096;
 
 /// Online peak detector with prominence hysteresis and minimum spacing. Each
 /// peak is emitted once, when confirmed (after the signal has dropped by the
-/// prominence). Memory is constant.
+/// prominence); it is the highest sample between two troughs. Memory is
+/// bounded (the samples of the range window and of the current cycle).
 #[derive(Debug, Clone)]
 pub struct PeakDetector {
     cfg: PeakConfig,
-    /// The last SIDE samples, oldest first.
-    recent: [Option<Sample>; SIDE],
-    candidate: Option<Candidate>,
+    /// Samples of the last `range_window_s`, oldest first.
+    window: VecDeque<Sample>,
+    /// Samples since the lowest point of the last trough, oldest first.
+    cycle: VecDeque<Sample>,
+    /// Highest sample since the last trough (index into `cycle`).
+    candidate: Option<usize>,
     /// Lowest value since the last confirmed peak; `None` while seeking a peak.
     trough: Option<f64>,
     /// Lowest value of the last completed trough (for the end-of-stream flush).
     last_trough: Option<f64>,
-    lo: f64,
-    hi: f64,
     last_peak_t: Option<f64>,
 }
 
@@ -97,23 +85,39 @@ impl PeakDetector {
     pub fn new(cfg: PeakConfig) -> Self {
         PeakDetector {
             cfg,
-            recent: [None; SIDE],
+            window: VecDeque::new(),
+            cycle: VecDeque::new(),
             candidate: None,
             trough: None,
             last_trough: None,
-            lo: f64::INFINITY,
-            hi: f64::NEG_INFINITY,
             last_peak_t: None,
         }
     }
 
+    /// Current prominence threshold.
     fn prominence(&self) -> f64 {
-        let range = if self.hi > self.lo {
-            self.hi - self.lo
-        } else {
-            0.0
-        };
+        let (lo, hi) = self
+            .window
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                (lo.min(s.y), hi.max(s.y))
+            });
+        let range = if hi > lo { hi - lo } else { 0.0 };
         (self.cfg.prominence * range).max(self.cfg.min_prominence)
+    }
+
+    /// Starts the stream at a known maximum (t, y): the reference frame, whose
+    /// c = 1 is exact rather than measured, so it is a candidate peak but is
+    /// kept out of the range (it would inflate the prominence with the
+    /// noise-induced gap between 1 and every later c).
+    pub fn push_reference(&mut self, t: f64, y: f64) {
+        if !t.is_finite() || !y.is_finite() {
+            return;
+        }
+        self.cycle.clear();
+        self.cycle.push_back(Sample { t, y });
+        self.candidate = Some(0);
+        self.trough = None;
     }
 
     /// Feeds the sample (t, y) (t increasing); returns a peak when one is confirmed.
@@ -123,45 +127,87 @@ impl PeakDetector {
             return None;
         }
         let s = Sample { t, y };
-        self.lo = self.lo.min(y);
-        self.hi = self.hi.max(y);
+        while self
+            .window
+            .front()
+            .is_some_and(|f| t - f.t > self.cfg.range_window_s)
+            || self.window.len() >= MAX_SAMPLES
+        {
+            self.window.pop_front();
+        }
+        self.window.push_back(s);
         let prom = self.prominence();
-        let mut out = None;
         match self.trough {
-            None => match &mut self.candidate {
-                Some(c) if y <= c.max.y => {
-                    c.add_right(s);
-                    if y < c.max.y - prom {
-                        let c = *c;
-                        self.trough = Some(y);
-                        self.candidate = None;
-                        let peak = refine(&c);
-                        // Spacing on sample times: a coarse gate, independent of the fit.
-                        let spaced = self
-                            .last_peak_t
-                            .is_none_or(|lp| peak.sample_time_s - lp >= self.cfg.min_spacing_s);
-                        if spaced {
-                            self.last_peak_t = Some(peak.sample_time_s);
-                            out = Some(peak);
-                        }
+            None => {
+                self.keep(s);
+                let last = self.cycle.len() - 1;
+                let cand = match self.candidate {
+                    Some(k) if self.cycle[k].y >= y => k,
+                    _ => {
+                        self.candidate = Some(last);
+                        return None;
                     }
+                };
+                let max = self.cycle[cand];
+                if y >= max.y - prom {
+                    return None;
                 }
-                _ => self.candidate = Some(Candidate::new(s, self.recent)),
-            },
+                let time_s = self.crossing_centre(cand, max.y - prom).unwrap_or(max.t);
+                self.trough = Some(y);
+                self.candidate = None;
+                self.cycle.clear();
+                self.cycle.push_back(s);
+                // Spacing on sample times: a coarse gate, independent of the refinement.
+                let spaced = self
+                    .last_peak_t
+                    .is_none_or(|lp| max.t - lp >= self.cfg.min_spacing_s);
+                spaced.then(|| {
+                    self.last_peak_t = Some(max.t);
+                    Peak {
+                        time_s,
+                        sample_time_s: max.t,
+                        value: max.y,
+                    }
+                })
+            }
             Some(lowest) => {
-                let lowest = lowest.min(y);
+                if y < lowest {
+                    // The cycle starts at the lowest point of the trough.
+                    self.cycle.clear();
+                    self.trough = Some(y);
+                }
+                self.keep(s);
                 if y > lowest + prom {
                     self.last_trough = Some(lowest);
                     self.trough = None;
-                    self.candidate = Some(Candidate::new(s, self.recent));
-                } else {
-                    self.trough = Some(lowest);
+                    self.candidate = Some(self.cycle.len() - 1);
                 }
+                None
             }
         }
-        self.recent.rotate_left(1);
-        self.recent[SIDE - 1] = Some(s);
-        out
+    }
+
+    fn keep(&mut self, s: Sample) {
+        if self.cycle.len() >= MAX_SAMPLES {
+            self.cycle.pop_front();
+            self.candidate = self.candidate.and_then(|k| k.checked_sub(1));
+        }
+        self.cycle.push_back(s);
+    }
+
+    /// Centre of the crossings of `level` around the maximum `cycle[k]`: the
+    /// last upward crossing before it and the first downward one after it.
+    fn crossing_centre(&self, k: usize, level: f64) -> Option<f64> {
+        let c = &self.cycle;
+        let cross = |a: Sample, b: Sample| a.t + (level - a.y) / (b.y - a.y) * (b.t - a.t);
+        let up = (1..=k)
+            .rev()
+            .find(|&i| c[i - 1].y < level && c[i].y >= level)
+            .map(|i| cross(c[i - 1], c[i]))?;
+        let down = (k + 1..c.len())
+            .find(|&i| c[i - 1].y >= level && c[i].y < level)
+            .map(|i| cross(c[i - 1], c[i]))?;
+        Some(0.5 * (up + down))
     }
 
     /// At the end of a stream: the pending maximum, if the signal has risen
@@ -169,50 +215,13 @@ impl PeakDetector {
     /// sequence that ends at rest). Not a confirmed peak: its time may be cut by
     /// the end of the data.
     pub fn pending(&self) -> Option<Peak> {
-        let c = self.candidate?;
+        let m = self.cycle[self.candidate?];
         let trough = self.last_trough?;
-        (self.trough.is_none() && c.max.y > trough + self.prominence()).then_some(Peak {
-            time_s: c.max.t,
-            sample_time_s: c.max.t,
-            value: c.max.y,
+        (self.trough.is_none() && m.y > trough + self.prominence()).then_some(Peak {
+            time_s: m.t,
+            sample_time_s: m.t,
+            value: m.y,
         })
-    }
-}
-
-/// Vertex of the least-squares parabola through the maximum and its kept
-/// neighbours (any spacing), clamped to their time span; the sample time when
-/// fewer than one neighbour on each side is known or the fit is not concave.
-fn refine(c: &Candidate) -> Peak {
-    let m = c.max;
-    let sample = Peak {
-        time_s: m.t,
-        sample_time_s: m.t,
-        value: m.y,
-    };
-    let left: Vec<Sample> = c.left.iter().flatten().copied().collect();
-    let right: Vec<Sample> = c.right.iter().flatten().copied().collect();
-    if left.is_empty() || right.is_empty() {
-        return sample;
-    }
-    let pts: Vec<Sample> = left.iter().chain([&m]).chain(&right).copied().collect();
-    // Normal equations of y = a + b u + c u^2, u = t - t_max (well conditioned).
-    let mut n = nalgebra::Matrix3::<f64>::zeros();
-    let mut r = nalgebra::Vector3::<f64>::zeros();
-    for p in &pts {
-        let u = p.t - m.t;
-        let phi = nalgebra::Vector3::new(1.0, u, u * u);
-        n += phi * phi.transpose();
-        r += phi * p.y;
-    }
-    match n.lu().solve(&r) {
-        Some(k) if k[2] < 0.0 => {
-            let (lo, hi) = (pts[0].t, pts[pts.len() - 1].t);
-            Peak {
-                time_s: (m.t - k[1] / (2.0 * k[2])).clamp(lo, hi),
-                ..sample
-            }
-        }
-        _ => sample,
     }
 }
 
@@ -229,20 +238,37 @@ mod tests {
     }
 
     #[test]
-    fn parabola_recovers_off_grid_maximum() {
-        // y = 1 - (t - 2.3)^2 sampled at integers: the exact vertex is 2.3.
-        let ts: Vec<f64> = (0..8).map(f64::from).collect();
-        let ys: Vec<f64> = ts.iter().map(|t| 1.0 - (t - 2.3) * (t - 2.3)).collect();
+    fn flank_centre_finds_flat_topped_rest_under_drift() {
+        // c(t) = 0.95 - 0.004 t - 0.045 sin^4(pi (t - 0.3) / 2): rest (flat
+        // maxima) at 0.3 + 2k s, off the 8 fps grid, on a downward drift that
+        // outgrows the breaths (0.16 over 40 s vs 0.045 per breath): the range
+        // since the start would raise the prominence above the breaths.
+        let ts: Vec<f64> = (0..320).map(|i| i as f64 / 8.0).collect();
+        let ys: Vec<f64> = ts
+            .iter()
+            .map(|t| {
+                let s = (std::f64::consts::PI * (t - 0.3) / 2.0).sin();
+                0.95 - 0.004 * t - 0.045 * s.powi(4)
+            })
+            .collect();
         let p = run(&ts, &ys);
-        assert_eq!(p.len(), 1);
-        assert!((p[0].time_s - 2.3).abs() < 1e-9, "{:?}", p[0]);
-        assert_eq!(p[0].sample_time_s, 2.0);
+        // Rests 0.3, 2.3, ..., 38.3 s; the first has no rising flank in the
+        // data (its time is the sample's); the last may lack a falling one.
+        assert!(p.len() >= 19, "{p:?}");
+        assert!((p[0].time_s - 0.3).abs() < 0.2, "{:?}", p[0]);
+        for pk in &p[1..] {
+            let k = ((pk.time_s - 0.3) / 2.0).round();
+            // The drift moves the highest sample 0.1-0.2 s early on this flat
+            // top; the flank centre stays within 0.04 s (the drift tilts the
+            // flanks by 0.004 / 0.09 of their slope).
+            assert!((pk.time_s - (0.3 + 2.0 * k)).abs() < 0.04, "{pk:?}");
+        }
     }
 
     #[test]
     fn hysteresis_ignores_noise_wiggles() {
         // Cosine of period 4 s at 8 fps with a +-0.01 zig-zag on top: exactly one
-        // peak per period (the zig-zag is far below 25 % of the 0.4 range).
+        // peak per period (the zig-zag is far below 30 % of the 0.4 range).
         let ts: Vec<f64> = (0..160).map(|i| i as f64 / 8.0).collect();
         let ys: Vec<f64> = ts
             .iter()
@@ -265,7 +291,7 @@ mod tests {
         let cfg = PeakConfig {
             prominence: 0.25,
             min_prominence: 0.0,
-            min_spacing_s: 1.0,
+            ..PeakConfig::default()
         };
         let mut d = PeakDetector::new(cfg);
         let ys = [1.0, 0.5, 0.0, 0.5, 1.0, 0.0, 1.0, 0.0];

@@ -184,3 +184,41 @@ fn rejects_wrong_length_and_non_finite_without_changing_state() {
     assert!(matches!(nan, Err(AnalysisError::NonFinite("curvature"))));
     assert_eq!(ma.frames(), 1);
 }
+
+/// Geodesic c(t) recorded from the pipeline (light tracker: 200 vertices, 6
+/// time points, 15 iterations) on `organflow simulate --shape bladder
+/// --spacing 2 --breath-hz 0.5 --cycles 4 --noise 0.05 --seed 11` (5 % jitter):
+/// rests at frames 0, 15, 31, 47, 63 (8 fps), true 0.508 Hz. c has 0.04-0.05
+/// breaths on a 0.012-per-cycle downward drift, flat tops and 0.01 noise.
+const PIPELINE_GEODESIC_C: [f64; 64] = [
+    1.0000, 0.9775, 0.9689, 0.9527, 0.9493, 0.9388, 0.9249, 0.9344, 0.9255, 0.9303, 0.9380, 0.9455,
+    0.9545, 0.9645, 0.9634, 0.9643, 0.9607, 0.9559, 0.9487, 0.9406, 0.9289, 0.9110, 0.9093, 0.9064,
+    0.9062, 0.9059, 0.9071, 0.9367, 0.9365, 0.9455, 0.9532, 0.9521, 0.9517, 0.9452, 0.9395, 0.9269,
+    0.9020, 0.8833, 0.8808, 0.8837, 0.8787, 0.8847, 0.8904, 0.9150, 0.9145, 0.9217, 0.9308, 0.9262,
+    0.9218, 0.9227, 0.9072, 0.8918, 0.8803, 0.8630, 0.8716, 0.8696, 0.8651, 0.8657, 0.8795, 0.8946,
+    0.9037, 0.9124, 0.9154, 0.9136,
+];
+
+#[test]
+fn recorded_pipeline_series_gives_frequency_within_two_percent() {
+    let mut det = PeakDetector::new(PeakConfig::default());
+    let mut freq = FrequencyEstimator::new(16, 2);
+    det.push_reference(0.0, PIPELINE_GEODESIC_C[0]);
+    let mut peaks = vec![];
+    for (i, &c) in PIPELINE_GEODESIC_C.iter().enumerate().skip(1) {
+        if let Some(p) = det.push(i as f64 / 8.0, c) {
+            freq.push(p.time_s);
+            peaks.push(p.time_s);
+        }
+    }
+    // The reference and the rests at 1.875, 3.875, 5.875 s (the last rest is
+    // the last frame: pending); each within a frame (0.125 s).
+    assert_eq!(peaks.len(), 4, "{peaks:?}");
+    for (p, rest) in peaks.iter().zip([0.0, 1.875, 3.875, 5.875]) {
+        assert!((p - rest).abs() < 0.125, "{peaks:?}");
+    }
+    let truth = 4.0 / (63.0 / 8.0);
+    let hz = freq.estimate().unwrap().hz;
+    assert!((hz - truth).abs() / truth < 0.02, "{hz} vs {truth}");
+    assert!(det.pending().is_some_and(|p| p.sample_time_s > 7.5));
+}

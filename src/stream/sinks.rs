@@ -223,10 +223,18 @@ fn plot_correlation(
     // The detector run again over the recorded c(t) gives the peaks it found live.
     let fd = cfg.analysis.frequency_descriptor;
     let mut det = PeakDetector::new(cfg.analysis.peaks.clone());
+    let mut first = true;
     let peaks = records(ndjson)?
         .filter(ok)
         .filter_map(move |r| r.corr.get(fd).map(|c| (r.time_s, c)))
-        .filter_map(move |(t, c)| det.push(t, c))
+        .filter_map(move |(t, c)| {
+            if std::mem::take(&mut first) {
+                det.push_reference(t, c);
+                None
+            } else {
+                det.push(t, c)
+            }
+        })
         .map(|p| Circle::new((p.sample_time_s, p.value), 5, BLACK.filled()));
     chart
         .draw_series(peaks)?
