@@ -4,7 +4,7 @@
 use super::replay::load_config;
 use crate::simulate::{SimConfig, Simulator};
 use crate::stream::{
-    Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, SaveMeshes, Summary,
+    Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, PipelineConfig, SaveMeshes, Summary,
 };
 use std::time::Instant;
 
@@ -25,25 +25,19 @@ pub struct Args {
     pub out: Option<std::path::PathBuf>,
 }
 
-/// Streams `frames` simulated frames at `fps` through a pipeline writing to
-/// `out` (the default bladder-like sequence of `simulate`, 0.25 Hz with 5 %
-/// jitter); `line` prints a line per record. Returns the summary, the wall
-/// time and the true frequency.
+/// Streams the simulated sequence `sim` through a pipeline configured by
+/// `cfg`, paced at `sim.fps` (the acquisition rate), writing to `out`; `line`
+/// prints a line per record. Returns the summary, the wall time and the true
+/// frequency.
 pub(crate) fn stream_simulated(
-    frames: usize,
-    fps: f64,
-    vertices: usize,
+    cfg: PipelineConfig,
+    sim: SimConfig,
     out: OutputOptions,
-    policy: LivePolicy,
     line: bool,
 ) -> anyhow::Result<(Summary, f64, f64)> {
-    let mut cfg = load_config(None, Some(fps), Some(vertices))?;
-    cfg.runtime.policy = policy;
-    let sim = Simulator::new(SimConfig {
-        frames: Some(frames),
-        fps,
-        ..SimConfig::default()
-    })?;
+    let fps = sim.fps;
+    let sim = Simulator::new(sim)?;
+    let frames = sim.n_frames();
     let true_hz = sim.truth().true_hz;
     let pipeline = Pipeline::start(cfg, out)?;
     let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
@@ -88,14 +82,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::None,
         plots: false,
     };
-    let (s, wall, true_hz) = stream_simulated(
-        args.frames,
-        args.fps,
-        args.vertices,
-        out,
-        LivePolicy::Skip,
-        false,
-    )?;
+    let mut cfg = load_config(None, Some(args.fps), Some(args.vertices))?;
+    cfg.runtime.policy = LivePolicy::Skip;
+    let sim = SimConfig {
+        frames: Some(args.frames),
+        fps: args.fps,
+        ..SimConfig::default()
+    };
+    let (s, wall, true_hz) = stream_simulated(cfg, sim, out, false)?;
     let st = &s.stage_latency_ms;
     // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.
     let threads = [

@@ -2,7 +2,8 @@
 //! memory and stream it through the full pipeline at the acquisition rate.
 
 use super::bench::stream_simulated;
-use crate::stream::{LivePolicy, OutputOptions, SaveMeshes};
+use crate::simulate::SimConfig;
+use crate::stream::{LivePolicy, OutputOptions, PipelineConfig, SaveMeshes};
 use std::path::PathBuf;
 
 /// Arguments of `organflow demo`.
@@ -17,25 +18,85 @@ pub struct Args {
     /// Acquisition rate, frames/s.
     #[arg(long, default_value_t = 8.0)]
     pub fps: f64,
+    /// Use the paper's settings (1 mm grid, 350 vertices, 15 time points, 100
+    /// iterations) instead of the live preset: minutes per frame on 2 cores.
+    #[arg(long)]
+    pub paper: bool,
 }
+
+/// The demo's "live" preset: the paper's method with a lighter tracker
+/// (4 shooting time points instead of 15, at most 10 iterations instead of
+/// 100, the target field on a 2 mm grid instead of 1 mm, control points farther
+/// than 1.5 kernel widths from the mesh dropped), 150 vertices instead of 350,
+/// on a 2 mm simulated grid (`live_grid_mm`). Every other parameter is the
+/// paper's.
+pub fn live_preset(fps: f64) -> PipelineConfig {
+    let mut cfg = PipelineConfig::default();
+    cfg.runtime.fps = fps;
+    cfg.mesh.vertices = 150;
+    cfg.track.timepoints = 4;
+    cfg.track.max_iter = 10;
+    cfg.track.field_spacing = Some(2.0);
+    cfg.track.prune_factor = Some(1.5);
+    cfg
+}
+
+/// Voxel spacing of the live preset's simulated sequence, mm.
+pub const LIVE_GRID_MM: f64 = 2.0;
 
 /// Runs `organflow demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    anyhow::ensure!(
+        args.fps.is_finite() && args.fps > 0.0,
+        "--fps must be positive, got {}",
+        args.fps
+    );
+    let (mut cfg, spacing) = if args.paper {
+        (PipelineConfig::default(), 1.0)
+    } else {
+        (live_preset(args.fps), LIVE_GRID_MM)
+    };
+    cfg.runtime.fps = args.fps;
+    cfg.runtime.policy = LivePolicy::Skip;
+    let sim = SimConfig {
+        frames: Some(args.frames),
+        fps: args.fps,
+        spacing: [spacing; 3],
+        ..SimConfig::default()
+    };
     println!(
-        "organflow demo: {} simulated frames at {} fps (bladder-like, 0.25 Hz breathing) -> {}",
+        "organflow demo: {} simulated frames at {} fps (bladder-like, {} mm voxels, 0.25 Hz breathing, 5 % jitter) -> {}",
         args.frames,
         args.fps,
+        spacing,
         args.out.display()
+    );
+    let t = &cfg.track;
+    println!(
+        "settings: {} ({} vertices, tracker {} time points, <= {} iterations{}); frames arriving while the pipeline is busy are skipped",
+        if args.paper { "the paper's" } else { "live preset (--paper for the paper's)" },
+        cfg.mesh.vertices,
+        t.timepoints,
+        t.max_iter,
+        if args.paper { "" } else { ", 2 mm field grid, pruned control points" },
     );
     let out = OutputOptions {
         out_dir: args.out.clone(),
         save_meshes: SaveMeshes::Every(8),
         plots: true,
     };
-    let (summary, wall, true_hz) =
-        stream_simulated(args.frames, args.fps, 350, out, LivePolicy::Skip, true)?;
-    println!("streamed in {wall:.1} s (simulated truth: {true_hz:.3} Hz)");
+    let (summary, wall, true_hz) = stream_simulated(cfg, sim, out, true)?;
+    println!("streamed in {wall:.1} s");
+    match summary.resp_hz {
+        Some(hz) => println!(
+            "respiratory frequency {hz:.3} Hz vs simulated truth {true_hz:.3} Hz ({:+.1} %)",
+            100.0 * (hz - true_hz) / true_hz
+        ),
+        None => println!(
+            "respiratory frequency not estimable yet (simulated truth {true_hz:.3} Hz): stream more frames (--frames)"
+        ),
+    }
     super::replay::print_summary(&summary, &args.out);
     Ok(())
 }
