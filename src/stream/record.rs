@@ -115,13 +115,13 @@ pub struct Summary {
     pub skipped: usize,
     /// Acquisition rate used for times, frames/s.
     pub fps: f64,
-    /// Respiratory frequency f_r = 1 / median peak interval, Hz.
+    /// Respiratory frequency f_r = 1 / T, Hz.
     pub resp_hz: Option<f64>,
-    /// Median peak interval T, s.
+    /// T: mean of the peak intervals within 25 % of their median, s.
     pub period_s: Option<f64>,
     /// Robust spread (1.4826 MAD) of the peak intervals, s.
     pub period_spread_s: Option<f64>,
-    /// Peak intervals used for the frequency.
+    /// Peak intervals used for the frequency (the inliers).
     pub cycles: usize,
     /// Deformation depth 1 - min c(t) per descriptor.
     pub depth: PerDescriptor<Option<f64>>,
