@@ -293,3 +293,31 @@ fn peak_rss_does_not_grow_with_frames() {
         rss[0]
     );
 }
+
+#[test]
+fn demo_prints_a_line_per_frame_and_the_paths_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    // 16 frames = 2 s of acquisition at 8 fps (the live preset, skip policy).
+    let o = Command::new(BIN)
+        .args(["demo", "--frames", "16", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(text.contains("live preset"), "{text}");
+    let lines = text.lines().filter(|l| l.starts_with("frame ")).count();
+    assert_eq!(lines, 16, "{text}");
+    // Two seconds are less than one 4 s breath: not estimable, and it says so.
+    assert!(text.contains("not estimable"), "{text}");
+    assert!(text.contains("summary.json") && out.join("summary.json").is_file());
+    let s = summary(&out);
+    assert_eq!(s.frames, 16);
+    assert_eq!(s.ok + s.skipped, 16);
+    assert!(out.join("plots/correlation.svg").is_file());
+}

@@ -131,6 +131,26 @@ fn one_record_per_frame_in_order_despite_bad_frames() {
 }
 
 #[test]
+fn in_memory_masks_are_cleaned_like_files() {
+    // A detached voxel (segmentation noise) in every frame: without the mask
+    // cleanup the reference surface has 2 components and quad remeshing fails.
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..3).map(|i| {
+        let mut m = breathing_mask(i as f64 / 16.0, 0.2, 2.0);
+        m.data[[1, 1, 1]] = 1;
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    assert_eq!(
+        s.ok,
+        3,
+        "{:?}",
+        recs.iter().map(|r| &r.error).collect::<Vec<_>>()
+    );
+    assert_eq!(s.reference_frame, Some(0));
+}
+
+#[test]
 fn skip_policy_still_records_every_frame() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(8.0);
@@ -159,7 +179,10 @@ fn skip_policy_still_records_every_frame() {
 /// "t:c" of the geodesic c(t), for failure messages.
 fn geodesic_series(recs: &[organflow::stream::FrameRecord]) -> String {
     recs.iter()
-        .map(|r| format!("{:.2}:{:.4}", r.time_s, r.corr.geodesic.unwrap_or(f64::NAN)))
+        .map(|r| match &r.error {
+            Some(e) => format!("{:.2}:[{e}]", r.time_s),
+            None => format!("{:.2}:{:.4}", r.time_s, r.corr.geodesic.unwrap_or(f64::NAN)),
+        })
         .collect::<Vec<_>>()
         .join(" ")
 }
@@ -246,11 +269,12 @@ fn simulated_frequency_with_jitter_and_noise_within_two_percent() {
     let dir = tempfile::tempdir().unwrap();
     let frames = (0..sim.n_frames())
         .map(|i| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(sim.frame(i).unwrap())));
-    let (_, s) = run(cfg, dir.path(), frames);
-    let hz = s.resp_hz.unwrap();
+    let (recs, s) = run(cfg, dir.path(), frames);
+    let hz = s.resp_hz.unwrap_or(f64::NAN);
     assert!(
         (hz - truth).abs() / truth < 0.02,
-        "resp_hz {hz} truth {truth}"
+        "resp_hz {hz} truth {truth}; geodesic c(t) {}",
+        geodesic_series(&recs)
     );
     assert!(s.depth.geodesic.unwrap() > 0.0);
 }

@@ -34,7 +34,27 @@ pub(crate) fn prepare(payload: FramePayload, cfg: &MaskConfig) -> Result<Prepare
             if m.count() == 0 {
                 return Err("empty mask (no voxel set)".into());
             }
-            m
+            if cfg.keep_largest || cfg.fill_holes {
+                // In-memory masks (simulator, demo, bench) get the same cleanup
+                // as files: boundary noise leaves detached voxels that would make
+                // the reference frame's surface several components.
+                // TODO(integration): a `volume` cleanup taking a Mask avoids this f64 copy.
+                let image = crate::volume::nifti_io::Image {
+                    volume: crate::volume::Volume {
+                        grid: m.grid.clone(),
+                        data: m.data.mapv(f64::from),
+                    },
+                    voxel_type: crate::volume::nifti_io::VoxelType::U8,
+                    volumes_in_file: 1,
+                };
+                let cfg = MaskConfig {
+                    label: None,
+                    ..cfg.clone()
+                };
+                clean_mask(&image, &cfg).map_err(|e| e.to_string())?
+            } else {
+                m
+            }
         }
         FramePayload::Failed(reason) => return Err(reason),
     };
