@@ -246,7 +246,8 @@ fn noise_free_periodic_sequence_revisits_rest() {
 /// The frequency criterion on the simulator: 5 % period/depth jitter
 /// and boundary noise, 4 cycles -> within 2 % of the simulated truth.
 /// Faster breathing than the paper's (0.5 Hz at 8 fps, 16 frames per cycle)
-/// keeps it to 65 frames; still ~2 min on 2 shared cores, hence ignored
+/// keeps it to 64 frames; passes (12:13 UTC, with the in-memory mask cleanup
+/// and the flank-centred peaks) but takes ~45 s on 2 shared cores, hence ignored
 /// (`cargo test --release --test stream_pipeline -- --ignored`).
 #[test]
 #[ignore]
