@@ -4,33 +4,40 @@
 /// Lanes of the blocked inner loops (arrays are padded to a multiple).
 pub(crate) const L: usize = 8;
 
+const LOG2E: f64 = std::f64::consts::LOG2_E;
+/// ln 2 split in a high and a low part (Cody-Waite range reduction).
+const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+/// 1.5 * 2^52: adding it rounds to an integer in the low mantissa bits.
+const MAGIC: f64 = 6_755_399_441_055_744.0;
+/// Leading Taylor coefficient 1/12! of exp on the reduced argument.
+const EXP_LEAD: f64 = 1.0 / 479_001_600.0;
+/// The remaining Taylor coefficients 1/11! ... 1/0!, Horner order.
+const EXP_TAYLOR: [f64; 12] = [
+    1.0 / 39_916_800.0,
+    1.0 / 3_628_800.0,
+    1.0 / 362_880.0,
+    1.0 / 40_320.0,
+    1.0 / 5_040.0,
+    1.0 / 720.0,
+    1.0 / 120.0,
+    1.0 / 24.0,
+    1.0 / 6.0,
+    0.5,
+    1.0,
+    1.0,
+];
+
 /// exp(x) for x <= 0 (clamped at -700), branch-free so that it vectorises;
 /// relative error ~2e-16 (degree-12 Taylor on |r| <= ln2 / 2).
 #[inline(always)]
 pub(crate) fn exp_neg(x: f64) -> f64 {
-    const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
     let x = x.max(-700.0);
     let t = x * LOG2E + MAGIC;
     let n = t - MAGIC;
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 479_001_600.0;
-    for c in [
-        1.0 / 39_916_800.0,
-        1.0 / 3_628_800.0,
-        1.0 / 362_880.0,
-        1.0 / 40_320.0,
-        1.0 / 5_040.0,
-        1.0 / 720.0,
-        1.0 / 120.0,
-        1.0 / 24.0,
-        1.0 / 6.0,
-        0.5,
-        1.0,
-        1.0,
-    ] {
+    let mut p = EXP_LEAD;
+    for c in EXP_TAYLOR {
         p = p * r + c;
     }
     p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
@@ -54,10 +61,6 @@ pub(crate) fn blk_mut(s: &mut [f64], b: usize) -> &mut [f64; L] {
 /// lane-wise loops so that it compiles to vector instructions).
 #[inline(always)]
 pub(crate) fn exp_lanes(x: &mut [f64; L]) {
-    const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
     let mut t = [0.0; L];
     let mut r = [0.0; L];
     for l in 0..L {
@@ -66,21 +69,8 @@ pub(crate) fn exp_lanes(x: &mut [f64; L]) {
         let n = t[l] - MAGIC;
         r[l] = (xl - n * LN2_HI) - n * LN2_LO;
     }
-    let mut p = [1.0 / 479_001_600.0; L];
-    for c in [
-        1.0 / 39_916_800.0,
-        1.0 / 3_628_800.0,
-        1.0 / 362_880.0,
-        1.0 / 40_320.0,
-        1.0 / 5_040.0,
-        1.0 / 720.0,
-        1.0 / 120.0,
-        1.0 / 24.0,
-        1.0 / 6.0,
-        0.5,
-        1.0,
-        1.0,
-    ] {
+    let mut p = [EXP_LEAD; L];
+    for c in EXP_TAYLOR {
         for l in 0..L {
             p[l] = p[l] * r[l] + c;
         }
