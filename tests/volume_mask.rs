@@ -170,3 +170,22 @@ fn mask_touching_the_border_is_fine() {
     assert!(pca_poles(&c).is_ok());
     assert!(m.count() > c.count());
 }
+
+#[test]
+fn binary_mask_cleanup_keeps_the_organ_and_fills_its_cavity() {
+    use organflow::simulate::shapes::{shape_mask, Shape};
+    use organflow::volume::{clean_binary_mask, MaskConfig};
+    use organflow::Vec3;
+    // Ball r = 8 voxels with a one-voxel cavity at its centre and a detached
+    // voxel in a corner: the cleanup must remove the stray voxel and fill the
+    // cavity, leaving exactly the ball's own voxel count.
+    let mut m = shape_mask(&Shape::Ball { radius: 8.0 }, Vec3::zeros(), [1.0; 3]);
+    let ball = m.count();
+    let c = m.grid.dims.map(|d| d / 2);
+    m.data[[c[0], c[1], c[2]]] = 0;
+    m.data[[0, 0, 0]] = 1;
+    let cleaned = clean_binary_mask(m, &MaskConfig::default()).expect("non-empty mask");
+    assert_eq!(cleaned.count(), ball);
+    assert_eq!(cleaned.data[[c[0], c[1], c[2]]], 1);
+    assert_eq!(cleaned.data[[0, 0, 0]], 0);
+}

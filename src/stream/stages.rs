@@ -5,7 +5,7 @@ use crate::analysis::PerDescriptor;
 use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
-use crate::volume::{clean_mask, Mask};
+use crate::volume::{clean_binary_mask, clean_mask, Mask};
 use std::path::Path;
 
 pub use crate::describe::DescribeConfig;
@@ -34,27 +34,10 @@ pub(crate) fn prepare(payload: FramePayload, cfg: &MaskConfig) -> Result<Prepare
             if m.count() == 0 {
                 return Err("empty mask (no voxel set)".into());
             }
-            if cfg.keep_largest || cfg.fill_holes {
-                // In-memory masks (simulator, demo, bench) get the same cleanup
-                // as files: boundary noise leaves detached voxels that would make
-                // the reference frame's surface several components.
-                // TODO(integration): a `volume` cleanup taking a Mask avoids this f64 copy.
-                let image = crate::volume::nifti_io::Image {
-                    volume: crate::volume::Volume {
-                        grid: m.grid.clone(),
-                        data: m.data.mapv(f64::from),
-                    },
-                    voxel_type: crate::volume::nifti_io::VoxelType::U8,
-                    volumes_in_file: 1,
-                };
-                let cfg = MaskConfig {
-                    label: None,
-                    ..cfg.clone()
-                };
-                clean_mask(&image, &cfg).map_err(|e| e.to_string())?
-            } else {
-                m
-            }
+            // In-memory masks (simulator, demo, bench, MRD) get the same cleanup
+            // as files: boundary noise leaves detached voxels that would make
+            // the reference frame's surface several components.
+            clean_binary_mask(m, cfg).map_err(|e| e.to_string())?
         }
         FramePayload::Failed(reason) => return Err(reason),
     };

@@ -1,7 +1,7 @@
 //! Mask cleanup (threshold, largest 6-connected component, enclosed holes
 //! filled) and erosion with the 6-connected cross (METHOD.md §0, §3 step 1).
 
-use super::{read_image, Image, Mask, Volume, VolumeError};
+use super::{read_image, Grid, Image, Mask, Volume, VolumeError};
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -45,7 +45,6 @@ pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> 
 
 fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
     let vol = &image.volume;
-    let dims = vol.grid.dims;
     // Count in memory order (fast); locate the first bad voxel only if any.
     let bad = match vol.data.as_slice_memory_order() {
         Some(sl) => sl.iter().filter(|v| !v.is_finite()).count(),
@@ -76,11 +75,30 @@ fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, Volu
     // Threshold in memory order (NIfTI data are x-fastest), then reorder the
     // u8 result to C order: flat index = (i * ny + j) * nz + k.
     let bits = vol.data.map(|&v| on(v));
-    let mut m: Vec<u8> = if bits.is_standard_layout() {
+    let m: Vec<u8> = if bits.is_standard_layout() {
         bits.into_raw_vec_and_offset().0
     } else {
         bits.as_standard_layout().iter().copied().collect()
     };
+    clean_flat(vol.grid.clone(), m, cfg, name)
+}
+
+/// Cleanup of a mask that is already binary (in-memory frames: simulator,
+/// demo, MRD): any non-zero voxel is set, then the same largest-component and
+/// hole filling as [`clean_mask`].
+pub fn clean_binary_mask(mask: Mask, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
+    let m: Vec<u8> = mask.data.iter().map(|&v| (v != 0) as u8).collect();
+    clean_flat(mask.grid, m, cfg, "mask")
+}
+
+/// Largest component and hole filling on a 0/1 mask flattened in C order.
+fn clean_flat(
+    grid: Grid,
+    mut m: Vec<u8>,
+    cfg: &MaskConfig,
+    name: &str,
+) -> Result<Mask, VolumeError> {
+    let dims = grid.dims;
     if !m.contains(&1) {
         return Err(VolumeError::EmptyMask(name.to_string()));
     }
@@ -105,7 +123,7 @@ fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, Volu
             }
         }
     }
-    Ok(from_flat(vol.grid.clone(), m))
+    Ok(from_flat(grid, m))
 }
 
 /// Half-open box [lo, hi) holding every set voxel, grown by one voxel and
@@ -151,7 +169,7 @@ fn copy_box(m: &[u8], dims: [usize; 3], lo: [usize; 3], sub: [usize; 3]) -> Vec<
 }
 
 /// Builds a mask from C-order flat data.
-fn from_flat(grid: super::Grid, m: Vec<u8>) -> Mask {
+fn from_flat(grid: Grid, m: Vec<u8>) -> Mask {
     let d = grid.dims;
     // Length always equals the grid size here.
     let data = Array3::from_shape_vec((d[0], d[1], d[2]), m)
