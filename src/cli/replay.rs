@@ -20,24 +20,49 @@ pub struct Args {
     /// A directory of frames (ordered by the number in the file name), a glob
     /// such as 'data/frame_*.nii.gz', or one 4D NIfTI file.
     pub input: PathBuf,
+    /// Pace the source at fps (the live situation) instead of as fast as possible.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Output, rate, mesh size and configuration.
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+/// The pipeline options `replay` and `watch` share.
+#[derive(Debug, clap::Args)]
+pub struct PipelineArgs {
     /// Output directory.
     #[arg(long)]
     pub out: PathBuf,
     /// Acquisition rate, frames/s (times = index / fps).
     #[arg(long)]
     pub fps: Option<f64>,
-    /// Pace the source at fps (the live situation) instead of as fast as possible.
-    #[arg(long)]
-    pub realtime: bool,
     /// Vertex count of the quad mesh.
     #[arg(long)]
     pub vertices: Option<usize>,
-    /// TOML file with every stage's parameters (missing keys: paper defaults).
+    /// TOML file with every stage's parameters (missing keys: paper defaults;
+    /// runtime.policy = "skip" keeps latency bounded when behind).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Tracked meshes to write: all, none or every:K.
     #[arg(long, default_value = "all")]
     pub save_meshes: SaveMeshes,
+}
+
+impl PipelineArgs {
+    /// The resolved configuration (`--config` or the defaults, then the overrides).
+    pub(crate) fn config(&self) -> anyhow::Result<PipelineConfig> {
+        load_config(self.config.as_deref(), self.fps, self.vertices)
+    }
+
+    /// Where and what the pipeline writes.
+    pub(crate) fn output(&self) -> OutputOptions {
+        OutputOptions {
+            out_dir: self.out.clone(),
+            save_meshes: self.save_meshes,
+            plots: true,
+        }
+    }
 }
 
 /// Loads `--config` (or the defaults) and applies the command-line overrides.
@@ -190,7 +215,7 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
 
 /// Runs `organflow replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut cfg = load_config(args.config.as_deref(), args.fps, args.vertices)?;
+    let mut cfg = args.pipeline.config()?;
     if !args.realtime {
         // Not live: as fast as the pipeline goes, nothing skipped.
         cfg.runtime.policy = LivePolicy::Block;
@@ -221,12 +246,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let total = frames.size_hint().1;
-    let out = OutputOptions {
-        out_dir: args.out.clone(),
-        save_meshes: args.save_meshes,
-        plots: true,
-    };
-    let pipeline = Pipeline::start(cfg, out).context("starting the pipeline")?;
+    let pipeline = Pipeline::start(cfg, args.pipeline.output()).context("starting the pipeline")?;
     for n in notes {
         pipeline.note(n);
     }
@@ -253,6 +273,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     drop(tx);
     let summary = pipeline.finish()?;
     let _ = printer.join();
-    print_summary(&summary, &args.out);
+    print_summary(&summary, &args.pipeline.out);
     Ok(())
 }

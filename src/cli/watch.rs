@@ -1,8 +1,8 @@
 //! `organflow watch` (issue #6): frames as the reconstruction host writes them.
 
-use super::replay::{load_config, print_summary, spawn_printer, stop_flag};
+use super::replay::{print_summary, spawn_printer, stop_flag, PipelineArgs};
 use crate::stream::source::{watch, WatchEnd, WatchOptions};
-use crate::stream::{OutputOptions, Pipeline, SaveMeshes};
+use crate::stream::Pipeline;
 use anyhow::Context;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -13,29 +13,17 @@ pub struct Args {
     /// Directory the frames appear in (rename into place, or written in place:
     /// a file is taken once its size is stable).
     pub dir: PathBuf,
-    /// Output directory.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Acquisition rate, frames/s (times = index / fps).
-    #[arg(long)]
-    pub fps: Option<f64>,
     /// End after this many seconds without a new frame (default: wait for an END file).
     #[arg(long)]
     pub idle_timeout: Option<f64>,
-    /// Vertex count of the quad mesh.
-    #[arg(long)]
-    pub vertices: Option<usize>,
-    /// TOML configuration (runtime.policy = "skip" keeps latency bounded when behind).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Tracked meshes to write: all, none or every:K.
-    #[arg(long, default_value = "all")]
-    pub save_meshes: SaveMeshes,
+    /// Output, rate, mesh size and configuration.
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
 }
 
 /// Runs `organflow watch`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = load_config(args.config.as_deref(), args.fps, args.vertices)?;
+    let cfg = args.pipeline.config()?;
     if let Some(t) = args.idle_timeout {
         anyhow::ensure!(t.is_finite() && t > 0.0, "--idle-timeout must be positive");
     }
@@ -45,12 +33,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..WatchOptions::default()
     };
     anyhow::ensure!(args.dir.is_dir(), "{}: not a directory", args.dir.display());
-    let out = OutputOptions {
-        out_dir: args.out.clone(),
-        save_meshes: args.save_meshes,
-        plots: true,
-    };
-    let pipeline = Pipeline::start(cfg, out).context("starting the pipeline")?;
+    let pipeline = Pipeline::start(cfg, args.pipeline.output()).context("starting the pipeline")?;
     let printer = spawn_printer(&pipeline, None, true);
     let stop = stop_flag();
     let tx = pipeline.sender();
@@ -62,6 +45,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     drop(tx);
     let summary = pipeline.finish()?;
     let _ = printer.join();
-    print_summary(&summary, &args.out);
+    print_summary(&summary, &args.pipeline.out);
     Ok(())
 }
