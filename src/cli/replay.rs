@@ -180,20 +180,15 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
         ),
         _ => println!("respiratory frequency: not estimable (fewer than 2 cycles)"),
     }
-    println!(
-        "depth: geodesic {} curvature {} elongation {} distortion {}",
-        d(s.depth.geodesic),
-        d(s.depth.curvature),
-        d(s.depth.elongation),
-        d(s.depth.distortion)
-    );
-    println!(
-        "error ratio: geodesic {} curvature {} elongation {} distortion {}",
-        d(s.error_ratio.geodesic),
-        d(s.error_ratio.curvature),
-        d(s.error_ratio.elongation),
-        d(s.error_ratio.distortion)
-    );
+    for (label, v) in [("depth", &s.depth), ("error ratio", &s.error_ratio)] {
+        println!(
+            "{label}: geodesic {} curvature {} elongation {} distortion {}",
+            d(v.geodesic),
+            d(v.curvature),
+            d(v.elongation),
+            d(v.distortion)
+        );
+    }
     println!(
         "latency p50 {:.0} ms, p99 {:.0} ms; tracking distance last {} mm",
         s.latency_ms.p50,
@@ -271,8 +266,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pipeline.mark_interrupted();
     }
     drop(tx);
+    finish(pipeline, printer, &args.pipeline.out)
+}
+
+/// Drains the pipeline (its senders dropped), waits for the record printer and
+/// prints the end-of-run lines.
+pub(crate) fn finish(
+    pipeline: Pipeline,
+    printer: std::thread::JoinHandle<()>,
+    out: &Path,
+) -> anyhow::Result<()> {
     let summary = pipeline.finish()?;
     let _ = printer.join();
-    print_summary(&summary, &args.pipeline.out);
+    print_summary(&summary, out);
     Ok(())
 }

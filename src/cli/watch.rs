@@ -1,6 +1,6 @@
 //! `organflow watch` (issue #6): frames as the reconstruction host writes them.
 
-use super::replay::{print_summary, spawn_printer, stop_flag, PipelineArgs};
+use super::replay::{finish, spawn_printer, stop_flag, PipelineArgs};
 use crate::stream::source::{watch, WatchEnd, WatchOptions};
 use crate::stream::Pipeline;
 use anyhow::Context;
@@ -43,8 +43,5 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pipeline.mark_interrupted();
     }
     drop(tx);
-    let summary = pipeline.finish()?;
-    let _ = printer.join();
-    print_summary(&summary, &args.pipeline.out);
-    Ok(())
+    finish(pipeline, printer, &args.pipeline.out)
 }
