@@ -328,11 +328,13 @@ fn bilinear(s: f64, t: f64) -> [f64; 4] {
 }
 
 /// <S, S> over sample pairs with its gradients (positions, unit normals, masses).
-/// `VARIFOLD` is a constant so that the point-cloud loop has no branch
-/// (a run-time flag kept it from vectorising: 3x slower per pair).
+/// `VARIFOLD` is a constant so that the point-cloud loop has no branch.
+/// Each block of L partners is copied into locals and its updates written
+/// back in separate lane loops: the stores then provably alias none of the
+/// loads, and the whole block compiles to vector instructions (written as
+/// one loop it stayed scalar, ~9 ns per pair).
 #[inline(always)]
 fn self_term_body<const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f64 {
-    let varifold = VARIFOLD;
     let n = buf.area.len();
     let a2 = 2.0 * inv;
     let SourceBuffers {
@@ -356,41 +358,63 @@ fn self_term_body<const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f6
         let mut acc = [[0.0; L]; 8];
         let jb = (i + 1) / L * L;
         for b in (jb..n).step_by(L) {
-            let (pxj, pyj, pzj) = (blk(px, b), blk(py, b), blk(pz, b));
-            let (nxj, nyj, nzj) = (blk(nx, b), blk(ny, b), blk(nz, b));
-            let aj_ = blk(area, b);
-            let (gpxj, gpyj, gpzj) = (blk_mut(gpx, b), blk_mut(gpy, b), blk_mut(gpz, b));
-            let (gnxj, gnyj, gnzj) = (blk_mut(gnx, b), blk_mut(gny, b), blk_mut(gnz, b));
-            let gaj = blk_mut(ga, b);
-            let (dxs, dys, dzs, mut ks) = block_kernel([xi, yi, zi], pxj, pyj, pzj, inv);
-            for (l, k) in ks.iter_mut().enumerate() {
-                *k *= if b + l > i { 2.0 } else { 0.0 };
+            let (dx, dy, dz, mut k) =
+                block_kernel([xi, yi, zi], blk(px, b), blk(py, b), blk(pz, b), inv);
+            if b < i + 1 {
+                // First block: only the partners j > i (each pair once, twice weighted).
+                for (l, k) in k.iter_mut().enumerate() {
+                    *k *= if b + l > i { 2.0 } else { 0.0 };
+                }
+            } else {
+                k.iter_mut().for_each(|k| *k *= 2.0);
             }
+            let aj = *blk(area, b);
+            let (nxj, nyj, nzj) = (*blk(nx, b), *blk(ny, b), *blk(nz, b));
+            let mut dot = [0.0; L];
+            let mut kc = k;
+            if VARIFOLD {
+                for l in 0..L {
+                    dot[l] = uxi * nxj[l] + uyi * nyj[l] + uzi * nzj[l];
+                    kc[l] = k[l] * dot[l] * dot[l];
+                }
+            }
+            let (mut gx, mut gy, mut gz, mut gaj) = ([0.0; L], [0.0; L], [0.0; L], [0.0; L]);
             for l in 0..L {
-                let (dx, dy, dz, k) = (dxs[l], dys[l], dzs[l], ks[l]);
-                let aj = aj_[l];
-                let dot = uxi * nxj[l] + uyi * nyj[l] + uzi * nzj[l];
-                let c = if varifold { dot * dot } else { 1.0 };
-                let kc = k * c;
-                let e = kc * ai * aj;
+                let e = kc[l] * ai * aj[l];
                 acc[0][l] += e;
                 let g = -a2 * e;
-                acc[1][l] += g * dx;
-                acc[2][l] += g * dy;
-                acc[3][l] += g * dz;
-                gpxj[l] -= g * dx;
-                gpyj[l] -= g * dy;
-                gpzj[l] -= g * dz;
-                acc[4][l] += kc * aj;
-                gaj[l] += kc * ai;
-                if varifold {
-                    let kd = 2.0 * k * ai * aj * dot;
-                    acc[5][l] += kd * nxj[l];
-                    acc[6][l] += kd * nyj[l];
-                    acc[7][l] += kd * nzj[l];
-                    gnxj[l] += kd * uxi;
-                    gnyj[l] += kd * uyi;
-                    gnzj[l] += kd * uzi;
+                gx[l] = g * dx[l];
+                gy[l] = g * dy[l];
+                gz[l] = g * dz[l];
+                acc[1][l] += gx[l];
+                acc[2][l] += gy[l];
+                acc[3][l] += gz[l];
+                acc[4][l] += kc[l] * aj[l];
+                gaj[l] = kc[l] * ai;
+            }
+            for (o, v) in [(&mut *gpx, gx), (&mut *gpy, gy), (&mut *gpz, gz)] {
+                let o = blk_mut(o, b);
+                for l in 0..L {
+                    o[l] -= v[l];
+                }
+            }
+            let o = blk_mut(ga, b);
+            for l in 0..L {
+                o[l] += gaj[l];
+            }
+            if VARIFOLD {
+                let mut kd = [0.0; L];
+                for l in 0..L {
+                    kd[l] = 2.0 * k[l] * ai * aj[l] * dot[l];
+                    acc[5][l] += kd[l] * nxj[l];
+                    acc[6][l] += kd[l] * nyj[l];
+                    acc[7][l] += kd[l] * nzj[l];
+                }
+                for (o, u) in [(&mut *gnx, uxi), (&mut *gny, uyi), (&mut *gnz, uzi)] {
+                    let o = blk_mut(o, b);
+                    for l in 0..L {
+                        o[l] += kd[l] * u;
+                    }
                 }
             }
         }
