@@ -10,23 +10,42 @@ const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
 const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 /// 1.5 * 2^52: adding it rounds to an integer in the low mantissa bits.
 const MAGIC: f64 = 6_755_399_441_055_744.0;
-/// Leading Taylor coefficient 1/12! of exp on the reduced argument.
-const EXP_LEAD: f64 = 1.0 / 479_001_600.0;
-/// The remaining Taylor coefficients 1/11! ... 1/0!, Horner order.
-const EXP_TAYLOR: [f64; 12] = [
-    1.0 / 39_916_800.0,
-    1.0 / 3_628_800.0,
-    1.0 / 362_880.0,
-    1.0 / 40_320.0,
-    1.0 / 5_040.0,
-    1.0 / 720.0,
-    1.0 / 120.0,
-    1.0 / 24.0,
-    1.0 / 6.0,
+/// Taylor coefficients 1/k! of exp, k = 0..=12.
+const EXP_TAYLOR: [f64; 13] = [
+    1.0,
+    1.0,
     0.5,
-    1.0,
-    1.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5_040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
 ];
+
+/// The degree-12 Taylor polynomial of exp at r (|r| <= ln2 / 2) by Estrin's
+/// scheme: a dependency chain of 5 fused multiply-adds instead of Horner's
+/// 12 multiplies and 12 adds (the kernel loops were bound by that chain's
+/// latency: 40 -> 30 ms per cost evaluation). `mul_add` is one instruction
+/// in the dispatched AVX2/AVX-512 builds and on aarch64.
+#[inline(always)]
+fn exp_poly(r: f64) -> f64 {
+    let c = &EXP_TAYLOR;
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let a = |k: usize| c[k + 1].mul_add(r, c[k]);
+    let b0 = a(2).mul_add(r2, a(0));
+    let b1 = a(6).mul_add(r2, a(4));
+    let b2 = a(10).mul_add(r2, a(8));
+    let e0 = b1.mul_add(r4, b0);
+    let e1 = c[12].mul_add(r4, b2);
+    e1.mul_add(r8, e0)
+}
 
 /// exp(x) for x <= 0 (clamped at -700), branch-free so that it vectorises;
 /// relative error ~2e-16 (degree-12 Taylor on |r| <= ln2 / 2).
@@ -36,11 +55,7 @@ pub(crate) fn exp_neg(x: f64) -> f64 {
     let t = x * LOG2E + MAGIC;
     let n = t - MAGIC;
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = EXP_LEAD;
-    for c in EXP_TAYLOR {
-        p = p * r + c;
-    }
-    p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
+    exp_poly(r) * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
 
 /// The L-lane block of `s` starting at `b` (arrays are padded to a multiple of L).
@@ -57,26 +72,13 @@ pub(crate) fn blk_mut(s: &mut [f64], b: usize) -> &mut [f64; L] {
         .expect("padded to a multiple of L")
 }
 
-/// exp(x[l]) for x <= 0 in place, lane by lane ([`exp_neg`] written as
-/// lane-wise loops so that it compiles to vector instructions).
+/// exp(x[l]) for x <= 0 in place, lane by lane (in place behind a
+/// reference, the lane loop is vectorised; on a by-value local copy LLVM
+/// left parts of it scalar).
 #[inline(always)]
 pub(crate) fn exp_lanes(x: &mut [f64; L]) {
-    let mut t = [0.0; L];
-    let mut r = [0.0; L];
-    for l in 0..L {
-        let xl = if x[l] < -700.0 { -700.0 } else { x[l] };
-        t[l] = xl * LOG2E + MAGIC;
-        let n = t[l] - MAGIC;
-        r[l] = (xl - n * LN2_HI) - n * LN2_LO;
-    }
-    let mut p = [EXP_LEAD; L];
-    for c in EXP_TAYLOR {
-        for l in 0..L {
-            p[l] = p[l] * r[l] + c;
-        }
-    }
-    for l in 0..L {
-        x[l] = p[l] * f64::from_bits(t[l].to_bits().wrapping_add(1023) << 52);
+    for v in x.iter_mut() {
+        *v = exp_neg(*v);
     }
 }
 

@@ -12,7 +12,7 @@
 //! not truncated: at this size (a few hundred points within ~8 sigma) a
 //! cutoff would skip few pairs and make the cost non-smooth.
 
-use super::kernel::{exp_neg, L};
+use super::kernel::{blk, blk_mut, block_kernel, exp_neg, L};
 use crate::Vec3;
 
 /// Position of the padding control points (K to any real point underflows to 0).
@@ -109,55 +109,6 @@ impl State {
     }
 }
 
-/// Scratch rows of one pass over the control points (length n each).
-#[derive(Debug, Clone, Default)]
-pub(crate) struct Rows {
-    d: [Vec<f64>; 3],
-    k: Vec<f64>,
-    c: Vec<f64>,
-    e: Vec<f64>,
-    g: [Vec<f64>; 3],
-}
-
-impl Rows {
-    fn resize(&mut self, n: usize) {
-        for v in self.d.iter_mut().chain(self.g.iter_mut()) {
-            v.resize(n, 0.0);
-        }
-        for v in [&mut self.k, &mut self.c, &mut self.e] {
-            v.resize(n, 0.0);
-        }
-    }
-}
-
-/// sum a_j b_j with 8 independent accumulators (vectorises; fixed order).
-#[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    let mut acc = [0.0; L];
-    for (x, y) in ca.zip(cb) {
-        for l in 0..L {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f64>() + ra.iter().zip(rb).map(|(x, y)| x * y).sum::<f64>()
-}
-
-/// sum a_j.
-#[inline(always)]
-fn total(a: &[f64]) -> f64 {
-    let c = a.chunks_exact(L);
-    let r = c.remainder();
-    let mut acc = [0.0; L];
-    for x in c {
-        for l in 0..L {
-            acc[l] += x[l];
-        }
-    }
-    acc.iter().sum::<f64>() + r.iter().sum::<f64>()
-}
-
 /// y_j += s x_j.
 #[inline(always)]
 fn axpy(y: &mut [f64], s: f64, x: &[f64]) {
@@ -166,197 +117,245 @@ fn axpy(y: &mut [f64], s: f64, x: &[f64]) {
     }
 }
 
-/// Differences d = p - q_j and kernel values k_j over the rows `range` of q.
+/// Storage type of the kernel values kept from the forward pass for the
+/// reverse pass. f64: with f32 storage the cost gradient's FD error rose to
+/// 1.1e-5 (the gradient is a difference of large sums), above the 1e-5 bar.
+type Kc = f64;
+
+/// Masked kernel block of row `i` against the partners `b..b + L` of `q`
+/// (only j > i counts: each pair once).
 #[inline(always)]
-fn kernel_row(p: [f64; 3], q: &Soa, lo: usize, inv: f64, rows: &mut Rows) -> usize {
-    let m = q.x.len() - lo;
-    let [dx, dy, dz] = &mut rows.d;
-    let (dx, dy, dz, k) = (&mut dx[..m], &mut dy[..m], &mut dz[..m], &mut rows.k[..m]);
-    let (qx, qy, qz) = (&q.x[lo..], &q.y[lo..], &q.z[lo..]);
-    for j in 0..m {
-        dx[j] = p[0] - qx[j];
-        dy[j] = p[1] - qy[j];
-        dz[j] = p[2] - qz[j];
-        k[j] = exp_neg(-(dx[j] * dx[j] + dy[j] * dy[j] + dz[j] * dz[j]) * inv);
+fn pair_block(
+    pi: [f64; 3],
+    q: &Soa,
+    b: usize,
+    i: usize,
+    inv: f64,
+) -> ([f64; L], [f64; L], [f64; L], [f64; L]) {
+    let (dx, dy, dz, mut k) = block_kernel(pi, blk(&q.x, b), blk(&q.y, b), blk(&q.z, b), inv);
+    if b <= i {
+        for (l, k) in k.iter_mut().enumerate() {
+            *k = if b + l > i { *k } else { 0.0 };
+        }
     }
-    m
+    (dx, dy, dz, k)
 }
 
-/// mu_i . mu_j over rows (into `out`).
+/// Differences p - q_j of one block (the reverse pass recomputes them; the
+/// kernel values come from the cache).
 #[inline(always)]
-fn dot_rows(v: [f64; 3], s: &Soa, lo: usize, out: &mut [f64]) {
-    let (x, y, z) = (&s.x[lo..], &s.y[lo..], &s.z[lo..]);
-    let m = x.len();
-    let out = &mut out[..m];
-    for j in 0..m {
-        out[j] = v[0] * x[j] + v[1] * y[j] + v[2] * z[j];
+fn diff_block(p: [f64; 3], q: &Soa, b: usize) -> ([f64; L], [f64; L], [f64; L]) {
+    let (qx, qy, qz) = (blk(&q.x, b), blk(&q.y, b), blk(&q.z, b));
+    let (mut dx, mut dy, mut dz) = ([0.0; L], [0.0; L], [0.0; L]);
+    for l in 0..L {
+        dx[l] = p[0] - qx[l];
+        dy[l] = p[1] - qy[l];
+        dz[l] = p[2] - qz[l];
+    }
+    (dx, dy, dz)
+}
+
+/// Loads block b of the three arrays of `s` into locals.
+#[inline(always)]
+fn load3(s: &Soa, b: usize) -> [[f64; L]; 3] {
+    [*blk(&s.x, b), *blk(&s.y, b), *blk(&s.z, b)]
+}
+
+/// s_c[b + l] += v_c[l] for the three arrays.
+#[inline(always)]
+fn add3(s: &mut Soa, b: usize, v: &[[f64; L]; 3]) {
+    for (o, v) in [&mut s.x, &mut s.y, &mut s.z].into_iter().zip(v) {
+        let o = blk_mut(o, b);
+        for l in 0..L {
+            o[l] += v[l];
+        }
     }
 }
 
-/// Right-hand side f(y) of the shooting system, written into `out`.
+/// Sum of the lanes of each accumulator.
 #[inline(always)]
-fn rhs_body(y: &State, inv: f64, out: &mut State, rows: &mut Rows) {
+fn lane_sums<const N: usize>(acc: &[[f64; L]; N]) -> [f64; N] {
+    acc.map(|v| v.iter().sum::<f64>())
+}
+
+/// Number of kernel values one right-hand side stores: the pair blocks
+/// (row i against the blocks from floor((i + 1) / L) L on) and the points'
+/// rows against all control points.
+fn cache_len(n: usize, m: usize) -> usize {
+    (0..n).map(|i| n - (i + 1) / L * L).sum::<usize>() + m * n
+}
+
+/// Right-hand side f(y) of the shooting system, written into `out`; the
+/// kernel values go to `kc` (layout of [`cache_len`]).
+///
+/// Loop structure (also in the reverse pass): each block of L partners is
+/// loaded into locals, its updates computed in lane loops and written back
+/// last, so that the stores alias none of the loads and the blocks vectorise.
+#[inline(always)]
+fn rhs_body(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     out.q.x.copy_from_slice(&y.mu.x); // K_ii = 1
     out.q.y.copy_from_slice(&y.mu.y);
     out.q.z.copy_from_slice(&y.mu.z);
     out.mu.fill(0.0);
+    let mut off = 0;
     for i in 0..n {
-        let lo = i + 1;
-        if lo >= n {
-            break;
-        }
         let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
-        let m = kernel_row(qi, &y.q, lo, inv, rows);
-        dot_rows(mi, &y.mu, lo, &mut rows.e);
-        let (k, c, e) = (&rows.k[..m], &mut rows.c[..m], &rows.e[..m]);
-        for j in 0..m {
-            c[j] = a * k[j] * e[j];
-        }
-        let c = &rows.c[..m];
-        out.q.x[i] += dot(k, &y.mu.x[lo..]);
-        out.q.y[i] += dot(k, &y.mu.y[lo..]);
-        out.q.z[i] += dot(k, &y.mu.z[lo..]);
-        axpy(&mut out.q.x[lo..], mi[0], k);
-        axpy(&mut out.q.y[lo..], mi[1], k);
-        axpy(&mut out.q.z[lo..], mi[2], k);
-        for (ax, (o, d)) in [&mut out.mu.x, &mut out.mu.y, &mut out.mu.z]
-            .into_iter()
-            .zip(rows.d.iter())
-            .enumerate()
-        {
-            let d = &d[..m];
-            let _ = ax;
-            o[i] += dot(c, d);
-            for j in 0..m {
-                o[lo + j] -= c[j] * d[j];
+        let mut acc = [[0.0; L]; 6];
+        for b in ((i + 1) / L * L..n).step_by(L) {
+            let (dx, dy, dz, k) = pair_block(qi, &y.q, b, i, inv);
+            let mj = load3(&y.mu, b);
+            let (mut dq, mut dm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
+            for l in 0..L {
+                let c = a * k[l] * (mi[0] * mj[0][l] + mi[1] * mj[1][l] + mi[2] * mj[2][l]);
+                let d = [dx[l], dy[l], dz[l]];
+                for ax in 0..3 {
+                    acc[ax][l] += k[l] * mj[ax][l];
+                    acc[3 + ax][l] += c * d[ax];
+                    dq[ax][l] = k[l] * mi[ax];
+                    dm[ax][l] = -c * d[ax];
+                }
             }
+            add3(&mut out.q, b, &dq);
+            add3(&mut out.mu, b, &dm);
+            for (o, k) in kc[off..off + L].iter_mut().zip(k) {
+                *o = k as Kc;
+            }
+            off += L;
         }
+        let s = lane_sums(&acc);
+        out.q.x[i] += s[0];
+        out.q.y[i] += s[1];
+        out.q.z[i] += s[2];
+        out.mu.x[i] += s[3];
+        out.mu.y[i] += s[4];
+        out.mu.z[i] += s[5];
     }
     for kx in 0..y.x.x.len() {
         let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
-        let m = kernel_row(p, &y.q, 0, inv, rows);
-        let g = &rows.k[..m];
-        out.x.x[kx] = dot(g, &y.mu.x);
-        out.x.y[kx] = dot(g, &y.mu.y);
-        out.x.z[kx] = dot(g, &y.mu.z);
+        let mut acc = [[0.0; L]; 3];
+        for b in (0..n).step_by(L) {
+            let (_, _, _, k) = block_kernel(p, blk(&y.q.x, b), blk(&y.q.y, b), blk(&y.q.z, b), inv);
+            let mj = load3(&y.mu, b);
+            for l in 0..L {
+                for ax in 0..3 {
+                    acc[ax][l] += k[l] * mj[ax][l];
+                }
+            }
+            for (o, k) in kc[off..off + L].iter_mut().zip(k) {
+                *o = k as Kc;
+            }
+            off += L;
+        }
+        let s = lane_sums(&acc);
+        (out.x.x[kx], out.x.y[kx], out.x.z[kx]) = (s[0], s[1], s[2]);
     }
 }
 
-/// Vector-Jacobian product: adds `t * J_f(y)^T w` to `acc`.
+/// Vector-Jacobian product: adds `t * J_f(y)^T w` to `acc`, with the kernel
+/// values `kc` that [`rhs_body`] stored at `y`.
 ///
 /// With d_ij = q_i - q_j, a = 2 / sigma^2, cotangents (alpha, beta, gamma) of
 /// (dq, dmu, dx): term A = sum K_ij alpha_i.mu_j, term B = a sum K_ij
 /// (mu_i.mu_j) beta_i.d_ij, term C = sum G_kj gamma_k.mu_j (G = K(x, q)).
 #[inline(always)]
-fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, rows: &mut Rows) {
+fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     // Diagonal of term A (K_ii = 1).
     axpy(&mut acc.mu.x, t, &w.q.x);
     axpy(&mut acc.mu.y, t, &w.q.y);
     axpy(&mut acc.mu.z, t, &w.q.z);
+    let mut off = 0;
     for i in 0..n {
-        let lo = i + 1;
-        if lo >= n {
-            break;
-        }
         let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
         let al = [w.q.x[i], w.q.y[i], w.q.z[i]];
         let be = [w.mu.x[i], w.mu.y[i], w.mu.z[i]];
-        let m = kernel_row(qi, &y.q, lo, inv, rows);
-        // e_j = mu_i . mu_j; c_j = alpha_i . mu_j + alpha_j . mu_i (term A).
-        dot_rows(mi, &y.mu, lo, &mut rows.e);
-        dot_rows(al, &y.mu, lo, &mut rows.c);
-        {
-            let c = &mut rows.c[..m];
-            let (ax, ay, az) = (&w.q.x[lo..], &w.q.y[lo..], &w.q.z[lo..]);
-            for j in 0..m {
-                c[j] += ax[j] * mi[0] + ay[j] * mi[1] + az[j] * mi[2];
+        let mut sum = [[0.0; L]; 6];
+        for b in ((i + 1) / L * L..n).step_by(L) {
+            let (dx, dy, dz) = diff_block(qi, &y.q, b);
+            let mut k = [0.0; L];
+            for (k, c) in k.iter_mut().zip(&kc[off..off + L]) {
+                *k = *c as f64;
             }
-        }
-        // g = -a k s_a d - a^2 m k dbd d + a m k (beta_i - beta_j);
-        // c <- a k dbd (term B's mu coefficient).
-        {
-            let [dx, dy, dz] = &rows.d;
-            let (dx, dy, dz) = (&dx[..m], &dy[..m], &dz[..m]);
-            let (k, e, c) = (&rows.k[..m], &rows.e[..m], &mut rows.c[..m]);
-            let [gx, gy, gz] = &mut rows.g;
-            let (gx, gy, gz) = (&mut gx[..m], &mut gy[..m], &mut gz[..m]);
-            let (bx, by, bz) = (&w.mu.x[lo..], &w.mu.y[lo..], &w.mu.z[lo..]);
-            for j in 0..m {
-                let (ex, ey, ez) = (be[0] - bx[j], be[1] - by[j], be[2] - bz[j]);
-                let dbd = ex * dx[j] + ey * dy[j] + ez * dz[j];
-                let amk = a * e[j] * k[j];
-                let cd = -a * k[j] * c[j] - amk * a * dbd;
-                gx[j] = cd * dx[j] + amk * ex;
-                gy[j] = cd * dy[j] + amk * ey;
-                gz[j] = cd * dz[j] + amk * ez;
-                c[j] = a * k[j] * dbd;
+            off += L;
+            let (mj, aj, bj) = (load3(&y.mu, b), load3(&w.q, b), load3(&w.mu, b));
+            let (mut gq, mut gm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
+            for l in 0..L {
+                let d = [dx[l], dy[l], dz[l]];
+                let mut e = 0.0; // mu_i . mu_j
+                let mut c = 0.0; // alpha_i . mu_j + alpha_j . mu_i (term A)
+                let mut dbd = 0.0; // (beta_i - beta_j) . d_ij (term B)
+                let mut eb = [0.0; 3];
+                for ax in 0..3 {
+                    e += mi[ax] * mj[ax][l];
+                    c += al[ax] * mj[ax][l] + aj[ax][l] * mi[ax];
+                    eb[ax] = be[ax] - bj[ax][l];
+                    dbd += eb[ax] * d[ax];
+                }
+                let amk = a * e * k[l];
+                let cd = -a * k[l] * c - amk * a * dbd;
+                let cc = a * k[l] * dbd;
+                for ax in 0..3 {
+                    let g = cd * d[ax] + amk * eb[ax];
+                    sum[ax][l] += g;
+                    sum[3 + ax][l] += k[l] * aj[ax][l] + cc * mj[ax][l];
+                    gq[ax][l] = -t * g;
+                    gm[ax][l] = t * (k[l] * al[ax] + cc * mi[ax]);
+                }
             }
+            add3(&mut acc.q, b, &gq);
+            add3(&mut acc.mu, b, &gm);
         }
-        let (k, c) = (&rows.k[..m], &rows.c[..m]);
-        let [gx, gy, gz] = &rows.g;
-        acc.q.x[i] += t * total(&gx[..m]);
-        acc.q.y[i] += t * total(&gy[..m]);
-        acc.q.z[i] += t * total(&gz[..m]);
-        axpy(&mut acc.q.x[lo..], -t, &gx[..m]);
-        axpy(&mut acc.q.y[lo..], -t, &gy[..m]);
-        axpy(&mut acc.q.z[lo..], -t, &gz[..m]);
-        acc.mu.x[i] += t * (dot(k, &w.q.x[lo..]) + dot(c, &y.mu.x[lo..]));
-        acc.mu.y[i] += t * (dot(k, &w.q.y[lo..]) + dot(c, &y.mu.y[lo..]));
-        acc.mu.z[i] += t * (dot(k, &w.q.z[lo..]) + dot(c, &y.mu.z[lo..]));
-        for (o, (ai, mi)) in [&mut acc.mu.x, &mut acc.mu.y, &mut acc.mu.z]
-            .into_iter()
-            .zip(al.iter().zip(&mi))
-        {
-            let o = &mut o[lo..lo + m];
-            for j in 0..m {
-                o[j] += t * (k[j] * ai + c[j] * mi);
-            }
-        }
+        let s = lane_sums(&sum);
+        acc.q.x[i] += t * s[0];
+        acc.q.y[i] += t * s[1];
+        acc.q.z[i] += t * s[2];
+        acc.mu.x[i] += t * s[3];
+        acc.mu.y[i] += t * s[4];
+        acc.mu.z[i] += t * s[5];
     }
     // Term C.
     for kx in 0..y.x.x.len() {
         let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
         let gam = [w.x.x[kx], w.x.y[kx], w.x.z[kx]];
-        let m = kernel_row(p, &y.q, 0, inv, rows);
-        dot_rows(gam, &y.mu, 0, &mut rows.c);
-        let g = &rows.k[..m];
-        {
-            let c = &mut rows.c[..m];
-            for j in 0..m {
-                c[j] *= a * g[j];
+        let mut sum = [[0.0; L]; 3];
+        for b in (0..n).step_by(L) {
+            let (dx, dy, dz) = diff_block(p, &y.q, b);
+            let mut k = [0.0; L];
+            for (k, c) in k.iter_mut().zip(&kc[off..off + L]) {
+                *k = *c as f64;
             }
-        }
-        let c = &rows.c[..m];
-        axpy(&mut acc.mu.x, t * gam[0], g);
-        axpy(&mut acc.mu.y, t * gam[1], g);
-        axpy(&mut acc.mu.z, t * gam[2], g);
-        let [ex, ey, ez] = &rows.d;
-        let (ex, ey, ez) = (&ex[..m], &ey[..m], &ez[..m]);
-        acc.x.x[kx] -= t * dot(c, ex);
-        acc.x.y[kx] -= t * dot(c, ey);
-        acc.x.z[kx] -= t * dot(c, ez);
-        for (o, e) in [&mut acc.q.x, &mut acc.q.y, &mut acc.q.z]
-            .into_iter()
-            .zip([ex, ey, ez])
-        {
-            for j in 0..m {
-                o[j] += t * c[j] * e[j];
+            off += L;
+            let mj = load3(&y.mu, b);
+            let (mut gq, mut gm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
+            for l in 0..L {
+                let d = [dx[l], dy[l], dz[l]];
+                let c = a * k[l] * (gam[0] * mj[0][l] + gam[1] * mj[1][l] + gam[2] * mj[2][l]);
+                for ax in 0..3 {
+                    sum[ax][l] += c * d[ax];
+                    gm[ax][l] = t * gam[ax] * k[l];
+                    gq[ax][l] = t * c * d[ax];
+                }
             }
+            add3(&mut acc.mu, b, &gm);
+            add3(&mut acc.q, b, &gq);
         }
+        let s = lane_sums(&sum);
+        acc.x.x[kx] -= t * s[0];
+        acc.x.y[kx] -= t * s[1];
+        acc.x.z[kx] -= t * s[2];
     }
 }
 
-dispatch!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, rows: &mut Rows) -> ());
-dispatch!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, rows: &mut Rows) -> ());
-
+dispatch!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) -> ());
+dispatch!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) -> ());
 /// Hamiltonian 1/2 mu^T K(q, q) mu (= the regularity at s = 0).
-pub(crate) fn hamiltonian(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
+#[inline(always)]
+fn hamiltonian_body(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
     let mut h = 0.0;
     for i in 0..q.len() {
         h += 0.5 * mu[i].norm_squared();
@@ -367,18 +366,11 @@ pub(crate) fn hamiltonian(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
     h
 }
 
-/// K(q, q) mu (the gradient of the Hamiltonian with respect to mu).
-pub(crate) fn kernel_times(q: &[Vec3], mu: &[Vec3], inv: f64, out: &mut [Vec3]) {
-    out.copy_from_slice(mu);
-    for i in 0..q.len() {
-        let mut s = Vec3::zeros();
-        for j in i + 1..q.len() {
-            let k = exp_neg(-(q[i] - q[j]).norm_squared() * inv);
-            s += k * mu[j];
-            out[j] += k * mu[i];
-        }
-        out[i] += s;
-    }
+dispatch!(hamiltonian_run, hamiltonian_body, (q: &[Vec3], mu: &[Vec3], inv: f64) -> f64);
+
+/// Hamiltonian 1/2 mu^T K(q, q) mu (= the regularity at s = 0).
+pub(crate) fn hamiltonian(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
+    hamiltonian_run(q, mu, inv)
 }
 
 /// Reusable buffers for shooting and its reverse pass.
@@ -392,7 +384,13 @@ pub(crate) struct Shooter {
     f: State,
     adj: State,
     adj_m: State,
-    rows: Rows,
+    /// Kernel values of every right-hand side of the last `forward` (state k
+    /// at slot 2k, midpoint k at 2k + 1), `per` values each: the reverse pass
+    /// reads them instead of recomputing the exponentials.
+    cache: Vec<Kc>,
+    per: usize,
+    /// K(q0, q0) mu0 (the first right-hand side's dq/ds).
+    kmu0: Vec<Vec3>,
     out: Vec<Vec3>,
 }
 
@@ -416,7 +414,8 @@ impl Shooter {
             s.resize(n, m);
         }
         self.f.resize(n, m);
-        self.rows.resize(n);
+        self.per = cache_len(n, m);
+        self.cache.resize(2 * self.steps * self.per, 0.0);
         let s0 = &mut self.states[0];
         for i in 0..n {
             if i < q0.len() {
@@ -430,10 +429,16 @@ impl Shooter {
         for (k, p) in x0.iter().enumerate() {
             s0.x.set(k, *p);
         }
-        for k in 0..self.steps {
-            rhs(&self.states[k], self.inv, &mut self.f, &mut self.rows);
+        let per = self.per;
+        for (k, kc) in self.cache.chunks_exact_mut(2 * per).enumerate() {
+            let (kc_y, kc_m) = kc.split_at_mut(per);
+            rhs(&self.states[k], self.inv, &mut self.f, kc_y);
+            if k == 0 {
+                self.kmu0.clear();
+                self.kmu0.extend((0..q0.len()).map(|i| self.f.q.get(i)));
+            }
             self.mids[k].axpy_from(&self.states[k], 0.5 * h, &self.f);
-            rhs(&self.mids[k], self.inv, &mut self.f, &mut self.rows);
+            rhs(&self.mids[k], self.inv, &mut self.f, kc_m);
             let (done, rest) = self.states.split_at_mut(k + 1);
             rest[0].axpy_from(&done[k], h, &self.f);
         }
@@ -441,6 +446,12 @@ impl Shooter {
         self.out.clear();
         self.out.extend((0..m).map(|k| last.get(k)));
         &self.out
+    }
+
+    /// K(q0, q0) mu0 of the last `forward`: the gradient of the regularity
+    /// 1/2 mu0^T K mu0 with respect to mu0.
+    pub fn kernel_momenta(&self) -> &[Vec3] {
+        &self.kmu0
     }
 
     /// The states at the time points of the last `forward` (padded).
@@ -460,11 +471,12 @@ impl Shooter {
         for (k, g) in grad_x1.iter().enumerate() {
             self.adj.x.set(k, *g);
         }
-        for k in (0..self.steps).rev() {
+        let per = self.per;
+        for (k, kc) in self.cache.chunks_exact(2 * per).enumerate().rev() {
+            let (kc_y, kc_m) = kc.split_at(per);
             // y' = y + h f(y_m): adj_m = h J(y_m)^T adj; adj += adj_m + h/2 J(y)^T adj_m.
             self.adj_m.fill_zero();
-            let rows = &mut self.rows;
-            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m, rows);
+            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m, kc_m);
             self.adj.add_from(&self.adj_m);
             rhs_vjp(
                 &self.states[k],
@@ -472,7 +484,7 @@ impl Shooter {
                 self.inv,
                 0.5 * h,
                 &mut self.adj,
-                rows,
+                kc_y,
             );
         }
         for (i, g) in grad_mu0.iter_mut().enumerate() {

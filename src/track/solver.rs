@@ -4,7 +4,7 @@
 use super::attachment::{attachment, DataTerms, SourceBuffers, Target};
 use super::config::TrackConfig;
 use super::lbfgs::{minimize, History, Objective, Stop};
-use super::shooting::{hamiltonian, kernel_times, Shooter};
+use super::shooting::{hamiltonian, Shooter};
 use super::TrackError;
 use crate::mesh::{QuadMesh, QuadTopology};
 use crate::Vec3;
@@ -116,7 +116,6 @@ pub(crate) struct Problem<'a> {
     pub topo: &'a QuadTopology,
     pub x0: &'a [Vec3],
     pub q0: &'a [Vec3],
-    pub inv: f64,
     pub data_scale: f64,
 }
 
@@ -152,7 +151,7 @@ impl Problem<'_> {
         );
         s.terms = terms;
         shooter.backward(&s.gx, &mut s.gmu);
-        kernel_times(self.q0, &s.mu, self.inv, &mut s.kmu);
+        s.kmu.copy_from_slice(shooter.kernel_momenta());
         let reg: f64 = 0.5 * s.mu.iter().zip(&s.kmu).map(|(a, b)| a.dot(b)).sum::<f64>();
         for (gc, (a, b)) in g.chunks_exact_mut(3).zip(s.gmu.iter().zip(&s.kmu)) {
             let t = a + b;
@@ -315,7 +314,6 @@ impl Tracker {
             topo,
             x0,
             q0: &q0,
-            inv,
             data_scale,
         };
         let mut run = Run {
@@ -422,7 +420,6 @@ mod tests {
                 topo: src.topology(),
                 x0: &src.positions,
                 q0: &q0,
-                inv: 1.0 / 64.0,
                 data_scale: 0.5e8,
             };
             let mut sh = Shooter::new(8.0, 15);
