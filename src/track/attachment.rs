@@ -14,7 +14,7 @@
 
 use super::config::{Attachment, TrackConfig};
 use super::field::BlurredField;
-use super::kernel::{blk, blk_mut, block_kernel, L};
+use super::kernel::{dot3s, kernel_block, tri, Lanes, L};
 use super::TrackError;
 use crate::mesh::{QuadTopology, TriMesh};
 use crate::Vec3;
@@ -329,12 +329,11 @@ fn bilinear(s: f64, t: f64) -> [f64; 4] {
 
 /// <S, S> over sample pairs with its gradients (positions, unit normals, masses).
 /// `VARIFOLD` is a constant so that the point-cloud loop has no branch.
-/// Each block of L partners is copied into locals and its updates written
-/// back in separate lane loops: the stores then provably alias none of the
-/// loads, and the whole block compiles to vector instructions (written as
-/// one loop it stayed scalar, ~9 ns per pair).
+/// Blocks of L partners are lane values ([`V`]) and their updates written
+/// back last, so that the stores alias none of the loads and the loop
+/// vectorises (written as one scalar-indexed loop it stayed scalar).
 #[inline(always)]
-fn self_term_body<const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f64 {
+fn self_term_body<V: Lanes, const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f64 {
     let n = buf.area.len();
     let a2 = 2.0 * inv;
     let SourceBuffers {
@@ -346,105 +345,65 @@ fn self_term_body<const VARIFOLD: bool>(buf: &mut SourceBuffers, inv: f64) -> f6
         ga,
         ..
     } = buf;
-    let (px, py, pz) = (&p[0][..], &p[1][..], &p[2][..]);
-    let (nx, ny, nz) = (&nu[0][..], &nu[1][..], &nu[2][..]);
-    let [gpx, gpy, gpz] = gp;
-    let [gnx, gny, gnz] = gnu;
+    let pp = [&p[0][..], &p[1][..], &p[2][..]];
     let mut ss = 0.0;
     for i in 0..n {
-        let (xi, yi, zi, ai) = (px[i], py[i], pz[i], area[i]);
-        let (uxi, uyi, uzi) = (nx[i], ny[i], nz[i]);
+        let pi = [p[0][i], p[1][i], p[2][i]];
+        let ui = [nu[0][i], nu[1][i], nu[2][i]];
+        let ai = area[i];
         ss += ai * ai;
-        let mut acc = [[0.0; L]; 8];
-        let jb = (i + 1) / L * L;
-        for b in (jb..n).step_by(L) {
-            let (dx, dy, dz, mut k) =
-                block_kernel([xi, yi, zi], blk(px, b), blk(py, b), blk(pz, b), inv);
-            if b < i + 1 {
-                // First block: only the partners j > i (each pair once, twice weighted).
-                for (l, k) in k.iter_mut().enumerate() {
-                    *k *= if b + l > i { 2.0 } else { 0.0 };
-                }
-            } else {
-                k.iter_mut().for_each(|k| *k *= 2.0);
+        let (mut se, mut sa) = (V::zero(), V::zero());
+        let (mut sp, mut sn) = ([V::zero(); 3], [V::zero(); 3]);
+        for b in ((i + 1) / L * L..n).step_by(L) {
+            let (d, k) = kernel_block::<V>(pi, pp, b, inv);
+            // Each pair once, counted twice.
+            let k = k.after(b, i) * 2.0;
+            let aj = V::load(area, b);
+            let nj = tri(|c| V::load(&nu[c], b));
+            let dot = dot3s(&nj, ui);
+            let kc: V = if VARIFOLD { k * dot * dot } else { k };
+            let e: V = kc * aj * ai;
+            se += e;
+            let g: V = e * -a2;
+            for c in 0..3 {
+                let gd: V = g * d[c];
+                sp[c] += gd;
+                (-gd).add_to(&mut gp[c], b);
             }
-            let aj = *blk(area, b);
-            let (nxj, nyj, nzj) = (*blk(nx, b), *blk(ny, b), *blk(nz, b));
-            let mut dot = [0.0; L];
-            let mut kc = k;
+            sa = kc.mul_add(aj, sa);
+            (kc * ai).add_to(ga, b);
             if VARIFOLD {
-                for l in 0..L {
-                    dot[l] = uxi * nxj[l] + uyi * nyj[l] + uzi * nzj[l];
-                    kc[l] = k[l] * dot[l] * dot[l];
-                }
-            }
-            let (mut gx, mut gy, mut gz, mut gaj) = ([0.0; L], [0.0; L], [0.0; L], [0.0; L]);
-            for l in 0..L {
-                let e = kc[l] * ai * aj[l];
-                acc[0][l] += e;
-                let g = -a2 * e;
-                gx[l] = g * dx[l];
-                gy[l] = g * dy[l];
-                gz[l] = g * dz[l];
-                acc[1][l] += gx[l];
-                acc[2][l] += gy[l];
-                acc[3][l] += gz[l];
-                acc[4][l] += kc[l] * aj[l];
-                gaj[l] = kc[l] * ai;
-            }
-            for (o, v) in [(&mut *gpx, gx), (&mut *gpy, gy), (&mut *gpz, gz)] {
-                let o = blk_mut(o, b);
-                for l in 0..L {
-                    o[l] -= v[l];
-                }
-            }
-            let o = blk_mut(ga, b);
-            for l in 0..L {
-                o[l] += gaj[l];
-            }
-            if VARIFOLD {
-                let mut kd = [0.0; L];
-                for l in 0..L {
-                    kd[l] = 2.0 * k[l] * ai * aj[l] * dot[l];
-                    acc[5][l] += kd[l] * nxj[l];
-                    acc[6][l] += kd[l] * nyj[l];
-                    acc[7][l] += kd[l] * nzj[l];
-                }
-                for (o, u) in [(&mut *gnx, uxi), (&mut *gny, uyi), (&mut *gnz, uzi)] {
-                    let o = blk_mut(o, b);
-                    for l in 0..L {
-                        o[l] += kd[l] * u;
-                    }
+                let kd: V = k * aj * dot * (2.0 * ai);
+                for c in 0..3 {
+                    sn[c] = kd.mul_add(nj[c], sn[c]);
+                    (kd * ui[c]).add_to(&mut gnu[c], b);
                 }
             }
         }
-        let s = acc.map(|v| v.iter().sum::<f64>());
-        ss += s[0];
-        gpx[i] += s[1];
-        gpy[i] += s[2];
-        gpz[i] += s[3];
-        ga[i] += s[4] + 2.0 * ai;
-        gnx[i] += s[5];
-        gny[i] += s[6];
-        gnz[i] += s[7];
+        ss += se.sum();
+        for c in 0..3 {
+            gp[c][i] += sp[c].sum();
+            gnu[c][i] += sn[c].sum();
+        }
+        ga[i] += sa.sum() + 2.0 * ai;
     }
     ss
 }
 
 #[inline(always)]
-fn self_term_pointcloud(buf: &mut SourceBuffers, inv: f64) -> f64 {
-    self_term_body::<false>(buf, inv)
+fn self_term_pointcloud<V: Lanes>(buf: &mut SourceBuffers, inv: f64) -> f64 {
+    self_term_body::<V, false>(buf, inv)
 }
 
 #[inline(always)]
-fn self_term_varifold(buf: &mut SourceBuffers, inv: f64) -> f64 {
-    self_term_body::<true>(buf, inv)
+fn self_term_varifold<V: Lanes>(buf: &mut SourceBuffers, inv: f64) -> f64 {
+    self_term_body::<V, true>(buf, inv)
 }
 
 /// Runs [`self_term_body`] with the best instruction set.
 fn self_term(buf: &mut SourceBuffers, inv: f64, varifold: bool) -> f64 {
-    dispatch!(run_pc, self_term_pointcloud, (buf: &mut SourceBuffers, inv: f64) -> f64);
-    dispatch!(run_vf, self_term_varifold, (buf: &mut SourceBuffers, inv: f64) -> f64);
+    dispatch_lanes!(run_pc, self_term_pointcloud, (buf: &mut SourceBuffers, inv: f64) -> f64);
+    dispatch_lanes!(run_vf, self_term_varifold, (buf: &mut SourceBuffers, inv: f64) -> f64);
     if varifold {
         run_vf(buf, inv)
     } else {

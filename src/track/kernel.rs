@@ -1,6 +1,8 @@
 //! Shared kernel-sum machinery: lane width, a vectorisable exp, and run-time
 //! dispatch to AVX-512 / AVX2+FMA builds of the hot loops.
 
+use std::ops::{Add, AddAssign, Mul, Neg, Sub};
+
 /// Lanes of the blocked inner loops (arrays are padded to a multiple).
 pub(crate) const L: usize = 8;
 
@@ -72,32 +74,302 @@ pub(crate) fn blk_mut(s: &mut [f64], b: usize) -> &mut [f64; L] {
         .expect("padded to a multiple of L")
 }
 
-/// exp(x[l]) for x <= 0 in place, lane by lane (in place behind a
-/// reference, the lane loop is vectorised; on a by-value local copy LLVM
-/// left parts of it scalar).
-#[inline(always)]
-pub(crate) fn exp_lanes(x: &mut [f64; L]) {
-    for v in x.iter_mut() {
-        *v = exp_neg(*v);
+/// L lanes of f64: the vocabulary of the blocked kernel loops, written once
+/// and compiled for two implementations — explicit AVX-512 registers
+/// ([`Avx512`]) and plain lane arrays ([`Portable`], which the compiler
+/// vectorises for AVX2 or leaves scalar).
+pub(crate) trait Lanes:
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Mul<f64, Output = Self>
+    + Neg<Output = Self>
+    + AddAssign
+{
+    /// All lanes `v`.
+    fn splat(v: f64) -> Self;
+    /// A copy of the block `s[b..b + L]`.
+    fn load(s: &[f64], b: usize) -> Self;
+    /// `s[b..b + L] = self`.
+    fn store(self, s: &mut [f64], b: usize);
+    /// `s[b..b + L] += self`.
+    fn add_to(self, s: &mut [f64], b: usize);
+    /// self * m + a, fused.
+    fn mul_add(self, m: Self, a: Self) -> Self;
+    /// Sum of the lanes.
+    fn sum(self) -> f64;
+    /// exp of each lane (lanes <= 0), as [`exp_neg`].
+    fn exp_neg(self) -> Self;
+    /// Lanes l with `b + l > i` kept, the others zeroed (pairs j > i only).
+    fn after(self, b: usize, i: usize) -> Self;
+    /// All lanes zero.
+    #[inline(always)]
+    fn zero() -> Self {
+        Self::splat(0.0)
     }
 }
 
-/// Kernel values exp(-|p - q_j|^2 inv) of one block, with the differences.
+/// Three coordinates of a block.
+pub(crate) type V3<V> = [V; 3];
+
+/// [f(0), f(1), f(2)] (not `array::map`: that is not always inlined, and
+/// outside the dispatched function its lane loops lose the vector ISA).
 #[inline(always)]
-pub(crate) fn block_kernel(
+pub(crate) fn tri<V: Lanes>(f: impl Fn(usize) -> V) -> V3<V> {
+    [f(0), f(1), f(2)]
+}
+
+/// Dot product of two lane triples.
+#[inline(always)]
+pub(crate) fn dot3<V: Lanes>(a: &V3<V>, b: &V3<V>) -> V {
+    a[0].mul_add(b[0], a[1].mul_add(b[1], a[2] * b[2]))
+}
+
+/// Dot product of lane triples with a fixed vector.
+#[inline(always)]
+pub(crate) fn dot3s<V: Lanes>(a: &V3<V>, v: [f64; 3]) -> V {
+    a[0].mul_add(V::splat(v[0]), a[1].mul_add(V::splat(v[1]), a[2] * v[2]))
+}
+
+/// Differences p - q_j of one block.
+#[inline(always)]
+pub(crate) fn diff_block<V: Lanes>(p: [f64; 3], q: [&[f64]; 3], b: usize) -> V3<V> {
+    tri(|a| V::splat(p[a]) - V::load(q[a], b))
+}
+
+/// Differences p - q_j of one block and the kernel values exp(-|p - q_j|^2 inv).
+#[inline(always)]
+pub(crate) fn kernel_block<V: Lanes>(
     p: [f64; 3],
-    qx: &[f64; L],
-    qy: &[f64; L],
-    qz: &[f64; L],
+    q: [&[f64]; 3],
+    b: usize,
     inv: f64,
-) -> ([f64; L], [f64; L], [f64; L], [f64; L]) {
-    let (mut dx, mut dy, mut dz, mut k) = ([0.0; L], [0.0; L], [0.0; L], [0.0; L]);
-    for l in 0..L {
-        dx[l] = p[0] - qx[l];
-        dy[l] = p[1] - qy[l];
-        dz[l] = p[2] - qz[l];
-        k[l] = -(dx[l] * dx[l] + dy[l] * dy[l] + dz[l] * dz[l]) * inv;
+) -> (V3<V>, V) {
+    let d = diff_block::<V>(p, q, b);
+    (d, (dot3(&d, &d) * -inv).exp_neg())
+}
+
+/// Plain lane arrays (operations are lane loops).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Portable([f64; L]);
+
+macro_rules! lanewise {
+    ($tr:ident, $f:ident, $op:tt) => {
+        impl $tr for Portable {
+            type Output = Portable;
+            #[inline(always)]
+            fn $f(mut self, o: Portable) -> Portable {
+                for l in 0..L {
+                    self.0[l] = self.0[l] $op o.0[l];
+                }
+                self
+            }
+        }
+    };
+}
+lanewise!(Add, add, +);
+lanewise!(Sub, sub, -);
+lanewise!(Mul, mul, *);
+
+impl Mul<f64> for Portable {
+    type Output = Portable;
+    #[inline(always)]
+    fn mul(mut self, o: f64) -> Portable {
+        for v in self.0.iter_mut() {
+            *v *= o;
+        }
+        self
     }
-    exp_lanes(&mut k);
-    (dx, dy, dz, k)
+}
+
+impl Neg for Portable {
+    type Output = Portable;
+    #[inline(always)]
+    fn neg(mut self) -> Portable {
+        for v in self.0.iter_mut() {
+            *v = -*v;
+        }
+        self
+    }
+}
+
+impl AddAssign for Portable {
+    #[inline(always)]
+    fn add_assign(&mut self, o: Portable) {
+        *self = *self + o;
+    }
+}
+
+impl Lanes for Portable {
+    #[inline(always)]
+    fn splat(v: f64) -> Self {
+        Portable([v; L])
+    }
+    #[inline(always)]
+    fn load(s: &[f64], b: usize) -> Self {
+        Portable(*blk(s, b))
+    }
+    #[inline(always)]
+    fn store(self, s: &mut [f64], b: usize) {
+        *blk_mut(s, b) = self.0;
+    }
+    #[inline(always)]
+    fn add_to(self, s: &mut [f64], b: usize) {
+        let o = blk_mut(s, b);
+        for l in 0..L {
+            o[l] += self.0[l];
+        }
+    }
+    #[inline(always)]
+    fn mul_add(mut self, m: Self, a: Self) -> Self {
+        for l in 0..L {
+            self.0[l] = self.0[l].mul_add(m.0[l], a.0[l]);
+        }
+        self
+    }
+    #[inline(always)]
+    fn sum(self) -> f64 {
+        self.0.iter().sum()
+    }
+    #[inline(always)]
+    fn exp_neg(mut self) -> Self {
+        for v in self.0.iter_mut() {
+            *v = exp_neg(*v);
+        }
+        self
+    }
+    #[inline(always)]
+    fn after(mut self, b: usize, i: usize) -> Self {
+        for (l, v) in self.0.iter_mut().enumerate() {
+            *v = if b + l > i { *v } else { 0.0 };
+        }
+        self
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use avx512::Avx512;
+
+/// Explicit AVX-512 registers (only constructed inside functions compiled
+/// with `avx512f`, after the run-time check of the `dispatch` macros).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// Eight f64 lanes in one AVX-512 register.
+    #[derive(Debug, Clone, Copy)]
+    pub(crate) struct Avx512(__m512d);
+
+    macro_rules! binop {
+        ($tr:ident, $f:ident, $intr:ident) => {
+            impl $tr for Avx512 {
+                type Output = Avx512;
+                #[inline(always)]
+                fn $f(self, o: Avx512) -> Avx512 {
+                    // SAFETY: only used under the avx512f dispatch (module docs).
+                    Avx512(unsafe { $intr(self.0, o.0) })
+                }
+            }
+        };
+    }
+    binop!(Add, add, _mm512_add_pd);
+    binop!(Sub, sub, _mm512_sub_pd);
+    binop!(Mul, mul, _mm512_mul_pd);
+
+    impl Mul<f64> for Avx512 {
+        type Output = Avx512;
+        #[inline(always)]
+        fn mul(self, o: f64) -> Avx512 {
+            self * Avx512::splat(o)
+        }
+    }
+
+    impl Neg for Avx512 {
+        type Output = Avx512;
+        #[inline(always)]
+        fn neg(self) -> Avx512 {
+            Avx512::splat(0.0) - self
+        }
+    }
+
+    impl AddAssign for Avx512 {
+        #[inline(always)]
+        fn add_assign(&mut self, o: Avx512) {
+            *self = *self + o;
+        }
+    }
+
+    impl Lanes for Avx512 {
+        #[inline(always)]
+        fn splat(v: f64) -> Self {
+            // SAFETY: as above.
+            Avx512(unsafe { _mm512_set1_pd(v) })
+        }
+        #[inline(always)]
+        fn load(s: &[f64], b: usize) -> Self {
+            let p = blk(s, b).as_ptr();
+            // SAFETY: `blk` checked the L elements; unaligned load.
+            Avx512(unsafe { _mm512_loadu_pd(p) })
+        }
+        #[inline(always)]
+        fn store(self, s: &mut [f64], b: usize) {
+            let p = blk_mut(s, b).as_mut_ptr();
+            // SAFETY: as in `load`.
+            unsafe { _mm512_storeu_pd(p, self.0) }
+        }
+        #[inline(always)]
+        fn add_to(self, s: &mut [f64], b: usize) {
+            (Self::load(s, b) + self).store(s, b);
+        }
+        #[inline(always)]
+        fn mul_add(self, m: Self, a: Self) -> Self {
+            // SAFETY: as above.
+            Avx512(unsafe { _mm512_fmadd_pd(self.0, m.0, a.0) })
+        }
+        #[inline(always)]
+        fn sum(self) -> f64 {
+            // SAFETY: as above.
+            unsafe { _mm512_reduce_add_pd(self.0) }
+        }
+        #[inline(always)]
+        fn exp_neg(self) -> Self {
+            let c = &EXP_TAYLOR;
+            let s = Avx512::splat;
+            // SAFETY: as above.
+            unsafe {
+                let x = _mm512_max_pd(self.0, _mm512_set1_pd(-700.0));
+                let t = _mm512_fmadd_pd(x, _mm512_set1_pd(LOG2E), _mm512_set1_pd(MAGIC));
+                let n = _mm512_sub_pd(t, _mm512_set1_pd(MAGIC));
+                let r = _mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_HI), x);
+                let r = Avx512(_mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_LO), r));
+                let r2 = r * r;
+                let r4 = r2 * r2;
+                let r8 = r4 * r4;
+                let a = |k: usize| s(c[k + 1]).mul_add(r, s(c[k]));
+                let b0 = a(2).mul_add(r2, a(0));
+                let b1 = a(6).mul_add(r2, a(4));
+                let b2 = a(10).mul_add(r2, a(8));
+                let e0 = b1.mul_add(r4, b0);
+                let e1 = s(c[12]).mul_add(r4, b2);
+                let p = e1.mul_add(r8, e0);
+                let bits = _mm512_slli_epi64::<52>(_mm512_add_epi64(
+                    _mm512_castpd_si512(t),
+                    _mm512_set1_epi64(1023),
+                ));
+                p * Avx512(_mm512_castsi512_pd(bits))
+            }
+        }
+        #[inline(always)]
+        fn after(self, b: usize, i: usize) -> Self {
+            if b > i {
+                return self;
+            }
+            // Keep lanes l > i - b.
+            let mask = (0xFFu32 << (i - b + 1)) as u8;
+            // SAFETY: as above.
+            Avx512(unsafe { _mm512_maskz_mov_pd(mask, self.0) })
+        }
+    }
 }

@@ -12,7 +12,7 @@
 //! not truncated: at this size (a few hundred points within ~8 sigma) a
 //! cutoff would skip few pairs and make the cost non-smooth.
 
-use super::kernel::{blk, blk_mut, block_kernel, exp_neg, L};
+use super::kernel::{diff_block, dot3, dot3s, exp_neg, kernel_block, tri, Lanes, L, V3};
 use crate::Vec3;
 
 /// Position of the padding control points (K to any real point underflows to 0).
@@ -122,60 +122,32 @@ fn axpy(y: &mut [f64], s: f64, x: &[f64]) {
 /// 1.1e-5 (the gradient is a difference of large sums), above the 1e-5 bar.
 type Kc = f64;
 
-/// Masked kernel block of row `i` against the partners `b..b + L` of `q`
-/// (only j > i counts: each pair once).
+/// The three coordinate arrays of `s`.
 #[inline(always)]
-fn pair_block(
-    pi: [f64; 3],
-    q: &Soa,
-    b: usize,
-    i: usize,
-    inv: f64,
-) -> ([f64; L], [f64; L], [f64; L], [f64; L]) {
-    let (dx, dy, dz, mut k) = block_kernel(pi, blk(&q.x, b), blk(&q.y, b), blk(&q.z, b), inv);
-    if b <= i {
-        for (l, k) in k.iter_mut().enumerate() {
-            *k = if b + l > i { *k } else { 0.0 };
-        }
-    }
-    (dx, dy, dz, k)
+fn xyz(s: &Soa) -> [&[f64]; 3] {
+    [&s.x, &s.y, &s.z]
 }
 
-/// Differences p - q_j of one block (the reverse pass recomputes them; the
-/// kernel values come from the cache).
+/// Block b of the three arrays of `s`.
 #[inline(always)]
-fn diff_block(p: [f64; 3], q: &Soa, b: usize) -> ([f64; L], [f64; L], [f64; L]) {
-    let (qx, qy, qz) = (blk(&q.x, b), blk(&q.y, b), blk(&q.z, b));
-    let (mut dx, mut dy, mut dz) = ([0.0; L], [0.0; L], [0.0; L]);
-    for l in 0..L {
-        dx[l] = p[0] - qx[l];
-        dy[l] = p[1] - qy[l];
-        dz[l] = p[2] - qz[l];
-    }
-    (dx, dy, dz)
+fn load3<V: Lanes>(s: &Soa, b: usize) -> V3<V> {
+    [V::load(&s.x, b), V::load(&s.y, b), V::load(&s.z, b)]
 }
 
-/// Loads block b of the three arrays of `s` into locals.
+/// Adds `v` to block b of the three arrays of `s`.
 #[inline(always)]
-fn load3(s: &Soa, b: usize) -> [[f64; L]; 3] {
-    [*blk(&s.x, b), *blk(&s.y, b), *blk(&s.z, b)]
+fn add3<V: Lanes>(s: &mut Soa, b: usize, v: V3<V>) {
+    v[0].add_to(&mut s.x, b);
+    v[1].add_to(&mut s.y, b);
+    v[2].add_to(&mut s.z, b);
 }
 
-/// s_c[b + l] += v_c[l] for the three arrays.
+/// Adds the lane sums of `v`, times `t`, to element i of `s`.
 #[inline(always)]
-fn add3(s: &mut Soa, b: usize, v: &[[f64; L]; 3]) {
-    for (o, v) in [&mut s.x, &mut s.y, &mut s.z].into_iter().zip(v) {
-        let o = blk_mut(o, b);
-        for l in 0..L {
-            o[l] += v[l];
-        }
-    }
-}
-
-/// Sum of the lanes of each accumulator.
-#[inline(always)]
-fn lane_sums<const N: usize>(acc: &[[f64; L]; N]) -> [f64; N] {
-    acc.map(|v| v.iter().sum::<f64>())
+fn add_sums<V: Lanes>(s: &mut Soa, i: usize, t: f64, v: &V3<V>) {
+    s.x[i] += t * v[0].sum();
+    s.y[i] += t * v[1].sum();
+    s.z[i] += t * v[2].sum();
 }
 
 /// Number of kernel values one right-hand side stores: the pair blocks
@@ -189,10 +161,10 @@ fn cache_len(n: usize, m: usize) -> usize {
 /// kernel values go to `kc` (layout of [`cache_len`]).
 ///
 /// Loop structure (also in the reverse pass): each block of L partners is
-/// loaded into locals, its updates computed in lane loops and written back
+/// loaded into lane values, its updates computed lane-wise and written back
 /// last, so that the stores alias none of the loads and the blocks vectorise.
 #[inline(always)]
-fn rhs_body(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
+fn rhs_body<V: Lanes>(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     out.q.x.copy_from_slice(&y.mu.x); // K_ii = 1
@@ -203,54 +175,37 @@ fn rhs_body(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
     for i in 0..n {
         let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
-        let mut acc = [[0.0; L]; 6];
+        let (mut sq, mut sm) = ([V::zero(); 3], [V::zero(); 3]);
         for b in ((i + 1) / L * L..n).step_by(L) {
-            let (dx, dy, dz, k) = pair_block(qi, &y.q, b, i, inv);
-            let mj = load3(&y.mu, b);
-            let (mut dq, mut dm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
-            for l in 0..L {
-                let c = a * k[l] * (mi[0] * mj[0][l] + mi[1] * mj[1][l] + mi[2] * mj[2][l]);
-                let d = [dx[l], dy[l], dz[l]];
-                for ax in 0..3 {
-                    acc[ax][l] += k[l] * mj[ax][l];
-                    acc[3 + ax][l] += c * d[ax];
-                    dq[ax][l] = k[l] * mi[ax];
-                    dm[ax][l] = -c * d[ax];
-                }
+            let (d, k) = kernel_block::<V>(qi, xyz(&y.q), b, inv);
+            let k = k.after(b, i);
+            let mj: V3<V> = load3(&y.mu, b);
+            let c: V = k * dot3s(&mj, mi) * a;
+            for ax in 0..3 {
+                sq[ax] = k.mul_add(mj[ax], sq[ax]);
+                sm[ax] = c.mul_add(d[ax], sm[ax]);
             }
-            add3(&mut out.q, b, &dq);
-            add3(&mut out.mu, b, &dm);
-            for (o, k) in kc[off..off + L].iter_mut().zip(k) {
-                *o = k as Kc;
-            }
+            add3(&mut out.q, b, tri(|ax| k * mi[ax]));
+            add3(&mut out.mu, b, tri(|ax| -(c * d[ax])));
+            k.store(kc, off);
             off += L;
         }
-        let s = lane_sums(&acc);
-        out.q.x[i] += s[0];
-        out.q.y[i] += s[1];
-        out.q.z[i] += s[2];
-        out.mu.x[i] += s[3];
-        out.mu.y[i] += s[4];
-        out.mu.z[i] += s[5];
+        add_sums(&mut out.q, i, 1.0, &sq);
+        add_sums(&mut out.mu, i, 1.0, &sm);
     }
     for kx in 0..y.x.x.len() {
         let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
-        let mut acc = [[0.0; L]; 3];
+        let mut s = [V::zero(); 3];
         for b in (0..n).step_by(L) {
-            let (_, _, _, k) = block_kernel(p, blk(&y.q.x, b), blk(&y.q.y, b), blk(&y.q.z, b), inv);
-            let mj = load3(&y.mu, b);
-            for l in 0..L {
-                for ax in 0..3 {
-                    acc[ax][l] += k[l] * mj[ax][l];
-                }
+            let (_, k) = kernel_block::<V>(p, xyz(&y.q), b, inv);
+            let mj: V3<V> = load3(&y.mu, b);
+            for ax in 0..3 {
+                s[ax] = k.mul_add(mj[ax], s[ax]);
             }
-            for (o, k) in kc[off..off + L].iter_mut().zip(k) {
-                *o = k as Kc;
-            }
+            k.store(kc, off);
             off += L;
         }
-        let s = lane_sums(&acc);
-        (out.x.x[kx], out.x.y[kx], out.x.z[kx]) = (s[0], s[1], s[2]);
+        (out.x.x[kx], out.x.y[kx], out.x.z[kx]) = (s[0].sum(), s[1].sum(), s[2].sum());
     }
 }
 
@@ -261,7 +216,7 @@ fn rhs_body(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
 /// (dq, dmu, dx): term A = sum K_ij alpha_i.mu_j, term B = a sum K_ij
 /// (mu_i.mu_j) beta_i.d_ij, term C = sum G_kj gamma_k.mu_j (G = K(x, q)).
 #[inline(always)]
-fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) {
+fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     // Diagonal of term A (K_ii = 1).
@@ -274,85 +229,64 @@ fn vjp_body(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) 
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
         let al = [w.q.x[i], w.q.y[i], w.q.z[i]];
         let be = [w.mu.x[i], w.mu.y[i], w.mu.z[i]];
-        let mut sum = [[0.0; L]; 6];
+        let (mut sq, mut sm) = ([V::zero(); 3], [V::zero(); 3]);
         for b in ((i + 1) / L * L..n).step_by(L) {
-            let (dx, dy, dz) = diff_block(qi, &y.q, b);
-            let mut k = [0.0; L];
-            for (k, c) in k.iter_mut().zip(&kc[off..off + L]) {
-                *k = *c as f64;
-            }
+            let d = diff_block::<V>(qi, xyz(&y.q), b);
+            let k = V::load(kc, off);
             off += L;
-            let (mj, aj, bj) = (load3(&y.mu, b), load3(&w.q, b), load3(&w.mu, b));
-            let (mut gq, mut gm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
-            for l in 0..L {
-                let d = [dx[l], dy[l], dz[l]];
-                let mut e = 0.0; // mu_i . mu_j
-                let mut c = 0.0; // alpha_i . mu_j + alpha_j . mu_i (term A)
-                let mut dbd = 0.0; // (beta_i - beta_j) . d_ij (term B)
-                let mut eb = [0.0; 3];
-                for ax in 0..3 {
-                    e += mi[ax] * mj[ax][l];
-                    c += al[ax] * mj[ax][l] + aj[ax][l] * mi[ax];
-                    eb[ax] = be[ax] - bj[ax][l];
-                    dbd += eb[ax] * d[ax];
-                }
-                let amk = a * e * k[l];
-                let cd = -a * k[l] * c - amk * a * dbd;
-                let cc = a * k[l] * dbd;
-                for ax in 0..3 {
-                    let g = cd * d[ax] + amk * eb[ax];
-                    sum[ax][l] += g;
-                    sum[3 + ax][l] += k[l] * aj[ax][l] + cc * mj[ax][l];
-                    gq[ax][l] = -t * g;
-                    gm[ax][l] = t * (k[l] * al[ax] + cc * mi[ax]);
-                }
+            let (mj, aj, bj): (V3<V>, V3<V>, V3<V>) =
+                (load3(&y.mu, b), load3(&w.q, b), load3(&w.mu, b));
+            let eb = tri(|ax| V::splat(be[ax]) - bj[ax]);
+            // e = mu_i . mu_j; c = alpha_i . mu_j + alpha_j . mu_i (term A);
+            // dbd = (beta_i - beta_j) . d_ij (term B).
+            let e = dot3s(&mj, mi);
+            let c = dot3s(&mj, al) + dot3s(&aj, mi);
+            let dbd = dot3(&eb, &d);
+            let ak: V = k * a;
+            let amk: V = ak * e;
+            let t1: V = ak * c;
+            let t2: V = amk * dbd;
+            let cd: V = -(t1 + t2 * a);
+            let cc: V = ak * dbd;
+            let mut gq = [V::zero(); 3];
+            let mut gm = [V::zero(); 3];
+            for ax in 0..3 {
+                let g: V = cd.mul_add(d[ax], amk * eb[ax]);
+                sq[ax] += g;
+                sm[ax] = k.mul_add(aj[ax], cc.mul_add(mj[ax], sm[ax]));
+                gq[ax] = g * -t;
+                gm[ax] = (k * al[ax] + cc * mi[ax]) * t;
             }
-            add3(&mut acc.q, b, &gq);
-            add3(&mut acc.mu, b, &gm);
+            add3(&mut acc.q, b, gq);
+            add3(&mut acc.mu, b, gm);
         }
-        let s = lane_sums(&sum);
-        acc.q.x[i] += t * s[0];
-        acc.q.y[i] += t * s[1];
-        acc.q.z[i] += t * s[2];
-        acc.mu.x[i] += t * s[3];
-        acc.mu.y[i] += t * s[4];
-        acc.mu.z[i] += t * s[5];
+        add_sums(&mut acc.q, i, t, &sq);
+        add_sums(&mut acc.mu, i, t, &sm);
     }
     // Term C.
     for kx in 0..y.x.x.len() {
         let p = [y.x.x[kx], y.x.y[kx], y.x.z[kx]];
         let gam = [w.x.x[kx], w.x.y[kx], w.x.z[kx]];
-        let mut sum = [[0.0; L]; 3];
+        let mut s = [V::zero(); 3];
         for b in (0..n).step_by(L) {
-            let (dx, dy, dz) = diff_block(p, &y.q, b);
-            let mut k = [0.0; L];
-            for (k, c) in k.iter_mut().zip(&kc[off..off + L]) {
-                *k = *c as f64;
-            }
+            let d = diff_block::<V>(p, xyz(&y.q), b);
+            let k = V::load(kc, off);
             off += L;
-            let mj = load3(&y.mu, b);
-            let (mut gq, mut gm) = ([[0.0; L]; 3], [[0.0; L]; 3]);
-            for l in 0..L {
-                let d = [dx[l], dy[l], dz[l]];
-                let c = a * k[l] * (gam[0] * mj[0][l] + gam[1] * mj[1][l] + gam[2] * mj[2][l]);
-                for ax in 0..3 {
-                    sum[ax][l] += c * d[ax];
-                    gm[ax][l] = t * gam[ax] * k[l];
-                    gq[ax][l] = t * c * d[ax];
-                }
+            let mj: V3<V> = load3(&y.mu, b);
+            let c: V = k * dot3s(&mj, gam) * a;
+            for ax in 0..3 {
+                s[ax] = c.mul_add(d[ax], s[ax]);
             }
-            add3(&mut acc.mu, b, &gm);
-            add3(&mut acc.q, b, &gq);
+            add3(&mut acc.mu, b, tri(|ax| k * (t * gam[ax])));
+            add3(&mut acc.q, b, tri(|ax| c * d[ax] * t));
         }
-        let s = lane_sums(&sum);
-        acc.x.x[kx] -= t * s[0];
-        acc.x.y[kx] -= t * s[1];
-        acc.x.z[kx] -= t * s[2];
+        add_sums(&mut acc.x, kx, -t, &s);
     }
 }
 
-dispatch!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) -> ());
-dispatch!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) -> ());
+dispatch_lanes!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) -> ());
+dispatch_lanes!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) -> ());
+
 /// Hamiltonian 1/2 mu^T K(q, q) mu (= the regularity at s = 0).
 #[inline(always)]
 fn hamiltonian_body(q: &[Vec3], mu: &[Vec3], inv: f64) -> f64 {
