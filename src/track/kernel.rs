@@ -134,7 +134,7 @@ pub(crate) fn dot3s<V: Lanes>(a: &V3<V>, v: [f64; 3]) -> V {
 
 /// Differences p - q_j of one block.
 #[inline(always)]
-pub(crate) fn diff_block<V: Lanes>(p: [f64; 3], q: [&[f64]; 3], b: usize) -> V3<V> {
+fn diff_block<V: Lanes>(p: [f64; 3], q: [&[f64]; 3], b: usize) -> V3<V> {
     tri(|a| V::splat(p[a]) - V::load(q[a], b))
 }
 

@@ -12,7 +12,7 @@
 //! not truncated: at this size (a few hundred points within ~8 sigma) a
 //! cutoff would skip few pairs and make the cost non-smooth.
 
-use super::kernel::{diff_block, dot3, dot3s, exp_neg, kernel_block, tri, Lanes, L, V3};
+use super::kernel::{dot3, dot3s, exp_neg, kernel_block, tri, Lanes, L, V3};
 use crate::Vec3;
 
 /// Position of the padding control points (K to any real point underflows to 0).
@@ -117,11 +117,6 @@ fn axpy(y: &mut [f64], s: f64, x: &[f64]) {
     }
 }
 
-/// Storage type of the kernel values kept from the forward pass for the
-/// reverse pass. f64: with f32 storage the cost gradient's FD error rose to
-/// 1.1e-5 (the gradient is a difference of large sums), above the 1e-5 bar.
-type Kc = f64;
-
 /// The three coordinate arrays of `s`.
 #[inline(always)]
 fn xyz(s: &Soa) -> [&[f64]; 3] {
@@ -150,28 +145,19 @@ fn add_sums<V: Lanes>(s: &mut Soa, i: usize, t: f64, v: &V3<V>) {
     s.z[i] += t * v[2].sum();
 }
 
-/// Number of kernel values one right-hand side stores: the pair blocks
-/// (row i against the blocks from floor((i + 1) / L) L on) and the points'
-/// rows against all control points.
-fn cache_len(n: usize, m: usize) -> usize {
-    (0..n).map(|i| n - (i + 1) / L * L).sum::<usize>() + m * n
-}
-
-/// Right-hand side f(y) of the shooting system, written into `out`; the
-/// kernel values go to `kc` (layout of [`cache_len`]).
+/// Right-hand side f(y) of the shooting system, written into `out`.
 ///
 /// Loop structure (also in the reverse pass): each block of L partners is
 /// loaded into lane values, its updates computed lane-wise and written back
 /// last, so that the stores alias none of the loads and the blocks vectorise.
 #[inline(always)]
-fn rhs_body<V: Lanes>(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
+fn rhs_body<V: Lanes>(y: &State, inv: f64, out: &mut State) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     out.q.x.copy_from_slice(&y.mu.x); // K_ii = 1
     out.q.y.copy_from_slice(&y.mu.y);
     out.q.z.copy_from_slice(&y.mu.z);
     out.mu.fill(0.0);
-    let mut off = 0;
     for i in 0..n {
         let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
@@ -187,8 +173,6 @@ fn rhs_body<V: Lanes>(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
             }
             add3(&mut out.q, b, tri(|ax| k * mi[ax]));
             add3(&mut out.mu, b, tri(|ax| -(c * d[ax])));
-            k.store(kc, off);
-            off += L;
         }
         add_sums(&mut out.q, i, 1.0, &sq);
         add_sums(&mut out.mu, i, 1.0, &sm);
@@ -202,28 +186,28 @@ fn rhs_body<V: Lanes>(y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) {
             for ax in 0..3 {
                 s[ax] = k.mul_add(mj[ax], s[ax]);
             }
-            k.store(kc, off);
-            off += L;
         }
         (out.x.x[kx], out.x.y[kx], out.x.z[kx]) = (s[0].sum(), s[1].sum(), s[2].sum());
     }
 }
 
-/// Vector-Jacobian product: adds `t * J_f(y)^T w` to `acc`, with the kernel
-/// values `kc` that [`rhs_body`] stored at `y`.
+/// Vector-Jacobian product: adds `t * J_f(y)^T w` to `acc`. The kernel
+/// values are recomputed, not kept from the forward pass: with the AVX-512
+/// exp, streaming a 39 MB f64 cache (312 control points, 386 vertices, 28
+/// right-hand sides) from memory was no faster (measured 23 vs 20 ms per
+/// evaluation), and f32 storage broke the 1e-5 gradient bar.
 ///
 /// With d_ij = q_i - q_j, a = 2 / sigma^2, cotangents (alpha, beta, gamma) of
 /// (dq, dmu, dx): term A = sum K_ij alpha_i.mu_j, term B = a sum K_ij
 /// (mu_i.mu_j) beta_i.d_ij, term C = sum G_kj gamma_k.mu_j (G = K(x, q)).
 #[inline(always)]
-fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) {
+fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State) {
     let n = y.q.x.len();
     let a = 2.0 * inv;
     // Diagonal of term A (K_ii = 1).
     axpy(&mut acc.mu.x, t, &w.q.x);
     axpy(&mut acc.mu.y, t, &w.q.y);
     axpy(&mut acc.mu.z, t, &w.q.z);
-    let mut off = 0;
     for i in 0..n {
         let qi = [y.q.x[i], y.q.y[i], y.q.z[i]];
         let mi = [y.mu.x[i], y.mu.y[i], y.mu.z[i]];
@@ -231,9 +215,8 @@ fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, k
         let be = [w.mu.x[i], w.mu.y[i], w.mu.z[i]];
         let (mut sq, mut sm) = ([V::zero(); 3], [V::zero(); 3]);
         for b in ((i + 1) / L * L..n).step_by(L) {
-            let d = diff_block::<V>(qi, xyz(&y.q), b);
-            let k = V::load(kc, off);
-            off += L;
+            let (d, k) = kernel_block::<V>(qi, xyz(&y.q), b, inv);
+            let k = k.after(b, i);
             let (mj, aj, bj): (V3<V>, V3<V>, V3<V>) =
                 (load3(&y.mu, b), load3(&w.q, b), load3(&w.mu, b));
             let eb = tri(|ax| V::splat(be[ax]) - bj[ax]);
@@ -269,9 +252,7 @@ fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, k
         let gam = [w.x.x[kx], w.x.y[kx], w.x.z[kx]];
         let mut s = [V::zero(); 3];
         for b in (0..n).step_by(L) {
-            let d = diff_block::<V>(p, xyz(&y.q), b);
-            let k = V::load(kc, off);
-            off += L;
+            let (d, k) = kernel_block::<V>(p, xyz(&y.q), b, inv);
             let mj: V3<V> = load3(&y.mu, b);
             let c: V = k * dot3s(&mj, gam) * a;
             for ax in 0..3 {
@@ -284,8 +265,8 @@ fn vjp_body<V: Lanes>(y: &State, w: &State, inv: f64, t: f64, acc: &mut State, k
     }
 }
 
-dispatch_lanes!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State, kc: &mut [Kc]) -> ());
-dispatch_lanes!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State, kc: &[Kc]) -> ());
+dispatch_lanes!(rhs, rhs_body, (y: &State, inv: f64, out: &mut State) -> ());
+dispatch_lanes!(rhs_vjp, vjp_body, (y: &State, w: &State, inv: f64, t: f64, acc: &mut State) -> ());
 
 /// Hamiltonian 1/2 mu^T K(q, q) mu (= the regularity at s = 0).
 #[inline(always)]
@@ -318,11 +299,6 @@ pub(crate) struct Shooter {
     f: State,
     adj: State,
     adj_m: State,
-    /// Kernel values of every right-hand side of the last `forward` (state k
-    /// at slot 2k, midpoint k at 2k + 1), `per` values each: the reverse pass
-    /// reads them instead of recomputing the exponentials.
-    cache: Vec<Kc>,
-    per: usize,
     /// K(q0, q0) mu0 (the first right-hand side's dq/ds).
     kmu0: Vec<Vec3>,
     out: Vec<Vec3>,
@@ -348,8 +324,6 @@ impl Shooter {
             s.resize(n, m);
         }
         self.f.resize(n, m);
-        self.per = cache_len(n, m);
-        self.cache.resize(2 * self.steps * self.per, 0.0);
         let s0 = &mut self.states[0];
         for i in 0..n {
             if i < q0.len() {
@@ -363,16 +337,14 @@ impl Shooter {
         for (k, p) in x0.iter().enumerate() {
             s0.x.set(k, *p);
         }
-        let per = self.per;
-        for (k, kc) in self.cache.chunks_exact_mut(2 * per).enumerate() {
-            let (kc_y, kc_m) = kc.split_at_mut(per);
-            rhs(&self.states[k], self.inv, &mut self.f, kc_y);
+        for k in 0..self.steps {
+            rhs(&self.states[k], self.inv, &mut self.f);
             if k == 0 {
                 self.kmu0.clear();
                 self.kmu0.extend((0..q0.len()).map(|i| self.f.q.get(i)));
             }
             self.mids[k].axpy_from(&self.states[k], 0.5 * h, &self.f);
-            rhs(&self.mids[k], self.inv, &mut self.f, kc_m);
+            rhs(&self.mids[k], self.inv, &mut self.f);
             let (done, rest) = self.states.split_at_mut(k + 1);
             rest[0].axpy_from(&done[k], h, &self.f);
         }
@@ -405,12 +377,10 @@ impl Shooter {
         for (k, g) in grad_x1.iter().enumerate() {
             self.adj.x.set(k, *g);
         }
-        let per = self.per;
-        for (k, kc) in self.cache.chunks_exact(2 * per).enumerate().rev() {
-            let (kc_y, kc_m) = kc.split_at(per);
+        for k in (0..self.steps).rev() {
             // y' = y + h f(y_m): adj_m = h J(y_m)^T adj; adj += adj_m + h/2 J(y)^T adj_m.
             self.adj_m.fill_zero();
-            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m, kc_m);
+            rhs_vjp(&self.mids[k], &self.adj, self.inv, h, &mut self.adj_m);
             self.adj.add_from(&self.adj_m);
             rhs_vjp(
                 &self.states[k],
@@ -418,7 +388,6 @@ impl Shooter {
                 self.inv,
                 0.5 * h,
                 &mut self.adj,
-                kc_y,
             );
         }
         for (i, g) in grad_mu0.iter_mut().enumerate() {
