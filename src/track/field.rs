@@ -154,9 +154,13 @@ impl BlurredField {
                 .collect(),
         };
         for s in starts {
+            // Element loops, not `copy_from_slice`: with one channel that
+            // was a memmove call per node (a quarter of the build time).
             for m in 0..n {
                 let src = s + m * stride;
-                line[m * ch..(m + 1) * ch].copy_from_slice(&self.data[src..src + ch]);
+                for c in 0..ch {
+                    line[m * ch + c] = self.data[src + c];
+                }
             }
             // Scatter from the non-zero nodes only: the splatted shell is a
             // few nodes thick, so the first passes touch a small part of the box.
@@ -185,7 +189,9 @@ impl BlurredField {
             }
             for m in 0..n {
                 let dst = s + m * stride;
-                self.data[dst..dst + ch].copy_from_slice(&out[m * ch..(m + 1) * ch]);
+                for c in 0..ch {
+                    self.data[dst + c] = out[m * ch + c];
+                }
             }
         }
     }
