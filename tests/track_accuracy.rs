@@ -138,7 +138,7 @@ fn chained_tracking_over_a_half_cycle() {
         let target = Target::from_surface(&dense, &cfg(kind)).unwrap();
         let r = tr.track(&mesh, &target).unwrap();
         assert_eq!(r.flipped_faces, 0, "frame {t}");
-        iters.push(r.iterations);
+        iters.push((r.iterations, r.warm_started, r.stop.clone()));
         ms.push(r.ms);
         mesh = r.mesh;
         last = Some(dense);

@@ -54,7 +54,8 @@ pub(crate) trait Objective {
     /// Cost at `x`; writes the gradient into `g`.
     fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64;
     /// Called after each evaluation the optimiser keeps (the start, then each
-    /// accepted step, which is always the latest evaluation): true stops.
+    /// accepted step, which is always the latest evaluation): true stops the
+    /// run if that step was a full quasi-Newton step.
     fn settled(&mut self) -> bool {
         false
     }
@@ -131,8 +132,13 @@ pub(crate) fn minimize(
                 *di -= (alpha[k] + b) * si;
             }
         }
+        // A quasi-Newton step (curvature pairs known) taken in full is the
+        // model's estimate of the way to the minimum: only then may a small
+        // move stop the run (a short steepest-descent or backtracked step may not).
+        let mut quasi_newton = !s_hist.is_empty();
         let mut slope = dot(&g, &d);
         if slope >= 0.0 {
+            quasi_newton = false;
             // Not a descent direction: restart from steepest descent.
             s_hist.clear();
             y_hist.clear();
@@ -188,7 +194,7 @@ pub(crate) fn minimize(
             y_hist.push(y);
             rho.push(1.0 / sy);
         }
-        if obj.settled() {
+        if obj.settled() && quasi_newton && t == 1.0 {
             return out(f, it + 1, evaluations, Stop::Settled);
         }
         if decrease <= tol * f_old.abs() {
