@@ -2,10 +2,12 @@
 //! bladder-like shape, a dense target of ~17,500 vertices (35k triangles; an
 //! analytic stand-in for the marching-cubes surface of a 98^3 frame), the
 //! paper's parameters. Prints target build time, cold and warm-started frame
-//! pairs (ms, iterations) and peak memory (VmHWM). Single-threaded.
+//! pairs (ms, iterations), the warm pairs' mean, and peak memory (VmHWM).
+//! Single-threaded; TRACK_FRAMES=n frames (default 9).
 //!
 //! `cargo bench --bench track` (TRACK_PRUNE=f sets the pruning, 0 = the full
-//! grid; TRACK_TIMEPOINTS=n compares n time points against the default).
+//! grid; TRACK_TIMEPOINTS=n compares n time points against the default;
+//! TRACK_PRESET=live|demo starts from `TrackConfig::live()` or the demo's settings).
 
 use organflow::mesh::{cube_sphere, QuadMesh, TriMesh};
 use organflow::simulate::shapes::Shape;
@@ -75,7 +77,19 @@ fn main() {
         .collect();
     let mut mesh: QuadMesh = src0.with_positions(p).expect("finite positions");
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
-    let mut cfg = TrackConfig::default();
+    // TRACK_PRESET=live: TrackConfig::live(); =demo: the demo's live tracker
+    // settings (src/cli/demo.rs: 4 time points, 10 iterations, 2 mm field, prune 1.5).
+    let mut cfg = match std::env::var("TRACK_PRESET").as_deref() {
+        Ok("live") => TrackConfig::live(),
+        Ok("demo") => TrackConfig {
+            timepoints: 4,
+            max_iter: 10,
+            field_spacing: Some(2.0),
+            prune_factor: Some(1.5),
+            ..Default::default()
+        },
+        _ => TrackConfig::default(),
+    };
     if let Some(f) = env("TRACK_PRUNE") {
         cfg.prune_factor = (f > 0.0).then_some(f);
     }
@@ -86,7 +100,7 @@ fn main() {
         Tracker::new(TrackConfig::default()).expect("valid config")
     });
     let mut reference = reference;
-    let frames = 5;
+    let frames = env("TRACK_FRAMES").map_or(9, |f| (f as usize).max(2));
     let surfaces: Vec<TriMesh> = (0..frames)
         .map(|t| dense(&shape, 0.04 * t as f64))
         .collect();
@@ -97,6 +111,8 @@ fn main() {
         surfaces[0].triangles.len()
     );
     let mut tracker = Tracker::new(cfg.clone()).expect("valid config");
+    // (CPU ms, evaluations) of the warm-started pairs.
+    let mut warm = Vec::new();
     for (t, surface) in surfaces.iter().enumerate().skip(1) {
         let (t0, c0) = (Instant::now(), cpu_ms());
         let target = Target::from_surface(surface, &cfg).expect("target");
@@ -129,7 +145,19 @@ fn main() {
             r.control_points,
             r.stop
         );
+        if r.warm_started {
+            warm.push((track_cpu, r.evaluations));
+        }
         mesh = r.mesh;
+    }
+    if !warm.is_empty() {
+        let n = warm.len() as f64;
+        let ms: f64 = warm.iter().map(|w| w.0).sum::<f64>() / n;
+        let ev = warm.iter().map(|w| w.1).sum::<usize>() as f64 / n;
+        println!(
+            "warm mean over {n} pairs: {ms:.1} ms CPU, {ev:.1} evaluations ({:.1} ms each)",
+            ms / ev
+        );
     }
     if let Some(mb) = peak_mem_mb() {
         println!("peak memory (VmHWM) {mb:.1} MB");

@@ -21,6 +21,8 @@ pub(crate) enum Stop {
 /// Outcome of a minimisation.
 #[derive(Debug, Clone)]
 pub(crate) struct Outcome {
+    /// Cost at the start.
+    pub f0: f64,
     pub f: f64,
     pub iterations: usize,
     pub evaluations: usize,
@@ -39,6 +41,10 @@ pub(crate) struct History {
     s: Vec<Vec<f64>>,
     y: Vec<Vec<f64>>,
     rho: Vec<f64>,
+    /// Initial inverse-Hessian scale s.y / y.y of the newest pair, kept when
+    /// the pairs cannot be (a new control grid of the same spacing has a
+    /// Hessian of the same scale): the first step is then scaled by it.
+    gamma: Option<f64>,
 }
 
 impl History {
@@ -46,6 +52,14 @@ impl History {
         self.s.clear();
         self.y.clear();
         self.rho.clear();
+    }
+
+    /// A history without pairs that keeps this one's scale.
+    pub fn scale_only(&self) -> History {
+        History {
+            gamma: self.gamma,
+            ..Default::default()
+        }
     }
 }
 
@@ -84,7 +98,9 @@ pub(crate) fn minimize(
     let mut f = obj.eval(x, &mut g);
     obj.settled();
     let mut evaluations = 1;
+    let f0 = f;
     let out = |f: f64, it: usize, ev: usize, stop: Stop| Outcome {
+        f0,
         f,
         iterations: it,
         evaluations: ev,
@@ -100,6 +116,7 @@ pub(crate) fn minimize(
         s: s_hist,
         y: y_hist,
         rho,
+        gamma: kept_gamma,
     } = hist;
     let mut d = vec![0.0; n];
     let mut x_new = vec![0.0; n];
@@ -123,7 +140,7 @@ pub(crate) fn minimize(
                 let y = y_hist.last().map(|y| y.as_slice()).unwrap_or(&[]);
                 dot(s, y) / dot(y, y)
             }
-            None => first_step / gmax,
+            None => kept_gamma.unwrap_or(first_step / gmax),
         };
         d.iter_mut().for_each(|v| *v *= -gamma);
         for k in 0..s_hist.len() {
@@ -190,6 +207,7 @@ pub(crate) fn minimize(
                 y_hist.remove(0);
                 rho.remove(0);
             }
+            *kept_gamma = Some(sy / dot(&y, &y));
             s_hist.push(s);
             y_hist.push(y);
             rho.push(1.0 / sy);

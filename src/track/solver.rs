@@ -19,6 +19,9 @@ pub struct TrackResult {
     pub iterations: usize,
     /// Cost evaluations (forward + reverse shooting each).
     pub evaluations: usize,
+    /// Cost (data + regularity) at the starting momenta (zero, or the
+    /// previous frame's).
+    pub cost_start: f64,
     /// Data term 1/2 d / noise^2 at the optimum.
     pub cost_data: f64,
     /// Regularity 1/2 mu^T K mu at the optimum.
@@ -27,7 +30,8 @@ pub struct TrackResult {
     pub distance: f64,
     /// Number of control points.
     pub control_points: usize,
-    /// True when this frame started from the previous frame's momenta.
+    /// True when this frame started from the previous frame's momenta (on
+    /// the same control grid, or transported onto a new one).
     pub warm_started: bool,
     /// Why the optimiser stopped ("converged", "max_iter", ...).
     pub stop: String,
@@ -42,6 +46,8 @@ pub struct TrackResult {
 struct Carry {
     q: Vec<Vec3>,
     mu: Vec<Vec3>,
+    /// Bounds of the source the grid was laid over (kept while later sources
+    /// stay within half a spacing of them, so the grid cannot drift off).
     lo: Vec3,
     hi: Vec3,
     /// The last frame's L-BFGS curvature pairs.
@@ -77,6 +83,36 @@ pub fn control_grid(lo: Vec3, hi: Vec3, spacing: f64) -> Vec<Vec3> {
         }
     }
     q
+}
+
+/// Carries the previous frame's velocity field onto a new control grid:
+/// momenta solving K(q', q') mu' = v(q') with v(q') = K(q', q) mu the old
+/// field at the new points, so that the new grid starts from (nearly) the
+/// same deformation; the L-BFGS scale carries over too. Returns false (zero momenta kept) if K(q', q') is not
+/// numerically positive definite.
+fn transport_momenta(old: &Carry, new: &mut Carry, inv: f64) -> bool {
+    let k = |a: &Vec3, b: &Vec3| (-(a - b).norm_squared() * inv).exp();
+    let n = new.q.len();
+    let kn = nalgebra::DMatrix::from_fn(n, n, |i, j| k(&new.q[i], &new.q[j]));
+    let Some(chol) = kn.cholesky() else {
+        return false;
+    };
+    let v = nalgebra::DMatrix::from_fn(n, 3, |i, c| {
+        old.q
+            .iter()
+            .zip(&old.mu)
+            .map(|(q, m)| k(&new.q[i], q) * m[c])
+            .sum::<f64>()
+    });
+    let mu = chol.solve(&v);
+    if mu.iter().any(|m| !m.is_finite()) {
+        return false;
+    }
+    for (i, m) in new.mu.iter_mut().enumerate() {
+        *m = Vec3::new(mu[(i, 0)], mu[(i, 1)], mu[(i, 2)]);
+    }
+    new.hist = old.hist.scale_only();
+    true
 }
 
 fn bounds(p: &[Vec3]) -> (Vec3, Vec3) {
@@ -289,22 +325,28 @@ impl Tracker {
                 overlap: initial.overlap(),
             });
         }
-        // Control points: reuse the previous grid (and momenta) while the source fits it.
+        let inv = 1.0 / (cfg.kernel_width * cfg.kernel_width);
+        // Control points: reuse the previous grid (and momenta) while the
+        // source fits it; else a new grid, the momenta transported onto it.
         let (lo, hi) = bounds(x0);
         let slack = 0.5 * cfg.spacing();
         let reuse = cfg.warm_start
             && self.carry.as_ref().is_some_and(|c| {
                 (0..3).all(|a| (lo[a] - c.lo[a]).abs() <= slack && (hi[a] - c.hi[a]).abs() <= slack)
             });
+        let mut transported = false;
         if !reuse {
-            self.carry = Some(self.control_points_for(x0));
+            let mut fresh = self.control_points_for(x0);
+            if let Some(old) = self.carry.as_ref().filter(|_| cfg.warm_start) {
+                transported = transport_momenta(old, &mut fresh, inv);
+            }
+            self.carry = Some(fresh);
         }
         let Some(carry) = self.carry.as_mut() else {
             return Err(TrackError::EmptySource);
         };
         let q0 = carry.q.clone();
         let nq = q0.len();
-        let inv = 1.0 / (cfg.kernel_width * cfg.kernel_width);
         let data_scale = 0.5 / (cfg.noise_std * cfg.noise_std);
         let mut flat: Vec<f64> = carry.mu.iter().flat_map(|m| [m.x, m.y, m.z]).collect();
         let shooter = &mut self.shooter;
@@ -343,8 +385,6 @@ impl Tracker {
         for (m, c) in carry.mu.iter_mut().zip(flat.chunks_exact(3)) {
             *m = Vec3::new(c[0], c[1], c[2]);
         }
-        carry.lo = lo;
-        carry.hi = hi;
         if x1.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
             self.carry = None;
             return Err(TrackError::NonFinite {
@@ -377,11 +417,12 @@ impl Tracker {
             mesh,
             iterations: outcome.iterations,
             evaluations: outcome.evaluations,
+            cost_start: outcome.f0,
             cost_data: data_scale * terms.distance(),
             cost_reg,
             distance: terms.distance(),
             control_points: nq,
-            warm_started: reuse,
+            warm_started: reuse || transported,
             stop: stop.to_string(),
             flipped_faces,
             ms: t0.elapsed().as_secs_f64() * 1e3,
