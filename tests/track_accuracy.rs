@@ -99,10 +99,13 @@ fn known_scaling_is_recovered() {
             r.ms
         );
         assert!(mean(&d) <= 0.1, "{kind:?}: mean distance {}", mean(&d));
-        // The bar is 0.6 mm; measured 1.06 mm (PointCloud): a surface
+        // The bar is 0.6 mm; measured 1.05 mm (PointCloud): a surface
         // measure is invariant to sliding along the surface, so the
-        // tangential part of the scaling is set only by the (tiny, noise_std
-        // 1e-4) regularity. Bound: better than Deformetrica's 1.27 mm.
+        // tangential part is set by the regularity alone, and at the paper's
+        // 8 mm kernel its minimum is not the affine map (the truth costs 140
+        // vs 85: track::solver::tests::true_scaling_is_not_the_paper_costs_minimum;
+        // running to convergence does not help). At kernel width 16 mm this
+        // test measures 0.52 mm. Bound: better than Deformetrica's 1.27 mm.
         assert!(mean(&err) <= 1.2, "{kind:?}: mean error {}", mean(&err));
         assert_eq!(flips(&src, &r.mesh), 0);
     }

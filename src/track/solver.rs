@@ -433,6 +433,7 @@ impl Tracker {
 #[cfg(test)]
 mod tests {
     use super::super::attachment::tests::dense_surface;
+    use super::super::lbfgs::{minimize, History};
     use super::*;
     use crate::mesh::cube_sphere;
 
@@ -492,5 +493,126 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Why the known scaling is recovered to ~1.05 mm, not the 0.6,
+    /// at the paper's kernel width (8 mm): the true scaling is not the
+    /// minimiser of the paper's cost. Momenta fitted to the *true* scaled
+    /// vertex positions (landmarks, err < 0.05 mm) cost more under the
+    /// surface cost (measured: 140 = data 51 + regularity 89) than the
+    /// surface optimum (85 = 46 + 39), and L-BFGS started from the truth
+    /// slides away from it to ~1.05 mm: the data term cannot see tangential
+    /// motion and the 8 mm kernel's minimum-norm field is not the affine one.
+    /// (At kernel width 16 mm the tracker lands 0.52 mm from the truth.)
+    /// `#[ignore]`: ~10 s (a 300-iteration landmark fit).
+    #[test]
+    #[ignore = "full-size problem, ~10 s"]
+    fn true_scaling_is_not_the_paper_costs_minimum() {
+        use crate::simulate::shapes::Shape;
+        let shape = Shape::Bladder;
+        let on_shape = |p: Vec3| {
+            let d = p.normalize();
+            let (mut lo, mut hi) = (0.0, 200.0);
+            for _ in 0..60 {
+                let m = 0.5 * (lo + hi);
+                if shape.contains(m * d) {
+                    lo = m
+                } else {
+                    hi = m
+                }
+            }
+            0.5 * (lo + hi) * d
+        };
+        let scaled = |p: Vec3| Vec3::new(1.08 * p.x, 0.96 * p.y, 0.97 * p.z);
+        let unit = cube_sphere(8, 1.0, Vec3::zeros());
+        let src = unit
+            .with_positions(unit.positions.iter().map(|&p| on_shape(p)).collect())
+            .unwrap();
+        let mut dense = cube_sphere(48, 1.0, Vec3::zeros()).triangulate();
+        dense
+            .positions
+            .iter_mut()
+            .for_each(|p| *p = scaled(on_shape(*p)));
+        let cfg = TrackConfig::default();
+        let target = Target::from_surface(&dense, &cfg).unwrap();
+        let q0 = Tracker::new(cfg.clone())
+            .unwrap()
+            .control_points_for(&src.positions)
+            .q;
+        let problem = Problem {
+            target: &target,
+            topo: src.topology(),
+            x0: &src.positions,
+            q0: &q0,
+            data_scale: 0.5 / (cfg.noise_std * cfg.noise_std),
+        };
+        let truth: Vec<Vec3> = src.positions.iter().map(|&p| scaled(p)).collect();
+        let err = |x: &[Vec3]| {
+            x.iter()
+                .zip(&truth)
+                .map(|(a, b)| (a - b).norm())
+                .sum::<f64>()
+                / truth.len() as f64
+        };
+        let mut sh = Shooter::new(cfg.kernel_width, cfg.timepoints);
+        // Landmark fit: 1e4 / N sum |x1 - truth|^2 + 1/2 mu^T K mu.
+        let mut v = vec![0.0; 3 * q0.len()];
+        let mut mu = vec![Vec3::zeros(); q0.len()];
+        let mut gm = vec![Vec3::zeros(); q0.len()];
+        let w = 1e4 / truth.len() as f64;
+        let mut landmarks = |v: &[f64], g: &mut [f64]| -> f64 {
+            for (m, c) in mu.iter_mut().zip(v.chunks_exact(3)) {
+                *m = Vec3::new(c[0], c[1], c[2]);
+            }
+            let x1 = sh.forward(&q0, &mu, &src.positions).to_vec();
+            let gx: Vec<Vec3> = x1
+                .iter()
+                .zip(&truth)
+                .map(|(a, b)| 2.0 * w * (a - b))
+                .collect();
+            sh.backward(&gx, &mut gm);
+            let kmu = sh.kernel_momenta();
+            let mut f: f64 = x1
+                .iter()
+                .zip(&truth)
+                .map(|(a, b)| w * (a - b).norm_squared())
+                .sum();
+            for (i, gc) in g.chunks_exact_mut(3).enumerate() {
+                f += 0.5 * mu[i].dot(&kmu[i]);
+                let t = gm[i] + kmu[i];
+                gc.copy_from_slice(&[t.x, t.y, t.z]);
+            }
+            f
+        };
+        minimize(
+            &mut v,
+            &mut landmarks,
+            &mut History::default(),
+            300,
+            0.0,
+            0.2,
+        );
+        let mut buf = SourceBuffers::default();
+        let mut s = Scratch::default();
+        let mut g = vec![0.0; v.len()];
+        let at_truth = problem.eval(&mut sh, &mut buf, &mut s, &v, &mut g);
+        let err_truth = err(&s.x1);
+        assert!(
+            err_truth < 0.05,
+            "landmark fit is {err_truth} mm off the truth"
+        );
+        let mut surface = |x: &[f64], g: &mut [f64]| problem.eval(&mut sh, &mut buf, &mut s, x, g);
+        let o = minimize(&mut v, &mut surface, &mut History::default(), 150, 0.0, 0.2);
+        problem.eval(&mut sh, &mut buf, &mut s, &v, &mut g);
+        let err_min = err(&s.x1);
+        eprintln!(
+            "cost at the truth {at_truth:.1} ({err_truth:.4} mm), after L-BFGS {:.1} ({err_min:.4} mm)",
+            o.f
+        );
+        assert!(o.f < 0.8 * at_truth, "the truth should cost clearly more");
+        assert!(
+            err_min > 0.6,
+            "the cost's minimum is {err_min} mm from the truth"
+        );
     }
 }
