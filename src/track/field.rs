@@ -130,70 +130,11 @@ impl BlurredField {
         }
     }
 
+    /// Convolves along `axis` (see [`convolve_body`]).
     fn convolve_axis(&mut self, axis: usize, kernel: &[f64]) {
-        let [nx, ny, nz] = self.dims;
-        let ch = self.ch;
         let n = self.dims[axis];
-        let stride = match axis {
-            0 => ny * nz * ch,
-            1 => nz * ch,
-            _ => ch,
-        };
-        let r = (kernel.len() / 2) as i64;
-        let mut line = vec![0.0; n * ch];
-        let mut out = vec![0.0; n * ch];
-        let starts: Vec<usize> = match axis {
-            0 => (0..ny)
-                .flat_map(|j| (0..nz).map(move |k| (j * nz + k) * ch))
-                .collect(),
-            1 => (0..nx)
-                .flat_map(|i| (0..nz).map(move |k| (i * ny * nz + k) * ch))
-                .collect(),
-            _ => (0..nx)
-                .flat_map(|i| (0..ny).map(move |j| (i * ny + j) * nz * ch))
-                .collect(),
-        };
-        for s in starts {
-            // Element loops, not `copy_from_slice`: with one channel that
-            // was a memmove call per node (a quarter of the build time).
-            for m in 0..n {
-                let src = s + m * stride;
-                for c in 0..ch {
-                    line[m * ch + c] = self.data[src + c];
-                }
-            }
-            // Scatter from the non-zero nodes only: the splatted shell is a
-            // few nodes thick, so the first passes touch a small part of the box.
-            out.iter_mut().for_each(|v| *v = 0.0);
-            for m in 0..n as i64 {
-                let l = &line[m as usize * ch..(m as usize + 1) * ch];
-                if l.iter().all(|&v| v == 0.0) {
-                    continue;
-                }
-                let lo = (m - r).max(0);
-                let hi = (m + r).min(n as i64 - 1);
-                let taps = &kernel[(lo - m + r) as usize..=(hi - m + r) as usize];
-                if ch == 1 {
-                    let lv = l[0];
-                    for (o, kv) in out[lo as usize..=hi as usize].iter_mut().zip(taps) {
-                        *o += kv * lv;
-                    }
-                } else {
-                    for (p, kv) in (lo..=hi).zip(taps) {
-                        let o = &mut out[p as usize * ch..(p as usize + 1) * ch];
-                        for (ov, lv) in o.iter_mut().zip(l) {
-                            *ov += kv * lv;
-                        }
-                    }
-                }
-            }
-            for m in 0..n {
-                let dst = s + m * stride;
-                for c in 0..ch {
-                    self.data[dst + c] = out[m * ch + c];
-                }
-            }
-        }
+        let inner = self.dims[axis + 1..].iter().product::<usize>() * self.ch;
+        convolve(&mut self.data, n, inner, kernel);
     }
 
     /// Number of channels.
@@ -236,6 +177,58 @@ impl BlurredField {
         }
     }
 }
+
+/// Columns of the grid processed together by [`convolve_body`]: n rows of
+/// this many values (~100 x 4 KB) stay in the L2 cache while scattered.
+const COLUMNS: usize = 512;
+
+/// Convolves `data`, viewed as [outer][n][inner] with `inner` contiguous
+/// (the later axes and the channels), along its middle axis: each input row
+/// is scattered onto the 2r + 1 output rows around it, COLUMNS values at a
+/// time, so that every axis is contiguous vector work on cache-resident
+/// rows (strided lines along the first axes, or whole 65 KB rows, were
+/// memory-bound), and the all-zero rows of the thin splatted shell are skipped.
+#[inline(always)]
+fn convolve_body(data: &mut [f64], n: usize, inner: usize, kernel: &[f64]) {
+    let r = (kernel.len() / 2) as i64;
+    let width = inner.min(COLUMNS);
+    let mut out = vec![0.0; n * width];
+    for slab in data.chunks_exact_mut(n * inner) {
+        for c0 in (0..inner).step_by(width) {
+            let w = width.min(inner - c0);
+            out[..n * w].iter_mut().for_each(|v| *v = 0.0);
+            for m in 0..n as i64 {
+                let start = m as usize * inner + c0;
+                let row = &slab[start..start + w];
+                if row.iter().all(|&v| v == 0.0) {
+                    continue;
+                }
+                let lo = (m - r).max(0);
+                let hi = (m + r).min(n as i64 - 1);
+                if w == 1 {
+                    let taps = &kernel[(lo - m + r) as usize..=(hi - m + r) as usize];
+                    for (ov, kv) in out[lo as usize..=hi as usize].iter_mut().zip(taps) {
+                        *ov += kv * row[0];
+                    }
+                    continue;
+                }
+                for p in lo..=hi {
+                    let kv = kernel[(p - m + r) as usize];
+                    let dst = &mut out[p as usize * w..(p as usize + 1) * w];
+                    for (d, v) in dst.iter_mut().zip(row) {
+                        *d += kv * v;
+                    }
+                }
+            }
+            for m in 0..n {
+                let start = m * inner + c0;
+                slab[start..start + w].copy_from_slice(&out[m * w..(m + 1) * w]);
+            }
+        }
+    }
+}
+
+dispatch!(convolve, convolve_body, (data: &mut [f64], n: usize, inner: usize, kernel: &[f64]) -> ());
 
 #[cfg(test)]
 mod tests {
