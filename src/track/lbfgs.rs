@@ -174,6 +174,7 @@ pub(crate) fn minimize(
             }
             let fnew = obj.eval(&x_new, &mut g_new);
             evaluations += 1;
+            tracing::trace!(step = t, cost = fnew, "line search trial");
             if fnew.is_finite() && fnew <= f + 1e-4 * t * slope {
                 if g_new.iter().any(|v| !v.is_finite()) {
                     return out(fnew, it + 1, evaluations, Stop::NonFinite);
