@@ -284,7 +284,7 @@ const PHONG: f64 = 0.5;
 const GAUSS: [f64; 2] = [0.211_324_865_405_187_1, 0.788_675_134_594_812_9];
 
 /// Source samples of the moved quad mesh and their cotangents (SoA, padded).
-#[derive(Debug, Default)]
+#[derive(Debug, Clone, Default)]
 pub(crate) struct SourceBuffers {
     m: Vec<Vec3>,
     u: Vec<Vec3>,
@@ -679,6 +679,53 @@ pub(crate) mod tests {
                 (r_best - 30.0).abs() < 0.05,
                 "{kind:?}: best radius {r_best}"
             );
+        }
+    }
+
+    /// <S, S> and its gradients agree between the explicit AVX-512 lanes and
+    /// the portable lane arrays (run on AVX2 and other CPUs): 1e-12 relative.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn self_term_lane_implementations_agree() {
+        use super::super::kernel::{Avx512, Portable};
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("no AVX-512 on this CPU: only the portable lanes are in use");
+            return;
+        }
+        let cfg = TrackConfig::default();
+        let target = Target::from_surface(&dense_surface(12, 20.0, |p| p), &cfg).unwrap();
+        let m = cube_sphere(4, 19.0, Vec3::zeros());
+        let mut buf = SourceBuffers::default();
+        attachment(&target, m.topology(), &m.positions, &mut buf, None);
+        let run = |f: fn(&mut SourceBuffers, f64) -> f64| {
+            let mut b = buf.clone();
+            for g in b.gp.iter_mut().chain(b.gnu.iter_mut()) {
+                g.iter_mut().for_each(|v| *v = 0.0);
+            }
+            b.ga.iter_mut().for_each(|v| *v = 0.0);
+            let ss = f(&mut b, 1.0 / 64.0);
+            let mut all = vec![ss];
+            for g in b.gp.iter().chain(b.gnu.iter()).chain([&b.ga]) {
+                all.extend_from_slice(g);
+            }
+            all
+        };
+        for (a, b) in [
+            (
+                run(self_term_body::<Portable, false>),
+                run(self_term_body::<Avx512, false>),
+            ),
+            (
+                run(self_term_body::<Portable, true>),
+                run(self_term_body::<Avx512, true>),
+            ),
+        ] {
+            let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = a
+                .iter()
+                .zip(&b)
+                .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+            assert!(err <= 1e-12 * scale, "max difference {err} (scale {scale})");
         }
     }
 }

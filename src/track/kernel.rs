@@ -8,6 +8,7 @@ pub(crate) const L: usize = 8;
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
 /// ln 2 split in a high and a low part (Cody-Waite range reduction).
+#[allow(clippy::excessive_precision)] // the exact split value, as published
 const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
 const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 /// 1.5 * 2^52: adding it rounds to an integer in the low mantissa bits.
@@ -160,17 +161,17 @@ macro_rules! lanewise {
             type Output = Portable;
             #[inline(always)]
             fn $f(mut self, o: Portable) -> Portable {
-                for l in 0..L {
-                    self.0[l] = self.0[l] $op o.0[l];
+                for (a, b) in self.0.iter_mut().zip(o.0) {
+                    *a $op b;
                 }
                 self
             }
         }
     };
 }
-lanewise!(Add, add, +);
-lanewise!(Sub, sub, -);
-lanewise!(Mul, mul, *);
+lanewise!(Add, add, +=);
+lanewise!(Sub, sub, -=);
+lanewise!(Mul, mul, *=);
 
 impl Mul<f64> for Portable {
     type Output = Portable;
@@ -216,9 +217,8 @@ impl Lanes for Portable {
     }
     #[inline(always)]
     fn add_to(self, s: &mut [f64], b: usize) {
-        let o = blk_mut(s, b);
-        for l in 0..L {
-            o[l] += self.0[l];
+        for (o, v) in blk_mut(s, b).iter_mut().zip(self.0) {
+            *o += v;
         }
     }
     #[inline(always)]

@@ -121,7 +121,7 @@ pub(crate) fn minimize(
     let mut d = vec![0.0; n];
     let mut x_new = vec![0.0; n];
     let mut g_new = vec![0.0; n];
-    let mut alpha = vec![0.0; M];
+    let mut alpha = [0.0; M];
     for it in 0..max_iter {
         let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         if gmax == 0.0 {

@@ -493,4 +493,49 @@ mod tests {
             assert!(((h - h0) / h0).abs() < 1e-3, "step {k}: H {h} vs {h0}");
         }
     }
+
+    /// The explicit AVX-512 lanes and the portable lane arrays (what AVX2 and
+    /// other CPUs run) compute the same right-hand side and vector-Jacobian
+    /// product, to rounding (FMA placement differs): 1e-12 relative.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn lane_implementations_agree() {
+        use super::super::kernel::{Avx512, Portable};
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("no AVX-512 on this CPU: only the portable lanes are in use");
+            return;
+        }
+        let (q, mu, x) = setup();
+        let mut sh = Shooter::new(8.0, 3);
+        sh.forward(&q, &mu, &x);
+        let y = sh.states()[1].clone();
+        let mut w = y.clone();
+        w.x.x.iter_mut().for_each(|v| *v = v.sin());
+        let close = |a: &State, b: &State| {
+            let all = |s: &State| {
+                [
+                    &s.q.x, &s.q.y, &s.q.z, &s.mu.x, &s.mu.y, &s.mu.z, &s.x.x, &s.x.y, &s.x.z,
+                ]
+                .into_iter()
+                .flatten()
+                .copied()
+                .collect::<Vec<f64>>()
+            };
+            let (a, b) = (all(a), all(b));
+            let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = a
+                .iter()
+                .zip(&b)
+                .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+            assert!(err <= 1e-12 * scale, "max difference {err} (scale {scale})");
+        };
+        let (mut fa, mut fb) = (y.clone(), y.clone());
+        rhs_body::<Portable>(&y, 1.0 / 64.0, &mut fa);
+        rhs_body::<Avx512>(&y, 1.0 / 64.0, &mut fb);
+        close(&fa, &fb);
+        let (mut ga, mut gb) = (y.clone(), y.clone());
+        vjp_body::<Portable>(&y, &w, 1.0 / 64.0, 0.3, &mut ga);
+        vjp_body::<Avx512>(&y, &w, 1.0 / 64.0, 0.3, &mut gb);
+        close(&ga, &gb);
+    }
 }
