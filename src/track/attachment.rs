@@ -682,16 +682,13 @@ pub(crate) mod tests {
         }
     }
 
-    /// <S, S> and its gradients agree between the explicit AVX-512 lanes and
-    /// the portable lane arrays (run on AVX2 and other CPUs): 1e-12 relative.
+    /// <S, S> and its gradients agree between the explicit AVX-512 and AVX2
+    /// lanes and the portable lane arrays: 1e-12 relative (each runs only if
+    /// this CPU has its instructions).
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn self_term_lane_implementations_agree() {
-        use super::super::kernel::{Avx512, Portable};
-        if !std::arch::is_x86_feature_detected!("avx512f") {
-            eprintln!("no AVX-512 on this CPU: only the portable lanes are in use");
-            return;
-        }
+        use super::super::kernel::{Avx2, Avx512, Portable};
         let cfg = TrackConfig::default();
         let target = Target::from_surface(&dense_surface(12, 20.0, |p| p), &cfg).unwrap();
         let m = cube_sphere(4, 19.0, Vec3::zeros());
@@ -710,22 +707,35 @@ pub(crate) mod tests {
             }
             all
         };
-        for (a, b) in [
-            (
-                run(self_term_body::<Portable, false>),
-                run(self_term_body::<Avx512, false>),
-            ),
-            (
-                run(self_term_body::<Portable, true>),
-                run(self_term_body::<Avx512, true>),
-            ),
-        ] {
+        let has512 = std::arch::is_x86_feature_detected!("avx512f");
+        let has2 = std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma");
+        let variants: [[fn(&mut SourceBuffers, f64) -> f64; 3]; 2] = [
+            [
+                self_term_body::<Portable, false>,
+                self_term_body::<Avx512, false>,
+                self_term_body::<Avx2, false>,
+            ],
+            [
+                self_term_body::<Portable, true>,
+                self_term_body::<Avx512, true>,
+                self_term_body::<Avx2, true>,
+            ],
+        ];
+        for [portable, avx512, avx2] in variants {
+            let a = run(portable);
             let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let err = a
-                .iter()
-                .zip(&b)
-                .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
-            assert!(err <= 1e-12 * scale, "max difference {err} (scale {scale})");
+            for (ok, f) in [(has512, avx512), (has2, avx2)] {
+                if !ok {
+                    continue;
+                }
+                let b = run(f);
+                let err = a
+                    .iter()
+                    .zip(&b)
+                    .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+                assert!(err <= 1e-12 * scale, "max difference {err} (scale {scale})");
+            }
         }
     }
 }

@@ -1,5 +1,6 @@
 //! Shared kernel-sum machinery: lane width, a vectorisable exp, and run-time
-//! dispatch to AVX-512 / AVX2+FMA builds of the hot loops.
+//! dispatch to AVX-512 / AVX2+FMA builds of the hot loops, and the lane types
+//! the kernel loops are written in.
 
 use std::ops::{Add, AddAssign, Mul, Neg, Sub};
 
@@ -76,9 +77,11 @@ pub(crate) fn blk_mut(s: &mut [f64], b: usize) -> &mut [f64; L] {
 }
 
 /// L lanes of f64: the vocabulary of the blocked kernel loops, written once
-/// and compiled for two implementations — explicit AVX-512 registers
-/// ([`Avx512`]) and plain lane arrays ([`Portable`], which the compiler
-/// vectorises for AVX2 or leaves scalar).
+/// and compiled for three implementations — explicit AVX-512 registers
+/// ([`Avx512`]), explicit AVX2+FMA registers ([`Avx2`]) and plain lane
+/// arrays ([`Portable`], other CPUs). Measured per cost evaluation on the
+/// benchmark: 19 ms (AVX-512), 27 ms (AVX2), 44 ms (portable lanes
+/// auto-vectorised for AVX2); the previous auto-vectorised loops: 55 ms.
 pub(crate) trait Lanes:
     Copy
     + Add<Output = Self>
@@ -149,6 +152,28 @@ pub(crate) fn kernel_block<V: Lanes>(
 ) -> (V3<V>, V) {
     let d = diff_block::<V>(p, q, b);
     (d, (dot3(&d, &d) * -inv).exp_neg())
+}
+
+/// [`exp_poly`] lane-wise (Estrin's scheme with fused multiply-adds).
+#[inline(always)]
+fn exp_poly_lanes<V: Lanes>(r: V) -> V {
+    let c = &EXP_TAYLOR;
+    let s = V::splat;
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let a0 = s(c[1]).mul_add(r, s(c[0]));
+    let a2 = s(c[3]).mul_add(r, s(c[2]));
+    let a4 = s(c[5]).mul_add(r, s(c[4]));
+    let a6 = s(c[7]).mul_add(r, s(c[6]));
+    let a8 = s(c[9]).mul_add(r, s(c[8]));
+    let a10 = s(c[11]).mul_add(r, s(c[10]));
+    let b0 = a2.mul_add(r2, a0);
+    let b1 = a6.mul_add(r2, a4);
+    let b2 = a10.mul_add(r2, a8);
+    let e0 = b1.mul_add(r4, b0);
+    let e1 = s(c[12]).mul_add(r4, b2);
+    e1.mul_add(r8, e0)
 }
 
 /// Plain lane arrays (operations are lane loops).
@@ -335,8 +360,6 @@ mod avx512 {
         }
         #[inline(always)]
         fn exp_neg(self) -> Self {
-            let c = &EXP_TAYLOR;
-            let s = Avx512::splat;
             // SAFETY: as above.
             unsafe {
                 let x = _mm512_max_pd(self.0, _mm512_set1_pd(-700.0));
@@ -344,16 +367,7 @@ mod avx512 {
                 let n = _mm512_sub_pd(t, _mm512_set1_pd(MAGIC));
                 let r = _mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_HI), x);
                 let r = Avx512(_mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_LO), r));
-                let r2 = r * r;
-                let r4 = r2 * r2;
-                let r8 = r4 * r4;
-                let a = |k: usize| s(c[k + 1]).mul_add(r, s(c[k]));
-                let b0 = a(2).mul_add(r2, a(0));
-                let b1 = a(6).mul_add(r2, a(4));
-                let b2 = a(10).mul_add(r2, a(8));
-                let e0 = b1.mul_add(r4, b0);
-                let e1 = s(c[12]).mul_add(r4, b2);
-                let p = e1.mul_add(r8, e0);
+                let p = exp_poly_lanes(r);
                 let bits = _mm512_slli_epi64::<52>(_mm512_add_epi64(
                     _mm512_castpd_si512(t),
                     _mm512_set1_epi64(1023),
@@ -370,6 +384,146 @@ mod avx512 {
             let mask = (0xFFu32 << (i - b + 1)) as u8;
             // SAFETY: as above.
             Avx512(unsafe { _mm512_maskz_mov_pd(mask, self.0) })
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use avx2::Avx2;
+
+/// Explicit AVX2+FMA registers, two per L = 8 lanes (only constructed inside
+/// functions compiled with `avx2,fma`, after the run-time check of the
+/// `dispatch` macros).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// Eight f64 lanes in two AVX registers.
+    #[derive(Debug, Clone, Copy)]
+    pub(crate) struct Avx2([__m256d; 2]);
+
+    macro_rules! binop {
+        ($tr:ident, $f:ident, $intr:ident) => {
+            impl $tr for Avx2 {
+                type Output = Avx2;
+                #[inline(always)]
+                fn $f(self, o: Avx2) -> Avx2 {
+                    // SAFETY: only used under the avx2 dispatch (module docs).
+                    unsafe { Avx2([$intr(self.0[0], o.0[0]), $intr(self.0[1], o.0[1])]) }
+                }
+            }
+        };
+    }
+    binop!(Add, add, _mm256_add_pd);
+    binop!(Sub, sub, _mm256_sub_pd);
+    binop!(Mul, mul, _mm256_mul_pd);
+
+    impl Mul<f64> for Avx2 {
+        type Output = Avx2;
+        #[inline(always)]
+        fn mul(self, o: f64) -> Avx2 {
+            self * Avx2::splat(o)
+        }
+    }
+
+    impl Neg for Avx2 {
+        type Output = Avx2;
+        #[inline(always)]
+        fn neg(self) -> Avx2 {
+            Avx2::splat(0.0) - self
+        }
+    }
+
+    impl AddAssign for Avx2 {
+        #[inline(always)]
+        fn add_assign(&mut self, o: Avx2) {
+            *self = *self + o;
+        }
+    }
+
+    /// Range reduction of exp on 4 lanes: (r, 2^n) with x = n ln2 + r.
+    /// (A function, not a closure: closures are not always inlined, and
+    /// outside the dispatched function the intrinsics would be calls.)
+    #[inline(always)]
+    unsafe fn reduce(v: __m256d) -> (__m256d, __m256d) {
+        let x = _mm256_max_pd(v, _mm256_set1_pd(-700.0));
+        let t = _mm256_fmadd_pd(x, _mm256_set1_pd(LOG2E), _mm256_set1_pd(MAGIC));
+        let n = _mm256_sub_pd(t, _mm256_set1_pd(MAGIC));
+        let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_HI), x);
+        let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_LO), r);
+        let bits = _mm256_slli_epi64::<52>(_mm256_add_epi64(
+            _mm256_castpd_si256(t),
+            _mm256_set1_epi64x(1023),
+        ));
+        (r, _mm256_castsi256_pd(bits))
+    }
+
+    impl Lanes for Avx2 {
+        #[inline(always)]
+        fn splat(v: f64) -> Self {
+            // SAFETY: as above.
+            unsafe { Avx2([_mm256_set1_pd(v); 2]) }
+        }
+        #[inline(always)]
+        fn load(s: &[f64], b: usize) -> Self {
+            let p = blk(s, b).as_ptr();
+            // SAFETY: `blk` checked the L elements; unaligned loads.
+            unsafe { Avx2([_mm256_loadu_pd(p), _mm256_loadu_pd(p.add(4))]) }
+        }
+        #[inline(always)]
+        fn store(self, s: &mut [f64], b: usize) {
+            let p = blk_mut(s, b).as_mut_ptr();
+            // SAFETY: as in `load`.
+            unsafe {
+                _mm256_storeu_pd(p, self.0[0]);
+                _mm256_storeu_pd(p.add(4), self.0[1]);
+            }
+        }
+        #[inline(always)]
+        fn add_to(self, s: &mut [f64], b: usize) {
+            (Self::load(s, b) + self).store(s, b);
+        }
+        #[inline(always)]
+        fn mul_add(self, m: Self, a: Self) -> Self {
+            // SAFETY: as above.
+            unsafe {
+                Avx2([
+                    _mm256_fmadd_pd(self.0[0], m.0[0], a.0[0]),
+                    _mm256_fmadd_pd(self.0[1], m.0[1], a.0[1]),
+                ])
+            }
+        }
+        #[inline(always)]
+        fn sum(self) -> f64 {
+            // SAFETY: as above.
+            unsafe {
+                let v = _mm256_add_pd(self.0[0], self.0[1]);
+                let h = _mm_add_pd(_mm256_castpd256_pd128(v), _mm256_extractf128_pd::<1>(v));
+                _mm_cvtsd_f64(_mm_add_sd(h, _mm_unpackhi_pd(h, h)))
+            }
+        }
+        #[inline(always)]
+        fn exp_neg(self) -> Self {
+            // SAFETY: as above.
+            unsafe {
+                let ((r0, s0), (r1, s1)) = (reduce(self.0[0]), reduce(self.0[1]));
+                exp_poly_lanes(Avx2([r0, r1])) * Avx2([s0, s1])
+            }
+        }
+        #[inline(always)]
+        fn after(self, b: usize, i: usize) -> Self {
+            if b > i {
+                return self;
+            }
+            // Keep lanes l > i - b.
+            // SAFETY: as above.
+            unsafe {
+                let k = _mm256_set1_pd((i - b) as f64);
+                let lo = _mm256_cmp_pd::<_CMP_GT_OQ>(_mm256_set_pd(3.0, 2.0, 1.0, 0.0), k);
+                let hi = _mm256_cmp_pd::<_CMP_GT_OQ>(_mm256_set_pd(7.0, 6.0, 5.0, 4.0), k);
+                Avx2([_mm256_and_pd(self.0[0], lo), _mm256_and_pd(self.0[1], hi)])
+            }
         }
     }
 }

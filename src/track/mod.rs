@@ -35,19 +35,19 @@ macro_rules! dispatch {
 }
 
 /// Like `dispatch!` for a body generic over the lane type
-/// ([`kernel::Lanes`]): explicit AVX-512 registers when the CPU has them,
-/// else the portable lane arrays compiled for AVX2+FMA or plainly.
+/// ([`kernel::Lanes`]): explicit AVX-512 or AVX2+FMA registers when the CPU
+/// has them, else the portable lane arrays.
 macro_rules! dispatch_lanes {
     ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
         fn $name($($arg: $ty),*) -> $ret {
             use $crate::track::kernel::Portable;
             #[cfg(target_arch = "x86_64")]
             {
-                use $crate::track::kernel::Avx512;
+                use $crate::track::kernel::{Avx2, Avx512};
                 #[target_feature(enable = "avx512f,avx2,fma")]
                 unsafe fn avx512($($arg: $ty),*) -> $ret { $body::<Avx512>($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) -> $ret { $body::<Portable>($($arg),*) }
+                unsafe fn avx2($($arg: $ty),*) -> $ret { $body::<Avx2>($($arg),*) }
                 if std::arch::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU supports the enabled features (checked above).
                     return unsafe { avx512($($arg),*) };

@@ -494,48 +494,55 @@ mod tests {
         }
     }
 
-    /// The explicit AVX-512 lanes and the portable lane arrays (what AVX2 and
-    /// other CPUs run) compute the same right-hand side and vector-Jacobian
-    /// product, to rounding (FMA placement differs): 1e-12 relative.
+    /// The explicit AVX-512 and AVX2 lanes and the portable lane arrays
+    /// compute the same right-hand side and vector-Jacobian product, to
+    /// rounding (FMA placement differs): 1e-12 relative. (Each runs only if
+    /// this CPU has its instructions.)
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn lane_implementations_agree() {
-        use super::super::kernel::{Avx512, Portable};
-        if !std::arch::is_x86_feature_detected!("avx512f") {
-            eprintln!("no AVX-512 on this CPU: only the portable lanes are in use");
-            return;
-        }
+        use super::super::kernel::{Avx2, Avx512, Portable};
         let (q, mu, x) = setup();
         let mut sh = Shooter::new(8.0, 3);
         sh.forward(&q, &mu, &x);
         let y = sh.states()[1].clone();
         let mut w = y.clone();
         w.x.x.iter_mut().for_each(|v| *v = v.sin());
-        let close = |a: &State, b: &State| {
-            let all = |s: &State| {
-                [
-                    &s.q.x, &s.q.y, &s.q.z, &s.mu.x, &s.mu.y, &s.mu.z, &s.x.x, &s.x.y, &s.x.z,
-                ]
-                .into_iter()
-                .flatten()
-                .copied()
-                .collect::<Vec<f64>>()
-            };
-            let (a, b) = (all(a), all(b));
-            let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let err = a
-                .iter()
-                .zip(&b)
-                .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
-            assert!(err <= 1e-12 * scale, "max difference {err} (scale {scale})");
+        let all = |s: &State| {
+            [
+                &s.q.x, &s.q.y, &s.q.z, &s.mu.x, &s.mu.y, &s.mu.z, &s.x.x, &s.x.y, &s.x.z,
+            ]
+            .into_iter()
+            .flatten()
+            .copied()
+            .collect::<Vec<f64>>()
         };
-        let (mut fa, mut fb) = (y.clone(), y.clone());
-        rhs_body::<Portable>(&y, 1.0 / 64.0, &mut fa);
-        rhs_body::<Avx512>(&y, 1.0 / 64.0, &mut fb);
-        close(&fa, &fb);
-        let (mut ga, mut gb) = (y.clone(), y.clone());
-        vjp_body::<Portable>(&y, &w, 1.0 / 64.0, 0.3, &mut ga);
-        vjp_body::<Avx512>(&y, &w, 1.0 / 64.0, 0.3, &mut gb);
-        close(&ga, &gb);
+        let run = |rhs: fn(&State, f64, &mut State),
+                   vjp: fn(&State, &State, f64, f64, &mut State)| {
+            let (mut f, mut g) = (y.clone(), y.clone());
+            rhs(&y, 1.0 / 64.0, &mut f);
+            vjp(&y, &w, 1.0 / 64.0, 0.3, &mut g);
+            [all(&f), all(&g)].concat()
+        };
+        let reference = run(rhs_body::<Portable>, vjp_body::<Portable>);
+        let mut others = Vec::new();
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            others.push(("avx512", run(rhs_body::<Avx512>, vjp_body::<Avx512>)));
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            others.push(("avx2", run(rhs_body::<Avx2>, vjp_body::<Avx2>)));
+        }
+        let scale = reference.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (name, o) in others {
+            let err = reference
+                .iter()
+                .zip(&o)
+                .fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+            assert!(
+                err <= 1e-12 * scale,
+                "{name}: max difference {err} (scale {scale})"
+            );
+        }
     }
 }
