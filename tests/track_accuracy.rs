@@ -1,11 +1,10 @@
 //! Tracking accuracy against known truth (issue #4): self-registration, a
 //! known affine scaling, chained tracking over a half breathing cycle.
 //!
-//! These run the paper's full-size problem (386 vertices, 504 control points,
-//! 15 time points, up to 100 L-BFGS iterations) and take minutes on the
-//! shared 2-core machine, so they are `#[ignore]`d in the default suite:
-//! `cargo test --release --test track_accuracy -- --ignored --nocapture`.
-//! The fast checks (gradients, Hamiltonian, bad inputs, a small ball) run by default.
+//! These run the paper's full-size problem (386 vertices, 312 control points,
+//! 15 time points, up to 100 L-BFGS iterations): ~3.5 s CPU for the file in
+//! release mode (it took minutes before the kernel and stopping-rule work, so
+//! the tests were ignored then). `--nocapture` prints the figures.
 
 mod track_common;
 
@@ -30,7 +29,6 @@ fn bladder() -> Shape {
 /// (27,648 triangles, a different and non-uniform sampling) moves by
 /// <= 0.1 mm on average (Deformetrica with 1/N weights: 1.26 mm).
 #[test]
-#[ignore = "full-size problem, minutes on 2 shared cores"]
 fn self_registration_barely_moves_vertices() {
     let shape = bladder();
     let src = quad_on(&shape, 8);
@@ -73,7 +71,6 @@ fn scaled(p: Vec3) -> Vec3 {
 /// <= 0.1 mm from the target surface (Deformetrica 0.20) and closer to their
 /// true scaled positions than Deformetrica (1.27 mm; the issue asks 0.6).
 #[test]
-#[ignore = "full-size problem, minutes on 2 shared cores"]
 fn known_scaling_is_recovered() {
     let shape = bladder();
     let src = quad_on(&shape, 8);
@@ -126,7 +123,6 @@ fn breathe(p: Vec3, s: f64) -> Vec3 {
 /// started): final mean distance to the last surface <= 0.15 mm
 /// (Deformetrica 0.205 mm), no quad flips.
 #[test]
-#[ignore = "full-size problem, minutes on 2 shared cores"]
 fn chained_tracking_over_a_half_cycle() {
     let shape = bladder();
     let mut mesh: QuadMesh = quad_on(&shape, 8);
@@ -162,7 +158,6 @@ fn chained_tracking_over_a_half_cycle() {
 /// frame-to-frame step: mean vertex difference < 0.05 mm (the bar for a
 /// faster preset), so it changes none of the accuracy figures above.
 #[test]
-#[ignore = "full-size problem, tens of seconds on 2 shared cores"]
 fn live_preset_matches_the_default() {
     let shape = bladder();
     let src = quad_on(&shape, 8);

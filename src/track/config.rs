@@ -19,6 +19,10 @@ pub enum Attachment {
 #[serde(default)]
 pub struct TrackConfig {
     /// Deformation kernel width sigma in K(x, y) = exp(-|x - y|^2 / sigma^2), mm (paper: 8).
+    /// It sets the prior on tangential motion, which the surface attachment
+    /// cannot see: on a known (1.08, 0.96, 0.97) scaling the vertices end
+    /// 1.05 mm from their true positions at 8 mm and 0.52 mm at 16 mm (both
+    /// 0.02 mm from the surface).
     pub kernel_width: f64,
     /// Width of the Gaussian kernel of the data attachment, mm (paper: 8).
     pub attachment_width: f64,
