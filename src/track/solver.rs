@@ -88,8 +88,9 @@ pub fn control_grid(lo: Vec3, hi: Vec3, spacing: f64) -> Vec<Vec3> {
 /// Carries the previous frame's velocity field onto a new control grid:
 /// momenta solving K(q', q') mu' = v(q') with v(q') = K(q', q) mu the old
 /// field at the new points, so that the new grid starts from (nearly) the
-/// same deformation; the L-BFGS scale carries over too. Returns false (zero momenta kept) if K(q', q') is not
-/// numerically positive definite.
+/// same deformation; the L-BFGS scale carries over too. Returns false
+/// (zero momenta kept) if K(q', q') is not numerically positive definite or
+/// the transported field's energy is over 4x the old one's.
 fn transport_momenta(old: &Carry, new: &mut Carry, inv: f64) -> bool {
     let k = |a: &Vec3, b: &Vec3| (-(a - b).norm_squared() * inv).exp();
     let n = new.q.len();
@@ -105,7 +106,14 @@ fn transport_momenta(old: &Carry, new: &mut Carry, inv: f64) -> bool {
             .sum::<f64>()
     });
     let mu = chol.solve(&v);
-    if mu.iter().any(|m| !m.is_finite()) {
+    // The field's energy mu'^T K' mu' = mu' . v should match the old one's;
+    // an ill-conditioned solve that inflates it would be a bad start.
+    let energy = |mu: &nalgebra::DMatrix<f64>, v: &nalgebra::DMatrix<f64>| mu.dot(v);
+    let kq = nalgebra::DMatrix::from_fn(old.q.len(), old.q.len(), |i, j| k(&old.q[i], &old.q[j]));
+    let mu_old = nalgebra::DMatrix::from_fn(old.q.len(), 3, |i, c| old.mu[i][c]);
+    let e_old = energy(&mu_old, &(&kq * &mu_old));
+    let e_new = energy(&mu, &v);
+    if mu.iter().any(|m| !m.is_finite()) || !(e_new <= 4.0 * e_old + 1e-12) {
         return false;
     }
     for (i, m) in new.mu.iter_mut().enumerate() {
