@@ -65,8 +65,12 @@ impl History {
 
 /// A cost with its gradient, and a stopping test in the problem's own units.
 pub(crate) trait Objective {
-    /// Cost at `x`; writes the gradient into `g`.
-    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64;
+    /// Cost at `x`.
+    fn value(&mut self, x: &[f64]) -> f64;
+    /// Gradient at the point of the latest `value` call, into `g`. Asked
+    /// for only where the optimiser goes on from that point: rejected
+    /// line-search trials and the final step never pay for it.
+    fn gradient(&mut self, g: &mut [f64]);
     /// Called after each evaluation the optimiser keeps (the start, then each
     /// accepted step, which is always the latest evaluation): true stops the
     /// run if that step was a full quasi-Newton step.
@@ -75,9 +79,30 @@ pub(crate) trait Objective {
     }
 }
 
-impl<F: FnMut(&[f64], &mut [f64]) -> f64> Objective for F {
-    fn eval(&mut self, x: &[f64], g: &mut [f64]) -> f64 {
-        self(x, g)
+/// An objective from a closure computing the cost and its gradient together.
+#[cfg(test)]
+pub(crate) struct Smooth<F> {
+    f: F,
+    g: Vec<f64>,
+}
+
+#[cfg(test)]
+impl<F: FnMut(&[f64], &mut [f64]) -> f64> Smooth<F> {
+    /// Wraps `f(x, g) -> cost`.
+    pub fn new(f: F) -> Self {
+        Smooth { f, g: Vec::new() }
+    }
+}
+
+#[cfg(test)]
+impl<F: FnMut(&[f64], &mut [f64]) -> f64> Objective for Smooth<F> {
+    fn value(&mut self, x: &[f64]) -> f64 {
+        self.g.resize(x.len(), 0.0);
+        (self.f)(x, &mut self.g)
+    }
+
+    fn gradient(&mut self, g: &mut [f64]) {
+        g.copy_from_slice(&self.g);
     }
 }
 
@@ -95,7 +120,8 @@ pub(crate) fn minimize(
     const M: usize = 8;
     let n = x.len();
     let mut g = vec![0.0; n];
-    let mut f = obj.eval(x, &mut g);
+    let mut f = obj.value(x);
+    obj.gradient(&mut g);
     obj.settled();
     let mut evaluations = 1;
     let f0 = f;
@@ -172,13 +198,10 @@ pub(crate) fn minimize(
             for ((xn, xi), di) in x_new.iter_mut().zip(x.iter()).zip(&d) {
                 *xn = xi + t * di;
             }
-            let fnew = obj.eval(&x_new, &mut g_new);
+            let fnew = obj.value(&x_new);
             evaluations += 1;
             tracing::trace!(step = t, cost = fnew, "line search trial");
             if fnew.is_finite() && fnew <= f + 1e-4 * t * slope {
-                if g_new.iter().any(|v| !v.is_finite()) {
-                    return out(fnew, it + 1, evaluations, Stop::NonFinite);
-                }
                 accepted = Some(fnew);
                 break;
             }
@@ -193,15 +216,26 @@ pub(crate) fn minimize(
         let Some(fnew) = accepted else {
             return out(f, it, evaluations, Stop::LineSearch);
         };
-        let s: Vec<f64> = d.iter().map(|v| t * v).collect();
-        let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
-        let sy = dot(&s, &y);
         x.copy_from_slice(&x_new);
-        g.copy_from_slice(&g_new);
         let decrease = f - fnew;
         tracing::trace!(iteration = it, cost = fnew, step = t, "lbfgs");
         let f_old = f;
         f = fnew;
+        // The stopping tests come before the gradient, which a stop does not need.
+        if obj.settled() && quasi_newton && t == 1.0 {
+            return out(f, it + 1, evaluations, Stop::Settled);
+        }
+        if decrease <= tol * f_old.abs() {
+            return out(f, it + 1, evaluations, Stop::Converged);
+        }
+        obj.gradient(&mut g_new);
+        if g_new.iter().any(|v| !v.is_finite()) {
+            return out(f, it + 1, evaluations, Stop::NonFinite);
+        }
+        let s: Vec<f64> = d.iter().map(|v| t * v).collect();
+        let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
+        let sy = dot(&s, &y);
+        g.copy_from_slice(&g_new);
         if sy > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
             if s_hist.len() == M {
                 s_hist.remove(0);
@@ -212,12 +246,6 @@ pub(crate) fn minimize(
             s_hist.push(s);
             y_hist.push(y);
             rho.push(1.0 / sy);
-        }
-        if obj.settled() && quasi_newton && t == 1.0 {
-            return out(f, it + 1, evaluations, Stop::Settled);
-        }
-        if decrease <= tol * f_old.abs() {
-            return out(f, it + 1, evaluations, Stop::Converged);
         }
     }
     out(f, max_iter, evaluations, Stop::MaxIter)
@@ -233,12 +261,12 @@ mod tests {
         let mut x = vec![-1.2, 1.0];
         let o = minimize(
             &mut x,
-            &mut |x: &[f64], g: &mut [f64]| {
+            &mut Smooth::new(|x: &[f64], g: &mut [f64]| {
                 let (a, b) = (1.0 - x[0], x[1] - x[0] * x[0]);
                 g[0] = -2.0 * a - 400.0 * x[0] * b;
                 g[1] = 200.0 * b;
                 a * a + 100.0 * b * b
-            },
+            }),
             &mut History::default(),
             200,
             0.0,

@@ -166,6 +166,7 @@ pub(crate) struct Problem<'a> {
 impl Problem<'_> {
     /// Cost at the flat momenta `v`; writes the exact gradient of the discrete
     /// cost (reverse mode through the RK2 steps) into `g`.
+    #[cfg(test)]
     pub fn eval(
         &self,
         shooter: &mut Shooter,
@@ -173,6 +174,20 @@ impl Problem<'_> {
         s: &mut Scratch,
         v: &[f64],
         g: &mut [f64],
+    ) -> f64 {
+        let f = self.value(shooter, buf, s, v);
+        self.gradient(shooter, s, g);
+        f
+    }
+
+    /// Cost at the flat momenta `v` (the forward shooting and the attachment
+    /// with its vertex gradient; the reverse pass is left to [`Self::gradient`]).
+    pub fn value(
+        &self,
+        shooter: &mut Shooter,
+        buf: &mut SourceBuffers,
+        s: &mut Scratch,
+        v: &[f64],
     ) -> f64 {
         let nq = self.q0.len();
         for b in [&mut s.mu, &mut s.gmu, &mut s.kmu] {
@@ -194,14 +209,19 @@ impl Problem<'_> {
             Some((&mut s.gx, self.data_scale)),
         );
         s.terms = terms;
-        shooter.backward(&s.gx, &mut s.gmu);
         s.kmu.copy_from_slice(shooter.kernel_momenta());
         let reg: f64 = 0.5 * s.mu.iter().zip(&s.kmu).map(|(a, b)| a.dot(b)).sum::<f64>();
+        self.data_scale * terms.distance() + reg
+    }
+
+    /// The exact gradient of the discrete cost at the latest [`Self::value`]
+    /// point (reverse mode through the RK2 steps, plus K mu), into `g`.
+    pub fn gradient(&self, shooter: &mut Shooter, s: &mut Scratch, g: &mut [f64]) {
+        shooter.backward(&s.gx, &mut s.gmu);
         for (gc, (a, b)) in g.chunks_exact_mut(3).zip(s.gmu.iter().zip(&s.kmu)) {
             let t = a + b;
             gc.copy_from_slice(&[t.x, t.y, t.z]);
         }
-        self.data_scale * terms.distance() + reg
     }
 }
 
@@ -218,8 +238,12 @@ struct Run<'p, 'a> {
 }
 
 impl Objective for Run<'_, '_> {
-    fn eval(&mut self, v: &[f64], g: &mut [f64]) -> f64 {
-        self.problem.eval(self.shooter, self.buf, &mut self.s, v, g)
+    fn value(&mut self, v: &[f64]) -> f64 {
+        self.problem.value(self.shooter, self.buf, &mut self.s, v)
+    }
+
+    fn gradient(&mut self, g: &mut [f64]) {
+        self.problem.gradient(self.shooter, &mut self.s, g);
     }
 
     /// Mean vertex motion since the previous kept point below `tol_mm`.
@@ -441,7 +465,7 @@ impl Tracker {
 #[cfg(test)]
 mod tests {
     use super::super::attachment::tests::dense_surface;
-    use super::super::lbfgs::{minimize, History};
+    use super::super::lbfgs::{minimize, History, Smooth};
     use super::*;
     use crate::mesh::cube_sphere;
 
@@ -594,7 +618,7 @@ mod tests {
         };
         minimize(
             &mut v,
-            &mut landmarks,
+            &mut Smooth::new(&mut landmarks),
             &mut History::default(),
             300,
             0.0,
@@ -610,7 +634,14 @@ mod tests {
             "landmark fit is {err_truth} mm off the truth"
         );
         let mut surface = |x: &[f64], g: &mut [f64]| problem.eval(&mut sh, &mut buf, &mut s, x, g);
-        let o = minimize(&mut v, &mut surface, &mut History::default(), 150, 0.0, 0.2);
+        let o = minimize(
+            &mut v,
+            &mut Smooth::new(&mut surface),
+            &mut History::default(),
+            150,
+            0.0,
+            0.2,
+        );
         problem.eval(&mut sh, &mut buf, &mut s, &v, &mut g);
         let err_min = err(&s.x1);
         eprintln!(
