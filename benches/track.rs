@@ -111,7 +111,7 @@ fn main() {
         surfaces[0].triangles.len()
     );
     let mut tracker = Tracker::new(cfg.clone()).expect("valid config");
-    // (CPU ms, evaluations) of the warm-started pairs.
+    // (CPU ms, evaluations, gradients) of the warm-started pairs.
     let mut warm = Vec::new();
     for (t, surface) in surfaces.iter().enumerate().skip(1) {
         let (t0, c0) = (Instant::now(), cpu_ms());
@@ -136,17 +136,17 @@ fn main() {
             );
         }
         println!(
-            "frame {t}: {} target {build_cpu:.1} ms CPU ({build:.1} wall) + track {track_cpu:.1} ms CPU ({:.1} wall; {:.1} ms CPU per evaluation), {} iterations ({} evaluations), {} control points, stop {}",
+            "frame {t}: {} target {build_cpu:.1} ms CPU ({build:.1} wall) + track {track_cpu:.1} ms CPU ({:.1} wall), {} iterations ({} cost evaluations, {} with gradient), {} control points, stop {}",
             if r.warm_started { "warm" } else { "cold" },
             r.ms,
-            track_cpu / r.evaluations as f64,
             r.iterations,
             r.evaluations,
+            r.gradients,
             r.control_points,
             r.stop
         );
         if r.warm_started {
-            warm.push((track_cpu, r.evaluations));
+            warm.push((track_cpu, r.evaluations, r.gradients));
         }
         mesh = r.mesh;
     }
@@ -154,10 +154,8 @@ fn main() {
         let n = warm.len() as f64;
         let ms: f64 = warm.iter().map(|w| w.0).sum::<f64>() / n;
         let ev = warm.iter().map(|w| w.1).sum::<usize>() as f64 / n;
-        println!(
-            "warm mean over {n} pairs: {ms:.1} ms CPU, {ev:.1} evaluations ({:.1} ms each)",
-            ms / ev
-        );
+        let gr = warm.iter().map(|w| w.2).sum::<usize>() as f64 / n;
+        println!("warm mean over {n} pairs: {ms:.1} ms CPU, {ev:.1} cost evaluations, {gr:.1} with gradient");
     }
     if let Some(mb) = peak_mem_mb() {
         println!("peak memory (VmHWM) {mb:.1} MB");

@@ -26,6 +26,8 @@ pub(crate) struct Outcome {
     pub f: f64,
     pub iterations: usize,
     pub evaluations: usize,
+    /// Gradient (reverse-pass) evaluations.
+    pub gradients: usize,
     pub stop: Stop,
 }
 
@@ -124,16 +126,18 @@ pub(crate) fn minimize(
     obj.gradient(&mut g);
     obj.settled();
     let mut evaluations = 1;
+    let mut gradients = 1;
     let f0 = f;
-    let out = |f: f64, it: usize, ev: usize, stop: Stop| Outcome {
+    let out = |f: f64, it: usize, (ev, gr): (usize, usize), stop: Stop| Outcome {
         f0,
         f,
         iterations: it,
         evaluations: ev,
+        gradients: gr,
         stop,
     };
     if !f.is_finite() || g.iter().any(|v| !v.is_finite()) {
-        return out(f, 0, evaluations, Stop::NonFinite);
+        return out(f, 0, (evaluations, gradients), Stop::NonFinite);
     }
     if hist.s.first().is_some_and(|v| v.len() != n) {
         hist.clear();
@@ -151,7 +155,7 @@ pub(crate) fn minimize(
     for it in 0..max_iter {
         let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         if gmax == 0.0 {
-            return out(f, it, evaluations, Stop::Stationary);
+            return out(f, it, (evaluations, gradients), Stop::Stationary);
         }
         // Two-loop recursion: d = -H g.
         d.copy_from_slice(&g);
@@ -214,7 +218,7 @@ pub(crate) fn minimize(
             t = tq.clamp(0.1 * t, 0.5 * t);
         }
         let Some(fnew) = accepted else {
-            return out(f, it, evaluations, Stop::LineSearch);
+            return out(f, it, (evaluations, gradients), Stop::LineSearch);
         };
         x.copy_from_slice(&x_new);
         let decrease = f - fnew;
@@ -223,14 +227,15 @@ pub(crate) fn minimize(
         f = fnew;
         // The stopping tests come before the gradient, which a stop does not need.
         if obj.settled() && quasi_newton && t == 1.0 {
-            return out(f, it + 1, evaluations, Stop::Settled);
+            return out(f, it + 1, (evaluations, gradients), Stop::Settled);
         }
         if decrease <= tol * f_old.abs() {
-            return out(f, it + 1, evaluations, Stop::Converged);
+            return out(f, it + 1, (evaluations, gradients), Stop::Converged);
         }
         obj.gradient(&mut g_new);
+        gradients += 1;
         if g_new.iter().any(|v| !v.is_finite()) {
-            return out(f, it + 1, evaluations, Stop::NonFinite);
+            return out(f, it + 1, (evaluations, gradients), Stop::NonFinite);
         }
         let s: Vec<f64> = d.iter().map(|v| t * v).collect();
         let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
@@ -248,7 +253,7 @@ pub(crate) fn minimize(
             rho.push(1.0 / sy);
         }
     }
-    out(f, max_iter, evaluations, Stop::MaxIter)
+    out(f, max_iter, (evaluations, gradients), Stop::MaxIter)
 }
 
 #[cfg(test)]

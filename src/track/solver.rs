@@ -17,8 +17,11 @@ pub struct TrackResult {
     pub mesh: QuadMesh,
     /// L-BFGS iterations.
     pub iterations: usize,
-    /// Cost evaluations (forward + reverse shooting each).
+    /// Cost evaluations (forward shooting + attachment each).
     pub evaluations: usize,
+    /// Gradient evaluations (reverse shooting pass each), at most
+    /// `evaluations`: rejected line-search trials and the final step skip it.
+    pub gradients: usize,
     /// Cost (data + regularity) at the starting momenta (zero, or the
     /// previous frame's).
     pub cost_start: f64,
@@ -449,6 +452,7 @@ impl Tracker {
             mesh,
             iterations: outcome.iterations,
             evaluations: outcome.evaluations,
+            gradients: outcome.gradients,
             cost_start: outcome.f0,
             cost_data: data_scale * terms.distance(),
             cost_reg,
