@@ -286,6 +286,10 @@ fn peak_rss_does_not_grow_with_frames() {
         assert_eq!(s.ok, n);
         rss.push(s.peak_rss_mb.unwrap());
     }
+    eprintln!(
+        "peak RSS: {} MB (60 frames), {} MB (600 frames)",
+        rss[0], rss[1]
+    );
     assert!(
         rss[1] <= 1.1 * rss[0],
         "peak RSS {} MB (600) vs {} MB (60)",

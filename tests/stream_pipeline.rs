@@ -181,7 +181,12 @@ fn geodesic_series(recs: &[organflow::stream::FrameRecord]) -> String {
     recs.iter()
         .map(|r| match &r.error {
             Some(e) => format!("{:.2}:[{e}]", r.time_s),
-            None => format!("{:.2}:{:.4}", r.time_s, r.corr.geodesic.unwrap_or(f64::NAN)),
+            None => format!(
+                "{:.2}:{:.4}{}",
+                r.time_s,
+                r.corr.geodesic.unwrap_or(f64::NAN),
+                if r.reanchored { "(re-anchored)" } else { "" }
+            ),
         })
         .collect::<Vec<_>>()
         .join(" ")
@@ -201,14 +206,8 @@ fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::Frame
 }
 
 /// Frequency (within 2 %) and depth through the whole pipeline with a light
-/// tracker. Ignored: the descriptors drift, not the detector. With the tracker
-/// on main at 12:00 UTC and these light settings the correspondence drifts:
-/// geodesic c at the rests t = 0, 2, 4, 6, 8 s is 1.000, 0.993, 0.964, 0.940,
-/// 0.935 and the breath amplitude (rest - trough) shrinks 0.059, 0.037, 0.02,
-/// 0.015, with the later maxima of c moved by up to 0.5 s off the rests; no
-/// detector recovers the rests from that. Passed with the tracker of 11:25 UTC.
+/// tracker, 4 exact cycles (~7 s on 2 cores).
 #[test]
-#[ignore]
 fn periodic_sequence_frequency_and_depth() {
     let (recs, s) = periodic(config(4.0), 4);
     let c = geodesic_series(&recs);
@@ -224,20 +223,28 @@ fn periodic_sequence_frequency_and_depth() {
     }
 }
 
-/// The criterion with the paper's tracker (100 iterations, 15 time
-/// points): geodesic c >= 0.99 at every revisited rest frame, error ratio
-/// <= 0.01. Ignored: minutes on 2 shared cores
-/// (`cargo test --release --test stream_pipeline -- --ignored`).
+/// The criterion: geodesic c >= 0.99 at every revisited rest frame,
+/// error ratio <= 0.01. Chaining alone drifts (with the paper's tracker, c at
+/// the first revisited rest was 0.989, the vertices 1.2-2 mm from where they
+/// started); the loop closure at revisited rest masks (`runtime.reanchor_mm`)
+/// holds it. The light tracker keeps it fast; the closure does not depend on it.
 #[test]
-#[ignore]
 fn noise_free_periodic_sequence_revisits_rest() {
-    let mut cfg = config(4.0);
-    cfg.track = Default::default();
-    let (recs, s) = periodic(cfg, 3);
+    let (recs, s) = periodic(config(4.0), 3);
     for r in recs.iter().filter(|r| r.frame % 8 == 0) {
         let c = r.corr.geodesic.unwrap();
         assert!(c >= 0.99, "frame {}: geodesic c = {c}", r.frame);
     }
+    // The rests (identical masks) closed the loop; the breaths were chained.
+    assert!(recs
+        .iter()
+        .filter(|r| r.frame % 8 == 0 && r.frame > 0)
+        .all(|r| r.reanchored));
+    assert!(recs
+        .iter()
+        .filter(|r| r.frame % 8 == 4)
+        .all(|r| !r.reanchored));
+    assert_eq!(s.reanchored, recs.iter().filter(|r| r.reanchored).count());
     let er = s.error_ratio.geodesic.unwrap();
     assert!(er <= 0.01, "error ratio {er}");
     assert!(s.depth.geodesic.unwrap() > 0.0);

@@ -68,6 +68,12 @@ pub struct RuntimeConfig {
     /// surface, mm) is a tracking failure: error record, tracking resumes from
     /// the last good mesh.
     pub max_track_dist_mm: f64,
+    /// Loop closure: a frame whose cleaned mask differs from the reference
+    /// frame's by a mean boundary displacement of at most this (symmetric
+    /// difference volume / reference surface area, mm; same grid only) is
+    /// tracked from the reference mesh instead of the previous one, so chaining
+    /// drift is reset at each revisited rest shape (0 disables; README).
+    pub reanchor_mm: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -77,6 +83,7 @@ impl Default for RuntimeConfig {
             queue: 16,
             policy: LivePolicy::Block,
             max_track_dist_mm: 3.0,
+            reanchor_mm: 0.25,
         }
     }
 }

@@ -74,6 +74,7 @@ pub(crate) struct Finished {
     pub latency: LatencyHistogram,
     pub stages: [LatencyHistogram; 6],
     pub track: RunningStats,
+    pub reanchored: usize,
     pub reference: Option<(usize, QuadMesh, Vec<(&'static str, Vec<f64>)>)>,
     pub time_range: Option<(f64, f64)>,
 }
@@ -95,8 +96,13 @@ fn ms_since(t: Instant) -> f64 {
 impl Pipeline {
     /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
     pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
-        let track_stage = TrackStage::new(&cfg.mesh, &cfg.track, cfg.runtime.max_track_dist_mm)
-            .map_err(StreamError::Setup)?;
+        let track_stage = TrackStage::new(
+            &cfg.mesh,
+            &cfg.track,
+            cfg.runtime.max_track_dist_mm,
+            cfg.runtime.reanchor_mm,
+        )
+        .map_err(StreamError::Setup)?;
         let outputs = Outputs::create(&out)?;
         let (input_tx, input_rx) = bounded::<Frame>(cfg.runtime.queue.max(1));
         let (stop_tx, stop_rx) = bounded::<()>(1);
@@ -278,7 +284,7 @@ fn prepare_loop(
             Kind::Skipped
         } else {
             let _s = tracing::debug_span!("prepare", frame = f.index).entered();
-            match stages::prepare(f.payload, &cfg.mask) {
+            match stages::prepare(f.payload, &cfg.mask, &cfg.track) {
                 Ok(p) => {
                     if last_grid.as_ref().is_some_and(|g| *g != p.mask.grid) {
                         push_note(
@@ -365,6 +371,7 @@ fn join_loop(
         latency: LatencyHistogram::default(),
         stages: Default::default(),
         track: RunningStats::default(),
+        reanchored: 0,
         reference: None,
         time_range: None,
     };
@@ -385,6 +392,7 @@ fn join_loop(
             track_mean_dist_mm: None,
             corr: PerDescriptor::default(),
             resp_hz: None,
+            reanchored: false,
             stage_ms: ms,
         };
         let result: Result<(), String> = match (item.kind, tracked, g.field) {
@@ -476,6 +484,8 @@ fn analyse(
     rec.corr = step.corr;
     rec.resp_hz = step.frequency.map(|f| f.hz);
     fin.track.push(tracked.mean_dist_mm);
+    rec.reanchored = tracked.reanchored;
+    fin.reanchored += usize::from(tracked.reanchored);
     if fin.reference.is_none() {
         fin.reference = Some((rec.frame, tracked.mesh.clone(), maps.point_data.clone()));
     }

@@ -57,6 +57,10 @@ pub struct FrameRecord {
     pub corr: PerDescriptor<Option<f64>>,
     /// Current respiratory frequency estimate (null until estimable).
     pub resp_hz: Option<f64>,
+    /// Tracked from the reference mesh (loop closure at a revisited rest
+    /// shape, `runtime.reanchor_mm`) instead of the previous frame's mesh.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reanchored: bool,
     /// Per-stage timings.
     pub stage_ms: StageMs,
 }
@@ -137,6 +141,10 @@ pub struct Summary {
     pub peak_rss_mb: Option<f64>,
     /// Frame whose mesh and maps are the reference (the first ok frame).
     pub reference_frame: Option<usize>,
+    /// Frames tracked from the reference mesh (loop closure at a revisited
+    /// rest shape) instead of the previous frame's mesh.
+    #[serde(default)]
+    pub reanchored: usize,
     /// The run was stopped early (SIGINT/SIGTERM or the caller).
     pub interrupted: bool,
     /// Notes on the input (numbering gaps, grid changes, skipped files), at most 100.

@@ -163,6 +163,7 @@ pub(crate) fn finish(
         },
         peak_rss_mb: super::peak_rss_mb(),
         reference_frame: fin.reference.as_ref().map(|r| r.0),
+        reanchored: fin.reanchored,
         interrupted,
         notes,
         wall_s,

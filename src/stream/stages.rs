@@ -5,7 +5,7 @@ use crate::analysis::PerDescriptor;
 use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
-use crate::volume::{clean_binary_mask, clean_mask, Mask};
+use crate::volume::{boundary_displacement_mm, clean_binary_mask, clean_mask, Mask};
 use std::path::Path;
 
 pub use crate::describe::DescribeConfig;
@@ -17,17 +17,24 @@ pub use crate::volume::MaskConfig;
 
 use super::FramePayload;
 
-/// A cleaned frame: its mask, dense surface (tracking target) with its
-/// distance structure, and volume.
+/// A cleaned frame: its mask, dense surface with its distance structure and
+/// area, the tracking target built from it, and the volume.
 pub(crate) struct Prepared {
     pub mask: Mask,
     pub surface: TriMesh,
     pub distance: SurfaceDistance,
+    pub area_mm2: f64,
+    pub target: Target,
     pub volume_ml: f64,
 }
 
-/// Mask cleanup and marching cubes of one frame.
-pub(crate) fn prepare(payload: FramePayload, cfg: &MaskConfig) -> Result<Prepared, String> {
+/// Mask cleanup, marching cubes and the tracking target of one frame (on the
+/// prepare thread, so the tracker thread only optimises).
+pub(crate) fn prepare(
+    payload: FramePayload,
+    cfg: &MaskConfig,
+    track: &TrackConfig,
+) -> Result<Prepared, String> {
     let mask = match payload {
         FramePayload::Image(img) => clean_mask(&img, cfg).map_err(|e| e.to_string())?,
         FramePayload::Mask(m) => {
@@ -46,11 +53,16 @@ pub(crate) fn prepare(payload: FramePayload, cfg: &MaskConfig) -> Result<Prepare
         return Err("mask has no surface".into());
     }
     let distance = SurfaceDistance::new(&surface);
+    let target =
+        Target::from_surface(&surface, track).map_err(|e| format!("tracking target: {e}"))?;
+    let area_mm2 = surface.triangle_areas().iter().sum();
     let volume_ml = mask.volume_ml();
     Ok(Prepared {
         mask,
         surface,
         distance,
+        area_mm2,
+        target,
         volume_ml,
     })
 }
@@ -72,43 +84,76 @@ impl GeodesicStage {
 pub(crate) struct Tracked {
     pub mesh: QuadMesh,
     pub mean_dist_mm: f64,
+    /// Tracked from the reference mesh (a revisited rest shape), not chained.
+    pub reanchored: bool,
+}
+
+/// The reference frame's mesh and cleaned mask, for re-anchoring.
+struct Reference {
+    mesh: QuadMesh,
+    mask: Mask,
+    area_mm2: f64,
 }
 
 /// Frame 0 (the first good frame) builds the quad mesh; later frames are
-/// tracked from the last good mesh. A failure (error or mean distance above
-/// `max_dist_mm`) leaves the last good mesh in place and forgets the
-/// warm-start momenta, so the next frame is tracked from the last good mesh.
+/// tracked from the last good mesh (chaining, METHOD.md §2). A failure (error
+/// or mean distance above `max_dist_mm`) leaves the last good mesh in place
+/// and forgets the warm-start momenta, so the next frame is tracked from the
+/// last good mesh. Loop closure: a frame whose mask is back at the reference
+/// shape (mean boundary displacement <= `reanchor_mm`) is tracked from the
+/// reference mesh instead, so chaining drift does not outlive a breath.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
     tracker: Tracker,
-    track_cfg: TrackConfig,
     last_good: Option<QuadMesh>,
+    reference: Option<Reference>,
+    /// The tracker's warm-start momenta belong to the reference mesh.
+    carry_from_reference: bool,
     max_dist_mm: f64,
+    reanchor_mm: f64,
 }
+
+/// Reach of the averaging in the loop-closure test, voxels: a 5^3 box
+/// brings 5 % boundary-voxel flips at 2 mm down from 0.31 to 0.14 mm.
+const REANCHOR_BLUR_VOXELS: usize = 2;
 
 impl TrackStage {
     pub fn new(
         remesh: &RemeshConfig,
         track: &TrackConfig,
         max_dist_mm: f64,
+        reanchor_mm: f64,
     ) -> Result<Self, String> {
         Ok(TrackStage {
             remesh: remesh.clone(),
             tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
-            track_cfg: track.clone(),
             last_good: None,
+            reference: None,
+            carry_from_reference: false,
             max_dist_mm,
+            reanchor_mm,
         })
     }
 
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
-        let mesh = match &self.last_good {
-            None => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
-                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
-            Some(prev) => {
-                let target = Target::from_surface(&p.surface, &self.track_cfg)
-                    .map_err(|e| format!("tracking target: {e}"))?;
-                match self.tracker.track(prev, &target) {
+        let mut reanchored = false;
+        let mesh = match (&self.last_good, &self.reference) {
+            (Some(prev), Some(reference)) => {
+                reanchored = boundary_displacement_mm(
+                    &p.mask,
+                    &reference.mask,
+                    reference.area_mm2,
+                    REANCHOR_BLUR_VOXELS,
+                )
+                .is_some_and(|d| d <= self.reanchor_mm);
+                // Warm-start momenta only carry over between frames tracked
+                // from the same source kind (both chained, or both re-anchored).
+                if reanchored != self.carry_from_reference {
+                    self.tracker.reset();
+                    self.carry_from_reference = reanchored;
+                }
+                let source = if reanchored { &reference.mesh } else { prev };
+                match self.tracker.track(source, &p.target) {
                     Ok(r) => r.mesh,
                     Err(e) => {
                         self.tracker.reset();
@@ -116,6 +161,8 @@ impl TrackStage {
                     }
                 }
             }
+            _ => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
         };
         let mean_dist_mm = mesh
             .positions
@@ -131,8 +178,19 @@ impl TrackStage {
                 self.max_dist_mm
             ));
         }
+        if self.reference.is_none() {
+            self.reference = Some(Reference {
+                mesh: mesh.clone(),
+                mask: p.mask.clone(),
+                area_mm2: p.area_mm2,
+            });
+        }
         self.last_good = Some(mesh.clone());
-        Ok(Tracked { mesh, mean_dist_mm })
+        Ok(Tracked {
+            mesh,
+            mean_dist_mm,
+            reanchored,
+        })
     }
 }
 

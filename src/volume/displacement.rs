@@ -1,0 +1,129 @@
+//! How far one mask's boundary is from another's, robust to segmentation
+//! noise: the loop-closure test of the streaming pipeline (is this frame back
+//! at the rest shape?).
+
+use super::Mask;
+
+/// Mean boundary displacement between two masks on one grid, mm: the volume
+/// between their boundaries over the surface area `area_mm2`, where the
+/// difference A - B (+1, 0, -1 per voxel) is first averaged over a box of
+/// (2 `radius` + 1)^3 voxels. A coherent boundary shift (one sign over a
+/// region) keeps its volume through the averaging, while independent voxel
+/// flips of either sign (segmentation noise) mostly cancel. `None` when the
+/// grids differ or the area is not positive; `radius` 0 is the plain
+/// symmetric difference.
+pub fn boundary_displacement_mm(a: &Mask, b: &Mask, area_mm2: f64, radius: usize) -> Option<f64> {
+    if a.grid != b.grid || !(area_mm2 > 0.0) {
+        return None;
+    }
+    let dims = a.grid.dims;
+    // The box around every voxel that differs, grown by the averaging reach.
+    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+    for (((i, j, k), &x), &y) in a.data.indexed_iter().zip(b.data.iter()) {
+        if (x != 0) != (y != 0) {
+            for (c, v) in [i, j, k].into_iter().enumerate() {
+                lo[c] = lo[c].min(v);
+                hi[c] = hi[c].max(v);
+            }
+        }
+    }
+    if lo[0] == usize::MAX {
+        return Some(0.0);
+    }
+    let lo = lo.map(|v| v.saturating_sub(radius));
+    let hi: [usize; 3] = std::array::from_fn(|c| (hi[c] + radius).min(dims[c] - 1));
+    let n: [usize; 3] = std::array::from_fn(|c| hi[c] - lo[c] + 1);
+    let mut d = ndarray::Array3::<f32>::zeros((n[0], n[1], n[2]));
+    for ((i, j, k), v) in d.indexed_iter_mut() {
+        let p = [lo[0] + i, lo[1] + j, lo[2] + k];
+        *v = f32::from(a.data[p] != 0) - f32::from(b.data[p] != 0);
+    }
+    if radius > 0 {
+        let mut buf = Vec::new();
+        for axis in 0..3 {
+            for lane in d.lanes_mut(ndarray::Axis(axis)) {
+                box_average(lane, &mut buf, radius);
+            }
+        }
+    }
+    let volume: f64 = d.iter().map(|v| f64::from(v.abs())).sum::<f64>() * a.grid.voxel_volume_mm3();
+    Some(volume / area_mm2)
+}
+
+/// Moving average over 2 r + 1 samples (zero beyond the ends), in place.
+fn box_average(mut lane: ndarray::ArrayViewMut1<f32>, buf: &mut Vec<f32>, r: usize) {
+    buf.clear();
+    buf.extend(lane.iter().copied());
+    let w = 1.0 / (2 * r + 1) as f32;
+    let n = buf.len();
+    // Running sum of buf[i - r ..= i + r].
+    let mut sum: f32 = buf[..r.min(n)].iter().sum();
+    for (i, out) in lane.iter_mut().enumerate() {
+        if i + r < n {
+            sum += buf[i + r];
+        }
+        if i > r {
+            sum -= buf[i - r - 1];
+        }
+        *out = sum * w;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simulate::shapes::{grid_around, rasterize, Shape};
+    use crate::Vec3;
+
+    fn ball(grid: &crate::volume::Grid, r: f64) -> Mask {
+        rasterize(grid, |p| p.norm() <= r)
+    }
+
+    #[test]
+    fn concentric_balls_are_their_radius_gap_apart() {
+        let grid = grid_around(&Shape::Ball { radius: 22.0 }, Vec3::zeros(), [1.0; 3], 3.0);
+        let (a, b) = (ball(&grid, 20.0), ball(&grid, 21.0));
+        let area = 4.0 * std::f64::consts::PI * 20.0f64.powi(2);
+        // Shell volume / inner area = 1 mm (1 + 1/r + 1/(3 r^2)) = 1.05 mm; the
+        // voxelised shell holds its volume to a few per cent at r = 20 voxels,
+        // and averaging a difference of one sign keeps its volume.
+        for radius in [0, 2] {
+            let d = boundary_displacement_mm(&a, &b, area, radius).unwrap();
+            assert!((d - 1.05).abs() < 0.05, "radius {radius}: {d}");
+        }
+        assert_eq!(boundary_displacement_mm(&a, &a, area, 2), Some(0.0));
+        // Another grid: not comparable.
+        let other_grid = grid_around(&Shape::Ball { radius: 22.0 }, Vec3::zeros(), [2.0; 3], 3.0);
+        assert_eq!(
+            boundary_displacement_mm(&a, &ball(&other_grid, 20.0), area, 2),
+            None
+        );
+    }
+
+    #[test]
+    fn averaging_cancels_most_of_independent_boundary_flips() {
+        let grid = grid_around(&Shape::Ball { radius: 22.0 }, Vec3::zeros(), [1.0; 3], 3.0);
+        let a = ball(&grid, 20.0);
+        // Flip every 10th voxel within half a voxel of the sphere, both sides.
+        let mut b = a.clone();
+        let mut n = 0usize;
+        for ((i, j, k), v) in b.data.indexed_iter_mut() {
+            let r = grid
+                .to_world(Vec3::new(i as f64, j as f64, k as f64))
+                .norm();
+            if (r - 20.0).abs() < 0.87 {
+                n += 1;
+                if n % 10 == 0 {
+                    *v = 1 - *v;
+                }
+            }
+        }
+        let area = 4.0 * std::f64::consts::PI * 20.0f64.powi(2);
+        let raw = boundary_displacement_mm(&a, &b, area, 0).unwrap();
+        let averaged = boundary_displacement_mm(&a, &b, area, 2).unwrap();
+        // Raw: ~1/10 of a ~1.7-voxel shell = ~0.17 mm; inside and outside
+        // flips cancel within each 5^3 box, so well under half remains.
+        assert!(raw > 0.1, "{raw}");
+        assert!(averaged < 0.5 * raw, "{averaged} vs {raw}");
+    }
+}
