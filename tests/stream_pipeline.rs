@@ -231,6 +231,7 @@ fn periodic_sequence_frequency_and_depth() {
 #[test]
 fn noise_free_periodic_sequence_revisits_rest() {
     let (recs, s) = periodic(config(4.0), 3);
+    eprintln!("geodesic c(t): {}", geodesic_series(&recs));
     for r in recs.iter().filter(|r| r.frame % 8 == 0) {
         let c = r.corr.geodesic.unwrap();
         assert!(c >= 0.99, "frame {}: geodesic c = {c}", r.frame);
