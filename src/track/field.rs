@@ -96,9 +96,7 @@ impl BlurredField {
         let kernel: Vec<f64> = (-radius..=radius)
             .map(|m| amp * (-(m as f64 * h).powi(2) / (2.0 * s2)).exp())
             .collect();
-        for axis in 0..3 {
-            field.convolve_axis(axis, &kernel);
-        }
+        field.convolve(&kernel);
         field
     }
 
@@ -130,64 +128,29 @@ impl BlurredField {
         }
     }
 
-    fn convolve_axis(&mut self, axis: usize, kernel: &[f64]) {
+    /// Separable convolution with the centred odd-length `kernel` along the
+    /// three axes, zero beyond the grid: the contiguous axis first (on the
+    /// splatted shell, mostly zero), then the outer two as AXPYs of whole rows
+    /// and planes (contiguous, vectorised), skipping what is still zero.
+    fn convolve(&mut self, kernel: &[f64]) {
         let [nx, ny, nz] = self.dims;
-        let ch = self.ch;
-        let n = self.dims[axis];
-        let stride = match axis {
-            0 => ny * nz * ch,
-            1 => nz * ch,
-            _ => ch,
-        };
-        let r = (kernel.len() / 2) as i64;
-        let mut line = vec![0.0; n * ch];
-        let mut out = vec![0.0; n * ch];
-        let starts: Vec<usize> = match axis {
-            0 => (0..ny)
-                .flat_map(|j| (0..nz).map(move |k| (j * nz + k) * ch))
-                .collect(),
-            1 => (0..nx)
-                .flat_map(|i| (0..nz).map(move |k| (i * ny * nz + k) * ch))
-                .collect(),
-            _ => (0..nx)
-                .flat_map(|i| (0..ny).map(move |j| (i * ny + j) * nz * ch))
-                .collect(),
-        };
-        for s in starts {
-            for m in 0..n {
-                let src = s + m * stride;
-                line[m * ch..(m + 1) * ch].copy_from_slice(&self.data[src..src + ch]);
-            }
-            // Scatter from the non-zero nodes only: the splatted shell is a
-            // few nodes thick, so the first passes touch a small part of the box.
-            out.iter_mut().for_each(|v| *v = 0.0);
-            for m in 0..n as i64 {
-                let l = &line[m as usize * ch..(m as usize + 1) * ch];
-                if l.iter().all(|&v| v == 0.0) {
-                    continue;
-                }
-                let lo = (m - r).max(0);
-                let hi = (m + r).min(n as i64 - 1);
-                let taps = &kernel[(lo - m + r) as usize..=(hi - m + r) as usize];
-                if ch == 1 {
-                    let lv = l[0];
-                    for (o, kv) in out[lo as usize..=hi as usize].iter_mut().zip(taps) {
-                        *o += kv * lv;
-                    }
-                } else {
-                    for (p, kv) in (lo..=hi).zip(taps) {
-                        let o = &mut out[p as usize * ch..(p as usize + 1) * ch];
-                        for (ov, lv) in o.iter_mut().zip(l) {
-                            *ov += kv * lv;
-                        }
-                    }
-                }
-            }
-            for m in 0..n {
-                let dst = s + m * stride;
-                self.data[dst..dst + ch].copy_from_slice(&out[m * ch..(m + 1) * ch]);
-            }
+        let lane = nz * self.ch;
+        let mut scratch = vec![0.0; self.data.len()];
+        for (src, dst) in self
+            .data
+            .chunks_exact(lane)
+            .zip(scratch.chunks_exact_mut(lane))
+        {
+            convolve_blocks(src, dst, nz, self.ch, kernel);
         }
+        for (src, dst) in scratch
+            .chunks_exact(ny * lane)
+            .zip(self.data.chunks_exact_mut(ny * lane))
+        {
+            convolve_blocks(src, dst, ny, lane, kernel);
+        }
+        convolve_blocks(&self.data, &mut scratch, nx, ny * lane, kernel);
+        self.data = scratch;
     }
 
     /// Number of channels.
@@ -226,6 +189,29 @@ impl BlurredField {
                         *g += f * gw;
                     }
                 }
+            }
+        }
+    }
+}
+
+/// `dst` = `src` convolved along its `n` consecutive blocks of `len` values:
+/// block p of dst = sum over m of kernel[p - m + r] x block m of src. Only the
+/// non-zero span of each source block is added.
+fn convolve_blocks(src: &[f64], dst: &mut [f64], n: usize, len: usize, kernel: &[f64]) {
+    dst.fill(0.0);
+    let r = kernel.len() / 2;
+    for m in 0..n {
+        let block = &src[m * len..(m + 1) * len];
+        let Some(first) = block.iter().position(|&v| v != 0.0) else {
+            continue;
+        };
+        let last = block.iter().rposition(|&v| v != 0.0).unwrap_or(first);
+        let span = &block[first..=last];
+        for p in m.saturating_sub(r)..=(m + r).min(n - 1) {
+            let k = kernel[p + r - m];
+            let out = &mut dst[p * len + first..=p * len + last];
+            for (o, &v) in out.iter_mut().zip(span) {
+                *o += k * v;
             }
         }
     }
