@@ -23,6 +23,9 @@ pub struct Args {
     /// Output directory (default: a temporary directory, removed afterwards).
     #[arg(long)]
     pub out: Option<std::path::PathBuf>,
+    /// Pipeline configuration TOML (as for `replay`; default: the paper's values).
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
 }
 
 /// Streams the simulated sequence `sim` through a pipeline configured by
@@ -82,7 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::None,
         plots: false,
     };
-    let mut cfg = load_config(None, Some(args.fps), Some(args.vertices))?;
+    let mut cfg = load_config(args.config.as_deref(), Some(args.fps), Some(args.vertices))?;
     cfg.runtime.policy = LivePolicy::Skip;
     let sim = SimConfig {
         frames: Some(args.frames),
