@@ -106,6 +106,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .iter()
             .copied()
             .fold(("none", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let c = &s.stage_cpu_ms;
+    let cpu_per_frame =
+        c.prepare.p50 + c.geodesic.p50 + c.track.p50 + c.describe.p50 + c.analysis.p50;
     let json = serde_json::json!({
         "frames": s.frames,
         "ok": s.ok,
@@ -123,6 +126,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "describe": st.describe,
             "analysis": st.analysis,
         },
+        // CPU time of each stage's thread (p50, ms): the cost of the stages
+        // whatever else runs on the machine; their sum is the CPU one frame
+        // needs (2 cores at 8 fps: 250 ms).
+        "cpu_ms": {
+            "prepare": s.stage_cpu_ms.prepare,
+            "geodesic": s.stage_cpu_ms.geodesic,
+            "track": s.stage_cpu_ms.track,
+            "describe": s.stage_cpu_ms.describe,
+            "analysis": s.stage_cpu_ms.analysis,
+        },
+        "cpu_per_frame_ms_p50": cpu_per_frame,
         "dropped": s.skipped,
         "bounding_stage": bound,
         "capacity_fps": if bound_ms > 0.0 { 1000.0 / bound_ms } else { f64::INFINITY },

@@ -43,6 +43,9 @@ struct Item {
     time_s: f64,
     created: Instant,
     ms: StageMs,
+    /// CPU time of the stage threads, ms (the wall times in `ms` include
+    /// waiting for a core when the machine is busy).
+    cpu: StageMs,
     kind: Kind,
 }
 
@@ -56,6 +59,7 @@ enum Kind {
 struct GeoOut {
     index: usize,
     ms: f64,
+    cpu: f64,
     field: Option<Result<stages::GeodesicField, String>>,
 }
 
@@ -73,6 +77,7 @@ pub(crate) struct Finished {
     pub skipped: usize,
     pub latency: LatencyHistogram,
     pub stages: [LatencyHistogram; 6],
+    pub stage_cpu: [LatencyHistogram; 6],
     pub track: RunningStats,
     pub reanchored: usize,
     pub reference: Option<(usize, QuadMesh, Vec<(&'static str, Vec<f64>)>)>,
@@ -91,6 +96,41 @@ fn spawn<T: Send + 'static>(
 
 fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Wall and calling-thread CPU time of one stage call.
+struct Stopwatch {
+    wall: Instant,
+    cpu: f64,
+}
+
+impl Stopwatch {
+    fn start() -> Stopwatch {
+        Stopwatch {
+            wall: Instant::now(),
+            cpu: thread_cpu_ms(),
+        }
+    }
+
+    /// (wall ms, CPU ms) since the start.
+    fn stop(&self) -> (f64, f64) {
+        (ms_since(self.wall), thread_cpu_ms() - self.cpu)
+    }
+}
+
+/// CPU time consumed by the calling thread, ms (NaN where unavailable).
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime only writes the timespec it is given.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc == 0 {
+        ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+    } else {
+        f64::NAN
+    }
 }
 
 impl Pipeline {
@@ -132,7 +172,7 @@ impl Pipeline {
                 "geodesic",
                 spawn("geodesic", move || {
                     for item in geo_in_rx {
-                        let t = Instant::now();
+                        let sw = Stopwatch::start();
                         let field = match &item.kind {
                             Kind::Ready(p) => {
                                 let _s =
@@ -141,11 +181,12 @@ impl Pipeline {
                             }
                             _ => None,
                         };
-                        let ms = ms_since(t);
-                        tracing::debug!(frame = item.index, ms, "geodesic");
+                        let (ms, cpu) = sw.stop();
+                        tracing::debug!(frame = item.index, ms, cpu, "geodesic");
                         let out = GeoOut {
                             index: item.index,
                             ms,
+                            cpu,
                             field,
                         };
                         if geo_out_tx.send(out).is_err() {
@@ -161,7 +202,7 @@ impl Pipeline {
                 "track",
                 spawn("track", move || {
                     for mut item in trk_in_rx {
-                        let t = Instant::now();
+                        let sw = Stopwatch::start();
                         let tracked = match &item.kind {
                             Kind::Ready(p) => {
                                 let _s =
@@ -170,8 +211,13 @@ impl Pipeline {
                             }
                             _ => None,
                         };
-                        item.ms.track = ms_since(t);
-                        tracing::debug!(frame = item.index, ms = item.ms.track, "track");
+                        (item.ms.track, item.cpu.track) = sw.stop();
+                        tracing::debug!(
+                            frame = item.index,
+                            ms = item.ms.track,
+                            cpu = item.cpu.track,
+                            "track"
+                        );
                         if trk_out_tx.send(TrackOut { item, tracked }).is_err() {
                             break;
                         }
@@ -279,7 +325,8 @@ fn prepare_loop(
             queue: ms_since(f.created),
             ..StageMs::default()
         };
-        let t = Instant::now();
+        let mut cpu = StageMs::default();
+        let sw = Stopwatch::start();
         let kind = if skipped {
             Kind::Skipped
         } else {
@@ -304,13 +351,19 @@ fn prepare_loop(
                 Err(e) => Kind::Failed(e),
             }
         };
-        ms.prepare = ms_since(t);
-        tracing::debug!(frame = f.index, ms = ms.prepare, "prepare");
+        (ms.prepare, cpu.prepare) = sw.stop();
+        tracing::debug!(
+            frame = f.index,
+            ms = ms.prepare,
+            cpu = cpu.prepare,
+            "prepare"
+        );
         let item = Item {
             index: f.index,
             time_s: f.time_s,
             created: f.created,
             ms,
+            cpu,
             kind,
         };
         geo.send(item.clone()).is_ok() && trk.send(item).is_ok()
@@ -370,6 +423,7 @@ fn join_loop(
         skipped: 0,
         latency: LatencyHistogram::default(),
         stages: Default::default(),
+        stage_cpu: Default::default(),
         track: RunningStats::default(),
         reanchored: 0,
         reference: None,
@@ -382,6 +436,8 @@ fn join_loop(
         debug_assert_eq!(g.index, item.index);
         let mut ms = item.ms;
         ms.geodesic = g.ms;
+        let mut cpu = item.cpu;
+        cpu.geodesic = g.cpu;
         let mut rec = FrameRecord {
             frame: item.index,
             time_s: item.time_s,
@@ -404,7 +460,7 @@ fn join_loop(
             (Kind::Failed(e), ..) => Err(e),
             (Kind::Ready(p), Some(tracked), Some(field)) => {
                 rec.volume_ml = Some(p.volume_ml);
-                let t = Instant::now();
+                let sw = Stopwatch::start();
                 let r = (|| {
                     let tracked = tracked?;
                     rec.track_mean_dist_mm = Some(tracked.mean_dist_mm);
@@ -413,10 +469,10 @@ fn join_loop(
                         let _s = tracing::debug_span!("describe", frame = item.index).entered();
                         describe.describe(&tracked.mesh, &field)?
                     };
-                    rec.stage_ms.describe = ms_since(t);
-                    let t = Instant::now();
+                    (rec.stage_ms.describe, cpu.describe) = sw.stop();
+                    let sw = Stopwatch::start();
                     analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)?;
-                    rec.stage_ms.analysis = ms_since(t);
+                    (rec.stage_ms.analysis, cpu.analysis) = sw.stop();
                     Ok(())
                 })();
                 r
@@ -436,6 +492,16 @@ fn join_loop(
                 let s = &rec.stage_ms;
                 for (h, v) in fin.stages.iter_mut().zip([
                     s.queue, s.prepare, s.geodesic, s.track, s.describe, s.analysis,
+                ]) {
+                    h.record(v);
+                }
+                for (h, v) in fin.stage_cpu.iter_mut().zip([
+                    0.0,
+                    cpu.prepare,
+                    cpu.geodesic,
+                    cpu.track,
+                    cpu.describe,
+                    cpu.analysis,
                 ]) {
                     h.record(v);
                 }

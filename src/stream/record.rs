@@ -137,6 +137,10 @@ pub struct Summary {
     pub latency_ms: Percentiles,
     /// Per-stage latency, ms.
     pub stage_latency_ms: StagePercentiles,
+    /// Per-stage CPU time of the stage's thread, ms (queue: 0): what each
+    /// stage costs, whatever else the machine is running.
+    #[serde(default)]
+    pub stage_cpu_ms: StagePercentiles,
     /// Peak resident memory of the process (VmHWM), MB.
     pub peak_rss_mb: Option<f64>,
     /// Frame whose mesh and maps are the reference (the first ok frame).

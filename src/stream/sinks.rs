@@ -6,7 +6,8 @@
 use super::pipeline::Finished;
 use super::stages;
 use super::{
-    FrameRecord, OutputOptions, PipelineConfig, StagePercentiles, Status, StreamError, Summary,
+    FrameRecord, LatencyHistogram, OutputOptions, PipelineConfig, StagePercentiles, Status,
+    StreamError, Summary,
 };
 use crate::analysis::{Descriptor, PeakDetector};
 use crate::mesh::QuadMesh;
@@ -139,6 +140,14 @@ pub(crate) fn finish(
         }
     }
     let s = &fin.stages;
+    let stage_percentiles = |s: &[LatencyHistogram; 6]| StagePercentiles {
+        queue: s[0].percentiles(),
+        prepare: s[1].percentiles(),
+        geodesic: s[2].percentiles(),
+        track: s[3].percentiles(),
+        describe: s[4].percentiles(),
+        analysis: s[5].percentiles(),
+    };
     let summary = Summary {
         frames: fin.frames,
         ok: fin.ok,
@@ -153,14 +162,8 @@ pub(crate) fn finish(
         error_ratio: a.error_ratio(),
         track_mean_dist_mm: fin.track.summary(),
         latency_ms: fin.latency.percentiles(),
-        stage_latency_ms: StagePercentiles {
-            queue: s[0].percentiles(),
-            prepare: s[1].percentiles(),
-            geodesic: s[2].percentiles(),
-            track: s[3].percentiles(),
-            describe: s[4].percentiles(),
-            analysis: s[5].percentiles(),
-        },
+        stage_latency_ms: stage_percentiles(s),
+        stage_cpu_ms: stage_percentiles(&fin.stage_cpu),
         peak_rss_mb: super::peak_rss_mb(),
         reference_frame: fin.reference.as_ref().map(|r| r.0),
         reanchored: fin.reanchored,
