@@ -57,6 +57,10 @@ pub struct FrameRecord {
     pub corr: PerDescriptor<Option<f64>>,
     /// Current respiratory frequency estimate (null until estimable).
     pub resp_hz: Option<f64>,
+    /// Tracked from the reference mesh (loop closure at a revisited rest
+    /// shape, `runtime.reanchor_mm`) instead of the previous frame's mesh.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reanchored: bool,
     /// Per-stage timings.
     pub stage_ms: StageMs,
 }
@@ -133,10 +137,18 @@ pub struct Summary {
     pub latency_ms: Percentiles,
     /// Per-stage latency, ms.
     pub stage_latency_ms: StagePercentiles,
+    /// Per-stage CPU time of the stage's thread, ms (queue: 0): what each
+    /// stage costs, whatever else the machine is running.
+    #[serde(default)]
+    pub stage_cpu_ms: StagePercentiles,
     /// Peak resident memory of the process (VmHWM), MB.
     pub peak_rss_mb: Option<f64>,
     /// Frame whose mesh and maps are the reference (the first ok frame).
     pub reference_frame: Option<usize>,
+    /// Frames tracked from the reference mesh (loop closure at a revisited
+    /// rest shape) instead of the previous frame's mesh.
+    #[serde(default)]
+    pub reanchored: usize,
     /// The run was stopped early (SIGINT/SIGTERM or the caller).
     pub interrupted: bool,
     /// Notes on the input (numbering gaps, grid changes, skipped files), at most 100.
