@@ -4,6 +4,7 @@
 //! /work/shared/data/sphere_example.nii.gz when that file exists.
 //!
 //! `cargo bench --bench geodesic -- --warm-up-time 1 --measurement-time 3`
+//! (`GEODESIC_QUICK=1` for the CPU-time figures and the example only).
 
 use criterion::{criterion_group, Criterion};
 use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver};
@@ -50,42 +51,69 @@ fn bench_bladder(c: &mut Criterion) {
         })
     });
     g.finish();
-    // CPU time (the machine is shared: wall times are inflated by the load).
-    let reps = 10;
-    let t0 = cpu_ms();
-    for _ in 0..reps {
-        compute_feature(&a, &cfg).expect("solve");
-    }
-    let cold = (cpu_ms() - t0) / reps as f64;
-    let t0 = cpu_ms();
-    for i in 0..reps {
-        solver
-            .solve(if i % 2 == 0 { &b } else { &a })
-            .expect("solve");
-    }
-    let warm = (cpu_ms() - t0) / reps as f64;
-    eprintln!("bladder CPU per solve: cold {cold:.1} ms, warm {warm:.1} ms");
-    let f = compute_feature(&a, &cfg).expect("solve");
-    eprintln!("bladder cold: {:?}", f.stats);
-    let f = solver.solve(&b).expect("solve");
-    eprintln!("bladder warm: {:?}", f.stats);
 }
 
-/// User + system CPU time of this process (ms), from /proc/self/stat
-/// (clock ticks; averaged over several solves); NaN where unavailable.
-fn cpu_ms() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+/// CPU time per solve (the machine is shared: wall times are inflated by the
+/// load), cold and warm from the neighbouring frame: median and minimum over
+/// the runs, with the per-step wall times of the median run.
+fn cpu_figures() {
+    let (a, b) = frames();
+    let cfg = GeodesicConfig::default();
+    let reps = 11;
+    let mut cold = Vec::new();
+    for _ in 0..reps {
+        let t = thread_cpu_ms();
+        let s = compute_feature(&a, &cfg).expect("solve").stats;
+        cold.push((thread_cpu_ms() - t, s));
+    }
+    let mut solver = GeodesicSolver::new(cfg.clone());
+    solver.solve(&a).expect("solve");
+    let mut warm = Vec::new();
+    for i in 0..reps {
+        let t = thread_cpu_ms();
+        let f = solver
+            .solve(if i % 2 == 0 { &b } else { &a })
+            .expect("solve");
+        warm.push((thread_cpu_ms() - t, f.stats));
+        assert!(f.stats.warm_started);
+    }
+    for (name, mut runs) in [("cold", cold), ("warm", warm)] {
+        runs.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let (cpu, s) = runs[runs.len() / 2];
+        let m = s.ms;
+        eprintln!(
+            "bladder {name}: CPU {cpu:.1} ms (median of {reps}; min {:.1}); {} cycles, residual {:.2e} \
+             (initial {:.2e}), {} domain voxels; wall ms: erosion {:.1}, pca {:.1}, setup {:.1}, \
+             laplace {:.1}, normals {:.1}, L0/L1 {:.1}, output {:.1}, total {:.1}",
+            runs[0].0,
+            s.cycles,
+            s.residual,
+            s.initial_residual,
+            s.domain_voxels,
+            m.erosion,
+            m.pca,
+            m.setup,
+            m.laplace,
+            m.normals,
+            m.lengths,
+            m.output,
+            m.total,
+        );
+    }
+}
+
+/// CPU time of the calling thread (ms).
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into the valid `ts`.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
         return f64::NAN;
-    };
-    // Fields after the parenthesised command name; utime, stime are 14 and 15.
-    let rest = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let tick = |i: usize| {
-        f.get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(f64::NAN)
-    };
-    (tick(11) + tick(12)) * 10.0
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
 }
 
 /// Per-step times of the large example (median of 3 runs), printed.
@@ -145,8 +173,12 @@ fn sphere_example() {
 
 criterion_group!(benches, bench_bladder);
 
+/// `GEODESIC_QUICK=1` skips the criterion runs (CPU figures and the example only).
 fn main() {
-    benches();
+    if std::env::var_os("GEODESIC_QUICK").is_none() {
+        benches();
+    }
+    cpu_figures();
     sphere_example();
     Criterion::default().configure_from_args().final_summary();
 }

@@ -1,49 +1,48 @@
 //! Unit field N and the correspondence-trajectory lengths L0, L1 (Yezzi &
 //! Prince 2003; METHOD.md §3 steps 4-5), by an ordered upwind pass.
+//!
+//! The order is a total order of the domain nodes: by h quantised to 32 bits,
+//! ties by node index (`Sorted::fill`). A term of the upwind stencil whose
+//! neighbour is not earlier in that order is dropped (flat spots of h only),
+//! so one pass in the order solves the discrete system exactly. Everything a
+//! pass needs (N, which terms stay) is precomputed per node in that order,
+//! so the passes read it sequentially and never compare h again.
 
-/// N = -grad h / |grad h| at node `p` (central differences with spacing,
-/// components along the grid axes in world units). Where the gradient
-/// vanishes, the radial direction from the sphere centre is used.
-fn normal(
-    h: &[f64],
-    p: usize,
-    dims: [usize; 3],
-    spacing: [f64; 3],
-    centre_index: [f64; 3],
-) -> [f32; 3] {
-    let st = [dims[1] * dims[2], dims[2], 1];
-    let mut g = [0.0; 3];
-    for a in 0..3 {
-        g[a] = -(h[p + st[a]] - h[p - st[a]]) / (2.0 * spacing[a]);
-    }
-    let mut n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-    if n.is_nan() || n <= 1e-300 {
-        let ijk = [p / st[0], (p / st[1]) % dims[1], p % dims[2]];
-        for a in 0..3 {
-            g[a] = (ijk[a] as f64 - centre_index[a]) * spacing[a];
-        }
-        n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-300);
-    }
-    [(g[0] / n) as f32, (g[1] / n) as f32, (g[2] / n) as f32]
+/// Per-node data of the upwind passes, in pass order.
+#[derive(Debug, Clone, Copy, Default)]
+struct Node {
+    /// Flat grid index.
+    p: u32,
+    /// N = -grad h / |grad h| (grid-axis components; f32: a direction needs no more).
+    n: [f32; 3],
+    /// Bit a: the L0 term along axis a is kept; bit 3 + a: the L1 term.
+    keep: u8,
 }
 
-/// Domain nodes and their N in order of increasing h (contiguous, so that
-/// the upwind passes read them sequentially). The buffers are kept between
-/// frames (no per-frame allocation once they have grown).
+/// Domain nodes in the pass order with their N and kept terms (the buffers
+/// are kept between frames: no per-frame allocation once they have grown).
 #[derive(Debug, Default)]
 pub struct Sorted {
-    /// Flat node indices.
-    pub nodes: Vec<u32>,
-    /// N at each (f32: a direction needs no more).
-    pub normals: Vec<[f32; 3]>,
-    /// Bucket starts of the counting sort.
+    nodes: Vec<Node>,
+    /// (key << 32 | node index), sorted.
+    keys: Vec<u64>,
+    /// Bucket bounds of the counting sort.
     start: Vec<u32>,
+    /// Terms dropped (neighbour not earlier in the order), both passes.
+    pub dropped: usize,
+}
+
+/// Sort key of h: monotone in h, 32 bits (h in [0, 1]).
+#[inline(always)]
+fn key(h: f64) -> u64 {
+    (h.clamp(0.0, 1.0) * u32::MAX as f64) as u64
 }
 
 impl Sorted {
-    /// Orders `domain` by h and computes N at each node, in that order.
-    /// Counting sort on h quantised into as many buckets as nodes (O(n)),
-    /// then each bucket (about one node on average) sorted exactly.
+    /// Orders `domain` by (key(h), index) and computes N and the kept upwind
+    /// terms at each node, in that order. Counting sort on the top bits of
+    /// the key into about as many buckets as nodes, then each bucket (about
+    /// one node on average) sorted on its packed keys.
     pub fn fill(
         &mut self,
         h: &[f64],
@@ -54,41 +53,87 @@ impl Sorted {
     ) {
         let n = domain.len();
         self.nodes.clear();
-        self.normals.clear();
+        self.dropped = 0;
         if n == 0 {
             return;
         }
-        let key = |p: u32| ((h[p as usize].clamp(0.0, 1.0) * n as f64) as usize).min(n - 1);
+        let bits = (usize::BITS - n.leading_zeros()).min(24);
+        let buckets = 1usize << bits;
+        let shift = 32 - bits;
         self.start.clear();
-        self.start.resize(n + 1, 0);
+        self.start.resize(buckets + 1, 0);
         let start = &mut self.start;
         for &p in domain {
-            start[key(p) + 1] += 1;
+            start[(key(h[p as usize]) >> shift) as usize + 1] += 1;
         }
-        for b in 0..n {
+        for b in 0..buckets {
             start[b + 1] += start[b];
         }
-        self.nodes.resize(n, 0);
+        self.keys.clear();
+        self.keys.resize(n, 0);
         for &p in domain {
-            let b = key(p);
-            self.nodes[start[b] as usize] = p;
+            let k = key(h[p as usize]);
+            let b = (k >> shift) as usize;
+            self.keys[start[b] as usize] = k << 32 | p as u64;
             start[b] += 1;
         }
         // start[b] is now the end of bucket b.
         let mut begin = 0usize;
-        for &end in &start[..n] {
+        for &end in &start[..buckets] {
             let end = end as usize;
             if end - begin > 1 {
-                self.nodes[begin..end]
-                    .sort_unstable_by(|&x, &y| h[x as usize].total_cmp(&h[y as usize]));
+                self.keys[begin..end].sort_unstable();
             }
             begin = end;
         }
-        self.normals.extend(
-            self.nodes
-                .iter()
-                .map(|&p| normal(h, p as usize, dims, spacing, centre_index)),
-        );
+        let st = [dims[1] * dims[2], dims[2], 1];
+        let mut dropped = 0;
+        self.nodes.extend(self.keys.iter().map(|&kp| {
+            let p = (kp & 0xffff_ffff) as usize;
+            // Order of a neighbour relative to p: earlier = smaller (key, index).
+            let order = |q: usize| key(h[q]) << 32 | q as u64;
+            let mut g = [0.0; 3];
+            for a in 0..3 {
+                g[a] = -(h[p + st[a]] - h[p - st[a]]) / (2.0 * spacing[a]);
+            }
+            let mut m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            if m.is_nan() || m <= 1e-300 {
+                // A flat spot: the radial direction from the sphere centre.
+                let ijk = [p / st[0], (p / st[1]) % dims[1], p % dims[2]];
+                for a in 0..3 {
+                    g[a] = (ijk[a] as f64 - centre_index[a]) * spacing[a];
+                }
+                m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-300);
+            }
+            let mut node = Node {
+                p: p as u32,
+                n: [(g[0] / m) as f32, (g[1] / m) as f32, (g[2] / m) as f32],
+                keep: 0,
+            };
+            for a in 0..3 {
+                if node.n[a] == 0.0 {
+                    continue;
+                }
+                // L0 looks along sign(N_a) (towards the sphere), L1 against it.
+                let (out, inn) = if node.n[a] > 0.0 {
+                    (p + st[a], p - st[a])
+                } else {
+                    (p - st[a], p + st[a])
+                };
+                if order(out) < kp {
+                    node.keep |= 1 << a;
+                } else {
+                    dropped += 1;
+                }
+                if order(inn) > kp {
+                    node.keep |= 8 << a;
+                } else {
+                    dropped += 1;
+                }
+            }
+            node
+        }));
+        self.dropped = dropped;
     }
 }
 
@@ -96,14 +141,10 @@ impl Sorted {
 /// L[x] (sum_a |N_a| / s_a) = 1 + sum_a |N_a| / s_a L[x + side sign(N_a) e_a],
 /// with `side` = +1 for L0 (neighbours towards the sphere, L0 = 0 outside) and
 /// -1 for L1 (towards S_e, L1 = 0 on S_e); off-domain neighbours hold the
-/// boundary value 0. One pass in `order` (increasing h for L0, decreasing for
-/// L1) solves the system exactly when every upwind neighbour comes earlier in
-/// that order. Where h is not monotone along the stencil (rare: flat spots
-/// of h), a term whose neighbour comes later is dropped, which keeps the pass
-/// causal and exact (and if all terms drop, the node takes its earliest
-/// neighbour's value plus the step). `l` must hold 0 off the domain (a
-/// fresh zeroed buffer). Returns the number of dropped terms.
-#[allow(clippy::too_many_arguments)]
+/// boundary value 0. One pass in the order (increasing for L0, decreasing for
+/// L1) over the terms `Sorted::fill` kept solves the system exactly; if every
+/// term of a node dropped, the node takes its earliest neighbour's value plus
+/// the step. `l` must hold 0 off the domain (a fresh zeroed buffer).
 pub fn upwind_pass(
     l: &mut [f64],
     h: &[f64],
@@ -111,35 +152,24 @@ pub fn upwind_pass(
     spacing: [f64; 3],
     sorted: &Sorted,
     side: f64,
-) -> usize {
+) {
     let st = [dims[1] * dims[2], dims[2], 1];
     let inv_s = [1.0 / spacing[0], 1.0 / spacing[1], 1.0 / spacing[2]];
-    // "Earlier" = lower h for L0 (side +1), higher h for L1.
-    let earlier = |q: usize, p: usize| side * (h[p] - h[q]) > 0.0;
-    let mut dropped = 0;
-    let n_nodes = sorted.nodes.len();
-    for t in 0..n_nodes {
-        // L0 in increasing h, L1 in decreasing h.
-        let t = if side > 0.0 { t } else { n_nodes - 1 - t };
-        let p = sorted.nodes[t] as usize;
-        let n = sorted.normals[t];
+    let (shift, rev) = if side > 0.0 { (0, false) } else { (3, true) };
+    let mut step = |node: &Node| {
+        let p = node.p as usize;
         let (mut num, mut den) = (1.0, 0.0);
         for a in 0..3 {
-            let c = n[a].abs() as f64 * inv_s[a];
-            if c == 0.0 {
-                continue;
-            }
-            let q = if n[a] as f64 * side > 0.0 {
-                p + st[a]
+            let keep = (node.keep >> (shift + a)) & 1;
+            let c = if keep != 0 {
+                node.n[a].abs() as f64 * inv_s[a]
             } else {
-                p - st[a]
+                0.0
             };
-            if earlier(q, p) {
-                num += c * l[q];
-                den += c;
-            } else {
-                dropped += 1;
-            }
+            let up = (node.n[a] > 0.0) != rev;
+            let q = if up { p + st[a] } else { p - st[a] };
+            num += c * l[q];
+            den += c;
         }
         l[p] = if den > 0.0 {
             num / den
@@ -148,14 +178,18 @@ pub fn upwind_pass(
             let mut best = (f64::NEG_INFINITY, 0.0);
             for a in 0..3 {
                 for q in [p + st[a], p - st[a]] {
-                    let key = side * (h[p] - h[q]);
-                    if key > best.0 {
-                        best = (key, l[q] + spacing[a]);
+                    let k = side * (h[p] - h[q]);
+                    if k > best.0 {
+                        best = (k, l[q] + spacing[a]);
                     }
                 }
             }
             best.1
         };
+    };
+    if rev {
+        sorted.nodes.iter().rev().for_each(&mut step);
+    } else {
+        sorted.nodes.iter().for_each(&mut step);
     }
-    dropped
 }

@@ -136,8 +136,8 @@ pub struct SolveStats {
     pub warm_started: bool,
     /// Unknown voxels (between S_e and the sphere).
     pub domain_voxels: usize,
-    /// Upwind terms dropped because their neighbour was not earlier in h order
-    /// (flat spots of h; see `lengths::upwind_pass`).
+    /// Upwind terms dropped because their neighbour was not earlier in the
+    /// pass order (flat spots of h; see `lengths`).
     pub upwind_dropped: usize,
     /// Time per step.
     pub ms: StepTimes,
@@ -395,8 +395,9 @@ impl GeodesicSolver {
         let mut l0 = vec![0.0; n];
         let mut l1 = vec![0.0; n];
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
-        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
-        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
+        lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
+        lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
+        st.upwind_dropped = sorted.dropped;
         st.ms.lengths = ms(t);
 
         let t = Instant::now();

@@ -3,10 +3,19 @@
 //! multigrid V-cycle per iteration (MGCG: plain V-cycles lose much of their
 //! speed at the staircase boundaries of an organ; CG recovers it).
 //! Multigrid: vertex-centred coarsening (coarse node I = fine node 2I),
-//! symmetric red-black Gauss-Seidel over explicit lists of domain nodes (work
-//! is restricted to the domain), full-weighting restriction, trilinear
+//! symmetric red-black Gauss-Seidel, full-weighting restriction, trilinear
 //! prolongation, the 7-point stencil with weights 1/spacing^2 (anisotropic
 //! spacing honoured), re-discretised on each level.
+//!
+//! Layout: the unknowns of a level are runs of consecutive domain nodes along
+//! k (flat indexing, neighbours at fixed offsets, no per-node branching);
+//! CG vectors that need no stencil are compact, in the same order. The
+//! passes of one half V-cycle (smoothing sweeps, residual, restriction; or
+//! prolongation, sweeps, dot product) run as one pipeline over the i-planes,
+//! each stage one plane behind the previous one: it computes exactly what
+//! the passes one after the other compute (a stage reads only planes its
+//! predecessor has finished and its successor has not touched), but streams
+//! the grid through the cache once instead of once per pass.
 
 /// Node class on the fine grid.
 pub const OUTSIDE: u8 = 0;
@@ -14,6 +23,20 @@ pub const OUTSIDE: u8 = 0;
 pub const DOMAIN: u8 = 1;
 /// Inner boundary S_e (h = 1).
 pub const INNER: u8 = 2;
+
+/// Consecutive unknowns along k: nodes p .. p + len of row (i, j), from k.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    /// Flat index of the first node.
+    p: u32,
+    /// Number of nodes.
+    len: u32,
+    /// Compact index of the first node.
+    t: u32,
+    i: u16,
+    j: u16,
+    k: u16,
+}
 
 /// One level of the hierarchy.
 #[derive(Debug, Default)]
@@ -30,12 +53,14 @@ struct Level {
     u: Vec<f32>,
     /// Right-hand side.
     f: Vec<f32>,
-    /// Residual (0 outside the domain).
+    /// Residual (0 off the domain: the restriction reads it there).
     r: Vec<f32>,
-    /// Domain nodes by colour (i + j + k even / odd).
-    colour: [Vec<u32>; 2],
-    /// Their (i, j, k), for the prolongation.
-    coords: [Vec<[u16; 3]>; 2],
+    /// Unknowns, in flat-index order.
+    runs: Vec<Run>,
+    /// Runs of plane i: plane[i] .. plane[i + 1].
+    plane: Vec<u32>,
+    /// Number of unknowns.
+    nodes: usize,
 }
 
 impl Level {
@@ -56,50 +81,126 @@ impl Level {
             u: vec![0.0; n],
             f: vec![0.0; n],
             r: vec![0.0; n],
-            colour: [Vec::new(), Vec::new()],
-            coords: [Vec::new(), Vec::new()],
+            runs: Vec::new(),
+            plane: vec![0; dims[0] + 1],
+            nodes: 0,
         }
     }
 
-    #[inline(always)]
-    fn neighbour_sum(&self, u: &[f32], p: usize) -> f32 {
-        let [si, sj, sk] = self.strides;
-        self.w[0] * (u[p - si] + u[p + si])
-            + self.w[1] * (u[p - sj] + u[p + sj])
-            + self.w[2] * (u[p - sk] + u[p + sk])
-    }
-
-    /// The same stencil sum on an f64 field (the CG vectors).
-    #[inline(always)]
-    fn neighbour_sum64(&self, u: &[f64], p: usize) -> f64 {
-        let [si, sj, sk] = self.strides;
-        self.w[0] as f64 * (u[p - si] + u[p + si])
-            + self.w[1] as f64 * (u[p - sj] + u[p + sj])
-            + self.w[2] as f64 * (u[p - sk] + u[p + sk])
-    }
-
-    /// Red-black Gauss-Seidel sweeps on A u = f; `reverse` visits black
-    /// first (the post-smoother, so that the V-cycle is symmetric, as CG needs).
-    fn smooth(&mut self, sweeps: usize, reverse: bool) {
-        let mut u = std::mem::take(&mut self.u);
-        for _ in 0..sweeps {
-            for c in 0..2 {
-                let c = if reverse { 1 - c } else { c };
-                for &p in &self.colour[c] {
-                    let p = p as usize;
-                    u[p] = (self.f[p] + self.neighbour_sum(&u, p)) * self.inv_diag;
+    /// Rebuilds the runs from `unknown(i, j, k)`, scanning rows k = 1 .. nz - 1.
+    fn build_runs(&mut self, unknown: impl Fn(usize, usize, usize) -> bool) {
+        self.runs.clear();
+        let [nx, ny, nz] = self.dims;
+        let mut t = 0u32;
+        for i in 0..nx {
+            self.plane[i] = self.runs.len() as u32;
+            if i == 0 || i + 1 == nx {
+                continue;
+            }
+            for j in 1..ny - 1 {
+                let mut k = 1;
+                while k < nz - 1 {
+                    if !unknown(i, j, k) {
+                        k += 1;
+                        continue;
+                    }
+                    let k0 = k;
+                    while k < nz - 1 && unknown(i, j, k) {
+                        k += 1;
+                    }
+                    let len = (k - k0) as u32;
+                    self.runs.push(Run {
+                        p: (i * self.strides[0] + j * self.strides[1] + k0) as u32,
+                        len,
+                        t,
+                        i: i as u16,
+                        j: j as u16,
+                        k: k0 as u16,
+                    });
+                    t += len;
                 }
             }
         }
-        self.u = u;
+        self.plane[nx] = self.runs.len() as u32;
+        self.nodes = t as usize;
     }
 
-    /// r = f - A u on the domain.
-    fn residual(&mut self) {
-        for c in 0..2 {
-            for &p in &self.colour[c] {
-                let p = p as usize;
-                self.r[p] = self.f[p] + self.neighbour_sum(&self.u, p) - self.diag * self.u[p];
+    fn plane_runs(&self, i: usize) -> std::ops::Range<usize> {
+        self.plane[i] as usize..self.plane[i + 1] as usize
+    }
+
+    /// Sets u, f and r to 0 at the unknowns (before the runs change, so that
+    /// "0 off the domain" holds for the new ones without a full memset).
+    fn clear_unknowns(&mut self) {
+        for run in &self.runs {
+            let s = run.p as usize..(run.p + run.len) as usize;
+            self.u[s.clone()].fill(0.0);
+            self.f[s.clone()].fill(0.0);
+            self.r[s].fill(0.0);
+        }
+    }
+
+    /// One red-black Gauss-Seidel half-sweep on plane i: the nodes of
+    /// `colour` ((i + j + k) mod 2) from their neighbours of the other colour.
+    fn gs_plane(&mut self, i: usize, colour: usize) {
+        let [si, sj, _] = self.strides;
+        let [w0, w1, w2] = self.w;
+        let inv = self.inv_diag;
+        let range = self.plane_runs(i);
+        let u = &mut self.u;
+        for run in &self.runs[range] {
+            let first = (colour ^ (run.i as usize + run.j as usize + run.k as usize)) & 1;
+            let end = (run.p + run.len) as usize;
+            let mut p = run.p as usize + first;
+            while p < end {
+                let s = w0 * (u[p - si] + u[p + si])
+                    + w1 * (u[p - sj] + u[p + sj])
+                    + w2 * (u[p - 1] + u[p + 1]);
+                u[p] = (self.f[p] + s) * inv;
+                p += 2;
+            }
+        }
+    }
+
+    /// r = f - A u on plane i.
+    fn residual_plane(&mut self, i: usize) {
+        let [si, sj, _] = self.strides;
+        let [w0, w1, w2] = self.w;
+        let diag = self.diag;
+        let range = self.plane_runs(i);
+        let u = &self.u;
+        for run in &self.runs[range] {
+            let (p, n) = (run.p as usize, run.len as usize);
+            let r = &mut self.r[p..p + n];
+            let f = &self.f[p..p + n];
+            let c = &u[p..p + n];
+            let (a, b) = (&u[p - si..p - si + n], &u[p + si..p + si + n]);
+            let (d, e) = (&u[p - sj..p - sj + n], &u[p + sj..p + sj + n]);
+            let (g, h) = (&u[p - 1..p - 1 + n], &u[p + 1..p + 1 + n]);
+            for x in 0..n {
+                r[x] = f[x] + w0 * (a[x] + b[x]) + w1 * (d[x] + e[x]) + w2 * (g[x] + h[x])
+                    - diag * c[x];
+            }
+        }
+    }
+
+    /// Symmetric whole-level sweeps for the coarsest level.
+    fn smooth_all(&mut self, colours: [usize; 2]) {
+        for c in colours {
+            for i in 1..self.dims[0] - 1 {
+                self.gs_plane(i, c);
+            }
+        }
+    }
+}
+
+/// Runs `stage(s, plane)` for stages 0 .. n_stages over planes 0 .. n_planes,
+/// stage s one plane behind stage s - 1.
+fn pipeline(n_planes: usize, n_stages: usize, mut stage: impl FnMut(usize, usize)) {
+    for step in 0..n_planes + n_stages - 1 {
+        for s in 0..n_stages {
+            if step >= s && step - s < n_planes {
+                stage(s, step - s);
             }
         }
     }
@@ -118,8 +219,7 @@ pub struct Multigrid {
     h: Vec<f64>,
     /// CG search direction on the grid (0 off the domain).
     dir: Vec<f64>,
-    /// CG residual and A dir, compact: entry t is the t-th fine domain node
-    /// (red list, then black list), so these passes stream sequentially.
+    /// CG residual and A dir, compact (in run order).
     res: Vec<f64>,
     adir: Vec<f64>,
 }
@@ -156,7 +256,7 @@ pub fn levels_for(dims: [usize; 3], max: usize) -> usize {
 
 impl Multigrid {
     /// Prepares levels for `kind` (fine node classes) on a grid of `dims`;
-    /// keeps the fine `u` values (warm start) when the shape is unchanged.
+    /// keeps the fine h values (warm start) when the shape is unchanged.
     pub fn setup(
         &mut self,
         dims: [usize; 3],
@@ -182,91 +282,43 @@ impl Multigrid {
             self.dir.resize(n, 0.0);
             self.h.resize(n, 0.0);
         } else {
-            // Work arrays are written only at domain nodes, so zeroing the
-            // previous domain restores "0 off the domain" without a full memset.
-            for (l, lev) in self.levels.iter_mut().enumerate() {
-                for c in 0..2 {
-                    for &p in &lev.colour[c] {
-                        let p = p as usize;
-                        lev.u[p] = 0.0;
-                        lev.f[p] = 0.0;
-                        lev.r[p] = 0.0;
-                        if l == 0 {
-                            self.dir[p] = 0.0;
-                        }
-                    }
-                }
+            for run in &self.levels[0].runs {
+                self.dir[run.p as usize..(run.p + run.len) as usize].fill(0.0);
+            }
+            for lev in &mut self.levels {
+                lev.clear_unknowns();
             }
         }
-        // Fine lists.
-        let fine = &mut self.levels[0];
-        for c in 0..2 {
-            fine.colour[c].clear();
-            fine.coords[c].clear();
-        }
-        let [nx, ny, nz] = dims;
-        for i in 0..nx {
-            for j in 0..ny {
-                let base = (i * ny + j) * nz;
-                for (k, &kd) in kind[base..base + nz].iter().enumerate() {
-                    if kd == DOMAIN {
-                        let c = (i + j + k) & 1;
-                        fine.colour[c].push((base + k) as u32);
-                        fine.coords[c].push([i as u16, j as u16, k as u16]);
-                    }
-                }
-            }
-        }
-        // Coarse lists: node I of level l is unknown iff fine node 2I of level
-        // l-1 is, i.e. iff fine node 2^l I of level 0 is.
+        // Node I of level l is unknown iff fine node 2^l I is.
         let fs = self.levels[0].strides;
-        for l in 1..self.levels.len() {
-            let c = &mut self.levels[l];
-            for col in 0..2 {
-                c.colour[col].clear();
-                c.coords[col].clear();
-            }
-            let [cx, cy, cz] = c.dims;
-            for i in 1..cx - 1 {
-                for j in 1..cy - 1 {
-                    for k in 1..cz - 1 {
-                        let fp = (i * fs[0] + j * fs[1] + k) << l;
-                        if kind[fp] == DOMAIN {
-                            let col = (i + j + k) & 1;
-                            c.colour[col].push((i * c.strides[0] + j * c.strides[1] + k) as u32);
-                            c.coords[col].push([i as u16, j as u16, k as u16]);
-                        }
-                    }
-                }
-            }
+        for (l, lev) in self.levels.iter_mut().enumerate() {
+            lev.build_runs(|i, j, k| kind[(i * fs[0] + j * fs[1] + k) << l] == DOMAIN);
         }
-        let fine = &mut self.levels[0];
-        // Boundary values; b = the residual of h = 0 on the domain.
-        let mut b2 = 0.0;
-        for (p, &k) in kind.iter().enumerate() {
-            match k {
-                INNER => self.h[p] = 1.0,
-                OUTSIDE => self.h[p] = 0.0,
-                _ => {}
-            }
+        // Boundary values (the domain keeps its warm-start values).
+        for (h, &k) in self.h.iter_mut().zip(kind) {
+            *h = match k {
+                INNER => 1.0,
+                OUTSIDE => 0.0,
+                _ => *h,
+            };
         }
+        // b = the residual of h = 0 on the domain: weights of S_e neighbours.
+        let fine = &self.levels[0];
         let [si, sj, sk] = fine.strides;
-        for c in 0..2 {
-            for &p in &fine.colour[c] {
-                let p = p as usize;
+        let mut b2 = 0.0;
+        for run in &fine.runs {
+            for p in run.p as usize..(run.p + run.len) as usize {
                 let mut b = 0.0;
                 for (a, s) in [si, sj, sk].into_iter().enumerate() {
-                    if kind[p - s] == INNER {
-                        b += fine.w[a] as f64;
-                    }
-                    if kind[p + s] == INNER {
-                        b += fine.w[a] as f64;
-                    }
+                    let inner = (kind[p - s] == INNER) as u8 + (kind[p + s] == INNER) as u8;
+                    b += inner as f64 * fine.w[a] as f64;
                 }
                 b2 += b * b;
             }
         }
         self.b_norm = b2.sqrt();
+        self.res.resize(fine.nodes, 0.0);
+        self.adir.resize(fine.nodes, 0.0);
     }
 
     /// The fine-level field (h), C order.
@@ -281,56 +333,110 @@ impl Multigrid {
 
     /// Sets every fine domain node of h to `value` (cold start).
     pub fn reset_domain(&mut self, value: f64) {
-        let fine = &self.levels[0];
-        for c in 0..2 {
-            for &p in &fine.colour[c] {
-                self.h[p as usize] = value;
-            }
+        for run in &self.levels[0].runs {
+            self.h[run.p as usize..(run.p + run.len) as usize].fill(value);
         }
-    }
-
-    /// The fine domain nodes in compact order: (t, flat index).
-    fn fine_nodes(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
-        let f = &self.levels[0];
-        f.colour[0]
-            .iter()
-            .chain(&f.colour[1])
-            .map(|&p| p as usize)
-            .enumerate()
-    }
-
-    /// res . z (z = levels[0].u, the preconditioned residual).
-    fn res_dot_z(&self) -> f64 {
-        let u = &self.levels[0].u;
-        self.fine_nodes()
-            .map(|(t, p)| self.res[t] * u[p] as f64)
-            .sum()
     }
 
     /// res = b - A h (b enters through the boundary values held in h); returns |res|^2.
     fn residual_of_h(&mut self) -> f64 {
         let fine = &self.levels[0];
-        let n = fine.colour[0].len() + fine.colour[1].len();
-        self.res.resize(n, 0.0);
+        let [si, sj, _] = fine.strides;
+        let w = fine.w.map(|w| w as f64);
+        let diag = fine.diag as f64;
+        let h = &self.h;
         let mut ss = 0.0;
-        for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
-            let p = p as usize;
-            let r = fine.neighbour_sum64(&self.h, p) - fine.diag as f64 * self.h[p];
-            self.res[t] = r;
-            ss += r * r;
+        for run in &fine.runs {
+            let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+            let res = &mut self.res[t..t + n];
+            for (x, r) in res.iter_mut().enumerate() {
+                let q = p + x;
+                *r = w[0] * (h[q - si] + h[q + si])
+                    + w[1] * (h[q - sj] + h[q + sj])
+                    + w[2] * (h[q - 1] + h[q + 1])
+                    - diag * h[q];
+                ss += *r * *r;
+            }
         }
         ss
     }
 
-    /// Preconditioner z = M res: one V-cycle on A z = res from z = 0; z is levels[0].u.
-    fn precondition(&mut self) {
-        let fine = &mut self.levels[0];
-        for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
-            let p = p as usize;
-            fine.f[p] = self.res[t] as f32;
-            fine.u[p] = 0.0;
+    /// Preconditioner z = M res: one V-cycle on A z = res from z = 0; z is
+    /// levels[0].u. Returns res . z.
+    fn precondition(&mut self) -> f64 {
+        self.descend(0);
+        self.ascend(0)
+    }
+
+    /// Down-leg of the V-cycle at level l (and below): for level 0 first
+    /// f = res, u = 0; then the pre-smoothing sweeps, the residual and its
+    /// restriction to level l + 1 as one plane pipeline; then level l + 1.
+    fn descend(&mut self, l: usize) {
+        if l + 1 == self.levels.len() {
+            let lev = &mut self.levels[l];
+            for s in 0..COARSE_SWEEPS / 2 {
+                let order = if s % 2 == 0 { [0, 1] } else { [1, 0] };
+                lev.smooth_all(order);
+                lev.smooth_all([order[1], order[0]]);
+            }
+            return;
         }
-        self.v_cycle(0);
+        let init = usize::from(l == 0);
+        let n_sweeps = 2 * SWEEPS;
+        let (lower, upper) = self.levels.split_at_mut(l + 1);
+        let (lev, coarse) = (&mut lower[l], &mut upper[0]);
+        let res = &self.res;
+        pipeline(lev.dims[0], init + n_sweeps + 1, |s, i| {
+            if s < init {
+                for run in &lev.runs[lev.plane_runs(i)] {
+                    let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+                    for (f, &r) in lev.f[p..p + n].iter_mut().zip(&res[t..t + n]) {
+                        *f = r as f32;
+                    }
+                    lev.u[p..p + n].fill(0.0);
+                }
+            } else if s < init + n_sweeps {
+                lev.gs_plane(i, (s - init) % 2);
+            } else {
+                lev.residual_plane(i);
+                if i % 2 == 1 {
+                    restrict_plane(lev, coarse, (i - 1) / 2);
+                }
+            }
+        });
+        self.descend(l + 1);
+    }
+
+    /// Up-leg of the V-cycle at level l (and above): prolongation of level
+    /// l + 1's correction, the post-smoothing sweeps (colours in the reverse
+    /// order, so that the V-cycle is symmetric, as CG needs) and, on level 0,
+    /// res . z, as one plane pipeline. Returns res . z (0 above level 0).
+    fn ascend(&mut self, l: usize) -> f64 {
+        if l + 1 == self.levels.len() {
+            return 0.0;
+        }
+        self.ascend(l + 1);
+        let dot = usize::from(l == 0);
+        let n_sweeps = 2 * SWEEPS;
+        let (lower, upper) = self.levels.split_at_mut(l + 1);
+        let (lev, coarse) = (&mut lower[l], &upper[0]);
+        let res = &self.res;
+        let mut rz = 0.0;
+        pipeline(lev.dims[0], 1 + n_sweeps + dot, |s, i| {
+            if s == 0 {
+                prolong_plane(coarse, lev, i);
+            } else if s <= n_sweeps {
+                lev.gs_plane(i, s % 2);
+            } else {
+                for run in &lev.runs[lev.plane_runs(i)] {
+                    let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+                    for (&z, &r) in lev.u[p..p + n].iter().zip(&res[t..t + n]) {
+                        rz += z as f64 * r;
+                    }
+                }
+            }
+        });
+        rz
     }
 
     /// Preconditioned CG until the relative residual is below `tol` or
@@ -348,54 +454,59 @@ impl Multigrid {
                 initial_residual: initial,
             };
         }
-        self.precondition();
-        let mut rz = self.res_dot_z();
-        self.adir.resize(self.res.len(), 0.0);
-        {
-            let z = &self.levels[0].u;
-            for c in 0..2 {
-                for &p in &self.levels[0].colour[c] {
-                    self.dir[p as usize] = z[p as usize] as f64;
-                }
-            }
-        }
+        let mut rz = self.precondition();
+        let mut beta = 0.0;
         while it < max_iter {
             it += 1;
-            // adir = A dir (dir is 0 off the domain: homogeneous boundaries).
+            // dir = z + beta dir, then adir = A dir one plane behind (dir is
+            // 0 off the domain: homogeneous boundaries).
             let fine = &self.levels[0];
+            let [si, sj, _] = fine.strides;
+            let w = fine.w.map(|w| w as f64);
+            let diag = fine.diag as f64;
+            let (dir, adir) = (&mut self.dir, &mut self.adir);
             let mut pq = 0.0;
-            for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
-                let p = p as usize;
-                let q = fine.diag as f64 * self.dir[p] - fine.neighbour_sum64(&self.dir, p);
-                self.adir[t] = q;
-                pq += self.dir[p] * q;
-            }
+            pipeline(fine.dims[0], 2, |s, i| {
+                for run in &fine.runs[fine.plane_runs(i)] {
+                    let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+                    if s == 0 {
+                        for (d, &z) in dir[p..p + n].iter_mut().zip(&fine.u[p..p + n]) {
+                            *d = z as f64 + beta * *d;
+                        }
+                    } else {
+                        for (x, a) in adir[t..t + n].iter_mut().enumerate() {
+                            let q = p + x;
+                            *a = diag * dir[q]
+                                - w[0] * (dir[q - si] + dir[q + si])
+                                - w[1] * (dir[q - sj] + dir[q + sj])
+                                - w[2] * (dir[q - 1] + dir[q + 1]);
+                            pq += dir[q] * *a;
+                        }
+                    }
+                }
+            });
             // A non-positive (or NaN) curvature p.Ap: nothing left to reduce.
             if pq.is_nan() || pq <= 0.0 {
                 break;
             }
             let alpha = rz / pq;
             rr = 0.0;
-            for (t, &p) in fine.colour[0].iter().chain(&fine.colour[1]).enumerate() {
-                let p = p as usize;
-                self.h[p] += alpha * self.dir[p];
-                self.res[t] -= alpha * self.adir[t];
-                rr += self.res[t] * self.res[t];
+            for run in &fine.runs {
+                let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+                for (h, &d) in self.h[p..p + n].iter_mut().zip(&self.dir[p..p + n]) {
+                    *h += alpha * d;
+                }
+                for (r, &a) in self.res[t..t + n].iter_mut().zip(&self.adir[t..t + n]) {
+                    *r -= alpha * a;
+                    rr += *r * *r;
+                }
             }
             if rel(rr, b) <= tol {
                 break;
             }
-            self.precondition();
-            let rz_new = self.res_dot_z();
-            let beta = rz_new / rz;
+            let rz_new = self.precondition();
+            beta = rz_new / rz;
             rz = rz_new;
-            let fine = &self.levels[0];
-            for c in 0..2 {
-                for &p in &fine.colour[c] {
-                    let p = p as usize;
-                    self.dir[p] = fine.u[p] as f64 + beta * self.dir[p];
-                }
-            }
         }
         // The recursively updated residual drifts from the true one by
         // rounding only; report the true one.
@@ -406,75 +517,58 @@ impl Multigrid {
             initial_residual: initial,
         }
     }
+}
 
-    fn v_cycle(&mut self, l: usize) {
-        if l + 1 == self.levels.len() {
-            for s in 0..COARSE_SWEEPS / 2 {
-                self.levels[l].smooth(1, s % 2 == 1);
-                self.levels[l].smooth(1, s % 2 == 0);
-            }
-            return;
+/// Coarse plane I: f = full weighting of the fine residual at the unknowns,
+/// u = 0 (needs the fine residual of planes 2I - 1 .. 2I + 1).
+fn restrict_plane(f: &Level, c: &mut Level, ci: usize) {
+    let [si, sj, sk] = f.strides;
+    let r = &f.r;
+    let line = |q: usize| 0.5 * r[q] + 0.25 * (r[q - sk] + r[q + sk]);
+    let plane = |q: usize| 0.5 * line(q) + 0.25 * (line(q - sj) + line(q + sj));
+    for run in &c.runs[c.plane_runs(ci)] {
+        let (cp, n) = (run.p as usize, run.len as usize);
+        let fp0 = 2 * (run.i as usize * si + run.j as usize * sj + run.k as usize * sk);
+        for x in 0..n {
+            let fp = fp0 + 2 * x;
+            c.f[cp + x] = 0.5 * plane(fp) + 0.25 * (plane(fp - si) + plane(fp + si));
         }
-        self.levels[l].smooth(SWEEPS, false);
-        self.levels[l].residual();
-        self.restrict(l);
-        self.v_cycle(l + 1);
-        self.prolong_add(l);
-        self.levels[l].smooth(SWEEPS, true);
+        c.u[cp..cp + n].fill(0.0);
     }
+}
 
-    /// f_{l+1} = full weighting of r_l at the coarse unknowns; u_{l+1} = 0.
-    fn restrict(&mut self, l: usize) {
-        let (lower, upper) = self.levels.split_at_mut(l + 1);
-        let f = &lower[l];
-        let c = &mut upper[0];
-        let [si, sj, sk] = f.strides;
-        for col in 0..2 {
-            for (&cp, &[i, j, k]) in c.colour[col].iter().zip(&c.coords[col]) {
-                let cp = cp as usize;
-                let (i, j, k) = (i as usize, j as usize, k as usize);
-                let fp = 2 * i * si + 2 * j * sj + 2 * k * sk;
-                let r = &f.r;
-                let line = |q: usize| 0.5 * r[q] + 0.25 * (r[q - sk] + r[q + sk]);
-                let plane = |q: usize| 0.5 * line(q) + 0.25 * (line(q - sj) + line(q + sj));
-                c.f[cp] = 0.5 * plane(fp) + 0.25 * (plane(fp - si) + plane(fp + si));
-                c.u[cp] = 0.0;
-            }
+/// Fine plane i: u += trilinear interpolation of the coarse correction at
+/// the unknowns.
+fn prolong_plane(c: &Level, f: &mut Level, i: usize) {
+    let [ci, cj, _] = c.strides;
+    // Coarse indices and weights of a fine index along one axis.
+    let axis = |x: usize| -> ([usize; 2], [f32; 2]) {
+        if x % 2 == 0 {
+            ([x / 2, x / 2], [1.0, 0.0])
+        } else {
+            ([x / 2, x / 2 + 1], [0.5, 0.5])
         }
-    }
-
-    /// u_l += trilinear interpolation of u_{l+1} at the fine unknowns.
-    fn prolong_add(&mut self, l: usize) {
-        let (lower, upper) = self.levels.split_at_mut(l + 1);
-        let f = &mut lower[l];
-        let c = &upper[0];
-        let [ci, cj, _] = c.strides;
-        for col in 0..2 {
-            for (&p, &[i, j, k]) in f.colour[col].iter().zip(&f.coords[col]) {
-                let p = p as usize;
-                let (i, j, k) = (i as usize, j as usize, k as usize);
-                let axis = |x: usize| -> ([usize; 2], [f32; 2], usize) {
-                    if x.is_multiple_of(2) {
-                        ([x / 2, x / 2], [1.0, 0.0], 1)
-                    } else {
-                        ([x / 2, x / 2 + 1], [0.5, 0.5], 2)
-                    }
-                };
-                let (ia, iw, ni) = axis(i);
-                let (ja, jw, nj) = axis(j);
-                let (ka, kw, nk) = axis(k);
-                let mut e = 0.0;
-                for a in 0..ni {
-                    for b in 0..nj {
-                        let base = ia[a] * ci + ja[b] * cj;
-                        let wab = iw[a] * jw[b];
-                        for d in 0..nk {
-                            e += wab * kw[d] * c.u[base + ka[d]];
-                        }
-                    }
-                }
-                f.u[p] += e;
-            }
+    };
+    let (ia, iw) = axis(i);
+    for run in &f.runs[f.plane_runs(i)] {
+        let (ja, jw) = axis(run.j as usize);
+        // The four coarse rows (ia x ja) with their weights.
+        let rows = [
+            (ia[0] * ci + ja[0] * cj, iw[0] * jw[0]),
+            (ia[0] * ci + ja[1] * cj, iw[0] * jw[1]),
+            (ia[1] * ci + ja[0] * cj, iw[1] * jw[0]),
+            (ia[1] * ci + ja[1] * cj, iw[1] * jw[1]),
+        ];
+        let line = |kc: usize| -> f32 { rows.iter().map(|&(b, w)| w * c.u[b + kc]).sum() };
+        let (p, n, k0) = (run.p as usize, run.len as usize, run.k as usize);
+        for x in 0..n {
+            let k = k0 + x;
+            let e = if k % 2 == 0 {
+                line(k / 2)
+            } else {
+                0.5 * (line(k / 2) + line(k / 2 + 1))
+            };
+            f.u[p + x] += e;
         }
     }
 }
