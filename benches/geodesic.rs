@@ -61,14 +61,17 @@ fn cpu_figures() {
     let cfg = GeodesicConfig::default();
     let reps = 11;
     let mut cold = Vec::new();
+    let sys = thread_sys_ms();
     for _ in 0..reps {
         let t = thread_cpu_ms();
         let s = compute_feature(&a, &cfg).expect("solve").stats;
         cold.push((thread_cpu_ms() - t, s));
     }
+    let cold_sys = (thread_sys_ms() - sys) / reps as f64;
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&a).expect("solve");
     let mut warm = Vec::new();
+    let sys = thread_sys_ms();
     for i in 0..reps {
         let t = thread_cpu_ms();
         let f = solver
@@ -77,12 +80,13 @@ fn cpu_figures() {
         warm.push((thread_cpu_ms() - t, f.stats));
         assert!(f.stats.warm_started);
     }
-    for (name, mut runs) in [("cold", cold), ("warm", warm)] {
+    let warm_sys = (thread_sys_ms() - sys) / reps as f64;
+    for (name, mut runs, sys) in [("cold", cold, cold_sys), ("warm", warm, warm_sys)] {
         runs.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (cpu, s) = runs[runs.len() / 2];
         let m = s.ms;
         eprintln!(
-            "bladder {name}: CPU {cpu:.1} ms (median of {reps}; min {:.1}); {} cycles, residual {:.2e} \
+            "bladder {name}: CPU {cpu:.1} ms (median of {reps}; min {:.1}; mean system part {sys:.1}); {} cycles, residual {:.2e} \
              (initial {:.2e}), {} domain voxels; wall ms: erosion {:.1}, pca {:.1}, setup {:.1}, \
              laplace {:.1}, normals {:.1}, L0/L1 {:.1}, output {:.1}, total {:.1}",
             runs[0].0,
@@ -100,6 +104,16 @@ fn cpu_figures() {
             m.total,
         );
     }
+}
+
+/// System (kernel: page faults) part of the calling thread's CPU time (ms).
+fn thread_sys_ms() -> f64 {
+    // SAFETY: getrusage writes one rusage into the valid zeroed `ru`.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut ru) } != 0 {
+        return f64::NAN;
+    }
+    ru.ru_stime.tv_sec as f64 * 1e3 + ru.ru_stime.tv_usec as f64 * 1e-3
 }
 
 /// CPU time of the calling thread (ms).

@@ -8,6 +8,8 @@
 //! pass needs (N, which terms stay) is precomputed per node in that order,
 //! so the passes read it sequentially and never compare h again.
 
+use super::buffer;
+
 /// Per-node data of the upwind passes, in pass order.
 #[derive(Debug, Clone, Copy, Default)]
 struct Node {
@@ -24,7 +26,9 @@ struct Node {
 #[derive(Debug, Default)]
 pub struct Sorted {
     nodes: Vec<Node>,
-    /// (key << 32 | node index), sorted.
+    /// The same data in domain (grid) order.
+    grid_order: Vec<Node>,
+    /// (key << 32 | domain position), sorted.
     keys: Vec<u64>,
     /// Bucket bounds of the counting sort.
     start: Vec<u32>,
@@ -39,10 +43,12 @@ fn key(h: f64) -> u64 {
 }
 
 impl Sorted {
-    /// Orders `domain` by (key(h), index) and computes N and the kept upwind
-    /// terms at each node, in that order. Counting sort on the top bits of
-    /// the key into about as many buckets as nodes, then each bucket (about
-    /// one node on average) sorted on its packed keys.
+    /// Orders `domain` (flat indices, increasing) by (key(h), index) and
+    /// gives each node its N and kept upwind terms. Those are computed in
+    /// grid order (sequential reads of h), then gathered into the pass
+    /// order. Counting sort on the top bits of the key into about as many
+    /// buckets as nodes, then each bucket (about one node on average) sorted
+    /// on its packed (key, domain position) values.
     pub fn fill(
         &mut self,
         h: &[f64],
@@ -52,46 +58,19 @@ impl Sorted {
         centre_index: [f64; 3],
     ) {
         let n = domain.len();
-        self.nodes.clear();
+        buffer::reserve(&mut self.nodes, n);
+        buffer::reserve(&mut self.grid_order, n);
         self.dropped = 0;
         if n == 0 {
             return;
         }
-        let bits = (usize::BITS - n.leading_zeros()).min(24);
-        let buckets = 1usize << bits;
-        let shift = 32 - bits;
-        self.start.clear();
-        self.start.resize(buckets + 1, 0);
-        let start = &mut self.start;
-        for &p in domain {
-            start[(key(h[p as usize]) >> shift) as usize + 1] += 1;
-        }
-        for b in 0..buckets {
-            start[b + 1] += start[b];
-        }
-        self.keys.clear();
-        self.keys.resize(n, 0);
-        for &p in domain {
-            let k = key(h[p as usize]);
-            let b = (k >> shift) as usize;
-            self.keys[start[b] as usize] = k << 32 | p as u64;
-            start[b] += 1;
-        }
-        // start[b] is now the end of bucket b.
-        let mut begin = 0usize;
-        for &end in &start[..buckets] {
-            let end = end as usize;
-            if end - begin > 1 {
-                self.keys[begin..end].sort_unstable();
-            }
-            begin = end;
-        }
         let st = [dims[1] * dims[2], dims[2], 1];
         let mut dropped = 0;
-        self.nodes.extend(self.keys.iter().map(|&kp| {
-            let p = (kp & 0xffff_ffff) as usize;
-            // Order of a neighbour relative to p: earlier = smaller (key, index).
+        self.grid_order.extend(domain.iter().map(|&p| {
+            let p = p as usize;
+            // Order of a node: earlier = smaller (key, index).
             let order = |q: usize| key(h[q]) << 32 | q as u64;
+            let kp = order(p);
             let mut g = [0.0; 3];
             for a in 0..3 {
                 g[a] = -(h[p + st[a]] - h[p - st[a]]) / (2.0 * spacing[a]);
@@ -134,6 +113,42 @@ impl Sorted {
             node
         }));
         self.dropped = dropped;
+
+        let bits = (usize::BITS - n.leading_zeros()).min(24);
+        let buckets = 1usize << bits;
+        let shift = 32 - bits;
+        buffer::reset(&mut self.start, buckets + 1, 0);
+        let start = &mut self.start;
+        for &p in domain {
+            start[(key(h[p as usize]) >> shift) as usize + 1] += 1;
+        }
+        for b in 0..buckets {
+            start[b + 1] += start[b];
+        }
+        buffer::reset(&mut self.keys, n, 0);
+        // Domain positions are increasing in the flat index: (key, position)
+        // orders like (key, index).
+        for (d, &p) in domain.iter().enumerate() {
+            let k = key(h[p as usize]);
+            let b = (k >> shift) as usize;
+            self.keys[start[b] as usize] = k << 32 | d as u64;
+            start[b] += 1;
+        }
+        // start[b] is now the end of bucket b.
+        let mut begin = 0usize;
+        for &end in &start[..buckets] {
+            let end = end as usize;
+            if end - begin > 1 {
+                self.keys[begin..end].sort_unstable();
+            }
+            begin = end;
+        }
+        let grid_order = &self.grid_order;
+        self.nodes.extend(
+            self.keys
+                .iter()
+                .map(|&kd| grid_order[(kd & 0xffff_ffff) as usize]),
+        );
     }
 }
 

@@ -4,6 +4,7 @@
 //! L0, L1 the lengths of the correspondence trajectories out to the sphere and
 //! in to S_e; feature = R / (L0 + L1).
 
+mod buffer;
 mod lengths;
 mod multigrid;
 
@@ -392,8 +393,8 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let mut l0 = vec![0.0; n];
-        let mut l1 = vec![0.0; n];
+        let mut l0 = buffer::zeroed(n, 0.0);
+        let mut l1 = buffer::zeroed(n, 0.0);
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
         lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
         lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
@@ -405,7 +406,9 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let field_h = arr(h.to_vec())?;
+        let mut h_out = buffer::zeroed(n, 0.0);
+        h_out.copy_from_slice(h);
+        let field_h = arr(h_out)?;
         let field_l0 = arr(l0)?;
         let field_l1 = arr(l1)?;
         let kind = Array3::from_shape_vec(shape, self.kind.clone())
@@ -463,8 +466,7 @@ impl GeodesicSolver {
         // new[i] = old[i + d]; outside the old grid: 0 (the boundaries are reset by setup).
         let dims = grid.dims;
         let old = self.mg.solution_mut();
-        self.scratch.clear();
-        self.scratch.resize(old.len(), 0.0);
+        buffer::reset(&mut self.scratch, old.len(), 0.0);
         for i in 0..dims[0] {
             let oi = i as i64 + d[0];
             if oi < 0 || oi >= dims[0] as i64 {

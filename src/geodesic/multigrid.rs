@@ -17,6 +17,8 @@
 //! predecessor has finished and its successor has not touched), but streams
 //! the grid through the cache once instead of once per pass.
 
+use super::buffer;
+
 /// Node class on the fine grid.
 pub const OUTSIDE: u8 = 0;
 /// Unknown node (between S_e and the sphere).
@@ -78,9 +80,9 @@ impl Level {
             w,
             inv_diag: 1.0 / diag,
             diag,
-            u: vec![0.0; n],
-            f: vec![0.0; n],
-            r: vec![0.0; n],
+            u: buffer::zeroed(n, 0.0),
+            f: buffer::zeroed(n, 0.0),
+            r: buffer::zeroed(n, 0.0),
             runs: Vec::new(),
             plane: vec![0; dims[0] + 1],
             nodes: 0,
@@ -278,9 +280,8 @@ impl Multigrid {
             }
             self.spacing = spacing;
             let n = dims[0] * dims[1] * dims[2];
-            self.dir.clear();
-            self.dir.resize(n, 0.0);
-            self.h.resize(n, 0.0);
+            self.dir = buffer::zeroed(n, 0.0);
+            self.h = buffer::zeroed(n, 0.0);
         } else {
             for run in &self.levels[0].runs {
                 self.dir[run.p as usize..(run.p + run.len) as usize].fill(0.0);
@@ -317,8 +318,8 @@ impl Multigrid {
             }
         }
         self.b_norm = b2.sqrt();
-        self.res.resize(fine.nodes, 0.0);
-        self.adir.resize(fine.nodes, 0.0);
+        buffer::reset(&mut self.res, fine.nodes, 0.0);
+        buffer::reset(&mut self.adir, fine.nodes, 0.0);
     }
 
     /// The fine-level field (h), C order.
