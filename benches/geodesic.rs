@@ -4,7 +4,8 @@
 //! /work/shared/data/sphere_example.nii.gz when that file exists.
 //!
 //! `cargo bench --bench geodesic -- --warm-up-time 1 --measurement-time 3`
-//! (`GEODESIC_QUICK=1` for the CPU-time figures and the example only).
+//! (`GEODESIC_QUICK=1` for the CPU-time figures and the example only;
+//! `GEODESIC_PROFILE=cold|warm` repeats one kind of solve for a profiler).
 
 use criterion::{criterion_group, Criterion};
 use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver};
@@ -188,7 +189,21 @@ fn sphere_example() {
 criterion_group!(benches, bench_bladder);
 
 /// `GEODESIC_QUICK=1` skips the criterion runs (CPU figures and the example only).
+/// `GEODESIC_PROFILE=cold|warm` only repeats that solve (for a profiler).
 fn main() {
+    if let Ok(which) = std::env::var("GEODESIC_PROFILE") {
+        let (a, b) = frames();
+        let mut solver = GeodesicSolver::new(GeodesicConfig::default());
+        for i in 0..40 {
+            if which == "cold" {
+                solver.reset_warm_start();
+            }
+            solver
+                .solve(if i % 2 == 0 { &a } else { &b })
+                .expect("solve");
+        }
+        return;
+    }
     if std::env::var_os("GEODESIC_QUICK").is_none() {
         benches();
     }

@@ -46,8 +46,8 @@ impl Sorted {
     /// Orders `domain` (flat indices, increasing) by (key(h), index) and
     /// gives each node its N and kept upwind terms. Those are computed in
     /// grid order (sequential reads of h), then gathered into the pass
-    /// order. Counting sort on the top bits of the key into about as many
-    /// buckets as nodes, then each bucket (about one node on average) sorted
+    /// order. Counting sort on the top bits of the key into about n / 8
+    /// buckets, then each bucket (about 8 nodes on average) sorted
     /// on its packed (key, domain position) values.
     pub fn fill(
         &mut self,
@@ -65,6 +65,7 @@ impl Sorted {
             return;
         }
         let st = [dims[1] * dims[2], dims[2], 1];
+        let half_inv_s = spacing.map(|s| 0.5 / s);
         let mut dropped = 0;
         self.grid_order.extend(domain.iter().map(|&p| {
             let p = p as usize;
@@ -73,7 +74,7 @@ impl Sorted {
             let kp = order(p);
             let mut g = [0.0; 3];
             for a in 0..3 {
-                g[a] = -(h[p + st[a]] - h[p - st[a]]) / (2.0 * spacing[a]);
+                g[a] = (h[p - st[a]] - h[p + st[a]]) * half_inv_s[a];
             }
             let mut m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
             if m.is_nan() || m <= 1e-300 {
@@ -84,9 +85,10 @@ impl Sorted {
                 }
                 m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-300);
             }
+            let inv_m = 1.0 / m;
             let mut node = Node {
                 p: p as u32,
-                n: [(g[0] / m) as f32, (g[1] / m) as f32, (g[2] / m) as f32],
+                n: g.map(|v| (v * inv_m) as f32),
                 keep: 0,
             };
             for a in 0..3 {
@@ -114,7 +116,10 @@ impl Sorted {
         }));
         self.dropped = dropped;
 
-        let bits = (usize::BITS - n.leading_zeros()).min(24);
+        // About 8 nodes per bucket: the bucket counters stay in cache.
+        let bits = (usize::BITS - n.leading_zeros())
+            .saturating_sub(3)
+            .clamp(1, 24);
         let buckets = 1usize << bits;
         let shift = 32 - bits;
         buffer::reset(&mut self.start, buckets + 1, 0);
@@ -168,20 +173,33 @@ pub fn upwind_pass(
     sorted: &Sorted,
     side: f64,
 ) {
+    if side > 0.0 {
+        pass::<false>(l, h, dims, spacing, sorted.nodes.iter());
+    } else {
+        pass::<true>(l, h, dims, spacing, sorted.nodes.iter().rev());
+    }
+}
+
+/// `upwind_pass` for one direction: L1 (`REV`, decreasing order, neighbours
+/// against N) or L0.
+fn pass<'a, const REV: bool>(
+    l: &mut [f64],
+    h: &[f64],
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    order: impl Iterator<Item = &'a Node>,
+) {
     let st = [dims[1] * dims[2], dims[2], 1];
     let inv_s = [1.0 / spacing[0], 1.0 / spacing[1], 1.0 / spacing[2]];
-    let (shift, rev) = if side > 0.0 { (0, false) } else { (3, true) };
-    let mut step = |node: &Node| {
+    let shift = if REV { 3 } else { 0 };
+    let side = if REV { -1.0 } else { 1.0 };
+    for node in order {
         let p = node.p as usize;
         let (mut num, mut den) = (1.0, 0.0);
         for a in 0..3 {
             let keep = (node.keep >> (shift + a)) & 1;
-            let c = if keep != 0 {
-                node.n[a].abs() as f64 * inv_s[a]
-            } else {
-                0.0
-            };
-            let up = (node.n[a] > 0.0) != rev;
+            let c = f64::from(keep) * node.n[a].abs() as f64 * inv_s[a];
+            let up = (node.n[a] > 0.0) != REV;
             let q = if up { p + st[a] } else { p - st[a] };
             num += c * l[q];
             den += c;
@@ -201,10 +219,5 @@ pub fn upwind_pass(
             }
             best.1
         };
-    };
-    if rev {
-        sorted.nodes.iter().rev().for_each(&mut step);
-    } else {
-        sorted.nodes.iter().for_each(&mut step);
     }
 }

@@ -63,6 +63,24 @@ struct Level {
     plane: Vec<u32>,
     /// Number of unknowns.
     nodes: usize,
+    /// One row of scratch values.
+    tmp: Vec<f32>,
+}
+
+/// The seven stencil slices of the run of `n` nodes from `p` in `u`:
+/// centre, -i, +i, -j, +j, -k, +k (equal lengths, so that the loops over
+/// them need no bounds checks and vectorise).
+#[inline(always)]
+fn stencil<T>(u: &[T], p: usize, n: usize, si: usize, sj: usize) -> [&[T]; 7] {
+    [
+        &u[p..p + n],
+        &u[p - si..p - si + n],
+        &u[p + si..p + si + n],
+        &u[p - sj..p - sj + n],
+        &u[p + sj..p + sj + n],
+        &u[p - 1..p - 1 + n],
+        &u[p + 1..p + 1 + n],
+    ]
 }
 
 impl Level {
@@ -86,6 +104,7 @@ impl Level {
             runs: Vec::new(),
             plane: vec![0; dims[0] + 1],
             nodes: 0,
+            tmp: vec![0.0; dims[2]],
         }
     }
 
@@ -144,22 +163,25 @@ impl Level {
 
     /// One red-black Gauss-Seidel half-sweep on plane i: the nodes of
     /// `colour` ((i + j + k) mod 2) from their neighbours of the other colour.
+    /// The update is computed for the whole run (vectorised; it reads only
+    /// the other colour at the nodes that keep it) and stored at every other node.
     fn gs_plane(&mut self, i: usize, colour: usize) {
         let [si, sj, _] = self.strides;
         let [w0, w1, w2] = self.w;
         let inv = self.inv_diag;
-        let range = self.plane_runs(i);
-        let u = &mut self.u;
-        for run in &self.runs[range] {
+        for run in &self.runs[self.plane_runs(i)] {
+            let (p, n) = (run.p as usize, run.len as usize);
+            let tmp = &mut self.tmp[..n];
+            let [_, a, b, c, d, e, g] = stencil(&self.u, p, n, si, sj);
+            let f = &self.f[p..p + n];
+            for x in 0..n {
+                tmp[x] =
+                    (f[x] + (w0 * (a[x] + b[x]) + w1 * (c[x] + d[x]) + w2 * (e[x] + g[x]))) * inv;
+            }
             let first = (colour ^ (run.i as usize + run.j as usize + run.k as usize)) & 1;
-            let end = (run.p + run.len) as usize;
-            let mut p = run.p as usize + first;
-            while p < end {
-                let s = w0 * (u[p - si] + u[p + si])
-                    + w1 * (u[p - sj] + u[p + sj])
-                    + w2 * (u[p - 1] + u[p + 1]);
-                u[p] = (self.f[p] + s) * inv;
-                p += 2;
+            let u = &mut self.u[p..p + n];
+            for x in (first..n).step_by(2) {
+                u[x] = tmp[x];
             }
         }
     }
@@ -169,18 +191,13 @@ impl Level {
         let [si, sj, _] = self.strides;
         let [w0, w1, w2] = self.w;
         let diag = self.diag;
-        let range = self.plane_runs(i);
-        let u = &self.u;
-        for run in &self.runs[range] {
+        for run in &self.runs[self.plane_runs(i)] {
             let (p, n) = (run.p as usize, run.len as usize);
-            let r = &mut self.r[p..p + n];
+            let [c, a, b, d, e, g, h] = stencil(&self.u, p, n, si, sj);
             let f = &self.f[p..p + n];
-            let c = &u[p..p + n];
-            let (a, b) = (&u[p - si..p - si + n], &u[p + si..p + si + n]);
-            let (d, e) = (&u[p - sj..p - sj + n], &u[p + sj..p + sj + n]);
-            let (g, h) = (&u[p - 1..p - 1 + n], &u[p + 1..p + 1 + n]);
+            let r = &mut self.r[p..p + n];
             for x in 0..n {
-                r[x] = f[x] + w0 * (a[x] + b[x]) + w1 * (d[x] + e[x]) + w2 * (g[x] + h[x])
+                r[x] = f[x] + (w0 * (a[x] + b[x]) + w1 * (d[x] + e[x]) + w2 * (g[x] + h[x]))
                     - diag * c[x];
             }
         }
@@ -345,18 +362,16 @@ impl Multigrid {
         let [si, sj, _] = fine.strides;
         let w = fine.w.map(|w| w as f64);
         let diag = fine.diag as f64;
-        let h = &self.h;
         let mut ss = 0.0;
         for run in &fine.runs {
             let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+            let [c, a, b, d, e, g, h] = stencil(&self.h, p, n, si, sj);
             let res = &mut self.res[t..t + n];
-            for (x, r) in res.iter_mut().enumerate() {
-                let q = p + x;
-                *r = w[0] * (h[q - si] + h[q + si])
-                    + w[1] * (h[q - sj] + h[q + sj])
-                    + w[2] * (h[q - 1] + h[q + 1])
-                    - diag * h[q];
-                ss += *r * *r;
+            for x in 0..n {
+                let r = w[0] * (a[x] + b[x]) + w[1] * (d[x] + e[x]) + w[2] * (g[x] + h[x])
+                    - diag * c[x];
+                res[x] = r;
+                ss += r * r;
             }
         }
         ss
@@ -475,13 +490,15 @@ impl Multigrid {
                             *d = z as f64 + beta * *d;
                         }
                     } else {
-                        for (x, a) in adir[t..t + n].iter_mut().enumerate() {
-                            let q = p + x;
-                            *a = diag * dir[q]
-                                - w[0] * (dir[q - si] + dir[q + si])
-                                - w[1] * (dir[q - sj] + dir[q + sj])
-                                - w[2] * (dir[q - 1] + dir[q + 1]);
-                            pq += dir[q] * *a;
+                        let [c, a, b, d, e, g, h] = stencil(dir, p, n, si, sj);
+                        let ad = &mut adir[t..t + n];
+                        for x in 0..n {
+                            let q = diag * c[x]
+                                - (w[0] * (a[x] + b[x])
+                                    + w[1] * (d[x] + e[x])
+                                    + w[2] * (g[x] + h[x]));
+                            ad[x] = q;
+                            pq += c[x] * q;
                         }
                     }
                 }
@@ -539,7 +556,8 @@ fn restrict_plane(f: &Level, c: &mut Level, ci: usize) {
 }
 
 /// Fine plane i: u += trilinear interpolation of the coarse correction at
-/// the unknowns.
+/// the unknowns (per run: the weighted coarse rows summed into one coarse
+/// line, then interpolated along k).
 fn prolong_plane(c: &Level, f: &mut Level, i: usize) {
     let [ci, cj, _] = c.strides;
     // Coarse indices and weights of a fine index along one axis.
@@ -553,23 +571,32 @@ fn prolong_plane(c: &Level, f: &mut Level, i: usize) {
     let (ia, iw) = axis(i);
     for run in &f.runs[f.plane_runs(i)] {
         let (ja, jw) = axis(run.j as usize);
-        // The four coarse rows (ia x ja) with their weights.
-        let rows = [
-            (ia[0] * ci + ja[0] * cj, iw[0] * jw[0]),
-            (ia[0] * ci + ja[1] * cj, iw[0] * jw[1]),
-            (ia[1] * ci + ja[0] * cj, iw[1] * jw[0]),
-            (ia[1] * ci + ja[1] * cj, iw[1] * jw[1]),
-        ];
-        let line = |kc: usize| -> f32 { rows.iter().map(|&(b, w)| w * c.u[b + kc]).sum() };
         let (p, n, k0) = (run.p as usize, run.len as usize, run.k as usize);
-        for x in 0..n {
+        // Coarse k from k0 / 2 to (k0 + n) / 2 inclusive.
+        let (kc0, m) = (k0 / 2, (k0 + n) / 2 - k0 / 2 + 1);
+        let line = &mut f.tmp[..m];
+        line.fill(0.0);
+        for (a, &wa) in ia.iter().zip(&iw) {
+            for (b, &wb) in ja.iter().zip(&jw) {
+                let w = wa * wb;
+                if w == 0.0 {
+                    continue;
+                }
+                let row = &c.u[a * ci + b * cj + kc0..a * ci + b * cj + kc0 + m];
+                for (l, &v) in line.iter_mut().zip(row) {
+                    *l += w * v;
+                }
+            }
+        }
+        let u = &mut f.u[p..p + n];
+        for (x, u) in u.iter_mut().enumerate() {
             let k = k0 + x;
-            let e = if k % 2 == 0 {
-                line(k / 2)
+            let y = k / 2 - kc0;
+            *u += if k % 2 == 0 {
+                line[y]
             } else {
-                0.5 * (line(k / 2) + line(k / 2 + 1))
+                0.5 * (line[y] + line[y + 1])
             };
-            f.u[p + x] += e;
         }
     }
 }
