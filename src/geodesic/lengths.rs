@@ -1,54 +1,65 @@
 //! Unit field N and the correspondence-trajectory lengths L0, L1 (Yezzi &
 //! Prince 2003; METHOD.md §3 steps 4-5), by an ordered upwind pass.
 //!
-//! The order is a total order of the domain nodes: by h quantised to 32 bits,
-//! ties by node index (`Sorted::fill`). A term of the upwind stencil whose
-//! neighbour is not earlier in that order is dropped (flat spots of h only),
-//! so one pass in the order solves the discrete system exactly. Everything a
-//! pass needs (N, which terms stay) is precomputed per node in that order,
-//! so the passes read it sequentially and never compare h again.
+//! Order: the total order of (h, node index). A term of the upwind stencil
+//! whose neighbour is not earlier in that order is dropped (flat spots of h
+//! only); every node then depends only on earlier nodes, so visiting the
+//! nodes in any order in which each node comes after the nodes it depends
+//! on solves the discrete system exactly, with the same values as a pass in
+//! sorted order. The pass here needs no sort: nodes are grouped in thin
+//! slabs of h (a counting sort, grid order kept inside a slab), and inside a
+//! slab each node is computed as soon as the nodes it depends on are (grid
+//! order, then the few deferred nodes again), which keeps the memory
+//! accesses in grid order.
 
 use super::buffer;
 
-/// Per-node data of the upwind passes, in pass order.
+/// Per-node data of the upwind passes.
 #[derive(Debug, Clone, Copy, Default)]
 struct Node {
     /// Flat grid index.
     p: u32,
     /// N = -grad h / |grad h| (grid-axis components; f32: a direction needs no more).
     n: [f32; 3],
-    /// Bit a: the L0 term along axis a is kept; bit 3 + a: the L1 term.
+    /// Bit a: the L0 term along axis a is kept; bit 3 + a: the L1 term;
+    /// bit 6 / 7: no L0 / L1 term is kept (the node takes its earliest
+    /// neighbour's value plus the step).
     keep: u8,
 }
 
-/// Domain nodes in the pass order with their N and kept terms (the buffers
-/// are kept between frames: no per-frame allocation once they have grown).
+const NO_L0_TERM: u8 = 1 << 6;
+const NO_L1_TERM: u8 = 1 << 7;
+
+/// Domain nodes grouped by slabs of h, with their N and kept terms (the
+/// buffers are kept between frames: no per-frame allocation once they have
+/// grown).
 #[derive(Debug, Default)]
 pub struct Sorted {
+    /// Nodes, slab by slab, grid order inside a slab.
     nodes: Vec<Node>,
     /// The same data in domain (grid) order.
     grid_order: Vec<Node>,
-    /// (key << 32 | domain position), sorted.
-    keys: Vec<u64>,
-    /// Bucket bounds of the counting sort.
-    start: Vec<u32>,
+    /// Slab of each node of `grid_order`.
+    slab: Vec<u32>,
+    /// Slab b is nodes[bounds[b] .. bounds[b + 1]].
+    bounds: Vec<u32>,
+    /// Deferred nodes of a pass (scratch).
+    pending: Vec<u32>,
     /// Terms dropped (neighbour not earlier in the order), both passes.
     pub dropped: usize,
 }
 
-/// Sort key of h: monotone in h, 32 bits (h in [0, 1]).
+/// True when node q (value hq) comes before node p (value hp) in the order.
 #[inline(always)]
-fn key(h: f64) -> u64 {
-    (h.clamp(0.0, 1.0) * u32::MAX as f64) as u64
+fn before(hq: f64, q: usize, hp: f64, p: usize) -> bool {
+    hq < hp || (hq == hp && q < p)
 }
 
 impl Sorted {
-    /// Orders `domain` (flat indices, increasing) by (key(h), index) and
-    /// gives each node its N and kept upwind terms. Those are computed in
-    /// grid order (sequential reads of h), then gathered into the pass
-    /// order. Counting sort on the top bits of the key into about n / 8
-    /// buckets, then each bucket (about 8 nodes on average) sorted
-    /// on its packed (key, domain position) values.
+    /// Gives each node of `domain` (flat indices, increasing) its N and kept
+    /// upwind terms (grid order: sequential reads of h), and groups the
+    /// nodes by slabs of h, about 512 nodes per slab on average (few write
+    /// streams for the counting sort; the pass does not need thinner slabs).
     pub fn fill(
         &mut self,
         h: &[f64],
@@ -60,18 +71,19 @@ impl Sorted {
         let n = domain.len();
         buffer::reserve(&mut self.nodes, n);
         buffer::reserve(&mut self.grid_order, n);
+        buffer::reserve(&mut self.slab, n);
         self.dropped = 0;
         if n == 0 {
+            self.bounds.clear();
             return;
         }
+        let slabs = (n / 512).max(1);
         let st = [dims[1] * dims[2], dims[2], 1];
         let half_inv_s = spacing.map(|s| 0.5 / s);
         let mut dropped = 0;
-        self.grid_order.extend(domain.iter().map(|&p| {
+        for &p in domain {
             let p = p as usize;
-            // Order of a node: earlier = smaller (key, index).
-            let order = |q: usize| key(h[q]) << 32 | q as u64;
-            let kp = order(p);
+            let hp = h[p];
             let mut g = [0.0; 3];
             for a in 0..3 {
                 g[a] = (h[p - st[a]] - h[p + st[a]]) * half_inv_s[a];
@@ -101,59 +113,44 @@ impl Sorted {
                 } else {
                     (p - st[a], p + st[a])
                 };
-                if order(out) < kp {
+                if before(h[out], out, hp, p) {
                     node.keep |= 1 << a;
                 } else {
                     dropped += 1;
                 }
-                if order(inn) > kp {
+                if before(hp, p, h[inn], inn) {
                     node.keep |= 8 << a;
                 } else {
                     dropped += 1;
                 }
             }
-            node
-        }));
-        self.dropped = dropped;
-
-        // About 8 nodes per bucket: the bucket counters stay in cache.
-        let bits = (usize::BITS - n.leading_zeros())
-            .saturating_sub(3)
-            .clamp(1, 24);
-        let buckets = 1usize << bits;
-        let shift = 32 - bits;
-        buffer::reset(&mut self.start, buckets + 1, 0);
-        let start = &mut self.start;
-        for &p in domain {
-            start[(key(h[p as usize]) >> shift) as usize + 1] += 1;
-        }
-        for b in 0..buckets {
-            start[b + 1] += start[b];
-        }
-        buffer::reset(&mut self.keys, n, 0);
-        // Domain positions are increasing in the flat index: (key, position)
-        // orders like (key, index).
-        for (d, &p) in domain.iter().enumerate() {
-            let k = key(h[p as usize]);
-            let b = (k >> shift) as usize;
-            self.keys[start[b] as usize] = k << 32 | d as u64;
-            start[b] += 1;
-        }
-        // start[b] is now the end of bucket b.
-        let mut begin = 0usize;
-        for &end in &start[..buckets] {
-            let end = end as usize;
-            if end - begin > 1 {
-                self.keys[begin..end].sort_unstable();
+            if node.keep & 7 == 0 {
+                node.keep |= NO_L0_TERM;
             }
-            begin = end;
+            if node.keep & (7 << 3) == 0 {
+                node.keep |= NO_L1_TERM;
+            }
+            self.grid_order.push(node);
+            // Monotone in h, so a node's slab is never before those it depends on.
+            self.slab
+                .push(((hp.clamp(0.0, 1.0) * slabs as f64) as usize).min(slabs - 1) as u32);
         }
-        let grid_order = &self.grid_order;
-        self.nodes.extend(
-            self.keys
-                .iter()
-                .map(|&kd| grid_order[(kd & 0xffff_ffff) as usize]),
-        );
+        self.dropped = dropped;
+        // Counting sort by slab (stable: grid order inside a slab).
+        buffer::reset(&mut self.bounds, slabs + 1, 0);
+        for &b in &self.slab {
+            self.bounds[b as usize + 1] += 1;
+        }
+        for b in 0..slabs {
+            self.bounds[b + 1] += self.bounds[b];
+        }
+        self.nodes.resize(n, Node::default());
+        let mut next = self.bounds[..slabs].to_vec();
+        for (node, &b) in self.grid_order.iter().zip(&self.slab) {
+            let t = &mut next[b as usize];
+            self.nodes[*t as usize] = *node;
+            *t += 1;
+        }
     }
 }
 
@@ -161,63 +158,121 @@ impl Sorted {
 /// L[x] (sum_a |N_a| / s_a) = 1 + sum_a |N_a| / s_a L[x + side sign(N_a) e_a],
 /// with `side` = +1 for L0 (neighbours towards the sphere, L0 = 0 outside) and
 /// -1 for L1 (towards S_e, L1 = 0 on S_e); off-domain neighbours hold the
-/// boundary value 0. One pass in the order (increasing for L0, decreasing for
-/// L1) over the terms `Sorted::fill` kept solves the system exactly; if every
-/// term of a node dropped, the node takes its earliest neighbour's value plus
-/// the step. `l` must hold 0 off the domain (a fresh zeroed buffer).
+/// boundary value 0. Over the terms `Sorted::fill` kept, each node after the
+/// nodes it depends on (slabs in increasing h for L0, decreasing for L1), so
+/// the system is solved exactly; if every term of a node dropped, the node
+/// takes its earliest neighbour's value plus the step. `l` must hold 0 off
+/// the domain (a fresh zeroed buffer).
 pub fn upwind_pass(
     l: &mut [f64],
     h: &[f64],
     dims: [usize; 3],
     spacing: [f64; 3],
-    sorted: &Sorted,
+    sorted: &mut Sorted,
     side: f64,
 ) {
     if side > 0.0 {
-        pass::<false>(l, h, dims, spacing, sorted.nodes.iter());
+        pass::<false>(l, h, dims, spacing, sorted);
     } else {
-        pass::<true>(l, h, dims, spacing, sorted.nodes.iter().rev());
+        pass::<true>(l, h, dims, spacing, sorted);
     }
 }
 
-/// `upwind_pass` for one direction: L1 (`REV`, decreasing order, neighbours
-/// against N) or L0.
-fn pass<'a, const REV: bool>(
+/// `upwind_pass` for one direction: L1 (`REV`: decreasing order, neighbours
+/// against N) or L0. Domain nodes hold -1 until computed (lengths are >= 0).
+fn pass<const REV: bool>(
     l: &mut [f64],
     h: &[f64],
     dims: [usize; 3],
     spacing: [f64; 3],
-    order: impl Iterator<Item = &'a Node>,
+    sorted: &mut Sorted,
 ) {
     let st = [dims[1] * dims[2], dims[2], 1];
     let inv_s = [1.0 / spacing[0], 1.0 / spacing[1], 1.0 / spacing[2]];
     let shift = if REV { 3 } else { 0 };
-    let side = if REV { -1.0 } else { 1.0 };
-    for node in order {
+    let no_term = if REV { NO_L1_TERM } else { NO_L0_TERM };
+    let slabs = sorted.bounds.len().saturating_sub(1);
+    let nodes = &sorted.nodes;
+    let pending = &mut sorted.pending;
+    // Computes node t if the nodes it depends on are; returns whether it did.
+    let visit = |l: &mut [f64], t: usize, force: bool| -> bool {
+        let node = &nodes[t];
         let p = node.p as usize;
-        let (mut num, mut den) = (1.0, 0.0);
+        if node.keep & no_term != 0 {
+            // The neighbour earliest in the order, plus one step along its axis.
+            let earlier = |q: usize, r: usize| {
+                if REV {
+                    before(h[r], r, h[q], q)
+                } else {
+                    before(h[q], q, h[r], r)
+                }
+            };
+            let mut best = (p + st[0], 0usize);
+            for a in 0..3 {
+                for q in [p + st[a], p - st[a]] {
+                    if earlier(q, best.0) {
+                        best = (q, a);
+                    }
+                }
+            }
+            let (q, a) = best;
+            // A neighbour after p has not been computed in a sorted pass: it reads 0.
+            let v = if earlier(q, p) { l[q] } else { 0.0 };
+            if v < 0.0 && !force {
+                return false;
+            }
+            l[p] = v.max(0.0) + spacing[a];
+            return true;
+        }
+        let (mut num, mut den, mut ready) = (1.0, 0.0, true);
         for a in 0..3 {
             let keep = (node.keep >> (shift + a)) & 1;
             let c = f64::from(keep) * node.n[a].abs() as f64 * inv_s[a];
             let up = (node.n[a] > 0.0) != REV;
             let q = if up { p + st[a] } else { p - st[a] };
-            num += c * l[q];
+            let v = l[q];
+            ready &= keep == 0 || v >= 0.0;
+            num += c * v.max(0.0);
             den += c;
         }
-        l[p] = if den > 0.0 {
-            num / den
-        } else {
-            // The neighbour earliest in the order, plus one step along its axis.
-            let mut best = (f64::NEG_INFINITY, 0.0);
-            for a in 0..3 {
-                for q in [p + st[a], p - st[a]] {
-                    let k = side * (h[p] - h[q]);
-                    if k > best.0 {
-                        best = (k, l[q] + spacing[a]);
-                    }
-                }
+        if !ready && !force {
+            return false;
+        }
+        l[p] = num / den;
+        true
+    };
+    for s in 0..slabs {
+        let b = if REV { slabs - 1 - s } else { s };
+        let range = sorted.bounds[b] as usize..sorted.bounds[b + 1] as usize;
+        for t in range.clone() {
+            l[nodes[t].p as usize] = -1.0;
+        }
+        pending.clear();
+        for t in range {
+            if !visit(l, t, false) {
+                pending.push(t as u32);
             }
-            best.1
-        };
+        }
+        // Deferred nodes: sweep them again, alternating directions, until
+        // done (the earliest of them is always ready, so each sweep makes
+        // progress; `force` only guards against inconsistent input).
+        let mut backward = true;
+        while !pending.is_empty() {
+            let before_len = pending.len();
+            if backward {
+                pending.reverse();
+            }
+            pending.retain(|&t| !visit(l, t as usize, false));
+            if backward {
+                pending.reverse();
+            }
+            backward = !backward;
+            if pending.len() == before_len {
+                for &t in pending.iter() {
+                    visit(l, t as usize, true);
+                }
+                pending.clear();
+            }
+        }
     }
 }

@@ -389,7 +389,7 @@ impl GeodesicSolver {
         let c_idx = grid.to_index(centre).unwrap_or_default();
         self.sorted
             .fill(h, &self.domain, dims, spacing, [c_idx.x, c_idx.y, c_idx.z]);
-        let sorted = &self.sorted;
+        let sorted = &mut self.sorted;
         st.ms.normals = ms(t);
 
         let t = Instant::now();
