@@ -276,3 +276,110 @@ fn pass<const REV: bool>(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain definition: one pass in sorted (h, index) order, terms kept
+    /// when their neighbour comes earlier in that order.
+    fn sorted_reference(
+        h: &[f64],
+        domain: &[u32],
+        dims: [usize; 3],
+        sp: [f64; 3],
+        side: f64,
+    ) -> Vec<f64> {
+        let st = [dims[1] * dims[2], dims[2], 1];
+        let mut order: Vec<usize> = domain.iter().map(|&p| p as usize).collect();
+        order.sort_by(|&a, &b| h[a].total_cmp(&h[b]).then(a.cmp(&b)));
+        if side < 0.0 {
+            order.reverse();
+        }
+        let rank_earlier = |q: usize, p: usize| {
+            if side > 0.0 {
+                before(h[q], q, h[p], p)
+            } else {
+                before(h[p], p, h[q], q)
+            }
+        };
+        let mut l = vec![0.0; h.len()];
+        for &p in &order {
+            let mut g = [0.0; 3];
+            for a in 0..3 {
+                g[a] = (h[p - st[a]] - h[p + st[a]]) * 0.5 / sp[a];
+            }
+            let m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            let (mut num, mut den) = (1.0, 0.0);
+            for a in 0..3 {
+                let na = (g[a] / m) as f32;
+                if na == 0.0 {
+                    continue;
+                }
+                let q = if (na > 0.0) == (side > 0.0) {
+                    p + st[a]
+                } else {
+                    p - st[a]
+                };
+                if rank_earlier(q, p) {
+                    let c = na.abs() as f64 / sp[a];
+                    num += c * l[q];
+                    den += c;
+                }
+            }
+            assert!(den > 0.0, "test field has no flat spots");
+            l[p] = num / den;
+        }
+        l
+    }
+
+    #[test]
+    fn slab_pass_equals_the_sorted_pass() {
+        // A harmonic-like field between a ball (h = 1) and an outer sphere
+        // (h = 0), with a smooth angular ripple so that the trajectories
+        // curve and slabs hold dependencies in every direction.
+        let dims = [33, 29, 31];
+        let sp = [1.0, 1.3, 0.8];
+        let c = [16.0, 14.0, 15.0];
+        let n = dims[0] * dims[1] * dims[2];
+        let (mut h, mut domain) = (vec![0.0; n], Vec::new());
+        for i in 0..dims[0] {
+            for j in 0..dims[1] {
+                for k in 0..dims[2] {
+                    let x = [
+                        (i as f64 - c[0]) * sp[0],
+                        (j as f64 - c[1]) * sp[1],
+                        (k as f64 - c[2]) * sp[2],
+                    ];
+                    let rho = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+                    let p = (i * dims[1] + j) * dims[2] + k;
+                    if rho <= 4.0 {
+                        h[p] = 1.0;
+                    } else if rho < 12.0 {
+                        let ripple = 1.0 + 0.15 * (x[0] * 0.4).sin() * (x[1] * 0.3).cos();
+                        h[p] = ((1.0 / rho - 1.0 / 12.0) / (1.0 / 4.0 - 1.0 / 12.0) * ripple)
+                            .min(0.999);
+                        domain.push(p as u32);
+                    }
+                }
+            }
+        }
+        let mut sorted = Sorted::default();
+        sorted.fill(&h, &domain, dims, sp, c);
+        for side in [1.0, -1.0] {
+            let mut l = vec![0.0; n];
+            upwind_pass(&mut l, &h, dims, sp, &mut sorted, side);
+            let reference = sorted_reference(&h, &domain, dims, sp, side);
+            for &p in &domain {
+                let p = p as usize;
+                // Same operations in the same order per node: equal to rounding.
+                assert!(
+                    (l[p] - reference[p]).abs() <= 1e-12 * reference[p].max(1.0),
+                    "side {side}, node {p}: {} vs {}",
+                    l[p],
+                    reference[p]
+                );
+            }
+        }
+    }
+}
