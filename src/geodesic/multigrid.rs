@@ -150,13 +150,13 @@ impl Level {
         self.plane[i] as usize..self.plane[i + 1] as usize
     }
 
-    /// Sets u, f and r to 0 at the unknowns (before the runs change, so that
-    /// "0 off the domain" holds for the new ones without a full memset).
+    /// Sets u and r to 0 at the unknowns (before the runs change, so that
+    /// "0 off the domain" holds for the new ones without a full memset; f is
+    /// only ever read at unknowns, after it is written).
     fn clear_unknowns(&mut self) {
         for run in &self.runs {
             let s = run.p as usize..(run.p + run.len) as usize;
             self.u[s.clone()].fill(0.0);
-            self.f[s.clone()].fill(0.0);
             self.r[s].fill(0.0);
         }
     }
@@ -312,31 +312,35 @@ impl Multigrid {
         for (l, lev) in self.levels.iter_mut().enumerate() {
             lev.build_runs(|i, j, k| kind[(i * fs[0] + j * fs[1] + k) << l] == DOMAIN);
         }
-        // Boundary values (the domain keeps its warm-start values).
+        // Boundary values (the domain keeps its warm-start values); branch-free.
         for (h, &k) in self.h.iter_mut().zip(kind) {
-            *h = match k {
-                INNER => 1.0,
-                OUTSIDE => 0.0,
-                _ => *h,
-            };
+            let (inner, unknown) = (f64::from(k == INNER), f64::from(k == DOMAIN));
+            *h = *h * unknown + inner;
         }
         // b = the residual of h = 0 on the domain: weights of S_e neighbours.
         let fine = &self.levels[0];
-        let [si, sj, sk] = fine.strides;
+        let [si, sj, _] = fine.strides;
+        let w = fine.w.map(|w| w as f64);
         let mut b2 = 0.0;
         for run in &fine.runs {
-            for p in run.p as usize..(run.p + run.len) as usize {
-                let mut b = 0.0;
-                for (a, s) in [si, sj, sk].into_iter().enumerate() {
-                    let inner = (kind[p - s] == INNER) as u8 + (kind[p + s] == INNER) as u8;
-                    b += inner as f64 * fine.w[a] as f64;
-                }
-                b2 += b * b;
+            let (p, n) = (run.p as usize, run.len as usize);
+            let [_, a, b, c, d, e, g] = stencil(kind, p, n, si, sj);
+            let inner = |s: &[u8], x: usize| f64::from(s[x] == INNER);
+            for x in 0..n {
+                let bx = w[0] * (inner(a, x) + inner(b, x))
+                    + w[1] * (inner(c, x) + inner(d, x))
+                    + w[2] * (inner(e, x) + inner(g, x));
+                b2 += bx * bx;
             }
         }
         self.b_norm = b2.sqrt();
-        buffer::reset(&mut self.res, fine.nodes, 0.0);
-        buffer::reset(&mut self.adir, fine.nodes, 0.0);
+        // Fully written before they are read.
+        for v in [&mut self.res, &mut self.adir] {
+            if v.capacity() < fine.nodes {
+                buffer::reserve(v, fine.nodes);
+            }
+            v.resize(fine.nodes, 0.0);
+        }
     }
 
     /// The fine-level field (h), C order.
