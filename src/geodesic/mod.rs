@@ -302,6 +302,7 @@ impl GeodesicSolver {
             .as_slice()
             .ok_or_else(|| GeodesicError::Config("eroded mask is not contiguous".into()))?;
         let mut reach2 = 0.0f64;
+        let mut inner_in_grid = 0usize;
         let c2 = lin.column(2).into_owned();
         let cc = c2.norm_squared();
         for i in 0..dims[0] {
@@ -335,6 +336,7 @@ impl GeodesicSolver {
                     if inner {
                         self.kind[p] = INNER;
                         reach2 = reach2.max(d2);
+                        inner_in_grid += 1;
                     } else if d2 < r2 {
                         self.kind[p] = DOMAIN;
                         self.domain.push(p as u32);
@@ -342,7 +344,6 @@ impl GeodesicSolver {
                 }
             }
         }
-        let inner_in_grid = self.kind.iter().filter(|&&k| k == INNER).count();
         if reach2 >= r2 || inner_in_grid < eroded_count {
             let reach = if inner_in_grid < eroded_count {
                 farthest(&eroded, centre)
