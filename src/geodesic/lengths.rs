@@ -14,8 +14,9 @@
 
 use super::buffer;
 
-/// Per-node data of the upwind passes.
+/// Per-node data of the upwind passes (no padding: a zeroed buffer is a memset).
 #[derive(Debug, Clone, Copy, Default)]
+#[repr(C)]
 struct Node {
     /// Flat grid index.
     p: u32,
@@ -24,11 +25,11 @@ struct Node {
     /// Bit a: the L0 term along axis a is kept; bit 3 + a: the L1 term;
     /// bit 6 / 7: no L0 / L1 term is kept (the node takes its earliest
     /// neighbour's value plus the step).
-    keep: u8,
+    keep: u32,
 }
 
-const NO_L0_TERM: u8 = 1 << 6;
-const NO_L1_TERM: u8 = 1 << 7;
+const NO_L0_TERM: u32 = 1 << 6;
+const NO_L1_TERM: u32 = 1 << 7;
 
 /// Domain nodes grouped by slabs of h, with their N and kept terms (the
 /// buffers are kept between frames: no per-frame allocation once they have
@@ -37,16 +38,25 @@ const NO_L1_TERM: u8 = 1 << 7;
 pub struct Sorted {
     /// Nodes, slab by slab, grid order inside a slab.
     nodes: Vec<Node>,
-    /// The same data in domain (grid) order.
-    grid_order: Vec<Node>,
-    /// Slab of each node of `grid_order`.
-    slab: Vec<u32>,
     /// Slab b is nodes[bounds[b] .. bounds[b + 1]].
     bounds: Vec<u32>,
+    /// Next free position of each slab while filling.
+    next: Vec<u32>,
     /// Deferred nodes of a pass (scratch).
     pending: Vec<u32>,
     /// Terms dropped (neighbour not earlier in the order), both passes.
     pub dropped: usize,
+}
+
+/// Hints the CPU to bring the cache line of `p` in (no access is made).
+#[inline(always)]
+fn prefetch<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and reads nothing the program sees,
+    // whatever the address.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p as *const i8);
+    }
 }
 
 /// True when node q (value hq) comes before node p (value hp) in the order.
@@ -57,7 +67,7 @@ fn before(hq: f64, q: usize, hp: f64, p: usize) -> bool {
 
 impl Sorted {
     /// Gives each node of `domain` (flat indices, increasing) its N and kept
-    /// upwind terms (grid order: sequential reads of h), and groups the
+    /// upwind terms (in grid order: sequential reads of h), and groups the
     /// nodes by slabs of h, about 512 nodes per slab on average (few write
     /// streams for the counting sort; the pass does not need thinner slabs).
     pub fn fill(
@@ -69,15 +79,30 @@ impl Sorted {
         centre_index: [f64; 3],
     ) {
         let n = domain.len();
-        buffer::reserve(&mut self.nodes, n);
-        buffer::reserve(&mut self.grid_order, n);
-        buffer::reserve(&mut self.slab, n);
         self.dropped = 0;
+        self.bounds.clear();
         if n == 0 {
-            self.bounds.clear();
             return;
         }
         let slabs = (n / 512).max(1);
+        // Monotone in h, so a node's slab is never after a slab it depends on.
+        let slab = |hp: f64| ((hp.clamp(0.0, 1.0) * slabs as f64) as usize).min(slabs - 1);
+        // Counting sort by slab (stable: grid order inside a slab); the
+        // nodes are written straight to their place.
+        self.bounds.resize(slabs + 1, 0);
+        for &p in domain {
+            self.bounds[slab(h[p as usize]) + 1] += 1;
+        }
+        for b in 0..slabs {
+            self.bounds[b + 1] += self.bounds[b];
+        }
+        self.next.clear();
+        self.next.extend_from_slice(&self.bounds[..slabs]);
+        if self.nodes.capacity() < n {
+            buffer::reserve(&mut self.nodes, n);
+        }
+        self.nodes.clear();
+        self.nodes.resize(n, Node::default());
         let st = [dims[1] * dims[2], dims[2], 1];
         let half_inv_s = spacing.map(|s| 0.5 / s);
         let mut dropped = 0;
@@ -130,27 +155,14 @@ impl Sorted {
             if node.keep & (7 << 3) == 0 {
                 node.keep |= NO_L1_TERM;
             }
-            self.grid_order.push(node);
-            // Monotone in h, so a node's slab is never before those it depends on.
-            self.slab
-                .push(((hp.clamp(0.0, 1.0) * slabs as f64) as usize).min(slabs - 1) as u32);
+            let t = &mut self.next[slab(hp)];
+            self.nodes[*t as usize] = node;
+            *t += 1;
+            // The slabs fill as ~1000 interleaved write streams: fetch each
+            // stream's next line ahead, or every store waits for its line.
+            prefetch(self.nodes.as_ptr().wrapping_add(*t as usize + 3));
         }
         self.dropped = dropped;
-        // Counting sort by slab (stable: grid order inside a slab).
-        buffer::reset(&mut self.bounds, slabs + 1, 0);
-        for &b in &self.slab {
-            self.bounds[b as usize + 1] += 1;
-        }
-        for b in 0..slabs {
-            self.bounds[b + 1] += self.bounds[b];
-        }
-        self.nodes.resize(n, Node::default());
-        let mut next = self.bounds[..slabs].to_vec();
-        for (node, &b) in self.grid_order.iter().zip(&self.slab) {
-            let t = &mut next[b as usize];
-            self.nodes[*t as usize] = *node;
-            *t += 1;
-        }
     }
 }
 
