@@ -53,7 +53,7 @@ struct Level {
     /// The preconditioner's correction (f32 halves the memory traffic; a
     /// preconditioner needs no more precision, CG itself runs in f64).
     u: Vec<f32>,
-    /// Right-hand side.
+    /// Right-hand side, compact (in run order: only read at unknowns).
     f: Vec<f32>,
     /// Residual (0 off the domain: the restriction reads it there).
     r: Vec<f32>,
@@ -99,7 +99,7 @@ impl Level {
             inv_diag: 1.0 / diag,
             diag,
             u: buffer::zeroed(n, 0.0),
-            f: buffer::zeroed(n, 0.0),
+            f: Vec::new(),
             r: buffer::zeroed(n, 0.0),
             runs: Vec::new(),
             plane: vec![0; dims[0] + 1],
@@ -144,6 +144,10 @@ impl Level {
         }
         self.plane[nx] = self.runs.len() as u32;
         self.nodes = t as usize;
+        if self.f.capacity() < self.nodes {
+            buffer::reserve(&mut self.f, self.nodes);
+        }
+        self.f.resize(self.nodes, 0.0);
     }
 
     fn plane_runs(&self, i: usize) -> std::ops::Range<usize> {
@@ -170,10 +174,10 @@ impl Level {
         let [w0, w1, w2] = self.w;
         let inv = self.inv_diag;
         for run in &self.runs[self.plane_runs(i)] {
-            let (p, n) = (run.p as usize, run.len as usize);
+            let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
             let tmp = &mut self.tmp[..n];
             let [_, a, b, c, d, e, g] = stencil(&self.u, p, n, si, sj);
-            let f = &self.f[p..p + n];
+            let f = &self.f[t..t + n];
             for x in 0..n {
                 tmp[x] =
                     (f[x] + (w0 * (a[x] + b[x]) + w1 * (c[x] + d[x]) + w2 * (e[x] + g[x]))) * inv;
@@ -192,9 +196,9 @@ impl Level {
         let [w0, w1, w2] = self.w;
         let diag = self.diag;
         for run in &self.runs[self.plane_runs(i)] {
-            let (p, n) = (run.p as usize, run.len as usize);
+            let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
             let [c, a, b, d, e, g, h] = stencil(&self.u, p, n, si, sj);
-            let f = &self.f[p..p + n];
+            let f = &self.f[t..t + n];
             let r = &mut self.r[p..p + n];
             for x in 0..n {
                 r[x] = f[x] + (w0 * (a[x] + b[x]) + w1 * (d[x] + e[x]) + w2 * (g[x] + h[x]))
@@ -410,7 +414,7 @@ impl Multigrid {
             if s < init {
                 for run in &lev.runs[lev.plane_runs(i)] {
                     let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
-                    for (f, &r) in lev.f[p..p + n].iter_mut().zip(&res[t..t + n]) {
+                    for (f, &r) in lev.f[t..t + n].iter_mut().zip(&res[t..t + n]) {
                         *f = r as f32;
                     }
                     lev.u[p..p + n].fill(0.0);
@@ -549,11 +553,11 @@ fn restrict_plane(f: &Level, c: &mut Level, ci: usize) {
     let line = |q: usize| 0.5 * r[q] + 0.25 * (r[q - sk] + r[q + sk]);
     let plane = |q: usize| 0.5 * line(q) + 0.25 * (line(q - sj) + line(q + sj));
     for run in &c.runs[c.plane_runs(ci)] {
-        let (cp, n) = (run.p as usize, run.len as usize);
+        let (cp, n, ct) = (run.p as usize, run.len as usize, run.t as usize);
         let fp0 = 2 * (run.i as usize * si + run.j as usize * sj + run.k as usize * sk);
-        for x in 0..n {
+        for (x, f) in c.f[ct..ct + n].iter_mut().enumerate() {
             let fp = fp0 + 2 * x;
-            c.f[cp + x] = 0.5 * plane(fp) + 0.25 * (plane(fp - si) + plane(fp + si));
+            *f = 0.5 * plane(fp) + 0.25 * (plane(fp - si) + plane(fp + si));
         }
         c.u[cp..cp + n].fill(0.0);
     }
