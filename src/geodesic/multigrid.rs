@@ -217,6 +217,25 @@ impl Level {
     }
 }
 
+/// sum over x in 0..n of `term(x)` (which may also store per-node results),
+/// accumulated in 4 interleaved partial sums: a single running sum is one
+/// long chain of dependent additions (latency-bound, and it cannot vectorise).
+#[inline(always)]
+fn sum_of(n: usize, mut term: impl FnMut(usize) -> f64) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let whole = n / 4 * 4;
+    for x in (0..whole).step_by(4) {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a += term(x + l);
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for x in whole..n {
+        s += term(x);
+    }
+    s
+}
+
 /// Runs `stage(s, plane)` for stages 0 .. n_stages over planes 0 .. n_planes,
 /// stage s one plane behind stage s - 1.
 fn pipeline(n_planes: usize, n_stages: usize, mut stage: impl FnMut(usize, usize)) {
@@ -330,12 +349,12 @@ impl Multigrid {
             let (p, n) = (run.p as usize, run.len as usize);
             let [_, a, b, c, d, e, g] = stencil(kind, p, n, si, sj);
             let inner = |s: &[u8], x: usize| f64::from(s[x] == INNER);
-            for x in 0..n {
+            b2 += sum_of(n, |x| {
                 let bx = w[0] * (inner(a, x) + inner(b, x))
                     + w[1] * (inner(c, x) + inner(d, x))
                     + w[2] * (inner(e, x) + inner(g, x));
-                b2 += bx * bx;
-            }
+                bx * bx
+            });
         }
         self.b_norm = b2.sqrt();
         // Fully written before they are read.
@@ -375,12 +394,12 @@ impl Multigrid {
             let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
             let [c, a, b, d, e, g, h] = stencil(&self.h, p, n, si, sj);
             let res = &mut self.res[t..t + n];
-            for x in 0..n {
+            ss += sum_of(n, |x| {
                 let r = w[0] * (a[x] + b[x]) + w[1] * (d[x] + e[x]) + w[2] * (g[x] + h[x])
                     - diag * c[x];
                 res[x] = r;
-                ss += r * r;
-            }
+                r * r
+            });
         }
         ss
     }
@@ -454,9 +473,8 @@ impl Multigrid {
             } else {
                 for run in &lev.runs[lev.plane_runs(i)] {
                     let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
-                    for (&z, &r) in lev.u[p..p + n].iter().zip(&res[t..t + n]) {
-                        rz += z as f64 * r;
-                    }
+                    let (z, r) = (&lev.u[p..p + n], &res[t..t + n]);
+                    rz += sum_of(n, |x| z[x] as f64 * r[x]);
                 }
             }
         });
@@ -500,14 +518,14 @@ impl Multigrid {
                     } else {
                         let [c, a, b, d, e, g, h] = stencil(dir, p, n, si, sj);
                         let ad = &mut adir[t..t + n];
-                        for x in 0..n {
+                        pq += sum_of(n, |x| {
                             let q = diag * c[x]
                                 - (w[0] * (a[x] + b[x])
                                     + w[1] * (d[x] + e[x])
                                     + w[2] * (g[x] + h[x]));
                             ad[x] = q;
-                            pq += c[x] * q;
-                        }
+                            c[x] * q
+                        });
                     }
                 }
             });
@@ -522,10 +540,11 @@ impl Multigrid {
                 for (h, &d) in self.h[p..p + n].iter_mut().zip(&self.dir[p..p + n]) {
                     *h += alpha * d;
                 }
-                for (r, &a) in self.res[t..t + n].iter_mut().zip(&self.adir[t..t + n]) {
-                    *r -= alpha * a;
-                    rr += *r * *r;
-                }
+                let (res, ad) = (&mut self.res[t..t + n], &self.adir[t..t + n]);
+                rr += sum_of(n, |x| {
+                    res[x] -= alpha * ad[x];
+                    res[x] * res[x]
+                });
             }
             if rel(rr, b) <= tol {
                 break;
