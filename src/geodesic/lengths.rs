@@ -128,15 +128,15 @@ impl Sorted {
                 n: g.map(|v| (v * inv_m) as f32),
                 keep: 0,
             };
-            for a in 0..3 {
+            for (a, &s) in st.iter().enumerate() {
                 if node.n[a] == 0.0 {
                     continue;
                 }
                 // L0 looks along sign(N_a) (towards the sphere), L1 against it.
                 let (out, inn) = if node.n[a] > 0.0 {
-                    (p + st[a], p - st[a])
+                    (p + s, p - s)
                 } else {
-                    (p - st[a], p + st[a])
+                    (p - s, p + s)
                 };
                 if before(h[out], out, hp, p) {
                     node.keep |= 1 << a;
@@ -220,8 +220,8 @@ fn pass<const REV: bool>(
                 }
             };
             let mut best = (p + st[0], 0usize);
-            for a in 0..3 {
-                for q in [p + st[a], p - st[a]] {
+            for (a, &s) in st.iter().enumerate() {
+                for q in [p + s, p - s] {
                     if earlier(q, best.0) {
                         best = (q, a);
                     }

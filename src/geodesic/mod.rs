@@ -114,7 +114,8 @@ pub struct StepTimes {
     pub setup: f64,
     /// Laplace V-cycles.
     pub laplace: f64,
-    /// Ordering the domain by h and N = -grad h / |grad h| in that order.
+    /// N = -grad h / |grad h|, the kept upwind terms and the grouping of the
+    /// domain into slabs of h.
     pub normals: f64,
     /// L0 and L1 upwind passes.
     pub lengths: f64,
@@ -193,7 +194,7 @@ pub struct GeodesicSolver {
     kind: Vec<u8>,
     domain: Vec<u32>,
     scratch: Vec<f64>,
-    /// Domain nodes in h order with their N (kept between frames).
+    /// Domain nodes by slabs of h with their N and kept terms (kept between frames).
     sorted: lengths::Sorted,
 }
 

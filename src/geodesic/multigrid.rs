@@ -589,7 +589,7 @@ fn prolong_plane(c: &Level, f: &mut Level, i: usize) {
     let [ci, cj, _] = c.strides;
     // Coarse indices and weights of a fine index along one axis.
     let axis = |x: usize| -> ([usize; 2], [f32; 2]) {
-        if x % 2 == 0 {
+        if x.is_multiple_of(2) {
             ([x / 2, x / 2], [1.0, 0.0])
         } else {
             ([x / 2, x / 2 + 1], [0.5, 0.5])
@@ -619,7 +619,7 @@ fn prolong_plane(c: &Level, f: &mut Level, i: usize) {
         for (x, u) in u.iter_mut().enumerate() {
             let k = k0 + x;
             let y = k / 2 - kc0;
-            *u += if k % 2 == 0 {
+            *u += if k.is_multiple_of(2) {
                 line[y]
             } else {
                 0.5 * (line[y] + line[y + 1])
