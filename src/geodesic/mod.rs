@@ -4,6 +4,7 @@
 //! L0, L1 the lengths of the correspondence trajectories out to the sphere and
 //! in to S_e; feature = R / (L0 + L1).
 
+mod buffer;
 mod lengths;
 mod multigrid;
 
@@ -113,7 +114,8 @@ pub struct StepTimes {
     pub setup: f64,
     /// Laplace V-cycles.
     pub laplace: f64,
-    /// Ordering the domain by h and N = -grad h / |grad h| in that order.
+    /// N = -grad h / |grad h|, the kept upwind terms and the grouping of the
+    /// domain into slabs of h.
     pub normals: f64,
     /// L0 and L1 upwind passes.
     pub lengths: f64,
@@ -136,8 +138,8 @@ pub struct SolveStats {
     pub warm_started: bool,
     /// Unknown voxels (between S_e and the sphere).
     pub domain_voxels: usize,
-    /// Upwind terms dropped because their neighbour was not earlier in h order
-    /// (flat spots of h; see `lengths::upwind_pass`).
+    /// Upwind terms dropped because their neighbour was not earlier in the
+    /// pass order (flat spots of h; see `lengths`).
     pub upwind_dropped: usize,
     /// Time per step.
     pub ms: StepTimes,
@@ -192,7 +194,7 @@ pub struct GeodesicSolver {
     kind: Vec<u8>,
     domain: Vec<u32>,
     scratch: Vec<f64>,
-    /// Domain nodes in h order with their N (kept between frames).
+    /// Domain nodes by slabs of h with their N and kept terms (kept between frames).
     sorted: lengths::Sorted,
 }
 
@@ -301,6 +303,7 @@ impl GeodesicSolver {
             .as_slice()
             .ok_or_else(|| GeodesicError::Config("eroded mask is not contiguous".into()))?;
         let mut reach2 = 0.0f64;
+        let mut inner_in_grid = 0usize;
         let c2 = lin.column(2).into_owned();
         let cc = c2.norm_squared();
         for i in 0..dims[0] {
@@ -334,6 +337,7 @@ impl GeodesicSolver {
                     if inner {
                         self.kind[p] = INNER;
                         reach2 = reach2.max(d2);
+                        inner_in_grid += 1;
                     } else if d2 < r2 {
                         self.kind[p] = DOMAIN;
                         self.domain.push(p as u32);
@@ -341,7 +345,6 @@ impl GeodesicSolver {
                 }
             }
         }
-        let inner_in_grid = self.kind.iter().filter(|&&k| k == INNER).count();
         if reach2 >= r2 || inner_in_grid < eroded_count {
             let reach = if inner_in_grid < eroded_count {
                 farthest(&eroded, centre)
@@ -388,15 +391,16 @@ impl GeodesicSolver {
         let c_idx = grid.to_index(centre).unwrap_or_default();
         self.sorted
             .fill(h, &self.domain, dims, spacing, [c_idx.x, c_idx.y, c_idx.z]);
-        let sorted = &self.sorted;
+        let sorted = &mut self.sorted;
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let mut l0 = vec![0.0; n];
-        let mut l1 = vec![0.0; n];
+        let mut l0 = buffer::zeroed(n, 0.0);
+        let mut l1 = buffer::zeroed(n, 0.0);
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
-        st.upwind_dropped += lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
-        st.upwind_dropped += lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
+        lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
+        lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
+        st.upwind_dropped = sorted.dropped;
         st.ms.lengths = ms(t);
 
         let t = Instant::now();
@@ -404,7 +408,9 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let field_h = arr(h.to_vec())?;
+        let mut h_out = buffer::zeroed(n, 0.0);
+        h_out.copy_from_slice(h);
+        let field_h = arr(h_out)?;
         let field_l0 = arr(l0)?;
         let field_l1 = arr(l1)?;
         let kind = Array3::from_shape_vec(shape, self.kind.clone())
@@ -462,8 +468,7 @@ impl GeodesicSolver {
         // new[i] = old[i + d]; outside the old grid: 0 (the boundaries are reset by setup).
         let dims = grid.dims;
         let old = self.mg.solution_mut();
-        self.scratch.clear();
-        self.scratch.resize(old.len(), 0.0);
+        buffer::reset(&mut self.scratch, old.len(), 0.0);
         for i in 0..dims[0] {
             let oi = i as i64 + d[0];
             if oi < 0 || oi >= dims[0] as i64 {
