@@ -54,10 +54,12 @@ pub struct TrackConfig {
     /// than this on average, mm (0 disables). The cost's floor (~35 at noise
     /// 1e-4, set by the discretisation) makes a relative-decrease rule alone
     /// run on for dozens of iterations that change the vertices by microns
-    /// (tangential sliding the data term cannot see). Default 0.005 mm
-    /// (1/200 voxel): against 0.001 every accuracy figure is as good or
-    /// better (self-registration 0.022 -> 0.013 mm, scaling 0.020 -> 0.021 mm
-    /// to the surface, chained 0.023 -> 0.021 mm) at 3-5x fewer iterations.
+    /// (tangential sliding the data term cannot see). Default 0.02 mm
+    /// (1/50 voxel). On the simulated bladder at 8 frames/s (350 vertices,
+    /// 32 chained frames) 0.005 mm took 5.2 iterations per frame for a mean
+    /// vertex distance to the surface of 0.081 mm, 0.02 mm takes 1.7 for
+    /// 0.089 mm (2.6x faster for 0.008 mm); self-registration 0.013 mm,
+    /// scaling 0.028 mm to the surface, chained 0.026 mm (all bars 0.1-0.15).
     pub step_tolerance_mm: f64,
     /// Spacing of the grid onto which the target measure is blurred, mm
     /// (`None` = attachment_width / 8 = 1 mm: at w/4 the grid kernel's
@@ -84,7 +86,7 @@ impl Default for TrackConfig {
             control_margin: 0.0,
             prune_factor: Some(1.0),
             tolerance: 1e-5,
-            step_tolerance_mm: 0.005,
+            step_tolerance_mm: 0.02,
             field_spacing: None,
             warm_start: true,
         }
