@@ -104,11 +104,13 @@ struct Reference {
 /// reference mesh instead, so chaining drift does not outlive a breath.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
-    tracker: Tracker,
+    /// Frame-to-frame tracker (its warm start: the previous frame's momenta).
+    chain: Tracker,
+    /// Reference-to-frame tracker of the re-anchored frames (its warm start:
+    /// the last re-anchored frame's momenta, from the same source mesh).
+    anchor: Tracker,
     last_good: Option<QuadMesh>,
     reference: Option<Reference>,
-    /// The tracker's warm-start momenta belong to the reference mesh.
-    carry_from_reference: bool,
     max_dist_mm: f64,
     reanchor_mm: f64,
 }
@@ -126,10 +128,10 @@ impl TrackStage {
     ) -> Result<Self, String> {
         Ok(TrackStage {
             remesh: remesh.clone(),
-            tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
+            chain: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
+            anchor: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
             last_good: None,
             reference: None,
-            carry_from_reference: false,
             max_dist_mm,
             reanchor_mm,
         })
@@ -146,17 +148,15 @@ impl TrackStage {
                     REANCHOR_BLUR_VOXELS,
                 )
                 .is_some_and(|d| d <= self.reanchor_mm);
-                // Warm-start momenta only carry over between frames tracked
-                // from the same source kind (both chained, or both re-anchored).
-                if reanchored != self.carry_from_reference {
-                    self.tracker.reset();
-                    self.carry_from_reference = reanchored;
-                }
-                let source = if reanchored { &reference.mesh } else { prev };
-                match self.tracker.track(source, &p.target) {
+                let (tracker, source) = if reanchored {
+                    (&mut self.anchor, &reference.mesh)
+                } else {
+                    (&mut self.chain, prev)
+                };
+                match tracker.track(source, &p.target) {
                     Ok(r) => r.mesh,
                     Err(e) => {
-                        self.tracker.reset();
+                        tracker.reset();
                         return Err(format!("tracking failed: {e}"));
                     }
                 }
@@ -171,7 +171,8 @@ impl TrackStage {
             .sum::<f64>()
             / mesh.positions.len().max(1) as f64;
         if self.last_good.is_some() && !(mean_dist_mm <= self.max_dist_mm) {
-            self.tracker.reset();
+            self.chain.reset();
+            self.anchor.reset();
             return Err(format!(
                 "tracking lost: mean vertex distance {mean_dist_mm:.2} mm to the surface \
                  exceeds {:.2} mm; resuming from the last good mesh",
