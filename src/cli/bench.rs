@@ -4,7 +4,8 @@
 use super::replay::load_config;
 use crate::simulate::{SimConfig, Simulator};
 use crate::stream::{
-    Frame, FramePayload, LivePolicy, OutputOptions, Pipeline, PipelineConfig, SaveMeshes, Summary,
+    Frame, FramePayload, FrameRecord, LatencyHistogram, LivePolicy, OutputOptions, Percentiles,
+    Pipeline, PipelineConfig, SaveMeshes, Status, Summary,
 };
 use std::time::Instant;
 
@@ -81,7 +82,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let out = OutputOptions {
-        out_dir: dir,
+        out_dir: dir.clone(),
         save_meshes: SaveMeshes::None,
         plots: false,
     };
@@ -93,6 +94,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..SimConfig::default()
     };
     let (s, wall, true_hz) = stream_simulated(cfg, sim, out, false)?;
+    let steady = steady_latency(&dir.join("frames.ndjson"), WARMUP_S)?;
     let st = &s.stage_latency_ms;
     // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.
     let threads = [
@@ -137,6 +139,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "analysis": s.stage_cpu_ms.analysis,
         },
         "cpu_per_frame_ms_p50": cpu_per_frame,
+        // The same after the start-up (the reference frame's remesh and first,
+        // cold solves, and the backlog they leave): the sustained regime.
+        "latency_ms_after_warmup": {
+            "warmup_s": WARMUP_S,
+            "end_to_end": steady,
+        },
         "dropped": s.skipped,
         "bounding_stage": bound,
         "capacity_fps": if bound_ms > 0.0 { 1000.0 / bound_ms } else { f64::INFINITY },
@@ -146,6 +154,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     println!("{}", serde_json::to_string_pretty(&json)?);
     Ok(())
+}
+
+/// Start-up excluded from `latency_ms_after_warmup`, s of acquisition.
+const WARMUP_S: f64 = 2.0;
+
+/// End-to-end latency percentiles of the ok frames acquired at or after
+/// `warmup_s`, read back from frames.ndjson.
+fn steady_latency(path: &std::path::Path, warmup_s: f64) -> anyhow::Result<Percentiles> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut h = LatencyHistogram::default();
+    for line in text.lines() {
+        let r: FrameRecord = serde_json::from_str(line)?;
+        if r.status == Status::Ok && r.time_s >= warmup_s {
+            h.record(r.latency_ms);
+        }
+    }
+    Ok(h.percentiles())
 }
 
 /// A temporary directory removed on drop.

@@ -37,7 +37,6 @@ pub struct Pipeline {
 }
 
 /// A frame between stages.
-#[derive(Clone)]
 struct Item {
     index: usize,
     time_s: f64,
@@ -49,11 +48,16 @@ struct Item {
     kind: Kind,
 }
 
-#[derive(Clone)]
 enum Kind {
     Skipped,
     Failed(String),
     Ready(Arc<Prepared>),
+}
+
+/// A frame for the geodesic stage: its cleaned mask, or nothing to solve.
+struct GeoItem {
+    index: usize,
+    mask: Option<Arc<crate::volume::Mask>>,
 }
 
 struct GeoOut {
@@ -148,7 +152,7 @@ impl Pipeline {
         let (stop_tx, stop_rx) = bounded::<()>(1);
         // Capacity 1 between stages: backpressure reaches the input queue quickly,
         // where the live policy can act on it.
-        let (geo_in_tx, geo_in_rx) = bounded::<Item>(1);
+        let (geo_in_tx, geo_in_rx) = bounded::<GeoItem>(1);
         let (trk_in_tx, trk_in_rx) = bounded::<Item>(1);
         let (geo_out_tx, geo_out_rx) = bounded::<GeoOut>(2);
         let (trk_out_tx, trk_out_rx) = bounded::<TrackOut>(2);
@@ -173,14 +177,10 @@ impl Pipeline {
                 spawn("geodesic", move || {
                     for item in geo_in_rx {
                         let sw = Stopwatch::start();
-                        let field = match &item.kind {
-                            Kind::Ready(p) => {
-                                let _s =
-                                    tracing::debug_span!("geodesic", frame = item.index).entered();
-                                Some(stage.solve(&p.mask))
-                            }
-                            _ => None,
-                        };
+                        let field = item.mask.as_ref().map(|mask| {
+                            let _s = tracing::debug_span!("geodesic", frame = item.index).entered();
+                            stage.solve(mask)
+                        });
                         let (ms, cpu) = sw.stop();
                         tracing::debug!(frame = item.index, ms, cpu, "geodesic");
                         let out = GeoOut {
@@ -315,7 +315,7 @@ fn prepare_loop(
     cfg: &PipelineConfig,
     input: Receiver<Frame>,
     stop: Receiver<()>,
-    geo: Sender<Item>,
+    geo: Sender<GeoItem>,
     trk: Sender<Item>,
     notes: &Mutex<Vec<String>>,
 ) {
@@ -327,28 +327,45 @@ fn prepare_loop(
         };
         let mut cpu = StageMs::default();
         let sw = Stopwatch::start();
-        let kind = if skipped {
-            Kind::Skipped
+        let _s = tracing::debug_span!("prepare", frame = f.index).entered();
+        let cleaned = if skipped {
+            None
         } else {
-            let _s = tracing::debug_span!("prepare", frame = f.index).entered();
-            match stages::prepare(f.payload, &cfg.mask, &cfg.track) {
-                Ok(p) => {
-                    if last_grid.as_ref().is_some_and(|g| *g != p.mask.grid) {
-                        push_note(
-                            notes,
-                            format!(
-                                "frame {}: grid or spacing changed ({:?} -> {:?} voxels); \
-                                 tracking continues in world coordinates",
-                                f.index,
-                                last_grid.as_ref().map(|g| g.dims).unwrap_or_default(),
-                                p.mask.grid.dims
-                            ),
-                        );
-                    }
-                    last_grid = Some(p.mask.grid.clone());
-                    Kind::Ready(Arc::new(p))
+            Some(stages::clean(f.payload, &cfg.mask).map(Arc::new))
+        };
+        // The geodesic stage needs only the cleaned mask: it starts now,
+        // while this thread extracts the surface for the tracker.
+        let mask = cleaned.as_ref().and_then(|c| c.as_ref().ok().cloned());
+        if geo
+            .send(GeoItem {
+                index: f.index,
+                mask,
+            })
+            .is_err()
+        {
+            return false;
+        }
+        let kind = match cleaned {
+            None => Kind::Skipped,
+            Some(Err(e)) => Kind::Failed(e),
+            Some(Ok(mask)) => {
+                if last_grid.as_ref().is_some_and(|g| *g != mask.grid) {
+                    push_note(
+                        notes,
+                        format!(
+                            "frame {}: grid or spacing changed ({:?} -> {:?} voxels); \
+                             tracking continues in world coordinates",
+                            f.index,
+                            last_grid.as_ref().map(|g| g.dims).unwrap_or_default(),
+                            mask.grid.dims
+                        ),
+                    );
                 }
-                Err(e) => Kind::Failed(e),
+                last_grid = Some(mask.grid.clone());
+                match stages::surface(mask, &cfg.track) {
+                    Ok(p) => Kind::Ready(Arc::new(p)),
+                    Err(e) => Kind::Failed(e),
+                }
             }
         };
         (ms.prepare, cpu.prepare) = sw.stop();
@@ -366,7 +383,7 @@ fn prepare_loop(
             cpu,
             kind,
         };
-        geo.send(item.clone()).is_ok() && trk.send(item).is_ok()
+        trk.send(item).is_ok()
     };
     loop {
         let f = select! {

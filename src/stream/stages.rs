@@ -7,6 +7,7 @@ use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{boundary_displacement_mm, clean_binary_mask, clean_mask, Mask};
 use std::path::Path;
+use std::sync::Arc;
 
 pub use crate::describe::DescribeConfig;
 pub use crate::geodesic::{GeodesicConfig, GeodesicField};
@@ -20,7 +21,7 @@ use super::FramePayload;
 /// A cleaned frame: its mask, dense surface with its distance structure and
 /// area, the tracking target built from it, and the volume.
 pub(crate) struct Prepared {
-    pub mask: Mask,
+    pub mask: Arc<Mask>,
     pub surface: TriMesh,
     pub distance: SurfaceDistance,
     pub area_mm2: f64,
@@ -28,14 +29,9 @@ pub(crate) struct Prepared {
     pub volume_ml: f64,
 }
 
-/// Mask cleanup, marching cubes and the tracking target of one frame (on the
-/// prepare thread, so the tracker thread only optimises).
-pub(crate) fn prepare(
-    payload: FramePayload,
-    cfg: &MaskConfig,
-    track: &TrackConfig,
-) -> Result<Prepared, String> {
-    let mask = match payload {
+/// Mask cleanup of one frame (the geodesic stage needs nothing more).
+pub(crate) fn clean(payload: FramePayload, cfg: &MaskConfig) -> Result<Mask, String> {
+    Ok(match payload {
         FramePayload::Image(img) => clean_mask(&img, cfg).map_err(|e| e.to_string())?,
         FramePayload::Mask(m) => {
             if m.count() == 0 {
@@ -47,7 +43,12 @@ pub(crate) fn prepare(
             clean_binary_mask(m, cfg).map_err(|e| e.to_string())?
         }
         FramePayload::Failed(reason) => return Err(reason),
-    };
+    })
+}
+
+/// Marching cubes, its distance structure and the tracking target of a
+/// cleaned frame (on the prepare thread, so the tracker thread only optimises).
+pub(crate) fn surface(mask: Arc<Mask>, track: &TrackConfig) -> Result<Prepared, String> {
     let surface = marching_cubes(&mask);
     if surface.triangles.is_empty() {
         return Err("mask has no surface".into());
@@ -91,7 +92,7 @@ pub(crate) struct Tracked {
 /// The reference frame's mesh and cleaned mask, for re-anchoring.
 struct Reference {
     mesh: QuadMesh,
-    mask: Mask,
+    mask: Arc<Mask>,
     area_mm2: f64,
 }
 
