@@ -276,6 +276,36 @@ impl Lanes for Portable {
 #[cfg(target_arch = "x86_64")]
 pub(crate) use avx512::Avx512;
 
+/// Multiplication by a scalar, negation and `+=` of a register type from its
+/// lane-wise `+`, `-`, `*` and `splat`.
+#[cfg(target_arch = "x86_64")]
+macro_rules! splat_ops {
+    ($t:ident) => {
+        impl Mul<f64> for $t {
+            type Output = $t;
+            #[inline(always)]
+            fn mul(self, o: f64) -> $t {
+                self * $t::splat(o)
+            }
+        }
+
+        impl Neg for $t {
+            type Output = $t;
+            #[inline(always)]
+            fn neg(self) -> $t {
+                $t::splat(0.0) - self
+            }
+        }
+
+        impl AddAssign for $t {
+            #[inline(always)]
+            fn add_assign(&mut self, o: $t) {
+                *self = *self + o;
+            }
+        }
+    };
+}
+
 /// Explicit AVX-512 registers (only constructed inside functions compiled
 /// with `avx512f`, after the run-time check of the `dispatch` macros).
 #[cfg(target_arch = "x86_64")]
@@ -303,28 +333,7 @@ mod avx512 {
     binop!(Sub, sub, _mm512_sub_pd);
     binop!(Mul, mul, _mm512_mul_pd);
 
-    impl Mul<f64> for Avx512 {
-        type Output = Avx512;
-        #[inline(always)]
-        fn mul(self, o: f64) -> Avx512 {
-            self * Avx512::splat(o)
-        }
-    }
-
-    impl Neg for Avx512 {
-        type Output = Avx512;
-        #[inline(always)]
-        fn neg(self) -> Avx512 {
-            Avx512::splat(0.0) - self
-        }
-    }
-
-    impl AddAssign for Avx512 {
-        #[inline(always)]
-        fn add_assign(&mut self, o: Avx512) {
-            *self = *self + o;
-        }
-    }
+    splat_ops!(Avx512);
 
     impl Lanes for Avx512 {
         #[inline(always)]
@@ -419,28 +428,7 @@ mod avx2 {
     binop!(Sub, sub, _mm256_sub_pd);
     binop!(Mul, mul, _mm256_mul_pd);
 
-    impl Mul<f64> for Avx2 {
-        type Output = Avx2;
-        #[inline(always)]
-        fn mul(self, o: f64) -> Avx2 {
-            self * Avx2::splat(o)
-        }
-    }
-
-    impl Neg for Avx2 {
-        type Output = Avx2;
-        #[inline(always)]
-        fn neg(self) -> Avx2 {
-            Avx2::splat(0.0) - self
-        }
-    }
-
-    impl AddAssign for Avx2 {
-        #[inline(always)]
-        fn add_assign(&mut self, o: Avx2) {
-            *self = *self + o;
-        }
-    }
+    splat_ops!(Avx2);
 
     /// Range reduction of exp on 4 lanes: (r, 2^n) with x = n ln2 + r.
     /// (A function, not a closure: closures are not always inlined, and
