@@ -246,6 +246,11 @@ fn noise_free_periodic_sequence_revisits_rest() {
         .filter(|r| r.frame % 8 == 4)
         .all(|r| !r.reanchored));
     assert_eq!(s.reanchored, recs.iter().filter(|r| r.reanchored).count());
+    // reanchor_mm = 0 disables the closure, also for identical masks.
+    let mut off = config(4.0);
+    off.runtime.reanchor_mm = 0.0;
+    let (recs, s) = periodic(off, 1);
+    assert!(recs.iter().all(|r| !r.reanchored) && s.reanchored == 0);
     let er = s.error_ratio.geodesic.unwrap();
     assert!(er <= 0.01, "error ratio {er}");
     assert!(s.depth.geodesic.unwrap() > 0.0);

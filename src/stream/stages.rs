@@ -148,7 +148,7 @@ impl TrackStage {
                     reference.area_mm2,
                     REANCHOR_BLUR_VOXELS,
                 )
-                .is_some_and(|d| d <= self.reanchor_mm);
+                .is_some_and(|d| self.reanchor_mm > 0.0 && d <= self.reanchor_mm);
                 let (tracker, source) = if reanchored {
                     (&mut self.anchor, &reference.mesh)
                 } else {
