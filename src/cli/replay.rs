@@ -190,10 +190,12 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
         );
     }
     println!(
-        "latency p50 {:.0} ms, p99 {:.0} ms; tracking distance last {} mm",
+        "latency p50 {:.0} ms, p99 {:.0} ms; tracking distance last {} mm; \
+         {} frames tracked from the reference at revisited rests",
         s.latency_ms.p50,
         s.latency_ms.p99,
-        d(s.track_mean_dist_mm.last)
+        d(s.track_mean_dist_mm.last),
+        s.reanchored
     );
     for f in [
         "summary.json",
