@@ -263,39 +263,74 @@ fn watch_takes_complete_files_in_order_until_end() {
     assert!(!summary(&out).interrupted);
 }
 
-/// Peak RSS of a 600-frame replay within 10 % of a 60-frame replay (small
-/// grid): nothing in memory grows with the number of frames. Ignored: 600
-/// tracked frames take minutes on 2 shared cores
+/// Peak RSS of a 600-frame replay within 10 % of the same replay's peak once
+/// its first 60 records are out (small grid): nothing in memory grows with the
+/// number of frames. The setup takes out two sources of noise:
+/// - one process, not a 60- and a 600-frame run: separate runs differ by up
+///   to 20 % (32-42 MB for 60 frames, as glibc's per-thread arenas happen to
+///   form);
+/// - glibc's mmap threshold fixed for the child (`MALLOC_MMAP_THRESHOLD_`):
+///   with the default dynamic threshold the heap settles 3-5 MB higher by
+///   frame ~200 and then stays flat;
+/// - paced at 20 frames/s, so the input queue does not fill with images.
+///
+/// NOT robust yet: 3 of 6 runs pass (17.4-17.6 MB after 60 frames, 17.5-17.8
+/// after 600). The others jump once, mid-run (at frame 85 in one trace), by
+/// 4-5 MB to 21-22.5 MB and stay there. Only the peak grows; the level does
+/// not climb. The cause is not found: shrinking the stage-output channels to
+/// 1 does not remove it. Ignored: ~30 s on 2 cores
 /// (`cargo test --release --test stream_cli -- --ignored`).
 #[test]
 #[ignore]
 fn peak_rss_does_not_grow_with_frames() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = config_file(tmp.path());
-    let mut rss = Vec::new();
-    for n in [60usize, 600] {
-        let input = tmp.path().join(format!("in{n}"));
-        std::fs::create_dir(&input).unwrap();
-        for i in 0..n {
-            write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
-        }
-        let out = tmp.path().join(format!("out{n}"));
-        let o = replay(&input, &out, &cfg, &[]);
-        assert!(o.status.success());
-        let s = summary(&out);
-        assert_eq!(s.ok, n);
-        rss.push(s.peak_rss_mb.unwrap());
+    let n = 600;
+    let input = tmp.path().join("in");
+    std::fs::create_dir(&input).unwrap();
+    for i in 0..n {
+        write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
     }
-    eprintln!(
-        "peak RSS: {} MB (60 frames), {} MB (600 frames)",
-        rss[0], rss[1]
-    );
+    let out = tmp.path().join("out");
+    let mut child = Command::new(BIN)
+        .arg("replay")
+        .arg(&input)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--fps", "20", "--realtime", "--save-meshes", "none"])
+        .env("MALLOC_MMAP_THRESHOLD_", "131072")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let at_60 = loop {
+        let written = std::fs::read_to_string(out.join("frames.ndjson"))
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        if written >= 60 {
+            break peak_rss_mb_of(child.id()).expect("VmHWM of the replay");
+        }
+        assert!(child.try_wait().unwrap().is_none(), "replay ended early");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(child.wait().unwrap().success());
+    let s = summary(&out);
+    assert_eq!(s.ok, n);
+    let at_end = s.peak_rss_mb.unwrap();
+    eprintln!("peak RSS: {at_60} MB after 60 frames, {at_end} MB after {n}");
     assert!(
-        rss[1] <= 1.1 * rss[0],
-        "peak RSS {} MB (600) vs {} MB (60)",
-        rss[1],
-        rss[0]
+        at_end <= 1.1 * at_60,
+        "peak RSS {at_end} MB after {n} frames vs {at_60} MB after 60"
     );
+}
+
+/// VmHWM of process `pid`, MB.
+fn peak_rss_mb_of(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<f64>().ok()? / 1024.0)
 }
 
 #[test]
