@@ -265,20 +265,19 @@ fn watch_takes_complete_files_in_order_until_end() {
 
 /// Peak RSS of a 600-frame replay within 10 % of the same replay's peak once
 /// its first 60 records are out (small grid): nothing in memory grows with the
-/// number of frames. The setup takes out two sources of noise:
+/// number of frames. The setup takes out three sources of noise:
 /// - one process, not a 60- and a 600-frame run: separate runs differ by up
 ///   to 20 % (32-42 MB for 60 frames, as glibc's per-thread arenas happen to
 ///   form);
 /// - glibc's mmap threshold fixed for the child (`MALLOC_MMAP_THRESHOLD_`):
-///   with the default dynamic threshold the heap settles 3-5 MB higher by
-///   frame ~200 and then stays flat;
+///   with its default dynamic threshold the heap settles 3-6 MB higher after
+///   a while, then stays flat (allocator caching, not the program's data);
 /// - paced at 20 frames/s, so the input queue does not fill with images.
 ///
-/// NOT robust yet: 3 of 6 runs pass (17.4-17.6 MB after 60 frames, 17.5-17.8
-/// after 600). The others jump once, mid-run (at frame 85 in one trace), by
-/// 4-5 MB to 21-22.5 MB and stay there. Only the peak grows; the level does
-/// not climb. The cause is not found: shrinking the stage-output channels to
-/// 1 does not remove it. Ignored: ~30 s on 2 cores
+/// Measured: 17.3-17.6 MB after 60 frames, 17.4-17.8 MB after 600, in 8 of
+/// 8 runs. Before the tracker stage dropped each frame's surface, BVH and
+/// target field, 3 of 6 runs stepped up 4-5 MB once, when frames in flight
+/// piled up. Ignored: ~30 s on 2 cores
 /// (`cargo test --release --test stream_cli -- --ignored`).
 #[test]
 #[ignore]

@@ -51,7 +51,11 @@ struct Item {
 enum Kind {
     Skipped,
     Failed(String),
+    /// Cleaned, with its surface and tracking target (prepare -> track).
     Ready(Arc<Prepared>),
+    /// Tracked; only the volume (mL) goes on to the join: the surface, its
+    /// BVH and the target field are dropped as soon as the tracker is done.
+    Tracked(f64),
 }
 
 /// A frame for the geodesic stage: its cleaned mask, or nothing to solve.
@@ -207,7 +211,9 @@ impl Pipeline {
                             Kind::Ready(p) => {
                                 let _s =
                                     tracing::debug_span!("track", frame = item.index).entered();
-                                Some(stage.track(p))
+                                let t = stage.track(p);
+                                item.kind = Kind::Tracked(p.volume_ml);
+                                Some(t)
                             }
                             _ => None,
                         };
@@ -475,8 +481,8 @@ fn join_loop(
                 Ok(())
             }
             (Kind::Failed(e), ..) => Err(e),
-            (Kind::Ready(p), Some(tracked), Some(field)) => {
-                rec.volume_ml = Some(p.volume_ml);
+            (Kind::Tracked(volume_ml), Some(tracked), Some(field)) => {
+                rec.volume_ml = Some(volume_ml);
                 let sw = Stopwatch::start();
                 let r = (|| {
                     let tracked = tracked?;
@@ -494,7 +500,7 @@ fn join_loop(
                 })();
                 r
             }
-            (Kind::Ready(_), ..) => Err("internal: stage result missing".into()),
+            (Kind::Ready(_) | Kind::Tracked(_), ..) => Err("internal: stage result missing".into()),
         };
         if let Err(e) = result {
             rec.status = Status::Error;
