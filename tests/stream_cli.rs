@@ -32,18 +32,39 @@ fn config_file(dir: &Path) -> PathBuf {
     p
 }
 
-fn replay(input: &Path, out: &Path, cfg: &Path, extra: &[&str]) -> std::process::Output {
-    Command::new(BIN)
-        .arg("replay")
+/// `organflow replay INPUT --out OUT --config CFG ARGS...`
+fn replay_command(input: &Path, out: &Path, cfg: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(BIN);
+    c.arg("replay")
         .arg(input)
         .arg("--out")
         .arg(out)
         .arg("--config")
         .arg(cfg)
-        .args(["--fps", "4", "--save-meshes", "none"])
+        .args(args);
+    c
+}
+
+fn replay(input: &Path, out: &Path, cfg: &Path, extra: &[&str]) -> std::process::Output {
+    replay_command(input, out, cfg, &["--fps", "4", "--save-meshes", "none"])
         .args(extra)
         .output()
         .unwrap()
+}
+
+/// `n` breathing frames (8 per cycle, 2.5 mm) as f0.nii.. in a new folder `dir`.
+fn write_frames(dir: &Path, n: usize) {
+    std::fs::create_dir(dir).unwrap();
+    for i in 0..n {
+        write_volume(&dir.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
+    }
+}
+
+/// Records in OUT/frames.ndjson so far.
+fn records_written(out: &Path) -> usize {
+    std::fs::read_to_string(out.join("frames.ndjson"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
 }
 
 fn records(out: &Path) -> Vec<FrameRecord> {
@@ -174,30 +195,23 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
 fn sigint_mid_replay_leaves_a_valid_summary() {
     let tmp = tempfile::tempdir().unwrap();
     let input = tmp.path().join("frames");
-    std::fs::create_dir(&input).unwrap();
-    for i in 0..40 {
-        write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
-    }
+    write_frames(&input, 40);
     let out = tmp.path().join("out");
-    let mut child = Command::new(BIN)
-        .arg("replay")
-        .arg(&input)
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(config_file(tmp.path()))
-        .args(["--fps", "4", "--realtime", "--save-meshes", "none"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let cfg = config_file(tmp.path());
+    let mut child = replay_command(
+        &input,
+        &out,
+        &cfg,
+        &["--fps", "4", "--realtime", "--save-meshes", "none"],
+    )
+    .stdout(Stdio::null())
+    .stderr(Stdio::null())
+    .spawn()
+    .unwrap();
     // Wait for the first records, then interrupt (40 frames at 4 fps = 10 s).
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(30) {
-        let n = std::fs::read_to_string(out.join("frames.ndjson"))
-            .map(|t| t.lines().count())
-            .unwrap_or(0);
-        if n >= 2 {
+        if records_written(&out) >= 2 {
             break;
         }
         std::thread::sleep(Duration::from_millis(50));
@@ -286,29 +300,21 @@ fn peak_rss_does_not_grow_with_frames() {
     let cfg = config_file(tmp.path());
     let n = 600;
     let input = tmp.path().join("in");
-    std::fs::create_dir(&input).unwrap();
-    for i in 0..n {
-        write_volume(&input.join(format!("f{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
-    }
+    write_frames(&input, n);
     let out = tmp.path().join("out");
-    let mut child = Command::new(BIN)
-        .arg("replay")
-        .arg(&input)
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--fps", "20", "--realtime", "--save-meshes", "none"])
-        .env("MALLOC_MMAP_THRESHOLD_", "131072")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = replay_command(
+        &input,
+        &out,
+        &cfg,
+        &["--fps", "20", "--realtime", "--save-meshes", "none"],
+    )
+    .env("MALLOC_MMAP_THRESHOLD_", "131072")
+    .stdout(Stdio::null())
+    .stderr(Stdio::null())
+    .spawn()
+    .unwrap();
     let at_60 = loop {
-        let written = std::fs::read_to_string(out.join("frames.ndjson"))
-            .map(|t| t.lines().count())
-            .unwrap_or(0);
-        if written >= 60 {
+        if records_written(&out) >= 60 {
             break peak_rss_mb_of(child.id()).expect("VmHWM of the replay");
         }
         assert!(child.try_wait().unwrap().is_none(), "replay ended early");
