@@ -9,43 +9,14 @@
 //! grid; TRACK_TIMEPOINTS=n compares n time points against the default;
 //! TRACK_PRESET=live|demo starts from `TrackConfig::live()` or the demo's settings).
 
-use organflow::mesh::{cube_sphere, QuadMesh, TriMesh};
+use organflow::mesh::{QuadMesh, TriMesh};
 use organflow::simulate::shapes::Shape;
 use organflow::track::{Target, TrackConfig, Tracker};
-use organflow::Vec3;
 use std::time::Instant;
 
-fn on_shape(shape: &Shape, p: Vec3) -> Vec3 {
-    let d = p.normalize();
-    let (mut lo, mut hi) = (0.0, 200.0);
-    for _ in 0..60 {
-        let m = 0.5 * (lo + hi);
-        if shape.contains(m * d) {
-            lo = m;
-        } else {
-            hi = m;
-        }
-    }
-    0.5 * (lo + hi) * d
-}
-
-/// Breathing phase s: anisotropic scaling and a bend of the dome.
-fn breathe(p: Vec3, s: f64) -> Vec3 {
-    let bend = 0.08 * s * (p.x / 33.0).powi(2) * p.z.max(0.0);
-    Vec3::new(
-        p.x * (1.0 + 0.06 * s),
-        p.y * (1.0 - 0.03 * s),
-        p.z * (1.0 - 0.04 * s) - bend,
-    )
-}
-
-fn dense(shape: &Shape, s: f64) -> TriMesh {
-    let mut t = cube_sphere(54, 1.0, Vec3::zeros()).triangulate();
-    t.positions
-        .iter_mut()
-        .for_each(|p| *p = breathe(on_shape(shape, *p), s));
-    t
-}
+#[path = "../tests/track_common/mod.rs"]
+mod track_common;
+use track_common::{breathe, dense_on, quad_on};
 
 fn peak_mem_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -69,13 +40,7 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let shape = Shape::Bladder;
-    let src0 = cube_sphere(8, 1.0, Vec3::zeros());
-    let p = src0
-        .positions
-        .iter()
-        .map(|&p| on_shape(&shape, p))
-        .collect();
-    let mut mesh: QuadMesh = src0.with_positions(p).expect("finite positions");
+    let mut mesh: QuadMesh = quad_on(&shape, 8);
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     // TRACK_PRESET=live: TrackConfig::live(); =demo: the demo's live tracker
     // settings (src/cli/demo.rs: 4 time points, 10 iterations, 2 mm field, prune 1.5).
@@ -102,7 +67,7 @@ fn main() {
     let mut reference = reference;
     let frames = env("TRACK_FRAMES").map_or(9, |f| (f as usize).max(2));
     let surfaces: Vec<TriMesh> = (0..frames)
-        .map(|t| dense(&shape, 0.04 * t as f64))
+        .map(|t| dense_on(&shape, 54, |p| breathe(p, 0.04 * t as f64)))
         .collect();
     println!(
         "source {} vertices, target {} vertices / {} triangles",

@@ -108,17 +108,6 @@ fn known_scaling_is_recovered() {
     }
 }
 
-/// Smooth analytic breathing deformation at phase s in [0, 1]: anisotropic
-/// scaling plus a bend of the dome (a diffeomorphism for these amplitudes).
-fn breathe(p: Vec3, s: f64) -> Vec3 {
-    let bend = 0.08 * s * (p.x / 33.0).powi(2) * p.z.max(0.0);
-    Vec3::new(
-        p.x * (1.0 + 0.06 * s),
-        p.y * (1.0 - 0.03 * s),
-        p.z * (1.0 - 0.04 * s) - bend,
-    )
-}
-
 /// Chained tracking over a 16-frame half-cycle (M_{t+1} = Phi(M_t), warm
 /// started): final mean distance to the last surface <= 0.15 mm
 /// (Deformetrica 0.205 mm), no quad flips.

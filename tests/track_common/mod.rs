@@ -42,6 +42,17 @@ pub fn dense_on(shape: &Shape, n: usize, f: impl Fn(Vec3) -> Vec3) -> TriMesh {
     t
 }
 
+/// Smooth analytic breathing deformation at phase s in [0, 1]: anisotropic
+/// scaling plus a bend of the dome (a diffeomorphism for these amplitudes).
+pub fn breathe(p: Vec3, s: f64) -> Vec3 {
+    let bend = 0.08 * s * (p.x / 33.0).powi(2) * p.z.max(0.0);
+    Vec3::new(
+        p.x * (1.0 + 0.06 * s),
+        p.y * (1.0 - 0.03 * s),
+        p.z * (1.0 - 0.04 * s) - bend,
+    )
+}
+
 /// Closest point of triangle (a, b, c) to p (Ericson, Real-Time Collision Detection 5.1.5).
 pub fn closest_on_triangle(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> Vec3 {
     let (ab, ac, ap) = (b - a, c - a, p - a);
