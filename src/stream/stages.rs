@@ -18,13 +18,12 @@ pub use crate::volume::MaskConfig;
 
 use super::FramePayload;
 
-/// A cleaned frame: its mask, dense surface with its distance structure and
-/// area, the tracking target built from it, and the volume.
+/// A cleaned frame: its mask, dense surface with its distance structure, the
+/// tracking target built from it, and the volume.
 pub(crate) struct Prepared {
     pub mask: Arc<Mask>,
     pub surface: TriMesh,
     pub distance: SurfaceDistance,
-    pub area_mm2: f64,
     pub target: Target,
     pub volume_ml: f64,
 }
@@ -56,13 +55,11 @@ pub(crate) fn surface(mask: Arc<Mask>, track: &TrackConfig) -> Result<Prepared, 
     let distance = SurfaceDistance::new(&surface);
     let target =
         Target::from_surface(&surface, track).map_err(|e| format!("tracking target: {e}"))?;
-    let area_mm2 = surface.triangle_areas().iter().sum();
     let volume_ml = mask.volume_ml();
     Ok(Prepared {
         mask,
         surface,
         distance,
-        area_mm2,
         target,
         volume_ml,
     })
@@ -184,7 +181,7 @@ impl TrackStage {
             self.reference = Some(Reference {
                 mesh: mesh.clone(),
                 mask: p.mask.clone(),
-                area_mm2: p.area_mm2,
+                area_mm2: p.target.area_mm2(),
             });
         }
         self.last_good = Some(mesh.clone());
