@@ -30,9 +30,11 @@ pub struct GeodesicConfig {
     /// Erosion steps with the 6-connected cross giving S_e (paper: 1).
     pub erosion_steps: usize,
     /// Relative residual |b - A h| / |b| at which the Laplace solve stops.
-    /// 1e-5: tightening it to 1e-6 changes the feature by at most 2e-5
-    /// relative at surface points of the bladder and ellipsoid shapes
-    /// (1e-4 would give 1.1e-4: too loose for the < 1e-4 requirement).
+    /// 5e-5: the feature at surface points moves by at most 0.65x the
+    /// residual reached (measured against a 1e-8 solve: bladder 1.2e-5 at a
+    /// residual of 1.9e-5, ellipsoid 3.3e-6 at 1e-5), so tightening it 10x
+    /// changes the feature by < 3.3e-5 relative (issue #2 asks < 1e-4). A
+    /// warm-started frame then takes 3 CG cycles instead of 4.
     pub tolerance: f64,
     /// Background voxels added around the sphere's bounding box.
     pub margin_voxels: usize,
@@ -51,7 +53,7 @@ impl Default for GeodesicConfig {
             radius_mm: None,
             centre_mm: None,
             erosion_steps: 1,
-            tolerance: 1e-5,
+            tolerance: 5e-5,
             margin_voxels: 2,
             max_cycles: 100,
             warm_start: true,
@@ -196,6 +198,44 @@ pub struct GeodesicSolver {
     scratch: Vec<f64>,
     /// Domain nodes by slabs of h with their N and kept terms (kept between frames).
     sorted: lengths::Sorted,
+    /// Output arrays handed back by [`GeodesicSolver::recycle`], reused by
+    /// the next solve (fresh 10 MB grid arrays each frame cost page faults).
+    spare: Spare,
+}
+
+/// Recycled output arrays of a previous field.
+#[derive(Debug, Default)]
+struct Spare {
+    fields: Vec<Vec<f64>>,
+    kind: Option<Vec<u8>>,
+}
+
+impl Spare {
+    /// An array of `n` values, a recycled one when one has that length,
+    /// holding `init` (length n) or zeros.
+    fn field(&mut self, n: usize, init: Option<&[f64]>) -> Vec<f64> {
+        let (mut v, fresh) = match self.fields.iter().position(|v| v.len() == n) {
+            Some(i) => (self.fields.swap_remove(i), false),
+            None => (buffer::zeroed(n, 0.0), true),
+        };
+        match init {
+            Some(x) => v.copy_from_slice(x),
+            None if !fresh => v.fill(0.0),
+            None => {}
+        }
+        v
+    }
+
+    /// A copy of `kind` in a recycled array when one has its length.
+    fn kind(&mut self, kind: &[u8]) -> Vec<u8> {
+        match self.kind.take() {
+            Some(mut v) if v.len() == kind.len() => {
+                v.copy_from_slice(kind);
+                v
+            }
+            _ => kind.to_vec(),
+        }
+    }
 }
 
 /// Coarse multigrid levels at most (coarsest spacing 8 voxels: little
@@ -218,6 +258,26 @@ impl GeodesicSolver {
             domain: Vec::new(),
             scratch: Vec::new(),
             sorted: lengths::Sorted::default(),
+            spare: Spare::default(),
+        }
+    }
+
+    /// Hands a field this solver returned back for reuse of its arrays by
+    /// the next solve (a streaming caller does this once it has sampled the
+    /// field; without it every solve allocates its output afresh).
+    pub fn recycle(&mut self, field: GeodesicField) {
+        // At most one field's worth (h, L0, L1) is kept.
+        for a in [field.h, field.l0, field.l1] {
+            if self.spare.fields.len() < 3 {
+                let (v, offset) = a.into_raw_vec_and_offset();
+                if offset.unwrap_or(0) == 0 {
+                    self.spare.fields.push(v);
+                }
+            }
+        }
+        let (kind, offset) = field.kind.into_raw_vec_and_offset();
+        if offset.unwrap_or(0) == 0 {
+            self.spare.kind = Some(kind);
         }
     }
 
@@ -395,8 +455,8 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let mut l0 = buffer::zeroed(n, 0.0);
-        let mut l1 = buffer::zeroed(n, 0.0);
+        let mut l0 = self.spare.field(n, None);
+        let mut l1 = self.spare.field(n, None);
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
         lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
         lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
@@ -408,12 +468,10 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let mut h_out = buffer::zeroed(n, 0.0);
-        h_out.copy_from_slice(h);
-        let field_h = arr(h_out)?;
+        let field_h = arr(self.spare.field(n, Some(h)))?;
         let field_l0 = arr(l0)?;
         let field_l1 = arr(l1)?;
-        let kind = Array3::from_shape_vec(shape, self.kind.clone())
+        let kind = Array3::from_shape_vec(shape, self.spare.kind(&self.kind))
             .map_err(|e| GeodesicError::Config(e.to_string()))?;
         st.ms.output = ms(t);
         st.ms.total = ms(t_all);

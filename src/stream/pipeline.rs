@@ -160,6 +160,8 @@ impl Pipeline {
         let (trk_in_tx, trk_in_rx) = bounded::<Item>(1);
         let (geo_out_tx, geo_out_rx) = bounded::<GeoOut>(2);
         let (trk_out_tx, trk_out_rx) = bounded::<TrackOut>(2);
+        // Sampled fields go back to the geodesic stage for reuse of their arrays.
+        let (recycle_tx, recycle_rx) = bounded::<stages::GeodesicField>(1);
         let (rec_tx, rec_rx) = unbounded::<FrameRecord>();
         let notes = Arc::new(Mutex::new(Vec::new()));
 
@@ -181,6 +183,9 @@ impl Pipeline {
                 spawn("geodesic", move || {
                     for item in geo_in_rx {
                         let sw = Stopwatch::start();
+                        while let Ok(f) = recycle_rx.try_recv() {
+                            stage.recycle(f);
+                        }
                         let field = item.mask.as_ref().map(|mask| {
                             let _s = tracing::debug_span!("geodesic", frame = item.index).entered();
                             stage.solve(mask)
@@ -235,7 +240,7 @@ impl Pipeline {
             let cfg = cfg.clone();
             let save = out.save_meshes;
             spawn("join", move || {
-                join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, rec_tx)
+                join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, recycle_tx, rec_tx)
             })?
         };
         Ok(Pipeline {
@@ -435,6 +440,7 @@ fn join_loop(
     mut outputs: Outputs,
     trk: Receiver<TrackOut>,
     geo: Receiver<GeoOut>,
+    recycle: Sender<stages::GeodesicField>,
     records: Sender<FrameRecord>,
 ) -> Result<Finished, StreamError> {
     let mut describe = DescribeStage::new(&cfg.describe);
@@ -492,6 +498,8 @@ fn join_loop(
                         let _s = tracing::debug_span!("describe", frame = item.index).entered();
                         describe.describe(&tracked.mesh, &field)?
                     };
+                    // Full (a field not yet taken back): this one is dropped.
+                    let _ = recycle.try_send(field);
                     (rec.stage_ms.describe, cpu.describe) = sw.stop();
                     let sw = Stopwatch::start();
                     analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)?;

@@ -76,6 +76,11 @@ impl GeodesicStage {
     pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, String> {
         self.0.solve(mask).map_err(|e| e.to_string())
     }
+
+    /// Takes back a field the join stage has sampled (its arrays are reused).
+    pub fn recycle(&mut self, field: GeodesicField) {
+        self.0.recycle(field);
+    }
 }
 
 /// A tracked frame.

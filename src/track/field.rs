@@ -18,7 +18,9 @@ pub(crate) struct BlurredField {
     h: f64,
     dims: [usize; 3],
     ch: usize,
-    data: Vec<f64>,
+    /// f32: the blurred measure needs no more (~1e-7 relative against the
+    /// grid's ~1e-4 shape error), and half the bytes halve the convolution.
+    data: Vec<f32>,
 }
 
 /// Quadratic B-spline weights of the 3 nodes around u (returns the first node).
@@ -93,8 +95,8 @@ impl BlurredField {
         let s2 = 0.5 * width * width - h * h * (0.25 + 1.0 / 3.0);
         let radius = (4.0 * s2.sqrt() / h).ceil() as i64;
         let amp = (0.5 * width * width / s2).sqrt();
-        let kernel: Vec<f64> = (-radius..=radius)
-            .map(|m| amp * (-(m as f64 * h).powi(2) / (2.0 * s2)).exp())
+        let kernel: Vec<f32> = (-radius..=radius)
+            .map(|m| (amp * (-(m as f64 * h).powi(2) / (2.0 * s2)).exp()) as f32)
             .collect();
         for axis in 0..3 {
             field.convolve_axis(axis, &kernel);
@@ -122,7 +124,7 @@ impl BlurredField {
                         let idx = self.index(i as usize, j as usize, k as usize);
                         let ww = wa * wb * wc;
                         for (d, &wv) in self.data[idx..idx + ch].iter_mut().zip(w) {
-                            *d += ww * wv;
+                            *d += (ww * wv) as f32;
                         }
                     }
                 }
@@ -131,7 +133,7 @@ impl BlurredField {
     }
 
     /// Convolves along `axis` (see [`convolve_body`]).
-    fn convolve_axis(&mut self, axis: usize, kernel: &[f64]) {
+    fn convolve_axis(&mut self, axis: usize, kernel: &[f32]) {
         let n = self.dims[axis];
         let inner = self.dims[axis + 1..].iter().product::<usize>() * self.ch;
         convolve(&mut self.data, n, inner, kernel);
@@ -169,6 +171,7 @@ impl BlurredField {
                     let gw = Vec3::new(dab_x * wz[c], dab_y * wz[c], wab * dz[c]) * inv_h;
                     let node = &self.data[base + c * self.ch..base + (c + 1) * self.ch];
                     for ((v, g), &f) in val.iter_mut().zip(grad.iter_mut()).zip(node) {
+                        let f = f64::from(f);
                         *v += w * f;
                         *g += f * gw;
                     }
@@ -189,7 +192,7 @@ const COLUMNS: usize = 512;
 /// rows (strided lines along the first axes, or whole 65 KB rows, were
 /// memory-bound), and the all-zero rows of the thin splatted shell are skipped.
 #[inline(always)]
-fn convolve_body(data: &mut [f64], n: usize, inner: usize, kernel: &[f64]) {
+fn convolve_body(data: &mut [f32], n: usize, inner: usize, kernel: &[f32]) {
     let r = (kernel.len() / 2) as i64;
     let width = inner.min(COLUMNS);
     let mut out = vec![0.0; n * width];
@@ -228,7 +231,7 @@ fn convolve_body(data: &mut [f64], n: usize, inner: usize, kernel: &[f64]) {
     }
 }
 
-dispatch!(convolve, convolve_body, (data: &mut [f64], n: usize, inner: usize, kernel: &[f64]) -> ());
+dispatch!(convolve, convolve_body, (data: &mut [f32], n: usize, inner: usize, kernel: &[f32]) -> ());
 
 #[cfg(test)]
 mod tests {
