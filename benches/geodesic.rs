@@ -48,7 +48,7 @@ fn bench_bladder(c: &mut Criterion) {
             flip = !flip;
             let f = solver.solve(if flip { &b } else { &a }).expect("solve");
             assert!(f.stats.warm_started);
-            f
+            solver.recycle(f);
         })
     });
     g.finish();
@@ -80,6 +80,8 @@ fn cpu_figures() {
             .expect("solve");
         warm.push((thread_cpu_ms() - t, f.stats));
         assert!(f.stats.warm_started);
+        // As the pipeline does once it has sampled a field.
+        solver.recycle(f);
     }
     let warm_sys = (thread_sys_ms() - sys) / reps as f64;
     for (name, mut runs, sys) in [("cold", cold, cold_sys), ("warm", warm, warm_sys)] {

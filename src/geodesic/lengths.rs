@@ -12,8 +12,6 @@
 //! order, then the few deferred nodes again), which keeps the memory
 //! accesses in grid order.
 
-use super::buffer;
-
 /// Per-node data of the upwind passes (no padding: a zeroed buffer is a memset).
 #[derive(Debug, Clone, Copy, Default)]
 #[repr(C)]
@@ -36,7 +34,8 @@ const NO_L1_TERM: u32 = 1 << 7;
 /// grown).
 #[derive(Debug, Default)]
 pub struct Sorted {
-    /// Nodes, slab by slab, grid order inside a slab.
+    /// Nodes, slab by slab, grid order inside a slab (the first
+    /// `bounds.last()` are this frame's; the buffer keeps its largest length).
     nodes: Vec<Node>,
     /// Slab b is nodes[bounds[b] .. bounds[b + 1]].
     bounds: Vec<u32>,
@@ -100,11 +99,11 @@ impl Sorted {
         }
         self.next.clear();
         self.next.extend_from_slice(&self.bounds[..slabs]);
-        if self.nodes.capacity() < n {
-            buffer::reserve(&mut self.nodes, n);
+        // Slots 0..n are all written below: only growth needs initialising
+        // (no 10 MB memset per frame).
+        if self.nodes.len() < n {
+            self.nodes = vec![Node::default(); n + n / 16];
         }
-        self.nodes.clear();
-        self.nodes.resize(n, Node::default());
         let st = [dims[1] * dims[2], dims[2], 1];
         let half_inv_s = spacing.map(|s| 0.5 / s);
         let mut dropped = 0;

@@ -4,7 +4,6 @@
 //! L0, L1 the lengths of the correspondence trajectories out to the sphere and
 //! in to S_e; feature = R / (L0 + L1).
 
-mod buffer;
 mod lengths;
 mod multigrid;
 
@@ -195,7 +194,6 @@ pub struct GeodesicSolver {
     prev: Option<(Matrix4<f64>, [usize; 3])>,
     kind: Vec<u8>,
     domain: Vec<u32>,
-    scratch: Vec<f64>,
     /// Domain nodes by slabs of h with their N and kept terms (kept between frames).
     sorted: lengths::Sorted,
     /// Output arrays handed back by [`GeodesicSolver::recycle`], reused by
@@ -203,37 +201,44 @@ pub struct GeodesicSolver {
     spare: Spare,
 }
 
-/// Recycled output arrays of a previous field.
+/// Recycled output arrays of a previous field (the lengths with the node
+/// classes they were computed on).
 #[derive(Debug, Default)]
 struct Spare {
-    fields: Vec<Vec<f64>>,
-    kind: Option<Vec<u8>>,
+    h: Option<Vec<f64>>,
+    lengths: Option<(Vec<f64>, Vec<f64>, Vec<u8>)>,
 }
 
 impl Spare {
-    /// An array of `n` values, a recycled one when one has that length,
-    /// holding `init` (length n) or zeros.
-    fn field(&mut self, n: usize, init: Option<&[f64]>) -> Vec<f64> {
-        let (mut v, fresh) = match self.fields.iter().position(|v| v.len() == n) {
-            Some(i) => (self.fields.swap_remove(i), false),
-            None => (buffer::zeroed(n, 0.0), true),
-        };
-        match init {
-            Some(x) => v.copy_from_slice(x),
-            None if !fresh => v.fill(0.0),
-            None => {}
-        }
-        v
-    }
-
-    /// A copy of `kind` in a recycled array when one has its length.
-    fn kind(&mut self, kind: &[u8]) -> Vec<u8> {
-        match self.kind.take() {
-            Some(mut v) if v.len() == kind.len() => {
-                v.copy_from_slice(kind);
+    /// A copy of `h` in the recycled h array when it has its length.
+    fn h(&mut self, h: &[f64]) -> Vec<f64> {
+        match self.h.take() {
+            Some(mut v) if v.len() == h.len() => {
+                v.copy_from_slice(h);
                 v
             }
-            _ => kind.to_vec(),
+            _ => h.to_vec(),
+        }
+    }
+
+    /// L0 and L1 buffers holding 0 off the domain of `kind`, and the array
+    /// for the copy of `kind`: the recycled ones when they have its length.
+    /// Recycled lengths are non-zero only on their own domain, so only the
+    /// nodes that left the domain are cleared (not the whole 10 MB arrays).
+    fn lengths(&mut self, kind: &[u8]) -> (Vec<f64>, Vec<f64>, Vec<u8>) {
+        let n = kind.len();
+        match self.lengths.take() {
+            Some((mut l0, mut l1, mut old)) if old.len() == n => {
+                for (p, (&k, o)) in kind.iter().zip(&mut old).enumerate() {
+                    if *o == DOMAIN && k != DOMAIN {
+                        l0[p] = 0.0;
+                        l1[p] = 0.0;
+                    }
+                    *o = k;
+                }
+                (l0, l1, old)
+            }
+            _ => (vec![0.0; n], vec![0.0; n], kind.to_vec()),
         }
     }
 }
@@ -256,7 +261,6 @@ impl GeodesicSolver {
             prev: None,
             kind: Vec::new(),
             domain: Vec::new(),
-            scratch: Vec::new(),
             sorted: lengths::Sorted::default(),
             spare: Spare::default(),
         }
@@ -266,19 +270,19 @@ impl GeodesicSolver {
     /// the next solve (a streaming caller does this once it has sampled the
     /// field; without it every solve allocates its output afresh).
     pub fn recycle(&mut self, field: GeodesicField) {
-        // At most one field's worth (h, L0, L1) is kept.
-        for a in [field.h, field.l0, field.l1] {
-            if self.spare.fields.len() < 3 {
-                let (v, offset) = a.into_raw_vec_and_offset();
-                if offset.unwrap_or(0) == 0 {
-                    self.spare.fields.push(v);
-                }
-            }
-        }
-        let (kind, offset) = field.kind.into_raw_vec_and_offset();
-        if offset.unwrap_or(0) == 0 {
-            self.spare.kind = Some(kind);
-        }
+        let raw = |a: Array3<f64>| match a.into_raw_vec_and_offset() {
+            (v, None | Some(0)) => Some(v),
+            _ => None,
+        };
+        self.spare.h = raw(field.h);
+        let kind = match field.kind.into_raw_vec_and_offset() {
+            (v, None | Some(0)) => Some(v),
+            _ => None,
+        };
+        self.spare.lengths = match (raw(field.l0), raw(field.l1), kind) {
+            (Some(l0), Some(l1), Some(kind)) => Some((l0, l1, kind)),
+            _ => None,
+        };
     }
 
     /// The outer radius R in use (None before the first solve unless configured).
@@ -455,8 +459,7 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let mut l0 = self.spare.field(n, None);
-        let mut l1 = self.spare.field(n, None);
+        let (mut l0, mut l1, kind_out) = self.spare.lengths(&self.kind);
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
         lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
         lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);
@@ -468,10 +471,10 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let field_h = arr(self.spare.field(n, Some(h)))?;
+        let field_h = arr(self.spare.h(h))?;
         let field_l0 = arr(l0)?;
         let field_l1 = arr(l1)?;
-        let kind = Array3::from_shape_vec(shape, self.spare.kind(&self.kind))
+        let kind = Array3::from_shape_vec(shape, kind_out)
             .map_err(|e| GeodesicError::Config(e.to_string()))?;
         st.ms.output = ms(t);
         st.ms.total = ms(t_all);
@@ -523,32 +526,22 @@ impl GeodesicSolver {
         if d == [0, 0, 0] {
             return true;
         }
-        // new[i] = old[i + d]; outside the old grid: 0 (the boundaries are reset by setup).
+        // new[i] = old[i + d] as one flat move: the nodes whose source lies
+        // past a grid face get a value from a neighbouring row instead of 0,
+        // which only matters as a starting guess (a few nodes near the six
+        // points where the sphere meets its box; the boundaries are reset by
+        // setup).
         let dims = grid.dims;
-        let old = self.mg.solution_mut();
-        buffer::reset(&mut self.scratch, old.len(), 0.0);
-        for i in 0..dims[0] {
-            let oi = i as i64 + d[0];
-            if oi < 0 || oi >= dims[0] as i64 {
-                continue;
-            }
-            for j in 0..dims[1] {
-                let oj = j as i64 + d[1];
-                if oj < 0 || oj >= dims[1] as i64 {
-                    continue;
-                }
-                let k0 = (-d[2]).max(0) as usize;
-                let k1 = (dims[2] as i64 - d[2]).min(dims[2] as i64).max(0) as usize;
-                if k0 >= k1 {
-                    continue;
-                }
-                let dst = (i * dims[1] + j) * dims[2];
-                let src = (oi as usize * dims[1] + oj as usize) * dims[2];
-                let (s0, s1) = ((k0 as i64 + d[2]) as usize, (k1 as i64 + d[2]) as usize);
-                self.scratch[dst + k0..dst + k1].copy_from_slice(&old[src + s0..src + s1]);
+        let off = (d[0] * dims[1] as i64 + d[1]) * dims[2] as i64 + d[2];
+        let h = self.mg.solution_mut();
+        let n = h.len() as i64;
+        if off.abs() < n {
+            if off > 0 {
+                h.copy_within(off as usize.., 0);
+            } else {
+                h.copy_within(..(n + off) as usize, (-off) as usize);
             }
         }
-        std::mem::swap(old, &mut self.scratch);
         true
     }
 }

@@ -17,8 +17,6 @@
 //! predecessor has finished and its successor has not touched), but streams
 //! the grid through the cache once instead of once per pass.
 
-use super::buffer;
-
 /// Node class on the fine grid.
 pub const OUTSIDE: u8 = 0;
 /// Unknown node (between S_e and the sphere).
@@ -98,9 +96,9 @@ impl Level {
             w,
             inv_diag: 1.0 / diag,
             diag,
-            u: buffer::zeroed(n, 0.0),
+            u: vec![0.0; n],
             f: Vec::new(),
-            r: buffer::zeroed(n, 0.0),
+            r: vec![0.0; n],
             runs: Vec::new(),
             plane: vec![0; dims[0] + 1],
             nodes: 0,
@@ -145,7 +143,7 @@ impl Level {
         self.plane[nx] = self.runs.len() as u32;
         self.nodes = t as usize;
         if self.f.capacity() < self.nodes {
-            buffer::reserve(&mut self.f, self.nodes);
+            self.f = Vec::with_capacity(self.nodes);
         }
         self.f.resize(self.nodes, 0.0);
     }
@@ -320,8 +318,8 @@ impl Multigrid {
             }
             self.spacing = spacing;
             let n = dims[0] * dims[1] * dims[2];
-            self.dir = buffer::zeroed(n, 0.0);
-            self.h = buffer::zeroed(n, 0.0);
+            self.dir = vec![0.0; n];
+            self.h = vec![0.0; n];
         } else {
             for run in &self.levels[0].runs {
                 self.dir[run.p as usize..(run.p + run.len) as usize].fill(0.0);
@@ -360,7 +358,7 @@ impl Multigrid {
         // Fully written before they are read.
         for v in [&mut self.res, &mut self.adir] {
             if v.capacity() < fine.nodes {
-                buffer::reserve(v, fine.nodes);
+                *v = Vec::with_capacity(fine.nodes);
             }
             v.resize(fine.nodes, 0.0);
         }
