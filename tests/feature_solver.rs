@@ -67,16 +67,24 @@ fn recycled_output_arrays_give_the_same_fields() {
     // recycling: the fields must be identical, 0 off the domain included
     // (frame b's domain differs from a's, so stale lengths would show).
     let a = ellipsoid(AX, Vec3::zeros());
-    let b = ellipsoid([AX[0] * 1.04, AX[1] * 0.97, AX[2]], Vec3::new(1.0, -0.5, 0.3));
+    let b = ellipsoid(
+        [AX[0] * 1.04, AX[1] * 0.97, AX[2]],
+        Vec3::new(1.0, -0.5, 0.3),
+    );
     let mut plain = GeodesicSolver::new(GeodesicConfig::default());
     let mut recycling = GeodesicSolver::new(GeodesicConfig::default());
     for m in [&a, &b, &a] {
         let f = plain.solve(m).unwrap();
         let g = recycling.solve(m).unwrap();
         assert_eq!(f.kind, g.kind);
-        assert!(f.h == g.h && f.l0 == g.l0 && f.l1 == g.l1, "recycled arrays changed the fields");
+        assert!(
+            f.h == g.h && f.l0 == g.l0 && f.l1 == g.l1,
+            "recycled arrays changed the fields"
+        );
         let off_domain = g.kind.iter().zip(g.l0.iter().zip(g.l1.iter()));
-        assert!(off_domain.filter(|(&k, _)| k != 1).all(|(_, (&x, &y))| x == 0.0 && y == 0.0));
+        assert!(off_domain
+            .filter(|(&k, _)| k != 1)
+            .all(|(_, (&x, &y))| x == 0.0 && y == 0.0));
         recycling.recycle(g);
     }
 }

@@ -160,8 +160,9 @@ impl Pipeline {
         let (trk_in_tx, trk_in_rx) = bounded::<Item>(1);
         let (geo_out_tx, geo_out_rx) = bounded::<GeoOut>(2);
         let (trk_out_tx, trk_out_rx) = bounded::<TrackOut>(2);
-        // Sampled fields go back to the geodesic stage for reuse of their arrays.
-        let (recycle_tx, recycle_rx) = bounded::<stages::GeodesicField>(1);
+        // Every field the join receives goes back to the geodesic stage for
+        // reuse of its arrays (at most the few in flight: unbounded is bounded).
+        let (recycle_tx, recycle_rx) = unbounded::<stages::GeodesicField>();
         let (rec_tx, rec_rx) = unbounded::<FrameRecord>();
         let notes = Arc::new(Mutex::new(Vec::new()));
 
@@ -177,15 +178,12 @@ impl Pipeline {
             ));
         }
         {
-            let mut stage = GeodesicStage::new(&cfg.geodesic);
+            let mut stage = GeodesicStage::new(&cfg.geodesic, recycle_rx);
             threads.push((
                 "geodesic",
                 spawn("geodesic", move || {
                     for item in geo_in_rx {
                         let sw = Stopwatch::start();
-                        while let Ok(f) = recycle_rx.try_recv() {
-                            stage.recycle(f);
-                        }
                         let field = item.mask.as_ref().map(|mask| {
                             let _s = tracing::debug_span!("geodesic", frame = item.index).entered();
                             stage.solve(mask)
@@ -240,7 +238,9 @@ impl Pipeline {
             let cfg = cfg.clone();
             let save = out.save_meshes;
             spawn("join", move || {
-                join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, recycle_tx, rec_tx)
+                join_loop(
+                    &cfg, save, outputs, trk_out_rx, geo_out_rx, recycle_tx, rec_tx,
+                )
             })?
         };
         Ok(Pipeline {
@@ -480,7 +480,12 @@ fn join_loop(
             reanchored: false,
             stage_ms: ms,
         };
-        let result: Result<(), String> = match (item.kind, tracked, g.field) {
+        let geo = match &g.field {
+            Some(Ok(f)) => Some(Ok(f)),
+            Some(Err(e)) => Some(Err(format!("geodesic feature: {e}"))),
+            None => None,
+        };
+        let result: Result<(), String> = match (item.kind, tracked, geo) {
             (Kind::Skipped, ..) => {
                 rec.status = Status::Skipped;
                 rec.error = Some("skipped: a newer frame was waiting (live policy skip)".into());
@@ -493,13 +498,11 @@ fn join_loop(
                 let r = (|| {
                     let tracked = tracked?;
                     rec.track_mean_dist_mm = Some(tracked.mean_dist_mm);
-                    let field = field.map_err(|e| format!("geodesic feature: {e}"))?;
+                    let field = field?;
                     let maps = {
                         let _s = tracing::debug_span!("describe", frame = item.index).entered();
-                        describe.describe(&tracked.mesh, &field)?
+                        describe.describe(&tracked.mesh, field)?
                     };
-                    // Full (a field not yet taken back): this one is dropped.
-                    let _ = recycle.try_send(field);
                     (rec.stage_ms.describe, cpu.describe) = sw.stop();
                     let sw = Stopwatch::start();
                     analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)?;
@@ -510,6 +513,10 @@ fn join_loop(
             }
             (Kind::Ready(_) | Kind::Tracked(_), ..) => Err("internal: stage result missing".into()),
         };
+        // Back to the geodesic stage (gone only when the stream is ending).
+        if let Some(Ok(field)) = g.field {
+            let _ = recycle.send(field);
+        }
         if let Err(e) = result {
             rec.status = Status::Error;
             rec.error = Some(e);

@@ -6,6 +6,7 @@ use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{boundary_displacement_mm, clean_binary_mask, clean_mask, Mask};
+use crossbeam_channel::Receiver;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -66,20 +67,53 @@ pub(crate) fn surface(mask: Arc<Mask>, track: &TrackConfig) -> Result<Prepared, 
 }
 
 /// The geodesic PDE of each frame (R fixed at the first solve, warm starts).
-pub(crate) struct GeodesicStage(GeodesicSolver);
+/// The join stage sends each field back once it has sampled it, and the
+/// solver writes the next frame's output into its arrays.
+pub(crate) struct GeodesicStage {
+    solver: GeodesicSolver,
+    /// Fields coming back from the join stage.
+    returned: Receiver<GeodesicField>,
+    /// Fields handed out and not back yet.
+    out: usize,
+    /// The solver holds a returned field's arrays for its next output.
+    spare: bool,
+}
+
+/// Longest wait for the previous frame's field to come back when the solver
+/// has no arrays to reuse: it is then usually a moment away (the join samples
+/// it in ~1 ms once the tracker is done), and waiting beats faulting in
+/// 35 MB of fresh arrays (20-30 ms on the second frame of a stream).
+const RETURN_WAIT: std::time::Duration = std::time::Duration::from_millis(15);
 
 impl GeodesicStage {
-    pub fn new(cfg: &GeodesicConfig) -> Self {
-        GeodesicStage(GeodesicSolver::new(cfg.clone()))
+    pub fn new(cfg: &GeodesicConfig, returned: Receiver<GeodesicField>) -> Self {
+        GeodesicStage {
+            solver: GeodesicSolver::new(cfg.clone()),
+            returned,
+            out: 0,
+            spare: false,
+        }
     }
 
     pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, String> {
-        self.0.solve(mask).map_err(|e| e.to_string())
+        while let Ok(f) = self.returned.try_recv() {
+            self.take_back(f);
+        }
+        if !self.spare && self.out > 0 {
+            if let Ok(f) = self.returned.recv_timeout(RETURN_WAIT) {
+                self.take_back(f);
+            }
+        }
+        self.spare = false;
+        let field = self.solver.solve(mask).map_err(|e| e.to_string())?;
+        self.out += 1;
+        Ok(field)
     }
 
-    /// Takes back a field the join stage has sampled (its arrays are reused).
-    pub fn recycle(&mut self, field: GeodesicField) {
-        self.0.recycle(field);
+    fn take_back(&mut self, field: GeodesicField) {
+        self.out = self.out.saturating_sub(1);
+        self.solver.recycle(field);
+        self.spare = true;
     }
 }
 
