@@ -32,7 +32,7 @@ pub struct Args {
     /// vertices of the mask's marching-cubes surface (level 0.5).
     #[arg(long)]
     pub points: Option<PathBuf>,
-    /// Relative residual tolerance of the Laplace solve (default 1e-5).
+    /// Relative residual tolerance of the Laplace solve (default 5e-5).
     #[arg(long)]
     pub tol: Option<f64>,
     /// Write h, L0, L1 and G as NIfTI (f32) on the solver grid into this directory.
