@@ -191,8 +191,14 @@ const COLUMNS: usize = 512;
 /// time, so that every axis is contiguous vector work on cache-resident
 /// rows (strided lines along the first axes, or whole 65 KB rows, were
 /// memory-bound), and the all-zero rows of the thin splatted shell are skipped.
+/// Contiguous lines (`inner` = 1: the last axis of a one-channel field) are
+/// convolved in gather form instead, LANES outputs at a time (the scatter
+/// form's one-value rows left it at a third of the whole build).
 #[inline(always)]
 fn convolve_body(data: &mut [f32], n: usize, inner: usize, kernel: &[f32]) {
+    if inner == 1 {
+        return convolve_lines(data, n, kernel);
+    }
     let r = (kernel.len() / 2) as i64;
     let width = inner.min(COLUMNS);
     let mut out = vec![0.0; n * width];
@@ -227,6 +233,37 @@ fn convolve_body(data: &mut [f32], n: usize, inner: usize, kernel: &[f32]) {
                 let start = m * inner + c0;
                 slab[start..start + w].copy_from_slice(&out[m * w..(m + 1) * w]);
             }
+        }
+    }
+}
+
+/// Outputs computed together by [`convolve_lines`] (one AVX-512 register).
+const LANES: usize = 16;
+
+/// `convolve_body` for contiguous lines of length `n`: each line is copied
+/// into a zero-padded buffer and every output is the dot product of the
+/// kernel with its window, LANES outputs per pass over the taps.
+#[inline(always)]
+fn convolve_lines(data: &mut [f32], n: usize, kernel: &[f32]) {
+    let r = kernel.len() / 2;
+    let blocks = n.div_ceil(LANES);
+    let mut line = vec![0.0f32; blocks * LANES + 2 * r];
+    for slab in data.chunks_exact_mut(n) {
+        if slab.iter().all(|&v| v == 0.0) {
+            continue;
+        }
+        line[r..r + n].copy_from_slice(slab);
+        for b in 0..blocks {
+            let k0 = b * LANES;
+            let mut acc = [0.0f32; LANES];
+            for (t, &kv) in kernel.iter().enumerate() {
+                let window = &line[k0 + t..k0 + t + LANES];
+                for (a, &v) in acc.iter_mut().zip(window) {
+                    *a += kv * v;
+                }
+            }
+            let m = LANES.min(n - k0);
+            slab[k0..k0 + m].copy_from_slice(&acc[..m]);
         }
     }
 }
@@ -284,5 +321,49 @@ mod tests {
         }
         assert!(ev / vmax < 2e-3, "value error {}", ev / vmax);
         assert!(eg / gmax < 2e-3, "gradient error {}", eg / gmax);
+    }
+
+    /// Both convolution forms against the direct sum with zeros outside:
+    /// contiguous lines (gather form, lengths around the block size) and
+    /// strided rows (scatter form), on data with all-zero lines.
+    #[test]
+    fn convolution_forms_match_the_direct_sum() {
+        let kernel: Vec<f32> = (0..9)
+            .map(|t| 1.0 / (1.0 + (t as f32 - 4.0).powi(2)))
+            .collect();
+        for (n, inner) in [(5, 1), (16, 1), (37, 1), (23, 3), (12, 7)] {
+            let outer = 4;
+            let mut data: Vec<f32> = (0..outer * n * inner)
+                .map(|i| {
+                    if (i / (n * inner)) == 2 {
+                        0.0
+                    } else {
+                        ((i * 7919) % 23) as f32 - 11.0
+                    }
+                })
+                .collect();
+            let input = data.clone();
+            convolve(&mut data, n, inner, &kernel);
+            for o in 0..outer {
+                for k in 0..n {
+                    for c in 0..inner {
+                        let at = |m: usize| input[(o * n + m) * inner + c];
+                        let want: f32 = (0..kernel.len())
+                            .filter_map(|t| {
+                                (k + t)
+                                    .checked_sub(4)
+                                    .filter(|&m| m < n)
+                                    .map(|m| kernel[t] * at(m))
+                            })
+                            .sum();
+                        let got = data[(o * n + k) * inner + c];
+                        assert!(
+                            (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                            "n {n} inner {inner}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
     }
 }
