@@ -165,16 +165,14 @@ impl Target {
         };
         // <T, T> through the same grid field (a constant of the frame).
         let mut val = [0.0; 6];
-        let mut grad = [Vec3::zeros(); 6];
         let mut tt = 0.0;
         for (c, nv) in centres.iter().zip(&normals) {
             let a = nv.norm();
             if a <= 0.0 {
                 continue;
             }
-            let (v, ..) =
-                target.cross_term(*c, &(nv / a), a / area, &mut val[..ch], &mut grad[..ch]);
-            tt += v;
+            target.field.value(*c, &mut val[..ch]);
+            tt += a / area * target.density(&val[..ch], &(nv / a)).1;
         }
         target.tt = tt;
         Ok(target)
@@ -226,21 +224,32 @@ impl Target {
         grad: &mut [Vec3],
     ) -> (f64, Vec3, Vec3, f64) {
         self.field.sample(p, val, grad);
+        let (mu, q) = self.density(val, u);
         match self.kind {
-            Attachment::PointCloud => (a * val[0], a * grad[0], Vec3::zeros(), val[0]),
+            Attachment::PointCloud => (a * q, a * grad[0], Vec3::zeros(), q),
             Attachment::Varifold => {
-                // a u^T M u with M stored as (xx, yy, zz, xy, xz, yz).
-                let mm = nalgebra::Matrix3::new(
-                    val[0], val[3], val[4], val[3], val[1], val[5], val[4], val[5], val[2],
-                );
-                let mu = mm * u;
-                let q = u.dot(&mu);
                 let gp = Vec3::new(
                     sym6_quad(grad, 0, u),
                     sym6_quad(grad, 1, u),
                     sym6_quad(grad, 2, u),
                 );
                 (a * q, a * gp, 2.0 * a * mu, q)
+            }
+        }
+    }
+
+    /// The target's field value `val` seen by a sample of unit normal u:
+    /// the scalar itself (point cloud), or u^T M u with M stored as (xx,
+    /// yy, zz, xy, xz, yz) (varifold), with M u (zero for the point cloud).
+    fn density(&self, val: &[f64], u: &Vec3) -> (Vec3, f64) {
+        match self.kind {
+            Attachment::PointCloud => (Vec3::zeros(), val[0]),
+            Attachment::Varifold => {
+                let mm = nalgebra::Matrix3::new(
+                    val[0], val[3], val[4], val[3], val[1], val[5], val[4], val[5], val[2],
+                );
+                let mu = mm * u;
+                (mu, u.dot(&mu))
             }
         }
     }

@@ -151,6 +151,18 @@ impl BlurredField {
 
     /// Field values (`val[c]`) and gradients (`grad[c]`) at `x`; zero outside the grid.
     pub fn sample(&self, x: Vec3, val: &mut [f64], grad: &mut [Vec3]) {
+        self.read::<true>(x, val, grad);
+    }
+
+    /// Field values (`val[c]`) at `x` only (the gradient's three extra sums
+    /// per node skipped); zero outside the grid.
+    pub fn value(&self, x: Vec3, val: &mut [f64]) {
+        self.read::<false>(x, val, &mut []);
+    }
+
+    /// The cubic B-spline read, with the gradient when `GRAD`.
+    #[inline(always)]
+    fn read<const GRAD: bool>(&self, x: Vec3, val: &mut [f64], grad: &mut [Vec3]) {
         val.iter_mut().for_each(|v| *v = 0.0);
         grad.iter_mut().for_each(|g| *g = Vec3::zeros());
         let u = (x - self.origin) / self.h;
@@ -168,12 +180,18 @@ impl BlurredField {
                 let base = self.index(bx as usize + a, by as usize + b, bz as usize);
                 for c in 0..4 {
                     let w = wab * wz[c];
-                    let gw = Vec3::new(dab_x * wz[c], dab_y * wz[c], wab * dz[c]) * inv_h;
                     let node = &self.data[base + c * self.ch..base + (c + 1) * self.ch];
-                    for ((v, g), &f) in val.iter_mut().zip(grad.iter_mut()).zip(node) {
-                        let f = f64::from(f);
-                        *v += w * f;
-                        *g += f * gw;
+                    if GRAD {
+                        let gw = Vec3::new(dab_x * wz[c], dab_y * wz[c], wab * dz[c]) * inv_h;
+                        for ((v, g), &f) in val.iter_mut().zip(grad.iter_mut()).zip(node) {
+                            let f = f64::from(f);
+                            *v += w * f;
+                            *g += f * gw;
+                        }
+                    } else {
+                        for (v, &f) in val.iter_mut().zip(node) {
+                            *v += w * f64::from(f);
+                        }
                     }
                 }
             }
