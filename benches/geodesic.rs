@@ -10,6 +10,7 @@
 use criterion::{criterion_group, Criterion};
 use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver};
 use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::stream::thread_cpu_ms;
 use organflow::volume::{clean_mask, read_image, Mask, MaskConfig};
 use organflow::Vec3;
 use std::path::Path;
@@ -117,20 +118,6 @@ fn thread_sys_ms() -> f64 {
         return f64::NAN;
     }
     ru.ru_stime.tv_sec as f64 * 1e3 + ru.ru_stime.tv_usec as f64 * 1e-3
-}
-
-/// CPU time of the calling thread (ms).
-fn thread_cpu_ms() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes one timespec into the valid `ts`.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    if rc != 0 {
-        return f64::NAN;
-    }
-    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
 }
 
 /// Per-step times of the large example (median of 3 runs), printed.

@@ -11,28 +11,13 @@
 
 use organflow::mesh::{QuadMesh, TriMesh};
 use organflow::simulate::shapes::Shape;
+use organflow::stream::{peak_rss_mb, thread_cpu_ms};
 use organflow::track::{Target, TrackConfig, Tracker};
 use std::time::Instant;
 
 #[path = "../tests/track_common/mod.rs"]
 mod track_common;
 use track_common::{breathe, dense_on, quad_on};
-
-fn peak_mem_mb() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
-
-/// CPU time of this thread, ms (/proc schedstat: ns on CPU), so that the
-/// figures mean something on a loaded machine, where wall time does not.
-fn cpu_ms() -> f64 {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()
-        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
-        .map_or(f64::NAN, |ns| ns * 1e-6)
-}
 
 fn main() {
     tracing_subscriber::fmt()
@@ -79,11 +64,11 @@ fn main() {
     // (CPU ms, evaluations, gradients) of the warm-started pairs.
     let mut warm = Vec::new();
     for (t, surface) in surfaces.iter().enumerate().skip(1) {
-        let (t0, c0) = (Instant::now(), cpu_ms());
+        let (t0, c0) = (Instant::now(), thread_cpu_ms());
         let target = Target::from_surface(surface, &cfg).expect("target");
-        let (build, c1) = (t0.elapsed().as_secs_f64() * 1e3, cpu_ms());
+        let (build, c1) = (t0.elapsed().as_secs_f64() * 1e3, thread_cpu_ms());
         let r = tracker.track(&mesh, &target).expect("tracked");
-        let (build_cpu, track_cpu) = (c1 - c0, cpu_ms() - c1);
+        let (build_cpu, track_cpu) = (c1 - c0, thread_cpu_ms() - c1);
         if let Some(rt) = reference.as_mut() {
             let full = rt.track(&mesh, &target).expect("tracked");
             let diff: f64 = full
@@ -122,7 +107,7 @@ fn main() {
         let gr = warm.iter().map(|w| w.2).sum::<usize>() as f64 / n;
         println!("warm mean over {n} pairs: {ms:.1} ms CPU, {ev:.1} cost evaluations, {gr:.1} with gradient");
     }
-    if let Some(mb) = peak_mem_mb() {
+    if let Some(mb) = peak_rss_mb() {
         println!("peak memory (VmHWM) {mb:.1} MB");
     }
 }

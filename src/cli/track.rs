@@ -1,6 +1,7 @@
 //! `organflow track` (issue #4): one frame pair, quad mesh -> next mask.
 
 use crate::mesh::{marching_cubes, read_mesh, write_mesh, SurfaceDistance};
+use crate::stream::peak_rss_mb;
 use crate::track::{Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
 use crate::Vec3;
@@ -98,13 +99,6 @@ fn read_points(path: &Path) -> anyhow::Result<(Vec<Vec3>, Option<Vec<f64>>)> {
     Ok((pts, (!areas.is_empty()).then_some(areas)))
 }
 
-fn peak_mem_mb() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
-
 /// Runs `organflow track`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = TrackConfig {
@@ -186,7 +180,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "distance_to": match truth { Truth::Surface(_) => "surface", Truth::Points(_) => "points" },
             "control_points": r.control_points,
             "ms": r.ms,
-            "peak_mem_mb": peak_mem_mb(),
+            "peak_mem_mb": peak_rss_mb(),
             "stop": r.stop,
             "flipped_faces": r.flipped_faces,
         });

@@ -18,8 +18,8 @@ mod stages;
 pub use config::{LivePolicy, OutputOptions, PipelineConfig, RuntimeConfig, SaveMeshes};
 pub use pipeline::Pipeline;
 pub use record::{
-    peak_rss_mb, FrameRecord, LatencyHistogram, Percentiles, StageMs, StagePercentiles, Status,
-    Summary, TrackDistance,
+    peak_rss_mb, thread_cpu_ms, FrameRecord, LatencyHistogram, Percentiles, StageMs,
+    StagePercentiles, Status, Summary, TrackDistance,
 };
 pub use stages::{DescribeConfig, GeodesicConfig, MaskConfig, RemeshConfig, TrackConfig};
 

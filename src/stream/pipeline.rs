@@ -1,6 +1,6 @@
 //! The threads of the pipeline and their wiring.
 
-use super::record::{LatencyHistogram, RunningStats};
+use super::record::{thread_cpu_ms, LatencyHistogram, RunningStats};
 use super::sinks::{self, Outputs};
 use super::stages::{self, DescribeStage, GeodesicStage, Maps, Prepared, TrackStage, Tracked};
 use super::{
@@ -123,21 +123,6 @@ impl Stopwatch {
     /// (wall ms, CPU ms) since the start.
     fn stop(&self) -> (f64, f64) {
         (ms_since(self.wall), thread_cpu_ms() - self.cpu)
-    }
-}
-
-/// CPU time consumed by the calling thread, ms (NaN where unavailable).
-fn thread_cpu_ms() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime only writes the timespec it is given.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    if rc == 0 {
-        ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
-    } else {
-        f64::NAN
     }
 }
 

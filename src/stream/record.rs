@@ -262,6 +262,22 @@ impl RunningStats {
     }
 }
 
+/// CPU time consumed by the calling thread, ms (NaN where unavailable): what a
+/// stage costs whatever else the machine runs, where wall time does not.
+pub fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime only writes the timespec it is given.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc == 0 {
+        ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+    } else {
+        f64::NAN
+    }
+}
+
 /// Peak resident set size of this process (VmHWM of /proc/self/status), MB;
 /// `None` where /proc is not available.
 pub fn peak_rss_mb() -> Option<f64> {
