@@ -178,13 +178,15 @@ impl TrackStage {
         let mut reanchored = false;
         let mesh = match (&self.last_good, &self.reference) {
             (Some(prev), Some(reference)) => {
-                reanchored = boundary_displacement_mm(
-                    &p.mask,
-                    &reference.mask,
-                    reference.area_mm2,
-                    REANCHOR_BLUR_VOXELS,
-                )
-                .is_some_and(|d| self.reanchor_mm > 0.0 && d <= self.reanchor_mm);
+                // Disabled (0): no displacement to compute (~4 ms per frame).
+                reanchored = self.reanchor_mm > 0.0
+                    && boundary_displacement_mm(
+                        &p.mask,
+                        &reference.mask,
+                        reference.area_mm2,
+                        REANCHOR_BLUR_VOXELS,
+                    )
+                    .is_some_and(|d| d <= self.reanchor_mm);
                 let (tracker, source) = if reanchored {
                     (&mut self.anchor, &reference.mesh)
                 } else {
