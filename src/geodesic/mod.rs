@@ -270,16 +270,8 @@ impl GeodesicSolver {
     /// the next solve (a streaming caller does this once it has sampled the
     /// field; without it every solve allocates its output afresh).
     pub fn recycle(&mut self, field: GeodesicField) {
-        let raw = |a: Array3<f64>| match a.into_raw_vec_and_offset() {
-            (v, None | Some(0)) => Some(v),
-            _ => None,
-        };
-        self.spare.h = raw(field.h);
-        let kind = match field.kind.into_raw_vec_and_offset() {
-            (v, None | Some(0)) => Some(v),
-            _ => None,
-        };
-        self.spare.lengths = match (raw(field.l0), raw(field.l1), kind) {
+        self.spare.h = flat(field.h);
+        self.spare.lengths = match (flat(field.l0), flat(field.l1), flat(field.kind)) {
             (Some(l0), Some(l1), Some(kind)) => Some((l0, l1, kind)),
             _ => None,
         };
@@ -543,6 +535,15 @@ impl GeodesicSolver {
             }
         }
         true
+    }
+}
+
+/// The C-order data of `a` when it starts at its buffer's start (always, for
+/// the arrays a solve builds).
+fn flat<T>(a: Array3<T>) -> Option<Vec<T>> {
+    match a.into_raw_vec_and_offset() {
+        (v, None | Some(0)) => Some(v),
+        _ => None,
     }
 }
 

@@ -104,8 +104,9 @@ impl GeodesicStage {
                 self.take_back(f);
             }
         }
-        self.spare = false;
         let field = self.solver.solve(mask).map_err(|e| e.to_string())?;
+        // A failed solve leaves the solver its spare arrays; this one used them.
+        self.spare = false;
         self.out += 1;
         Ok(field)
     }
