@@ -189,3 +189,111 @@ fn binary_mask_cleanup_keeps_the_organ_and_fills_its_cavity() {
     assert_eq!(cleaned.data[[c[0], c[1], c[2]]], 1);
     assert_eq!(cleaned.data[[0, 0, 0]], 0);
 }
+
+/// Voxels of value `value` in `m` connected to `start` (6-connected if
+/// `faces`, else 26), by a plain breadth-first search; marks them in `seen`.
+fn voxel_search(
+    m: &[u8],
+    dims: [usize; 3],
+    start: usize,
+    value: u8,
+    faces: bool,
+    seen: &mut [bool],
+) -> Vec<usize> {
+    let [nx, ny, nz] = dims.map(|n| n as isize);
+    let mut found = vec![start];
+    seen[start] = true;
+    let mut next = 0;
+    while next < found.len() {
+        let p = found[next] as isize;
+        next += 1;
+        let (i, j, k) = (p / (ny * nz), (p / nz) % ny, p % nz);
+        for d in 0..27 {
+            let (di, dj, dk) = (d / 9 - 1, (d / 3) % 3 - 1, d % 3 - 1);
+            let order = (di != 0) as i32 + (dj != 0) as i32 + (dk != 0) as i32;
+            let (a, b, c) = (i + di, j + dj, k + dk);
+            if order == 0
+                || (faces && order > 1)
+                || a < 0
+                || b < 0
+                || c < 0
+                || a >= nx
+                || b >= ny
+                || c >= nz
+            {
+                continue;
+            }
+            let q = ((a * ny + b) * nz + c) as usize;
+            if m[q] == value && !seen[q] {
+                seen[q] = true;
+                found.push(q);
+            }
+        }
+    }
+    found
+}
+
+/// The cleanup by plain voxel searches: the largest 6-connected component of
+/// the set voxels (the first in C order on ties), then every background voxel
+/// not 26-connected to the image border set.
+fn clean_by_voxel_search(m: &[u8], dims: [usize; 3]) -> Vec<u8> {
+    let [nx, ny, nz] = dims;
+    let mut seen = vec![false; m.len()];
+    let mut best: Vec<usize> = Vec::new();
+    for p in 0..m.len() {
+        if m[p] == 1 && !seen[p] {
+            let c = voxel_search(m, dims, p, 1, true, &mut seen);
+            if c.len() > best.len() {
+                best = c;
+            }
+        }
+    }
+    let mut out = vec![0u8; m.len()];
+    for &p in &best {
+        out[p] = 1;
+    }
+    let mut outside = vec![false; m.len()];
+    for p in 0..m.len() {
+        let (i, j, k) = (p / (ny * nz), (p / nz) % ny, p % nz);
+        let border = i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz;
+        if border && out[p] == 0 && !outside[p] {
+            voxel_search(&out, dims, p, 0, false, &mut outside);
+        }
+    }
+    out.iter()
+        .zip(&outside)
+        .map(|(&v, &o)| u8::from(v == 1 || !o))
+        .collect()
+}
+
+#[test]
+fn cleanup_matches_a_plain_voxel_search_on_random_masks() {
+    // Random voxels at densities from sparse (many components) to dense
+    // (many cavities, some open only diagonally), with the mask touching the
+    // image border: the run-based cleanup must give the same voxels exactly.
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut rand = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    for case in 0..400 {
+        let dims = [3 + case % 7, 2 + case % 9, 4 + case % 8];
+        let density = 0.25 + 0.6 * rand();
+        let n = dims[0] * dims[1] * dims[2];
+        let m: Vec<u8> = (0..n).map(|_| u8::from(rand() < density)).collect();
+        if !m.contains(&1) {
+            continue;
+        }
+        let data = ndarray::Array3::from_shape_vec(dims, m.iter().map(|&v| f64::from(v)).collect())
+            .unwrap();
+        let got = clean_mask(&image(data, VoxelType::U8), &MaskConfig::default()).unwrap();
+        let got: Vec<u8> = got.data.iter().copied().collect();
+        assert_eq!(
+            got,
+            clean_by_voxel_search(&m, dims),
+            "case {case}, dims {dims:?}"
+        );
+    }
+}

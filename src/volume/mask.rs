@@ -205,35 +205,117 @@ fn for_each_face_neighbour(p: usize, dims: [usize; 3], mut f: impl FnMut(usize))
     }
 }
 
-/// Zeroes every 6-connected component but the largest (first found on ties).
-fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
-    let mut label = vec![0u32; m.len()];
-    let mut sizes = vec![0usize]; // label 0 = unlabelled
-    let mut stack = Vec::new();
-    for start in 0..m.len() {
-        if m[start] == 0 || label[start] != 0 {
-            continue;
-        }
-        let id = sizes.len() as u32;
-        let mut size = 0;
-        label[start] = id;
-        stack.push(start);
-        while let Some(p) = stack.pop() {
-            size += 1;
-            for_each_face_neighbour(p, dims, |q| {
-                if m[q] != 0 && label[q] == 0 {
-                    label[q] = id;
-                    stack.push(q);
+/// Maximal runs of voxels of one value along k, row by row: row r = i * ny + j
+/// holds `runs[row[r]..row[r + 1]]`, each run the half-open k range [a, b).
+/// Connected components are found on runs, not voxels: a row holds a few
+/// runs, so the searches touch thousands of items instead of ~10^5 voxels.
+struct Runs {
+    runs: Vec<[u32; 2]>,
+    row: Vec<u32>,
+}
+
+impl Runs {
+    /// The runs of voxels whose value `(v != 0) == set` in `m` (C order, `dims`).
+    fn of(m: &[u8], dims: [usize; 3], set: bool) -> Runs {
+        let nz = dims[2];
+        let mut runs = Vec::new();
+        let mut row = Vec::with_capacity(dims[0] * dims[1] + 1);
+        for line in m.chunks_exact(nz) {
+            row.push(runs.len() as u32);
+            let mut k = 0;
+            while k < nz {
+                if (line[k] != 0) != set {
+                    k += 1;
+                    continue;
                 }
-            });
+                let a = k;
+                while k < nz && (line[k] != 0) == set {
+                    k += 1;
+                }
+                runs.push([a as u32, k as u32]);
+            }
         }
-        sizes.push(size);
+        row.push(runs.len() as u32);
+        Runs { runs, row }
     }
-    let best = (1..sizes.len()).max_by_key(|&l| (sizes[l], usize::MAX - l));
-    if let Some(best) = best {
-        for (v, &l) in m.iter_mut().zip(&label) {
-            if l != best as u32 {
-                *v = 0;
+
+    fn of_row(&self, r: usize) -> std::ops::Range<usize> {
+        self.row[r] as usize..self.row[r + 1] as usize
+    }
+
+    /// Component of every run (a representative run index): 6-connectivity
+    /// joins runs of face-neighbour rows sharing a k; `diagonal` (26) also
+    /// joins diagonal rows and runs whose k ranges only touch.
+    fn components(&self, dims: [usize; 3], diagonal: bool) -> Vec<u32> {
+        let (nx, ny) = (dims[0], dims[1]);
+        let mut parent: Vec<u32> = (0..self.runs.len() as u32).collect();
+        fn find(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                let up = parent[parent[x as usize] as usize];
+                parent[x as usize] = up; // path halving
+                x = up;
+            }
+            x
+        }
+        let reach = u32::from(diagonal);
+        // Each pair of neighbouring rows once: (i, j + 1) and the rows of i + 1.
+        let later: &[(usize, isize)] = if diagonal {
+            &[(0, 1), (1, -1), (1, 0), (1, 1)]
+        } else {
+            &[(0, 1), (1, 0)]
+        };
+        for i in 0..nx {
+            for j in 0..ny {
+                let r = i * ny + j;
+                for &(di, dj) in later {
+                    let (i2, j2) = (i + di, j as isize + dj);
+                    if i2 >= nx || j2 < 0 || j2 >= ny as isize {
+                        continue;
+                    }
+                    let r2 = i2 * ny + j2 as usize;
+                    for x in self.of_row(r) {
+                        let [a, b] = self.runs[x];
+                        for y in self.of_row(r2) {
+                            let [c, d] = self.runs[y];
+                            if c < b + reach && a < d + reach {
+                                let (rx, ry) =
+                                    (find(&mut parent, x as u32), find(&mut parent, y as u32));
+                                parent[rx.max(ry) as usize] = rx.min(ry);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        (0..self.runs.len() as u32)
+            .map(|x| find(&mut parent, x))
+            .collect()
+    }
+
+    /// Writes `value` over the voxels of run x.
+    fn fill(&self, m: &mut [u8], nz: usize, r: usize, x: usize, value: u8) {
+        let [a, b] = self.runs[x];
+        m[r * nz + a as usize..r * nz + b as usize].fill(value);
+    }
+}
+
+/// Zeroes every 6-connected component but the largest (the one holding the
+/// first voxel in C order on ties).
+fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
+    let runs = Runs::of(m, dims, true);
+    let comp = runs.components(dims, false);
+    let mut size = vec![0usize; comp.len()];
+    for (x, &c) in comp.iter().enumerate() {
+        size[c as usize] += (runs.runs[x][1] - runs.runs[x][0]) as usize;
+    }
+    // Representatives are their component's first run: ties go to the earliest.
+    let Some(best) = (0..comp.len()).max_by_key(|&c| (size[c], usize::MAX - c)) else {
+        return;
+    };
+    for r in 0..dims[0] * dims[1] {
+        for x in runs.of_row(r) {
+            if comp[x] as usize != best {
+                runs.fill(m, dims[2], r, x, 0);
             }
         }
     }
@@ -244,50 +326,24 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
 /// only through a diagonal stay open.
 fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
     let [nx, ny, nz] = dims;
-    let mut outside = vec![false; m.len()];
-    let mut stack = Vec::new();
-    for i in 0..nx {
-        for j in 0..ny {
-            for k in 0..nz {
-                let border =
-                    i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz;
-                let p = (i * ny + j) * nz + k;
-                if border && m[p] == 0 {
-                    outside[p] = true;
-                    stack.push(p);
-                }
+    let runs = Runs::of(m, dims, false);
+    let comp = runs.components(dims, true);
+    let mut outside = vec![false; comp.len()];
+    for r in 0..nx * ny {
+        let (i, j) = (r / ny, r % ny);
+        let border_row = i == 0 || j == 0 || i + 1 == nx || j + 1 == ny;
+        for x in runs.of_row(r) {
+            let [a, b] = runs.runs[x];
+            if border_row || a == 0 || b as usize == nz {
+                outside[comp[x] as usize] = true;
             }
         }
     }
-    while let Some(p) = stack.pop() {
-        let k = (p % nz) as isize;
-        let j = ((p / nz) % ny) as isize;
-        let i = (p / (ny * nz)) as isize;
-        for di in -1..=1isize {
-            for dj in -1..=1isize {
-                for dk in -1..=1isize {
-                    let (a, b, c) = (i + di, j + dj, k + dk);
-                    if a < 0
-                        || b < 0
-                        || c < 0
-                        || a >= nx as isize
-                        || b >= ny as isize
-                        || c >= nz as isize
-                    {
-                        continue;
-                    }
-                    let q = (a as usize * ny + b as usize) * nz + c as usize;
-                    if m[q] == 0 && !outside[q] {
-                        outside[q] = true;
-                        stack.push(q);
-                    }
-                }
+    for r in 0..nx * ny {
+        for x in runs.of_row(r) {
+            if !outside[comp[x] as usize] {
+                runs.fill(m, nz, r, x, 1);
             }
-        }
-    }
-    for (v, &o) in m.iter_mut().zip(&outside) {
-        if !o {
-            *v = 1;
         }
     }
 }
