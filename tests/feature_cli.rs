@@ -245,6 +245,11 @@ fn bad_inputs_fail_cleanly() {
     )
     .unwrap();
     expect_error(&d.join("nan.nii.gz"), &["NaN"]);
+    // An sform with shear (the solver assumes orthogonal axes): refused.
+    let mut sheared = ball.clone();
+    sheared.grid.affine[(0, 1)] = 0.4;
+    write_volume(&d.join("shear.nii.gz"), &sheared).unwrap();
+    expect_error(&d.join("shear.nii.gz"), &["not orthogonal", "shear"]);
 }
 
 #[test]

@@ -61,6 +61,10 @@ impl Default for GeodesicConfig {
     }
 }
 
+/// Largest |cosine| between the image axes the solver accepts (0.06 degrees
+/// of shear): the solver treats the axes as orthogonal.
+pub const MAX_SHEAR: f64 = 1e-3;
+
 /// Errors of the geodesic feature.
 #[derive(Debug, thiserror::Error)]
 pub enum GeodesicError {
@@ -70,6 +74,13 @@ pub enum GeodesicError {
     /// A setting is unusable.
     #[error("invalid geodesic settings: {0}")]
     Config(String),
+    /// The image axes are not orthogonal in world space (an sform with shear):
+    /// the solver's stencil and upwind scheme assume orthogonal axes.
+    #[error("the image axes are not orthogonal (sform with shear: |cos| of the angle between two axes is {cosine:.2e}, over {MAX_SHEAR:.0e}); resample the mask to an orthogonal grid")]
+    Sheared {
+        /// Largest |cosine| between two index axes.
+        cosine: f64,
+    },
     /// Part of S_e lies outside the outer sphere.
     #[error("the eroded mask reaches {reach_mm:.2} mm from the centre, beyond the sphere radius R = {radius_mm:.2} mm; use a larger radius")]
     SphereTooSmall {
@@ -301,6 +312,11 @@ impl GeodesicSolver {
                 "tolerance {} is not in (0, 1)",
                 cfg.tolerance
             )));
+        }
+        // A shear of |cos| <= MAX_SHEAR changes the solver's lengths by < 0.1 %.
+        let cosine = mask.grid.shear();
+        if cosine > MAX_SHEAR {
+            return Err(GeodesicError::Sheared { cosine });
         }
         let mut st = SolveStats::default();
         let t = Instant::now();

@@ -91,11 +91,9 @@ pub fn set_header_geometry(h: &mut ImageHeader, grid: &Grid) -> Result<(), Strin
         h.field_of_view[a] = (sp[a] * n as f64) as f32;
         let d = lin.column(a) / sp[a];
         dirs[a] = [d.x as f32, d.y as f32, d.z as f32];
-        for b in 0..a {
-            if lin.column(a).dot(&lin.column(b)).abs() > 1e-6 * sp[a] * sp[b] {
-                return Err("grid axes are not orthogonal".into());
-            }
-        }
+    }
+    if grid.shear() > 1e-6 {
+        return Err("grid axes are not orthogonal".into());
     }
     [h.read_dir, h.phase_dir, h.slice_dir] = dirs;
     let centre = grid.to_world(Vec3::new(

@@ -86,6 +86,20 @@ impl Grid {
         [c(0), c(1), c(2)]
     }
 
+    /// Largest |cosine| of the angle between two index axes in world space:
+    /// 0 for every qform and for sforms without shear.
+    pub fn shear(&self) -> f64 {
+        let lin = self.affine.fixed_view::<3, 3>(0, 0);
+        let sp = self.spacing();
+        let mut worst = 0.0f64;
+        for a in 0..3 {
+            for b in 0..a {
+                worst = worst.max(lin.column(a).dot(&lin.column(b)).abs() / (sp[a] * sp[b]));
+            }
+        }
+        worst
+    }
+
     /// World position (mm) of a continuous voxel index.
     pub fn to_world(&self, ijk: Vec3) -> Vec3 {
         let h = self.affine * nalgebra::Vector4::new(ijk.x, ijk.y, ijk.z, 1.0);
