@@ -89,3 +89,50 @@ fn empty_target_mask_fails_with_a_message() {
     assert!(err.contains("empty"), "{err}");
     assert!(!out.exists(), "no mesh written on failure");
 }
+
+/// Source and target too far apart to converge, though close enough to pass
+/// the tracker's overlap check (a 20 mm sphere and a 20 mm ball 40 mm away,
+/// beyond the reach of the 8 mm kernels): a clear failure, exit 1, no mesh
+/// written, and the report says why.
+#[test]
+fn shapes_too_far_apart_fail_with_a_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = shape_mask(
+        &Shape::Ball { radius: 20.0 },
+        Vec3::new(40.0, 0.0, 0.0),
+        [1.0; 3],
+    );
+    let mask_path = dir.path().join("far.nii.gz");
+    write_volume(&mask_path, &mask).unwrap();
+    let src_path = dir.path().join("src.vtk");
+    write_mesh(&src_path, &cube_sphere(5, 20.0, Vec3::zeros()), &[], true).unwrap();
+    let out = dir.path().join("out.vtk");
+    let report = dir.path().join("report.json");
+    let st = organflow()
+        .args([
+            "track",
+            src_path.to_str().unwrap(),
+            mask_path.to_str().unwrap(),
+        ])
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+        ])
+        .args(["--max-iter", "30"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!st.status.success() && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("tracking failed") && err.contains("too far apart"),
+        "{err}"
+    );
+    assert!(!out.exists(), "no mesh written on failure");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["ok"], false, "{r}");
+    assert!(r["mean_dist_mm"].as_f64().unwrap() > 3.0, "{r}");
+    assert!(r["failure"].as_str().unwrap().contains("--max-dist"), "{r}");
+}

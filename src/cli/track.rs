@@ -54,6 +54,11 @@ pub struct Args {
     /// Data attachment.
     #[arg(long, value_enum, default_value = "pointcloud")]
     pub attachment: AttachmentArg,
+    /// Tracking fails (no output mesh, non-zero exit, the report says why)
+    /// when the tracked vertices end farther than this from the target on
+    /// average, mm (the stream's `runtime.max_track_dist_mm`).
+    #[arg(long, default_value_t = 3.0)]
+    pub max_dist: f64,
 }
 
 /// Reads `x,y,z[,area]` lines (a non-numeric first line is a header).
@@ -162,8 +167,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     let mean = dist.iter().sum::<f64>() / dist.len().max(1) as f64;
     let max = dist.iter().cloned().fold(0.0, f64::max);
-    write_mesh(&args.out, &r.mesh, &[], true)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    // Far from the target after the optimiser stopped: the prior cannot reach
+    // it (shapes too far apart); a tangled mesh must not pass for a result.
+    let failure = (!(mean <= args.max_dist)).then(|| {
+        format!(
+            "tracking failed: the tracked vertices end {mean:.2} mm from the target on average \
+             (limit --max-dist {} mm) after {} iterations (stop: {}), {} flipped faces; source \
+             and target are too far apart for the deformation (kernel width {} mm): align \
+             them first or widen --kernel-width",
+            args.max_dist, r.iterations, r.stop, r.flipped_faces, args.kernel_width
+        )
+    });
+    if failure.is_none() {
+        write_mesh(&args.out, &r.mesh, &[], true)
+            .with_context(|| format!("writing {}", args.out.display()))?;
+    }
+    if r.flipped_faces > 0 {
+        tracing::warn!(
+            "{} faces of the tracked mesh flipped orientation",
+            r.flipped_faces
+        );
+    }
     tracing::info!(
         "tracked {} vertices: {} iterations, {:.1} ms, mean distance {mean:.3} mm (max {max:.3})",
         r.mesh.positions.len(),
@@ -183,9 +207,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "peak_mem_mb": peak_rss_mb(),
             "stop": r.stop,
             "flipped_faces": r.flipped_faces,
+            "ok": failure.is_none(),
+            "failure": failure,
         });
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(())
+    match failure {
+        Some(f) => bail!("{f}"),
+        None => Ok(()),
+    }
 }
