@@ -131,3 +131,40 @@ fn config_defaults_are_the_papers() {
     assert_eq!(cfg.timepoints, 15);
     assert_eq!(cfg.max_iter, 100);
 }
+
+/// Sizes that come from a wrong voxel spacing (metres of "organ") are refused
+/// before anything is allocated from them, and the tracker stays usable: a
+/// target spanning 10 m, and a source needing more control points than the
+/// tracker holds (a 100 mm ball at a 1.5 mm kernel width).
+#[test]
+fn implausible_sizes_are_refused_before_allocating() {
+    let cfg = small_cfg();
+    let far = [
+        Vec3::zeros(),
+        Vec3::new(1e4, 0.0, 0.0),
+        Vec3::new(0.0, 1e4, 1e4),
+    ];
+    let e = Target::from_points(&far, None, &cfg).unwrap_err();
+    assert!(
+        matches!(e, TrackError::BadTarget(_)) && e.to_string().contains("not an organ"),
+        "{e}"
+    );
+    let fine = TrackConfig {
+        kernel_width: 1.5,
+        ..small_cfg()
+    };
+    let target = sphere_target(100.0, Vec3::zeros(), &fine);
+    let mut tracker = Tracker::new(fine).unwrap();
+    let e = tracker
+        .track(&cube_sphere(12, 100.0, Vec3::zeros()), &target)
+        .unwrap_err();
+    assert!(
+        matches!(e, TrackError::TooManyControlPoints { .. })
+            && e.to_string().contains("control points"),
+        "{e}"
+    );
+    // The same tracker then tracks an organ-sized pair.
+    let small = sphere_target(15.5, Vec3::zeros(), tracker.config());
+    let ok = tracker.track(&cube_sphere(5, 15.0, Vec3::zeros()), &small);
+    assert!(ok.is_ok(), "{:?}", ok.err());
+}

@@ -150,6 +150,17 @@ impl Target {
             .grid_spacing()
             .max((box_mm3 / MAX_NODES).cbrt())
             .min(0.5 * w);
+        // Coarser than w / 2 the field would be wrong: past that, refuse (an
+        // extent of metres is a spacing or unit error, not an organ).
+        if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
+            let e = hi_c - lo_c;
+            return Err(TrackError::BadTarget(format!(
+                "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
+                 holds at width {w} mm ({MAX_NODES:.0} nodes of {h} mm): not an organ in world \
+                 millimetres (check the voxel spacing)",
+                e.x, e.y, e.z
+            )));
+        }
         let field = BlurredField::build(&centres, &weights, ch, w, h, 2.0 * w);
         let (lo, hi) = (lo_c, hi_c);
         let mut target = Target {

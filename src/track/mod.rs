@@ -77,6 +77,7 @@ pub use config::{Attachment, TrackConfig};
 pub use solver::{control_grid, TrackResult, Tracker};
 
 use crate::mesh::MeshError;
+use solver::MAX_CONTROL_POINTS;
 
 /// Errors of tracking.
 #[derive(Debug, thiserror::Error)]
@@ -108,6 +109,21 @@ pub enum TrackError {
         source_area: f64,
         /// Target surface area, mm^2.
         target_area: f64,
+    },
+    /// The source needs more control points than the tracker holds.
+    #[error(
+        "the source mesh spans {:.0} x {:.0} x {:.0} mm: {count} control points at {spacing_mm} mm \
+         spacing (at most {MAX_CONTROL_POINTS}): not an organ in world millimetres, or a kernel \
+         width far too small for it",
+        extent_mm[0], extent_mm[1], extent_mm[2]
+    )]
+    TooManyControlPoints {
+        /// Control points the grid would have (before pruning when that is already too many).
+        count: usize,
+        /// Control-point spacing, mm.
+        spacing_mm: f64,
+        /// Extent of the source's bounding box, mm.
+        extent_mm: [f64; 3],
     },
     /// The surfaces do not overlap at the attachment kernel width.
     #[error(

@@ -67,6 +67,14 @@ pub struct Tracker {
     buf: SourceBuffers,
 }
 
+/// Most control points a source may need (an organ at the paper's 8 mm
+/// spacing needs a few hundred): beyond, tracking is refused, not attempted.
+pub const MAX_CONTROL_POINTS: usize = 20_000;
+
+/// Largest grid whose momenta are transported to a new grid by a dense
+/// solve (128 MB); larger grids start from zero momenta.
+const MAX_TRANSPORTED: usize = 4_000;
+
 /// Regular grid of control points with `spacing` over the box [lo, hi]
 /// (centred; floor(extent / spacing) + 1 points per axis, as Deformetrica).
 pub fn control_grid(lo: Vec3, hi: Vec3, spacing: f64) -> Vec<Vec3> {
@@ -97,6 +105,10 @@ pub fn control_grid(lo: Vec3, hi: Vec3, spacing: f64) -> Vec<Vec3> {
 fn transport_momenta(old: &Carry, new: &mut Carry, inv: f64) -> bool {
     let k = |a: &Vec3, b: &Vec3| (-(a - b).norm_squared() * inv).exp();
     let n = new.q.len();
+    // The dense n x n solve is for organ-sized grids (hundreds of points).
+    if n > MAX_TRANSPORTED {
+        return false;
+    }
     let kn = nalgebra::DMatrix::from_fn(n, n, |i, j| k(&new.q[i], &new.q[j]));
     let Some(chol) = kn.cholesky() else {
         return false;
@@ -302,23 +314,38 @@ impl Tracker {
         self.carry.as_ref().map(|c| c.mu.as_slice()).unwrap_or(&[])
     }
 
-    fn control_points_for(&self, x: &[Vec3]) -> Carry {
+    fn control_points_for(&self, x: &[Vec3]) -> Result<Carry, TrackError> {
         let (lo, hi) = bounds(x);
         let m = Vec3::repeat(self.cfg.control_margin);
         let s = self.cfg.spacing();
+        let too_many = |count: usize| TrackError::TooManyControlPoints {
+            count,
+            spacing_mm: s,
+            extent_mm: (hi - lo).into(),
+        };
+        // The unpruned grid's size before it is allocated (f64: no overflow).
+        let grid: f64 = (0..3)
+            .map(|a| ((hi[a] - lo[a] + 2.0 * m[a]).max(0.0) / s).floor() + 1.0)
+            .product();
+        if !(grid <= 100.0 * MAX_CONTROL_POINTS as f64) {
+            return Err(too_many(grid.min(usize::MAX as f64) as usize));
+        }
         let mut q = control_grid(lo - m, hi + m, s);
         if let Some(f) = self.cfg.prune_factor {
             let r2 = (f * self.cfg.kernel_width).powi(2);
             q.retain(|c| x.iter().any(|p| (p - c).norm_squared() <= r2));
         }
         let n = q.len();
-        Carry {
+        if n > MAX_CONTROL_POINTS {
+            return Err(too_many(n));
+        }
+        Ok(Carry {
             q,
             mu: vec![Vec3::zeros(); n],
             lo,
             hi,
             hist: History::default(),
-        }
+        })
     }
 
     /// Tracks `source` (M_t) onto `target` (the next frame's surface):
@@ -371,7 +398,7 @@ impl Tracker {
             });
         let mut transported = false;
         if !reuse {
-            let mut fresh = self.control_points_for(x0);
+            let mut fresh = self.control_points_for(x0)?;
             if let Some(old) = self.carry.as_ref().filter(|_| cfg.warm_start) {
                 transported = transport_momenta(old, &mut fresh, inv);
             }
