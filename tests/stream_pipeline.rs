@@ -130,6 +130,43 @@ fn one_record_per_frame_in_order_despite_bad_frames() {
     assert!(m.scalar("geodesic_feature").is_some() && m.scalar("elongation").is_some());
 }
 
+/// A frame whose geodesic feature fails (an 80 mm cube filling its image:
+/// R = 0.8 x 80 mm does not reach its corners) must not become the reference
+/// or the tracking source: frame 0 is such a frame (its remeshing succeeds),
+/// so frame 1 becomes the reference and the others are ok; frame 5 is one
+/// too (its tracking fails as well). Before, the cube stayed the reference
+/// and every later frame failed its tracking (5x the area).
+#[test]
+fn a_frame_failing_after_tracking_is_not_tracked_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = organflow::volume::Volume::filled(
+        organflow::volume::Grid::axis_aligned([40; 3], [2.0; 3], Vec3::repeat(-39.0)),
+        1u8,
+    );
+    let frames = (0..9).map(|i| {
+        let mask = match i {
+            0 | 5 => full.clone(),
+            _ => breathing_mask(i as f64 / 16.0, 0.2, 2.0),
+        };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(mask))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    for r in &recs {
+        let bad = r.frame == 0 || r.frame == 5;
+        if bad {
+            assert_eq!(r.status, Status::Error, "frame {}", r.frame);
+            let e = r.error.as_deref().unwrap();
+            let cause = if r.frame == 0 { "geodesic" } else { "tracking" };
+            assert!(e.contains(cause), "frame {}: {e}", r.frame);
+        } else {
+            assert_eq!(r.status, Status::Ok, "frame {}: {:?}", r.frame, r.error);
+            // Tracked from an ellipsoid frame (0.2 mm is well within the bar).
+            assert!(r.track_mean_dist_mm.unwrap() < 0.5, "frame {}", r.frame);
+        }
+    }
+    assert_eq!((s.ok, s.errors, s.reference_frame), (7, 2, Some(1)));
+}
+
 #[test]
 fn in_memory_masks_are_cleaned_like_files() {
     // A detached voxel (segmentation noise) in every frame: without the mask

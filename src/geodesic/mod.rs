@@ -22,7 +22,8 @@ pub struct GeodesicConfig {
     /// R = radius_factor x l, l the pole-to-pole length (paper: 0.8).
     pub radius_factor: f64,
     /// Fixed outer radius R in mm (overrides radius_factor; a sequence holds
-    /// R fixed at frame 0, which the solver does by itself when this is None).
+    /// R fixed at its first frame that solves, which the solver does by itself
+    /// when this is None).
     pub radius_mm: Option<f64>,
     /// Fixed sphere centre in world mm (default: median of the mask voxels, per frame).
     pub centre_mm: Option<[f64; 3]>,
@@ -350,7 +351,6 @@ impl GeodesicSolver {
                 "sphere radius {radius} mm is not a positive number"
             )));
         }
-        self.radius = Some(radius);
         let centre = match cfg.centre_mm {
             Some(c) => Vec3::from(c),
             None => median_centre(mask)?,
@@ -486,6 +486,9 @@ impl GeodesicSolver {
             .map_err(|e| GeodesicError::Config(e.to_string()))?;
         st.ms.output = ms(t);
         st.ms.total = ms(t_all);
+        // R is fixed by the first frame that solves: a failed frame (a bad
+        // mask) must not impose its radius on the sequence.
+        self.radius = Some(radius);
         Ok(GeodesicField {
             grid,
             h: field_h,

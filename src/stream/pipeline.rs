@@ -129,11 +129,14 @@ impl Stopwatch {
 impl Pipeline {
     /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
     pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
+        // The join stage's verdict on each frame that built a reference mesh.
+        let (verdict_tx, verdict_rx) = unbounded::<bool>();
         let track_stage = TrackStage::new(
             &cfg.mesh,
             &cfg.track,
             cfg.runtime.max_track_dist_mm,
             cfg.runtime.reanchor_mm,
+            verdict_rx,
         )
         .map_err(StreamError::Setup)?;
         let outputs = Outputs::create(&out)?;
@@ -223,9 +226,11 @@ impl Pipeline {
             let cfg = cfg.clone();
             let save = out.save_meshes;
             spawn("join", move || {
-                join_loop(
-                    &cfg, save, outputs, trk_out_rx, geo_out_rx, recycle_tx, rec_tx,
-                )
+                let back = Feedback {
+                    recycle: recycle_tx,
+                    verdicts: verdict_tx,
+                };
+                join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, back, rec_tx)
             })?
         };
         Ok(Pipeline {
@@ -417,6 +422,14 @@ fn prepare_loop(
     }
 }
 
+/// What the join stage sends back upstream.
+struct Feedback {
+    /// Every geodesic field, once sampled (its arrays are reused).
+    recycle: Sender<stages::GeodesicField>,
+    /// Whether each frame the tracker tracked came out ok.
+    verdicts: Sender<bool>,
+}
+
 /// Pairs the tracker and geodesic results of each frame, describes, analyses,
 /// writes the per-frame outputs and emits the record.
 fn join_loop(
@@ -425,7 +438,7 @@ fn join_loop(
     mut outputs: Outputs,
     trk: Receiver<TrackOut>,
     geo: Receiver<GeoOut>,
-    recycle: Sender<stages::GeodesicField>,
+    back: Feedback,
     records: Sender<FrameRecord>,
 ) -> Result<Finished, StreamError> {
     let mut describe = DescribeStage::new(&cfg.describe);
@@ -470,6 +483,8 @@ fn join_loop(
             Some(Err(e)) => Some(Err(format!("geodesic feature: {e}"))),
             None => None,
         };
+        let verdict_due = matches!(&tracked, Some(Ok(_)));
+        let new_reference = matches!(&tracked, Some(Ok(t)) if t.new_reference);
         let result: Result<(), String> = match (item.kind, tracked, geo) {
             (Kind::Skipped, ..) => {
                 rec.status = Status::Skipped;
@@ -500,11 +515,19 @@ fn join_loop(
         };
         // Back to the geodesic stage (gone only when the stream is ending).
         if let Some(Ok(field)) = g.field {
-            let _ = recycle.send(field);
+            let _ = back.recycle.send(field);
         }
         if let Err(e) = result {
             rec.status = Status::Error;
             rec.error = Some(e);
+        }
+        // A frame that failed here is neither the tracker's next source nor
+        // (the first one) the reference.
+        if new_reference && rec.status != Status::Ok {
+            describe.forget_reference();
+        }
+        if verdict_due {
+            let _ = back.verdicts.send(rec.status == Status::Ok);
         }
         rec.latency_ms = ms_since(item.created);
         fin.frames += 1;

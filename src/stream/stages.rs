@@ -124,6 +124,9 @@ pub(crate) struct Tracked {
     pub mean_dist_mm: f64,
     /// Tracked from the reference mesh (a revisited rest shape), not chained.
     pub reanchored: bool,
+    /// This frame built the reference mesh: the join stage tells the tracker
+    /// whether the frame came out ok (see [`TrackStage`]).
+    pub new_reference: bool,
 }
 
 /// The reference frame's mesh and cleaned mask, for re-anchoring.
@@ -151,6 +154,10 @@ pub(crate) struct TrackStage {
     reference: Option<Reference>,
     max_dist_mm: f64,
     reanchor_mm: f64,
+    /// Verdicts (record ok?) on the frames this stage tracked, in order.
+    verdicts: Receiver<bool>,
+    /// The last tracked mesh (and the reference it builds), awaiting its verdict.
+    pending: Option<(QuadMesh, Option<Reference>)>,
 }
 
 /// Reach of the averaging in the loop-closure test, voxels: a 5^3 box
@@ -163,6 +170,7 @@ impl TrackStage {
         track: &TrackConfig,
         max_dist_mm: f64,
         reanchor_mm: f64,
+        verdicts: Receiver<bool>,
     ) -> Result<Self, String> {
         Ok(TrackStage {
             remesh: remesh.clone(),
@@ -172,10 +180,25 @@ impl TrackStage {
             reference: None,
             max_dist_mm,
             reanchor_mm,
+            verdicts,
+            pending: None,
         })
     }
 
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
+        if let Some((mesh, reference)) = self.pending.take() {
+            // No verdict (Err): the join stage is gone, the stream is ending.
+            if self.verdicts.recv() == Ok(false) {
+                // The warm starts came from that frame's target.
+                self.chain.reset();
+                self.anchor.reset();
+            } else {
+                self.last_good = Some(mesh);
+                if reference.is_some() {
+                    self.reference = reference;
+                }
+            }
+        }
         let mut reanchored = false;
         let mesh = match (&self.last_good, &self.reference) {
             (Some(prev), Some(reference)) => {
@@ -219,18 +242,18 @@ impl TrackStage {
                 self.max_dist_mm
             ));
         }
-        if self.reference.is_none() {
-            self.reference = Some(Reference {
-                mesh: mesh.clone(),
-                mask: p.mask.clone(),
-                area_mm2: p.target.area_mm2(),
-            });
-        }
-        self.last_good = Some(mesh.clone());
+        let new_reference = self.reference.is_none();
+        let reference = new_reference.then(|| Reference {
+            mesh: mesh.clone(),
+            mask: p.mask.clone(),
+            area_mm2: p.target.area_mm2(),
+        });
+        self.pending = Some((mesh.clone(), reference));
         Ok(Tracked {
             mesh,
             mean_dist_mm,
             reanchored,
+            new_reference,
         })
     }
 }
@@ -282,6 +305,11 @@ impl DescribeStage {
             self.reference = Some(d);
         }
         Ok(Maps { corr, point_data })
+    }
+
+    /// Forgets the reference descriptors (their frame did not come out ok).
+    pub fn forget_reference(&mut self) {
+        self.reference = None;
     }
 }
 
