@@ -120,7 +120,7 @@ fn mesh_command_fails_clearly() {
         "--out",
         o,
     ]);
-    assert!(!ok && err.contains("at least 8"), "{err}");
+    assert!(!ok && err.contains("at least 24"), "{err}");
     let (ok, err) = organflow(&["mesh", "/nonexistent.nii.gz", "--out", o]);
     assert!(!ok && err.contains("/nonexistent.nii.gz"), "{err}");
     assert!(!out.exists(), "no output left behind on failure");

@@ -156,8 +156,8 @@ fn bad_inputs_are_refused_with_messages() {
     );
     let e = err(&torus, 350);
     assert!(e.contains("genus 1"), "{e}");
-    let e = err(&ball, 7);
-    assert!(e.contains("at least 8"), "{e}");
+    let e = err(&ball, 23);
+    assert!(e.contains("at least 24"), "{e}");
     let e = err(&ball, 250_000);
     assert!(e.contains("absurdly large"), "{e}");
     let e = err(&ball, 5000);
@@ -167,7 +167,7 @@ fn bad_inputs_are_refused_with_messages() {
     assert!(err(&empty, 350).contains("empty"));
     let mut single = empty.clone();
     single.data[[4, 4, 4]] = 1;
-    let e = err(&single, 8);
+    let e = err(&single, 24);
     assert!(e.contains("mask of 1 voxels"), "{e}");
     // Two separate blobs.
     let grid = Grid::axis_aligned([40, 20, 20], [1.0; 3], Vec3::zeros());
@@ -177,16 +177,28 @@ fn bad_inputs_are_refused_with_messages() {
     });
     let e = err(&two, 100);
     assert!(e.contains("2 separate surfaces"), "{e}");
-    // Small but valid: N = 8 on a 10 mm ball is the 1 x 1 x 1 box (a cube).
+    // Small but valid: N = 24 gives a mesh that has not collapsed (every
+    // edge longer than a tenth of the ball's radius).
     let q = quad_remesh(
         &ball,
         &RemeshConfig {
-            vertices: 8,
+            vertices: 24,
             ..Default::default()
         },
     )
-    .expect("cube");
-    assert_eq!(q.positions.len(), 8);
+    .expect("coarse mesh");
+    let shortest = q
+        .topology()
+        .quads()
+        .iter()
+        .flat_map(|f| (0..4).map(move |e| (f[e], f[(e + 1) % 4])))
+        .map(|(a, b)| (q.positions[a as usize] - q.positions[b as usize]).norm())
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        q.positions.len() >= 20 && shortest > 1.0,
+        "{} vertices, shortest edge {shortest}",
+        q.positions.len()
+    );
 }
 
 #[test]

@@ -104,6 +104,8 @@ fn replay_survives_bad_files_gaps_and_grid_changes() {
         .unwrap();
     }
     std::fs::write(input.join("notes.txt"), "scanner log").unwrap();
+    // A hidden leftover copy of a frame is not a frame (nor a duplicate number).
+    std::fs::copy(input.join("frame_0004.nii"), input.join(".frame_0004.nii")).unwrap();
     let out = tmp.path().join("out");
     let o = replay(&input, &out, &config_file(tmp.path()), &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -364,4 +366,46 @@ fn demo_prints_a_line_per_frame_and_the_paths_written() {
     assert_eq!(s.frames, 16);
     assert_eq!(s.ok + s.skipped, 16);
     assert!(out.join("plots/correlation.svg").is_file());
+}
+
+/// Timeouts beyond what a duration holds are refused with a message, not a
+/// panic (serve's read timeout, watch's idle timeout).
+#[test]
+fn out_of_range_timeouts_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let cases: [&[&str]; 3] = [
+        &[
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--read-timeout-s",
+            "1e20",
+        ],
+        &[
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--read-timeout-s",
+            "nan",
+        ],
+        &["watch", ".", "--idle-timeout", "1e30"],
+    ];
+    for args in cases {
+        let o = Command::new(env!("CARGO_BIN_EXE_organflow"))
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+        assert!(
+            err.contains("out of range") || err.contains("must be positive"),
+            "{args:?}: {err}"
+        );
+    }
 }

@@ -235,7 +235,7 @@ fn voxel_search(
 
 /// The cleanup by plain voxel searches: the largest 6-connected component of
 /// the set voxels (the first in C order on ties), then every background voxel
-/// not 26-connected to the image border set.
+/// not 6-connected to the image border set.
 fn clean_by_voxel_search(m: &[u8], dims: [usize; 3]) -> Vec<u8> {
     let [nx, ny, nz] = dims;
     let mut seen = vec![false; m.len()];
@@ -257,7 +257,7 @@ fn clean_by_voxel_search(m: &[u8], dims: [usize; 3]) -> Vec<u8> {
         let (i, j, k) = (p / (ny * nz), (p / nz) % ny, p % nz);
         let border = i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz;
         if border && out[p] == 0 && !outside[p] {
-            voxel_search(&out, dims, p, 0, false, &mut outside);
+            voxel_search(&out, dims, p, 0, true, &mut outside);
         }
     }
     out.iter()
@@ -269,7 +269,7 @@ fn clean_by_voxel_search(m: &[u8], dims: [usize; 3]) -> Vec<u8> {
 #[test]
 fn cleanup_matches_a_plain_voxel_search_on_random_masks() {
     // Random voxels at densities from sparse (many components) to dense
-    // (many cavities, some open only diagonally), with the mask touching the
+    // (many cavities, some open only through an edge), with the mask touching the
     // image border: the run-based cleanup must give the same voxels exactly.
     let mut state = 0x9e37_79b9_7f4a_7c15u64;
     let mut rand = move || {
@@ -296,4 +296,32 @@ fn cleanup_matches_a_plain_voxel_search_on_random_masks() {
             "case {case}, dims {dims:?}"
         );
     }
+}
+
+/// The sphere centre is the median of the mask region, not of the voxel
+/// centres: on a ball centred between voxels (each axis a tie) it is the
+/// exact centre, and five boundary voxels added on one side move it by about
+/// 5 / (the 300-voxel median slice) of a voxel, where the median of the
+/// centres jumps half a voxel. A box of 7 slices at 2.5 mm has its median at
+/// the middle slice's centre.
+#[test]
+fn median_centre_is_stable_under_boundary_flips() {
+    use organflow::volume::median_centre;
+    let c = Vec3::new(10.5, 10.5, 10.5);
+    let g = Grid::axis_aligned([22, 22, 22], [1.0; 3], Vec3::zeros());
+    let ball = rasterize(&g, |p| (p - c).norm() <= 9.0);
+    assert!((median_centre(&ball).unwrap() - c).norm() < 1e-9);
+    let mut flipped = ball.clone();
+    for j in 8..13 {
+        flipped.data[[20, j, 10]] = 1;
+    }
+    let m = median_centre(&flipped).unwrap();
+    assert!(m.x > c.x && m.x - c.x < 0.05, "{m:?}");
+    assert!(
+        (m.y - c.y).abs() < 0.05 && (m.z - c.z).abs() < 0.05,
+        "{m:?}"
+    );
+    let g = Grid::axis_aligned([9, 3, 3], [2.5, 1.0, 1.0], Vec3::zeros());
+    let slab = rasterize(&g, |p| (2.5..=17.5).contains(&p.x));
+    assert!((median_centre(&slab).unwrap().x - 10.0).abs() < 1e-9);
 }

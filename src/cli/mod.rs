@@ -89,6 +89,14 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// A positive number of seconds given as `option` (bounded by what a
+/// `Duration` holds, about 5.8e11 years).
+pub(crate) fn seconds(option: &str, s: f64) -> anyhow::Result<std::time::Duration> {
+    anyhow::ensure!(s > 0.0, "{option} must be positive, got {s}");
+    std::time::Duration::try_from_secs_f64(s)
+        .map_err(|_| anyhow::anyhow!("{option} {s} is out of range"))
+}
+
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's
 /// M_TOP_PAD; by default freed memory at the top of a heap goes back to the
 /// kernel): the stages free and re-allocate tens of MB per frame, and memory

@@ -80,7 +80,8 @@ pub(crate) fn load_config(
         cfg.runtime.fps = f;
     }
     if let Some(v) = vertices {
-        anyhow::ensure!(v >= 8, "--vertices must be at least 8, got {v}");
+        let min = crate::mesh::MIN_VERTICES;
+        anyhow::ensure!(v >= min, "--vertices must be at least {min}, got {v}");
         cfg.mesh.vertices = v;
     }
     Ok(cfg)

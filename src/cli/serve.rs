@@ -9,7 +9,6 @@ use crate::stream::{
 use anyhow::Context;
 use crossbeam_channel::{Receiver, Sender};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 /// Arguments of `organflow serve`.
 #[derive(Debug, clap::Args)]
@@ -88,17 +87,14 @@ impl FrameConsumer for PipelineConsumer {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref(), args.fps, None)?;
     anyhow::ensure!(args.max_sessions >= 1, "--max-sessions must be at least 1");
-    anyhow::ensure!(
-        args.read_timeout_s.is_finite() && args.read_timeout_s > 0.0,
-        "--read-timeout-s must be positive"
-    );
+    let read_timeout = super::seconds("--read-timeout-s", args.read_timeout_s)?;
     let server_cfg = ServerConfig {
         out_dir: args.out.clone(),
         max_sessions: args.max_sessions,
         session: SessionConfig {
             fps: cfg.runtime.fps,
             limits: Limits::default(),
-            read_timeout: Duration::from_secs_f64(args.read_timeout_s),
+            read_timeout,
         },
     };
     std::fs::create_dir_all(&args.out)

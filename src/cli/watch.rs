@@ -5,7 +5,6 @@ use crate::stream::source::{watch, WatchEnd, WatchOptions};
 use crate::stream::Pipeline;
 use anyhow::Context;
 use std::path::PathBuf;
-use std::time::Duration;
 
 /// Arguments of `organflow watch`.
 #[derive(Debug, clap::Args)]
@@ -24,12 +23,13 @@ pub struct Args {
 /// Runs `organflow watch`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.pipeline.config()?;
-    if let Some(t) = args.idle_timeout {
-        anyhow::ensure!(t.is_finite() && t > 0.0, "--idle-timeout must be positive");
-    }
+    let idle_timeout = match args.idle_timeout {
+        Some(t) => Some(super::seconds("--idle-timeout", t)?),
+        None => None,
+    };
     let opts = WatchOptions {
         fps: cfg.runtime.fps,
-        idle_timeout: args.idle_timeout.map(Duration::from_secs_f64),
+        idle_timeout,
         ..WatchOptions::default()
     };
     anyhow::ensure!(args.dir.is_dir(), "{}: not a directory", args.dir.display());

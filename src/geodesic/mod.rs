@@ -17,7 +17,7 @@ use std::time::Instant;
 
 /// Settings of the geodesic feature; defaults are the paper's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GeodesicConfig {
     /// R = radius_factor x l, l the pole-to-pole length (paper: 0.8).
     pub radius_factor: f64,

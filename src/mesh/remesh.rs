@@ -39,7 +39,7 @@ use std::sync::Arc;
 
 /// Settings of the quad remesher.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RemeshConfig {
     /// Target vertex count N; the result is within +-10 % (a box grid count
     /// 2(ab + bc + ca) + 2 near N). Default 350 (the paper: 342 vertices).
@@ -79,6 +79,10 @@ impl Default for RemeshConfig {
 /// Largest vertex count accepted.
 pub const MAX_VERTICES: usize = 200_000;
 
+/// Smallest vertex count accepted: below, the coarsest quad layouts (a cube's
+/// 8 vertices) collapse on organ shapes, and no tracking could follow them.
+pub const MIN_VERTICES: usize = 24;
+
 /// Pure quad mesh of the organ surface of `mask` (see the module doc).
 pub fn quad_remesh(mask: &Mask, cfg: &RemeshConfig) -> Result<QuadMesh, MeshError> {
     let dense = marching_cubes(mask);
@@ -93,9 +97,9 @@ pub fn quad_remesh_surface(
     cfg: &RemeshConfig,
 ) -> Result<QuadMesh, MeshError> {
     let n = cfg.vertices;
-    if n < 8 {
+    if n < MIN_VERTICES {
         return Err(MeshError::Surface(format!(
-            "--vertices {n}: a closed quad mesh needs at least 8 vertices"
+            "--vertices {n}: at least {MIN_VERTICES} vertices are needed to follow an organ's shape"
         )));
     }
     if n > MAX_VERTICES {

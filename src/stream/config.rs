@@ -34,10 +34,53 @@ impl PipelineConfig {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
-        toml::from_str(&text).map_err(|e| super::StreamError::Config {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })
+        let cfg: PipelineConfig =
+            toml::from_str(&text).map_err(|e| super::StreamError::Config {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            })?;
+        cfg.validate()
+            .map_err(|reason| super::StreamError::Config {
+                path: path.to_path_buf(),
+                reason,
+            })?;
+        Ok(cfg)
+    }
+
+    /// Checks the values a stream cannot run with (the stages check their
+    /// own settings when built; these would otherwise fail every frame or
+    /// give nonsense times).
+    pub fn validate(&self) -> Result<(), String> {
+        let r = &self.runtime;
+        if !(r.fps.is_finite() && r.fps > 0.0) {
+            return Err(format!(
+                "runtime.fps must be a positive number, got {}",
+                r.fps
+            ));
+        }
+        if r.queue == 0 {
+            return Err("runtime.queue must be at least 1".into());
+        }
+        if !(r.max_track_dist_mm > 0.0) {
+            return Err(format!(
+                "runtime.max_track_dist_mm must be positive, got {}",
+                r.max_track_dist_mm
+            ));
+        }
+        if !(r.reanchor_mm.is_finite() && r.reanchor_mm >= 0.0) {
+            return Err(format!(
+                "runtime.reanchor_mm must be a number >= 0, got {}",
+                r.reanchor_mm
+            ));
+        }
+        let (min, max) = (crate::mesh::MIN_VERTICES, crate::mesh::remesh::MAX_VERTICES);
+        if !(min..=max).contains(&self.mesh.vertices) {
+            return Err(format!(
+                "mesh.vertices must be in {min}..={max}, got {}",
+                self.mesh.vertices
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -149,5 +192,36 @@ impl OutputOptions {
             save_meshes: SaveMeshes::All,
             plots: true,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A config file with a misspelt key in any section, or a value no stream
+    /// can run with, is refused with the file and the key in the message.
+    #[test]
+    fn config_files_with_unknown_keys_or_bad_values_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let cases = [
+            ("[track]\nmax_iters = 15\n", "max_iters"),
+            ("[mask]\nkeep_largst = false\n", "keep_largst"),
+            ("[geodesic]\nradius = 3\n", "radius"),
+            ("[mesh]\nvertice = 100\n", "vertice"),
+            ("[runtime]\nfps = -3\n", "runtime.fps"),
+            ("[runtime]\nqueue = 0\n", "runtime.queue"),
+            ("[mesh]\nvertices = 8\n", "mesh.vertices"),
+        ];
+        for (text, word) in cases {
+            let p = dir.path().join("c.toml");
+            std::fs::write(&p, text).unwrap();
+            let e = PipelineConfig::from_toml_file(&p).unwrap_err().to_string();
+            assert!(e.contains("c.toml") && e.contains(word), "{text}: {e}");
+        }
+        let p = dir.path().join("ok.toml");
+        std::fs::write(&p, "[track]\nmax_iter = 15\n[runtime]\nfps = 4\n").unwrap();
+        let cfg = PipelineConfig::from_toml_file(&p).unwrap();
+        assert_eq!((cfg.track.max_iter, cfg.runtime.fps), (15, 4.0));
     }
 }

@@ -129,6 +129,7 @@ impl Stopwatch {
 impl Pipeline {
     /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
     pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
+        cfg.validate().map_err(StreamError::Setup)?;
         // The join stage's verdict on each frame that built a reference mesh.
         let (verdict_tx, verdict_rx) = unbounded::<bool>();
         let track_stage = TrackStage::new(

@@ -105,6 +105,10 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
         if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) || !path.is_file() {
             continue;
         }
+        // Hidden files (editor and copy leftovers, as `watch` ignores them).
+        if name.first() == Some(&'.') {
+            continue;
+        }
         if !is_nifti(&path) {
             let note = format!(
                 "skipped {}: not a NIfTI file (.nii, .nii.gz)",
@@ -277,8 +281,11 @@ impl Iterator for Nifti4d {
 
 /// Paces frames at `fps` from `start` (the live situation) when `realtime`.
 pub fn pace(start: Instant, i: usize, fps: f64, realtime: bool) {
-    if realtime && fps > 0.0 {
-        let due = start + Duration::from_secs_f64(i as f64 / fps);
+    // (A time beyond Duration's range: no wait.)
+    let at = Duration::try_from_secs_f64(i as f64 / fps)
+        .ok()
+        .filter(|_| realtime);
+    if let Some(due) = at.and_then(|d| start.checked_add(d)) {
         if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }

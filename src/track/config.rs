@@ -16,7 +16,7 @@ pub enum Attachment {
 
 /// Parameters of frame-to-frame control-point LDDMM tracking (METHOD.md §2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrackConfig {
     /// Deformation kernel width sigma in K(x, y) = exp(-|x - y|^2 / sigma^2), mm (paper: 8).
     /// It sets the prior on tangential motion, which the surface attachment

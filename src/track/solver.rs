@@ -601,6 +601,7 @@ mod tests {
         let q0 = Tracker::new(cfg.clone())
             .unwrap()
             .control_points_for(&src.positions)
+            .unwrap()
             .q;
         let problem = Problem {
             target: &target,

@@ -8,7 +8,7 @@ use std::path::Path;
 
 /// How a NIfTI image becomes a binary organ mask.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct MaskConfig {
     /// Keep only voxels equal to this label (after scl_slope/inter); `None`:
     /// threshold at > 0.5 for float images, != 0 for integer images.
@@ -243,10 +243,9 @@ impl Runs {
         self.row[r] as usize..self.row[r + 1] as usize
     }
 
-    /// Component of every run (a representative run index): 6-connectivity
-    /// joins runs of face-neighbour rows sharing a k; `diagonal` (26) also
-    /// joins diagonal rows and runs whose k ranges only touch.
-    fn components(&self, dims: [usize; 3], diagonal: bool) -> Vec<u32> {
+    /// Component of every run (a representative run index), 6-connected:
+    /// runs of face-neighbour rows that share a k are joined.
+    fn components(&self, dims: [usize; 3]) -> Vec<u32> {
         let (nx, ny) = (dims[0], dims[1]);
         let mut parent: Vec<u32> = (0..self.runs.len() as u32).collect();
         fn find(parent: &mut [u32], mut x: u32) -> u32 {
@@ -257,27 +256,22 @@ impl Runs {
             }
             x
         }
-        let reach = u32::from(diagonal);
-        // Each pair of neighbouring rows once: (i, j + 1) and the rows of i + 1.
-        let later: &[(usize, isize)] = if diagonal {
-            &[(0, 1), (1, -1), (1, 0), (1, 1)]
-        } else {
-            &[(0, 1), (1, 0)]
-        };
+        // Each pair of neighbouring rows once: (i, j + 1) and (i + 1, j).
+        let later = [(0, 1), (1, 0)];
         for i in 0..nx {
             for j in 0..ny {
                 let r = i * ny + j;
-                for &(di, dj) in later {
-                    let (i2, j2) = (i + di, j as isize + dj);
-                    if i2 >= nx || j2 < 0 || j2 >= ny as isize {
+                for (di, dj) in later {
+                    let (i2, j2) = (i + di, j + dj);
+                    if i2 >= nx || j2 >= ny {
                         continue;
                     }
-                    let r2 = i2 * ny + j2 as usize;
+                    let r2 = i2 * ny + j2;
                     for x in self.of_row(r) {
                         let [a, b] = self.runs[x];
                         for y in self.of_row(r2) {
                             let [c, d] = self.runs[y];
-                            if c < b + reach && a < d + reach {
+                            if c < b && a < d {
                                 let (rx, ry) =
                                     (find(&mut parent, x as u32), find(&mut parent, y as u32));
                                 parent[rx.max(ry) as usize] = rx.min(ry);
@@ -303,7 +297,7 @@ impl Runs {
 /// first voxel in C order on ties).
 fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
     let runs = Runs::of(m, dims, true);
-    let comp = runs.components(dims, false);
+    let comp = runs.components(dims);
     let mut size = vec![0usize; comp.len()];
     for (x, &c) in comp.iter().enumerate() {
         size[c as usize] += (runs.runs[x][1] - runs.runs[x][0]) as usize;
@@ -321,13 +315,15 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
     }
 }
 
-/// Sets background voxels not connected to the image border. Background is
-/// 26-connected (the complement of a 6-connected object), so cavities open
-/// only through a diagonal stay open.
+/// Sets background voxels not face-connected (6-connected) to the image
+/// border. A pocket that reaches the outside only through an edge or a
+/// corner is filled: marching cubes closes such a pocket into a separate
+/// surface, which the quad remeshing of the reference frame refuses (boundary
+/// noise makes them).
 fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
     let [nx, ny, nz] = dims;
     let runs = Runs::of(m, dims, false);
-    let comp = runs.components(dims, true);
+    let comp = runs.components(dims);
     let mut outside = vec![false; comp.len()];
     for r in 0..nx * ny {
         let (i, j) = (r / ny, r % ny);

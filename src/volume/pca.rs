@@ -13,7 +13,7 @@ pub struct Poles {
     pub p2: Vec3,
     /// l = |p1 - p2| (mm); the outer sphere radius is 0.8 l.
     pub length: f64,
-    /// Coordinate-wise median of the mask voxel centres (world mm): the sphere centre.
+    /// Coordinate-wise median of the mask region (world mm): the sphere centre.
     pub centre_median: Vec3,
     /// Mean of the mask voxel centres (world mm), where the axis passes.
     pub centroid: Vec3,
@@ -21,8 +21,8 @@ pub struct Poles {
     pub axis: Vec3,
 }
 
-/// Coordinate-wise median of the mask voxel centres (world mm): the sphere
-/// centre of the geodesic feature. Errors on an empty mask.
+/// Coordinate-wise median of the mask region (world mm): the sphere centre of
+/// the geodesic feature (see [`region_median`]). Errors on an empty mask.
 pub fn median_centre(mask: &Mask) -> Result<Vec3, VolumeError> {
     let g = &mask.grid;
     let pts: Vec<Vec3> = mask
@@ -34,26 +34,65 @@ pub fn median_centre(mask: &Mask) -> Result<Vec3, VolumeError> {
     if pts.is_empty() {
         return Err(VolumeError::EmptyMask("mask".into()));
     }
-    Ok(median_of(&pts))
+    Ok(region_median(&pts, voxel_widths(mask)))
 }
 
-/// Coordinate-wise median (mean of the two middle values for an even count);
-/// selection, not sorting, so O(n).
-fn median_of(pts: &[Vec3]) -> Vec3 {
+/// Extent of one voxel along each world axis (mm): the spacing on an
+/// axis-aligned grid.
+fn voxel_widths(mask: &Mask) -> [f64; 3] {
+    let a = &mask.grid.affine;
+    [0, 1, 2].map(|r| (0..3).map(|c| a[(r, c)].abs()).sum())
+}
+
+/// Coordinate-wise median of the region covered by the voxels centred at
+/// `pts`, each voxel spread uniformly over its width `w[a]` along world axis
+/// a: the x where the region's marginal distribution reaches half. On an
+/// axis-aligned grid it is the median of the slice counts interpolated
+/// inside the median slice. Why not the median of the voxel centres: on a
+/// symmetric organ that one sits on a tie and jumps a whole voxel when a few
+/// boundary voxels flip (segmentation noise), moving the sphere and the
+/// feature with it (c(t) of a rest frame 0.997 <-> 0.947); this one moves by
+/// the flipped fraction of a slice.
+fn region_median(pts: &[Vec3], w: [f64; 3]) -> Vec3 {
     let mut median = Vec3::zeros();
     let mut c: Vec<f64> = Vec::with_capacity(pts.len());
+    let half = 0.5 * pts.len() as f64;
     for a in 0..3 {
         c.clear();
         c.extend(pts.iter().map(|p| p[a]));
-        let m = c.len();
-        let (lower, mid, _) = c.select_nth_unstable_by(m / 2, |x, y| x.total_cmp(y));
-        let hi = *mid;
-        median[a] = if m % 2 == 1 {
-            hi
-        } else {
-            let lo = lower.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            0.5 * (lo + hi)
+        let m = c.len() / 2;
+        let (_, &mut mid, _) = c.select_nth_unstable_by(m, |x, y| x.total_cmp(y));
+        let wa = w[a];
+        if !(wa > 0.0) {
+            median[a] = mid;
+            continue;
+        }
+        // The region's median lies within w/2 of the centres' (mid): voxels
+        // below mid - w count whole there, those from mid + w not at all.
+        let below = c.iter().filter(|&&v| v < mid - wa).count() as f64;
+        let window: Vec<f64> = c
+            .iter()
+            .copied()
+            .filter(|&v| v >= mid - wa && v < mid + wa)
+            .collect();
+        let mass = |x: f64| {
+            below
+                + window
+                    .iter()
+                    .map(|&v| ((x - v) / wa + 0.5).clamp(0.0, 1.0))
+                    .sum::<f64>()
         };
+        // Bisection on the monotone mass (60 halvings of one voxel: exact).
+        let (mut lo, mut hi) = (mid - 0.5 * wa, mid + 0.5 * wa);
+        for _ in 0..60 {
+            let x = 0.5 * (lo + hi);
+            if mass(x) < half {
+                lo = x;
+            } else {
+                hi = x;
+            }
+        }
+        median[a] = 0.5 * (lo + hi);
     }
     median
 }
@@ -89,7 +128,7 @@ pub fn pca_poles(mask: &Mask) -> Result<Poles, VolumeError> {
     if axis[axis.iamax()] < 0.0 {
         axis = -axis;
     }
-    let median = median_of(&pts);
+    let median = region_median(&pts, voxel_widths(mask));
     let sp = g.spacing();
     let diag: f64 = (0..3)
         .map(|a| (g.dims[a] as f64 * sp[a]).powi(2))
