@@ -256,8 +256,9 @@ fn watch_takes_complete_files_in_order_until_end() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // The host writes each frame under a temporary name and renames it into place.
-    for i in 0..3 {
+    // The host writes each frame under a temporary name and renames it into
+    // place; frame 4 comes late, after frame 5.
+    for i in [0usize, 1, 2, 5, 4, 6] {
         let tmpname = dir.join(format!(".frame_{i:04}.part"));
         write_volume(&tmpname.with_extension("nii"), &mask(i as f64 / 8.0, 2.5)).unwrap();
         std::fs::rename(
@@ -265,18 +266,27 @@ fn watch_takes_complete_files_in_order_until_end() {
             dir.join(format!("frame_{i:04}.nii")),
         )
         .unwrap();
-        std::thread::sleep(Duration::from_millis(100));
+        std::thread::sleep(Duration::from_millis(if i == 5 { 600 } else { 100 }));
     }
     std::fs::write(dir.join("END"), "").unwrap();
     let status = child.wait().unwrap();
     assert!(status.success());
     let recs = records(&out);
+    // The late frame cannot be placed in order: noted, and the frames after
+    // it keep their numbers (and times).
     assert_eq!(
         recs.iter().map(|r| r.frame).collect::<Vec<_>>(),
-        vec![0, 1, 2]
+        vec![0, 1, 2, 5, 6]
     );
+    assert_eq!(recs[4].time_s, 1.5);
     assert!(recs.iter().all(|r| r.status == Status::Ok));
-    assert!(!summary(&out).interrupted);
+    let s = summary(&out);
+    assert!(!s.interrupted);
+    let notes = s.notes.join("\n");
+    assert!(
+        notes.contains("frame_0004.nii: arrived after frame 5; out of order"),
+        "{notes}"
+    );
 }
 
 /// Peak RSS of a 600-frame replay within 10 % of the same replay's peak once

@@ -367,6 +367,8 @@ pub fn watch(
         })?;
         let now = Instant::now();
         let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
+        // Lowest frame number still being written: later files wait for it.
+        let mut writing = usize::MAX;
         for e in entries.flatten() {
             let path = e.path();
             if done.contains(&path) || !path.is_file() {
@@ -387,16 +389,34 @@ pub fn watch(
             if entry.0 != size {
                 *entry = (size, now);
             }
+            let n = frame_number(&path).unwrap_or(usize::MAX);
             if size > 0 && now.duration_since(entry.1) >= opts.settle {
-                let n = frame_number(&path).unwrap_or(usize::MAX);
                 ready.insert((n, path), ());
+            } else {
+                writing = writing.min(n);
             }
         }
         for ((n, path), ()) in ready {
-            let index = if n == usize::MAX || last_index.is_some_and(|l| n <= l) {
+            if n != usize::MAX && n > writing {
+                break;
+            }
+            if n != usize::MAX && last_index.is_some_and(|l| n <= l) {
+                // Frames leave in order: a file arriving after a later frame
+                // cannot be placed, and giving it the next index would shift
+                // every frame after it. Noted, not silently dropped.
+                note(format!(
+                    "{}: arrived after frame {}; out of order, not processed",
+                    path.display(),
+                    last_index.unwrap_or_default()
+                ));
+                done.insert(path.clone());
+                seen.remove(&path);
+                continue;
+            }
+            let index = if n == usize::MAX {
                 let i = last_index.map_or(next_auto, |l| l + 1);
                 note(format!(
-                    "{}: frame number missing or out of order; indexed {i}",
+                    "{}: no frame number in the name; indexed {i}",
                     path.display()
                 ));
                 i
