@@ -150,3 +150,30 @@ fn fewer_than_two_subjects_is_refused() {
     assert!(matches!(err, CompareError::TooFewRuns(1)));
     assert_eq!(err.to_string(), "need at least two runs to compare, got 1");
 }
+
+/// A motion pattern with a NaN, or a constant one, has no correlation to
+/// compare: that descriptor's spherical matrix is skipped with the reason
+/// (before, it was scored 1, also on the diagonal), the others still compared.
+#[test]
+fn non_finite_or_constant_patterns_are_skipped_with_the_reason() {
+    let a = subject("a", 10, nalgebra::Rotation3::identity(), 0.3);
+    let mut b = subject("b", 10, nalgebra::Rotation3::identity(), 0.3);
+    if let Some(m) = b.patterns.geodesic.as_mut() {
+        m[5] = f64::NAN;
+    }
+    if let Some(m) = b.patterns.curvature.as_mut() {
+        m.fill(0.25);
+    }
+    let c = compare_subjects(&[a.clone(), b], &CompareConfig::default()).unwrap();
+    assert!(
+        c.skipped["sphere_geodesic"].contains("non-finite value (vertex 5)"),
+        "{:?}",
+        c.skipped
+    );
+    assert!(
+        c.skipped["sphere_curvature"].contains("constant"),
+        "{:?}",
+        c.skipped
+    );
+    assert!(c.sphere.is_empty() && c.depth["geodesic"][0][1] == 0.0);
+}

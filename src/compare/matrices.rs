@@ -210,9 +210,32 @@ pub fn compare_subjects(
             }
         }
         let mut maps = Vec::with_capacity(subjects.len());
+        let mut unusable = None;
         for s in subjects {
             match s.patterns.get(d) {
-                Some(m) if m.len() == s.reference.positions.len() => maps.push(m.as_slice()),
+                Some(m) if m.len() == s.reference.positions.len() => {
+                    // A correlation needs finite values that vary.
+                    if let Some(i) = m.iter().position(|v| !v.is_finite()) {
+                        unusable = Some(format!(
+                            "{name} motion pattern of {} has a non-finite value (vertex {i})",
+                            s.source
+                        ));
+                        break;
+                    }
+                    let (lo, hi) = m
+                        .iter()
+                        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                            (a.min(v), b.max(v))
+                        });
+                    if !(hi > lo) {
+                        unusable = Some(format!(
+                            "{name} motion pattern of {} is constant: nothing to correlate",
+                            s.source
+                        ));
+                        break;
+                    }
+                    maps.push(m.as_slice())
+                }
                 Some(m) => {
                     return Err(CompareError::Data {
                         what: s.source.clone(),
@@ -228,7 +251,7 @@ pub fn compare_subjects(
         }
         if maps.len() < subjects.len() {
             let who = &subjects[maps.len()].source;
-            let reason = format!("no {name} motion pattern in {who}");
+            let reason = unusable.unwrap_or_else(|| format!("no {name} motion pattern in {who}"));
             tracing::warn!("spherical matrix of {name} skipped: {reason}");
             out.skipped.insert(format!("sphere_{name}"), reason);
             continue;
