@@ -171,6 +171,12 @@ fn readers_reject_bad_files_with_messages() {
         b"v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
         "non-finite",
     );
+    // Finite but absurd (squares overflow downstream): not millimetres.
+    expect_err(
+        &d.join("far.obj"),
+        b"v 1e200 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+        "not a mesh in millimetres",
+    );
     expect_err(&d.join("e.obj"), b"", "no vertices");
     let vtk_range = "# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 double\n\
                      0 0 0 1 0 0 0 1 0\nPOLYGONS 1 4\n3 0 1 3\n";

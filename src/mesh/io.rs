@@ -173,6 +173,11 @@ fn extension(path: &Path) -> Option<String> {
         .map(|e| e.to_ascii_lowercase())
 }
 
+/// Largest |coordinate| a mesh file may hold, mm (a kilometre): beyond, a
+/// corrupt file or wrong units; squares of such values overflow to inf in
+/// the descriptors.
+const MAX_COORDINATE_MM: f64 = 1e6;
+
 fn validate(m: &PolyMesh) -> Result<(), String> {
     if let Some(i) = m
         .positions
@@ -180,6 +185,17 @@ fn validate(m: &PolyMesh) -> Result<(), String> {
         .position(|p| !p.iter().all(|c| c.is_finite()))
     {
         return Err(format!("vertex {i} has a non-finite coordinate"));
+    }
+    if let Some(i) = m
+        .positions
+        .iter()
+        .position(|p| p.iter().any(|c| c.abs() > MAX_COORDINATE_MM))
+    {
+        return Err(format!(
+            "vertex {i} is {:.3e} mm from the origin, beyond {MAX_COORDINATE_MM:.0e} mm: \
+             not a mesh in millimetres",
+            m.positions[i].norm()
+        ));
     }
     let n = m.positions.len();
     for (f, face) in m.faces.iter().enumerate() {
