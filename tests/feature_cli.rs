@@ -210,6 +210,10 @@ fn bad_inputs_fail_cleanly() {
     expect_error(&d.join("huge.nii"), &["2^31"]);
     std::fs::write(d.join("short.nii"), &raw[..raw.len() - 100]).unwrap();
     expect_error(&d.join("short.nii"), &["data size does not match"]);
+    let mut nifti2_size = raw.clone();
+    nifti2_size[0..4].copy_from_slice(&540i32.to_le_bytes());
+    std::fs::write(d.join("size540.nii"), &nifti2_size).unwrap();
+    expect_error(&d.join("size540.nii"), &["sizeof_hdr is 540"]);
     let mut cplx = raw.clone();
     cplx[70..72].copy_from_slice(&32i16.to_le_bytes());
     std::fs::write(d.join("complex.nii"), &cplx).unwrap();

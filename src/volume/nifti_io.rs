@@ -241,6 +241,15 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     }
     let header = nifti::NiftiHeader::from_reader(&bytes[..348])
         .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
+    if header.sizeof_hdr != 348 {
+        return Err(invalid(
+            path,
+            format!(
+                "sizeof_hdr is {}, not 348: not a NIfTI-1 header (NIfTI-2 is not read)",
+                header.sizeof_hdr
+            ),
+        ));
+    }
     let nd = header.dim[0] as usize;
     if !(1..=7).contains(&nd) {
         return Err(invalid(
@@ -297,6 +306,11 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
         }
         header.vox_offset as u64
     } else {
+        tracing::warn!(
+            "{}: vox_offset {} is before the end of the header; reading the data from byte 352",
+            path.display(),
+            header.vox_offset
+        );
         352
     };
     Ok(Layout {
