@@ -340,6 +340,7 @@ fn stopping_the_server_ends_running_sessions_with_their_summary() {
     assert_eq!(other[0], "ERROR server shutting down");
     let summary: serde_json::Value = serde_json::from_str(&other[1]).unwrap();
     assert_eq!(summary["frames"], 2);
+    assert_eq!(summary["interrupted"], true, "{summary}");
 }
 
 #[test]

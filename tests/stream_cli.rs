@@ -148,7 +148,7 @@ fn replay_survives_bad_files_gaps_and_grid_changes() {
         "{notes}"
     );
     assert!(notes.contains("numbering gap: frames 5..5"), "{notes}");
-    assert!(notes.contains("grid or spacing changed"), "{notes}");
+    assert!(notes.contains("frame 6: grid changed ("), "{notes}");
     assert_eq!(s.config.mesh.vertices, 100);
 }
 

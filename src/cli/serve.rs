@@ -81,6 +81,9 @@ impl FrameConsumer for PipelineConsumer {
     fn note(&mut self, note: String) {
         self.pipeline.note(note);
     }
+    fn interrupted(&mut self) {
+        self.pipeline.mark_interrupted();
+    }
 }
 
 /// Runs `organflow serve` until SIGINT/SIGTERM (running sessions end first).

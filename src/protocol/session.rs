@@ -44,6 +44,8 @@ pub trait FrameConsumer: Send {
     fn finish(self) -> Result<Self::Summary, String>;
     /// Records a remark on the input for the summary (default: ignored).
     fn note(&mut self, _note: String) {}
+    /// The session was cut short by the server's shutdown (default: ignored).
+    fn interrupted(&mut self) {}
 }
 
 /// Settings of a session.
@@ -254,6 +256,9 @@ pub fn run_session<C: FrameConsumer>(
         std::thread::spawn(move || forward_records(records, out, done))
     };
     let (frames, error) = read_frames(&stream, &mut consumer, cfg, shutdown);
+    if shutdown.load(Ordering::Acquire) && error.is_some() {
+        consumer.interrupted();
+    }
     let summary = consumer.finish();
     done.store(true, Ordering::Release);
     let (mut out, alive) = match writer.join() {

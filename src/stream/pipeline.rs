@@ -351,15 +351,20 @@ fn prepare_loop(
             None => Kind::Skipped,
             Some(Err(e)) => Kind::Failed(e),
             Some(Ok(mask)) => {
-                if last_grid.as_ref().is_some_and(|g| *g != mask.grid) {
+                if let Some(g) = last_grid.as_ref().filter(|g| **g != mask.grid) {
+                    let change = if g.dims != mask.grid.dims {
+                        format!("{:?} -> {:?} voxels", g.dims, mask.grid.dims)
+                    } else if g.spacing() != mask.grid.spacing() {
+                        format!("spacing {:?} -> {:?} mm", g.spacing(), mask.grid.spacing())
+                    } else {
+                        "orientation or position".to_string()
+                    };
                     push_note(
                         notes,
                         format!(
-                            "frame {}: grid or spacing changed ({:?} -> {:?} voxels); \
-                             tracking continues in world coordinates",
-                            f.index,
-                            last_grid.as_ref().map(|g| g.dims).unwrap_or_default(),
-                            mask.grid.dims
+                            "frame {}: grid changed ({change}); tracking continues in world \
+                             coordinates",
+                            f.index
                         ),
                     );
                 }

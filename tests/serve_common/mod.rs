@@ -41,6 +41,7 @@ pub struct FakeConsumer {
     keep: bool,
     pushed: usize,
     errors: usize,
+    interrupted: bool,
 }
 
 impl FrameConsumer for FakeConsumer {
@@ -72,7 +73,14 @@ impl FrameConsumer for FakeConsumer {
         self.tx.send(rec).map_err(|e| e.to_string())
     }
     fn finish(self) -> Result<serde_json::Value, String> {
-        Ok(serde_json::json!({ "frames": self.pushed, "errors": self.errors }))
+        Ok(serde_json::json!({
+            "frames": self.pushed,
+            "errors": self.errors,
+            "interrupted": self.interrupted,
+        }))
+    }
+    fn interrupted(&mut self) {
+        self.interrupted = true;
     }
 }
 
@@ -121,6 +129,7 @@ impl TestServer {
                         keep,
                         pushed: 0,
                         errors: 0,
+                        interrupted: false,
                     })
                 };
                 server.run(make, &stop).unwrap();
