@@ -83,9 +83,13 @@ pub struct SessionReport {
 
 /// Frame times: `acquisition_time_stamp * 2.5 ms` when non-zero, shifted so the
 /// first stamped frame keeps its `index / fps`; otherwise `index / fps`.
+/// Stamps are read as a wrapping u32 counter (a scan may cross its wrap, or
+/// a time-of-day counter midnight); a stamp that goes backwards instead gives
+/// the previous time plus one frame interval, so times never decrease.
 struct FrameClock {
     fps: f64,
-    origin: Option<f64>,
+    /// The last stamped frame: its stamp and time.
+    last: Option<(u32, f64)>,
 }
 
 impl FrameClock {
@@ -94,8 +98,15 @@ impl FrameClock {
         if stamp == 0 {
             return nominal;
         }
-        let t = stamp as f64 * TICK_S;
-        t - *self.origin.get_or_insert(t - nominal)
+        let t = match self.last {
+            None => nominal,
+            Some((s, t)) => match stamp.wrapping_sub(s) {
+                d if d < 1 << 31 => t + d as f64 * TICK_S,
+                _ => t + 1.0 / self.fps,
+            },
+        };
+        self.last = Some((stamp, t));
+        t
     }
 }
 
@@ -146,7 +157,7 @@ fn read_frames<C: FrameConsumer>(
     let mut reader = BufReader::with_capacity(1 << 16, stream);
     let mut clock = FrameClock {
         fps: cfg.fps,
-        origin: None,
+        last: None,
     };
     let mut index = 0;
     let error = loop {
@@ -309,12 +320,30 @@ mod tests {
     fn clock_uses_stamps_relative_to_the_first_stamped_frame() {
         let mut c = FrameClock {
             fps: 8.0,
-            origin: None,
+            last: None,
         };
         assert_eq!(c.time(0, 0), 0.0);
         // First stamp at index 1 keeps 1/8 s; 50 ticks later = +0.125 s.
         assert!((c.time(1, 1000) - 0.125).abs() < 1e-12);
         assert!((c.time(2, 1050) - 0.25).abs() < 1e-12);
         assert!((c.time(3, 1100) - 0.375).abs() < 1e-12);
+    }
+
+    /// Stamps 2.5 ms apart: the first stamped frame keeps its nominal time and
+    /// the others follow the stamps, across the u32 wrap too; a stamp going
+    /// backwards advances by one frame interval; unstamped frames are nominal.
+    #[test]
+    fn frame_times_follow_stamps_across_the_wrap_and_never_go_back() {
+        let mut c = FrameClock {
+            fps: 8.0,
+            last: None,
+        };
+        let near_wrap = u32::MAX - 24;
+        assert_eq!(c.time(2, near_wrap), 0.25);
+        // 50 ticks later, past the wrap: 0.125 s.
+        assert!((c.time(3, near_wrap.wrapping_add(50)) - 0.375).abs() < 1e-12);
+        // Backwards by 10 s of ticks: one frame interval on.
+        assert!((c.time(4, near_wrap.wrapping_add(50) - 4000) - 0.5).abs() < 1e-12);
+        assert_eq!(c.time(7, 0), 7.0 / 8.0);
     }
 }
