@@ -10,19 +10,33 @@ fn organflow() -> Command {
     Command::new(env!("CARGO_BIN_EXE_organflow"))
 }
 
-/// A 152-vertex sphere of radius 14 tracked onto a voxelised 15 mm ball (1 mm
-/// voxels): the report's exact point-to-triangle mean distance to the
-/// marching-cubes surface is <= 0.1 mm (1 mm to go at the start).
-#[test]
-fn track_command_writes_mesh_and_report() {
-    let dir = tempfile::tempdir().unwrap();
-    let mask = shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]);
-    let mask_path = dir.path().join("ball.nii.gz");
-    write_volume(&mask_path, &mask).unwrap();
-    let src_path = dir.path().join("src.vtk");
-    write_mesh(&src_path, &cube_sphere(5, 14.0, Vec3::zeros()), &[], true).unwrap();
-    let out = dir.path().join("out.vtk");
-    let report = dir.path().join("report.json");
+/// Writes a ball mask of `radius` at `centre` and a cube-sphere source mesh
+/// (`n` x `n` per face, radius `source_r`) in `dir`, then runs
+/// `organflow track` on them with `--max-iter iters` into out.vtk and
+/// report.json; returns the run and those two paths.
+fn track_ball(
+    dir: &std::path::Path,
+    radius: f64,
+    centre: Vec3,
+    n: usize,
+    source_r: f64,
+    iters: &str,
+) -> (std::process::Output, std::path::PathBuf, std::path::PathBuf) {
+    let mask_path = dir.join("ball.nii.gz");
+    write_volume(
+        &mask_path,
+        &shape_mask(&Shape::Ball { radius }, centre, [1.0; 3]),
+    )
+    .unwrap();
+    let src_path = dir.join("src.vtk");
+    write_mesh(
+        &src_path,
+        &cube_sphere(n, source_r, Vec3::zeros()),
+        &[],
+        true,
+    )
+    .unwrap();
+    let (out, report) = (dir.join("out.vtk"), dir.join("report.json"));
     let st = organflow()
         .args([
             "track",
@@ -35,9 +49,19 @@ fn track_command_writes_mesh_and_report() {
             "--report",
             report.to_str().unwrap(),
         ])
-        .args(["--max-iter", "40"])
+        .args(["--max-iter", iters])
         .output()
         .unwrap();
+    (st, out, report)
+}
+
+/// A 152-vertex sphere of radius 14 tracked onto a voxelised 15 mm ball (1 mm
+/// voxels): the report's exact point-to-triangle mean distance to the
+/// marching-cubes surface is <= 0.1 mm (1 mm to go at the start).
+#[test]
+fn track_command_writes_mesh_and_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let (st, out, report) = track_ball(dir.path(), 15.0, Vec3::zeros(), 5, 14.0, "40");
     assert!(
         st.status.success(),
         "{}",
@@ -97,32 +121,7 @@ fn empty_target_mask_fails_with_a_message() {
 #[test]
 fn shapes_too_far_apart_fail_with_a_report() {
     let dir = tempfile::tempdir().unwrap();
-    let mask = shape_mask(
-        &Shape::Ball { radius: 20.0 },
-        Vec3::new(40.0, 0.0, 0.0),
-        [1.0; 3],
-    );
-    let mask_path = dir.path().join("far.nii.gz");
-    write_volume(&mask_path, &mask).unwrap();
-    let src_path = dir.path().join("src.vtk");
-    write_mesh(&src_path, &cube_sphere(5, 20.0, Vec3::zeros()), &[], true).unwrap();
-    let out = dir.path().join("out.vtk");
-    let report = dir.path().join("report.json");
-    let st = organflow()
-        .args([
-            "track",
-            src_path.to_str().unwrap(),
-            mask_path.to_str().unwrap(),
-        ])
-        .args([
-            "--out",
-            out.to_str().unwrap(),
-            "--report",
-            report.to_str().unwrap(),
-        ])
-        .args(["--max-iter", "30"])
-        .output()
-        .unwrap();
+    let (st, out, report) = track_ball(dir.path(), 20.0, Vec3::new(40.0, 0.0, 0.0), 5, 20.0, "30");
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && !err.contains("panicked"), "{err}");
     assert!(
