@@ -419,3 +419,42 @@ fn out_of_range_timeouts_are_refused() {
         );
     }
 }
+
+/// A writer that pauses mid-file for longer than the 150 ms settle time: the
+/// partial file fails to read, is retried once it changes, and its frame is
+/// ok; a file that is corrupt for good gets its error record (after the 1 s
+/// retry) before END ends the watch.
+#[test]
+fn watch_retries_a_file_whose_writer_paused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("incoming");
+    std::fs::create_dir(&dir).unwrap();
+    let out = tmp.path().join("out");
+    let mut child = Command::new(BIN)
+        .arg("watch")
+        .arg(&dir)
+        .args(["--out", out.to_str().unwrap(), "--idle-timeout", "20"])
+        .arg("--config")
+        .arg(config_file(tmp.path()))
+        .args(["--save-meshes", "none"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let bytes = encode_volume(&mask(0.0, 2.5));
+    let half = bytes.len() / 2;
+    let mut f = std::fs::File::create(dir.join("frame_0000.nii")).unwrap();
+    std::io::Write::write_all(&mut f, &bytes[..half]).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    std::io::Write::write_all(&mut f, &bytes[half..]).unwrap();
+    drop(f);
+    std::thread::sleep(Duration::from_millis(400));
+    std::fs::write(dir.join("frame_0001.nii"), b"not a NIfTI file at all").unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 2, "{recs:?}");
+    assert_eq!(recs[0].status, Status::Ok, "{:?}", recs[0].error);
+    assert_eq!(recs[1].status, Status::Error);
+}

@@ -301,6 +301,10 @@ pub struct WatchOptions {
     pub idle_timeout: Option<Duration>,
     /// A file is complete once its size is unchanged for this long.
     pub settle: Duration,
+    /// A file that fails to read is retried while it changes, and its error
+    /// is recorded once it has been unchanged for this long (a writer that
+    /// paused mid-file for longer than `settle`).
+    pub retry: Duration,
     /// Directory polling period.
     pub poll: Duration,
 }
@@ -311,6 +315,7 @@ impl Default for WatchOptions {
             fps: 8.0,
             idle_timeout: None,
             settle: Duration::from_millis(150),
+            retry: Duration::from_secs(1),
             poll: Duration::from_millis(25),
         }
     }
@@ -352,6 +357,8 @@ pub fn watch(
     let mut seen: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
     let mut done: HashSet<PathBuf> = HashSet::new();
     let mut skipped_note: HashSet<PathBuf> = HashSet::new();
+    // Files whose read failed: (size then, time of the first failure at it).
+    let mut failed: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
     let mut last_new = Instant::now();
     let mut last_index: Option<usize> = None;
     let mut next_auto = 0usize;
@@ -413,6 +420,21 @@ pub fn watch(
                 seen.remove(&path);
                 continue;
             }
+            // A file that failed before: unchanged since, wait (no re-read)
+            // until `retry` has passed; changed, read it again.
+            let size = seen.get(&path).map_or(0, |e| e.0);
+            let first = failed.get(&path).filter(|f| f.0 == size).map(|f| f.1);
+            let expired = first.is_some_and(|t| now.duration_since(t) >= opts.retry);
+            if first.is_some() && !expired {
+                break;
+            }
+            let payload = read_frame(&path);
+            if matches!(payload, FramePayload::Failed(_)) && !expired {
+                // Perhaps a partial file whose writer paused mid-file.
+                failed.insert(path, (size, now));
+                break;
+            }
+            failed.remove(&path);
             let index = if n == usize::MAX {
                 let i = last_index.map_or(next_auto, |l| l + 1);
                 note(format!(
@@ -434,7 +456,6 @@ pub fn watch(
             };
             last_index = Some(index);
             next_auto = index + 1;
-            let payload = read_frame(&path);
             done.insert(path.clone());
             seen.remove(&path);
             last_new = Instant::now();
@@ -446,13 +467,14 @@ pub fn watch(
             }
         }
         // After END, files still being written get two settle intervals to complete.
-        if end {
+        // (A failed file still being retried gets its record first.)
+        if end && failed.is_empty() {
             let since = *end_seen.get_or_insert(now);
             if now.duration_since(since) >= 2 * opts.settle {
                 return Ok(WatchEnd::EndFile);
             }
         }
-        if opts.idle_timeout.is_some_and(|t| last_new.elapsed() >= t) {
+        if failed.is_empty() && opts.idle_timeout.is_some_and(|t| last_new.elapsed() >= t) {
             return Ok(WatchEnd::Idle);
         }
         std::thread::sleep(opts.poll);
