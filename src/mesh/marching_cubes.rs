@@ -325,15 +325,31 @@ fn marching_cubes_with(
     let push_tri = |t: [u32; 3], triangles: &mut Vec<[u32; 3]>| {
         triangles.push(if flip { [t[0], t[2], t[1]] } else { t });
     };
+    // Every corner sampled once, in the traversal's order (i fastest), rather
+    // than 8 strided closure calls per cube.
+    let at = |p: [usize; 3]| ((p[2] - lo[2]) * span[1] + (p[1] - lo[1])) * span[0] + (p[0] - lo[0]);
+    let mut vals = vec![0.0f64; span[0] * span[1] * span[2]];
+    for pk in lo[2]..lo[2] + span[2] {
+        for pj in lo[1]..lo[1] + span[1] {
+            let row = at([lo[0], pj, pk]);
+            for (x, v) in vals[row..row + span[0]].iter_mut().enumerate() {
+                *v = sample([lo[0] + x, pj, pk]);
+            }
+        }
+    }
+    let corner_at: [usize; 8] = std::array::from_fn(|c| {
+        let o = corner_offset(c);
+        (o[2] * span[1] + o[1]) * span[0] + o[0]
+    });
     let mut v = [0.0f64; 8];
     for pk in lo[2]..=hi[2] + 1 {
         for pj in lo[1]..=hi[1] + 1 {
             for pi in lo[0]..=hi[0] + 1 {
                 let base = [pi, pj, pk];
+                let b = at(base);
                 let mut config = 0usize;
                 for (c, vc) in v.iter_mut().enumerate() {
-                    let o = corner_offset(c);
-                    *vc = sample([base[0] + o[0], base[1] + o[1], base[2] + o[2]]);
+                    *vc = vals[b + corner_at[c]];
                     if *vc > level {
                         config |= 1 << c;
                     }
