@@ -78,6 +78,7 @@ fn writes_csv_json_and_fields() {
         "domain_voxels",
         "cycles",
         "residual",
+        "upwind_dropped",
         "ms",
         "total_ms",
     ] {

@@ -20,7 +20,7 @@ pub struct Args {
     pub fps: f64,
     /// Use the paper's settings (1 mm grid, 350 vertices, 15 time points, 100
     /// iterations) instead of the live preset (on 2 idle cores they keep up
-    /// at 8 frames/s with p99 latency ~320 ms, against ~75 ms for the preset).
+    /// at 8 frames/s with p99 latency ~190 ms, against ~50 ms for the preset).
     #[arg(long)]
     pub paper: bool,
 }

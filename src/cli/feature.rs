@@ -119,6 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "domain_voxels": s.domain_voxels,
             "cycles": s.cycles,
             "residual": s.residual,
+            "upwind_dropped": s.upwind_dropped,
             "points": points.len(),
             "points_source": if default_points { "marching_cubes" } else { "file" },
             "ms": {
