@@ -84,28 +84,47 @@ pub struct SessionReport {
 /// Frame times: `acquisition_time_stamp * 2.5 ms` when non-zero, shifted so the
 /// first stamped frame keeps its `index / fps`; otherwise `index / fps`.
 /// Stamps are read as a wrapping u32 counter (a scan may cross its wrap, or
-/// a time-of-day counter midnight); a stamp that goes backwards instead gives
-/// the previous time plus one frame interval, so times never decrease.
+/// a time-of-day counter midnight). A stamp that goes backwards gives the
+/// previous time plus one frame interval; later stamps keep counting from
+/// the last stamp that went forward, and times never decrease.
 struct FrameClock {
     fps: f64,
-    /// The last stamped frame: its stamp and time.
+    /// The last stamp that went forward, and its time.
     last: Option<(u32, f64)>,
+    /// The previous frame's time.
+    prev: f64,
 }
 
 impl FrameClock {
+    fn new(fps: f64) -> FrameClock {
+        FrameClock {
+            fps,
+            last: None,
+            prev: f64::NEG_INFINITY,
+        }
+    }
+
     fn time(&mut self, index: usize, stamp: u32) -> f64 {
         let nominal = index as f64 / self.fps;
-        if stamp == 0 {
-            return nominal;
-        }
-        let t = match self.last {
-            None => nominal,
-            Some((s, t)) => match stamp.wrapping_sub(s) {
-                d if d < 1 << 31 => t + d as f64 * TICK_S,
-                _ => t + 1.0 / self.fps,
-            },
+        let t = if stamp == 0 {
+            nominal
+        } else {
+            match self.last {
+                None => {
+                    self.last = Some((stamp, nominal));
+                    nominal
+                }
+                Some((s, t)) => match stamp.wrapping_sub(s) {
+                    d if d < 1 << 31 => {
+                        let t = t + d as f64 * TICK_S;
+                        self.last = Some((stamp, t));
+                        t.max(self.prev)
+                    }
+                    _ => self.prev + 1.0 / self.fps,
+                },
+            }
         };
-        self.last = Some((stamp, t));
+        self.prev = t;
         t
     }
 }
@@ -155,10 +174,7 @@ fn read_frames<C: FrameConsumer>(
     shutdown: &AtomicBool,
 ) -> (usize, Option<String>) {
     let mut reader = BufReader::with_capacity(1 << 16, stream);
-    let mut clock = FrameClock {
-        fps: cfg.fps,
-        last: None,
-    };
+    let mut clock = FrameClock::new(cfg.fps);
     let mut index = 0;
     let error = loop {
         let msg = read_message(&mut reader, &cfg.limits);
@@ -318,10 +334,7 @@ mod tests {
 
     #[test]
     fn clock_uses_stamps_relative_to_the_first_stamped_frame() {
-        let mut c = FrameClock {
-            fps: 8.0,
-            last: None,
-        };
+        let mut c = FrameClock::new(8.0);
         assert_eq!(c.time(0, 0), 0.0);
         // First stamp at index 1 keeps 1/8 s; 50 ticks later = +0.125 s.
         assert!((c.time(1, 1000) - 0.125).abs() < 1e-12);
@@ -331,19 +344,22 @@ mod tests {
 
     /// Stamps 2.5 ms apart: the first stamped frame keeps its nominal time and
     /// the others follow the stamps, across the u32 wrap too; a stamp going
-    /// backwards advances by one frame interval; unstamped frames are nominal.
+    /// backwards advances by one frame interval, and the next stamps count
+    /// from the last forward one; unstamped frames are nominal.
     #[test]
     fn frame_times_follow_stamps_across_the_wrap_and_never_go_back() {
-        let mut c = FrameClock {
-            fps: 8.0,
-            last: None,
-        };
+        let mut c = FrameClock::new(8.0);
         let near_wrap = u32::MAX - 24;
         assert_eq!(c.time(2, near_wrap), 0.25);
         // 50 ticks later, past the wrap: 0.125 s.
-        assert!((c.time(3, near_wrap.wrapping_add(50)) - 0.375).abs() < 1e-12);
-        // Backwards by 10 s of ticks: one frame interval on.
-        assert!((c.time(4, near_wrap.wrapping_add(50) - 4000) - 0.5).abs() < 1e-12);
+        let s3 = near_wrap.wrapping_add(50);
+        assert!((c.time(3, s3) - 0.375).abs() < 1e-12);
+        // Backwards by 20 ticks: one frame interval on.
+        assert!((c.time(4, s3 - 20) - 0.5).abs() < 1e-12);
+        // 10 ticks after frame 3's stamp would be before frame 4: not earlier.
+        assert!((c.time(5, s3 + 10) - 0.5).abs() < 1e-12);
+        // 100 ticks after frame 3's stamp: 0.25 s after frame 3.
+        assert!((c.time(6, s3 + 100) - 0.625).abs() < 1e-12);
         assert_eq!(c.time(7, 0), 7.0 / 8.0);
     }
 }
