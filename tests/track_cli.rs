@@ -135,3 +135,70 @@ fn shapes_too_far_apart_fail_with_a_report() {
     assert!(r["mean_dist_mm"].as_f64().unwrap() > 3.0, "{r}");
     assert!(r["failure"].as_str().unwrap().contains("--max-dist"), "{r}");
 }
+
+/// Tracking errors raised before any optimisation (surfaces barely
+/// overlapping: a 15 mm ball 40 mm away) also write the report, ok = false.
+#[test]
+fn early_refusals_write_the_report_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let (st, out, report) = track_ball(dir.path(), 15.0, Vec3::new(40.0, 0.0, 0.0), 4, 14.0, "30");
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        !st.status.success() && err.contains("too far apart"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["ok"], false, "{r}");
+    assert!(
+        r["failure"].as_str().unwrap().contains("too far apart"),
+        "{r}"
+    );
+}
+
+/// Target points without an area column, sampled 4x more sparsely than the
+/// surface (1/N weights: each point would count 1 mm^2 and the target look
+/// 3x too small): each point weighs the source's area / N, so the size check
+/// passes and the sphere tracks onto the 16 mm sphere the points lie on.
+#[test]
+fn target_points_without_areas_weigh_the_source_area() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.vtk");
+    write_mesh(&src, &cube_sphere(5, 15.0, Vec3::zeros()), &[], true).unwrap();
+    let pts = cube_sphere(10, 16.0, Vec3::zeros());
+    let mut csv = String::from("x,y,z\n");
+    for p in &pts.positions {
+        csv.push_str(&format!("{},{},{}\n", p.x, p.y, p.z));
+    }
+    let csv_path = dir.path().join("pts.csv");
+    std::fs::write(&csv_path, csv).unwrap();
+    let report = dir.path().join("r.json");
+    let out = dir.path().join("out.vtk");
+    let st = organflow()
+        .args([
+            "track",
+            src.to_str().unwrap(),
+            "--target-points",
+            csv_path.to_str().unwrap(),
+        ])
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+        ])
+        .args(["--max-iter", "40"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(st.status.success(), "{err}");
+    assert!(pts.positions.len() < 1000, "{} points", pts.positions.len());
+    let moved = organflow::mesh::read_mesh(&out)
+        .unwrap()
+        .to_quad_mesh()
+        .unwrap();
+    let mean_r =
+        moved.positions.iter().map(|p| p.norm()).sum::<f64>() / moved.positions.len() as f64;
+    assert!((mean_r - 16.0).abs() < 0.3, "mean radius {mean_r}");
+}

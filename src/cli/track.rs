@@ -137,21 +137,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         (None, Some(path)) => {
             let (pts, areas) = read_points(path)?;
-            if areas.is_none() {
+            // Without areas every point weighs the same: the source's area
+            // over the point count, so that both measures have the same mass.
+            let areas = areas.unwrap_or_else(|| {
                 tracing::warn!(
                     "{}: no area column; every point weighs the same (the 1/N measure, biased \
                      when the sampling density varies)",
                     path.display()
                 );
-            }
-            let target = Target::from_points(&pts, areas.as_deref(), &cfg)
+                let each = source.triangulate().area() / pts.len().max(1) as f64;
+                vec![each; pts.len()]
+            });
+            let target = Target::from_points(&pts, Some(&areas), &cfg)
                 .with_context(|| format!("target points {}", path.display()))?;
             (target, Truth::Points(pts))
         }
         (None, None) => bail!("give a target mask or --target-points"),
     };
     let mut tracker = Tracker::new(cfg)?;
-    let r = tracker.track(&source, &target)?;
+    let r = match tracker.track(&source, &target) {
+        Ok(r) => r,
+        Err(e) => {
+            if let Some(path) = &args.report {
+                let report = serde_json::json!({ "ok": false, "failure": e.to_string() });
+                std::fs::write(path, serde_json::to_string_pretty(&report)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            return Err(e.into());
+        }
+    };
     let dist: Vec<f64> = r
         .mesh
         .positions
