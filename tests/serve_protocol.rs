@@ -277,6 +277,16 @@ fn sessions_beyond_the_bound_are_refused_and_later_ones_served() {
     let (_, other, closed) = texts(&replies);
     assert!(closed);
     assert!(other[0].contains("server busy"), "{other:?}");
+    // A client that streams its images before reading anything, as a real
+    // client's serializer does, can still send them after the refusal (the
+    // server drains them instead of resetting the connection) and reads it.
+    let mut b2 = Client::connect(server.addr);
+    std::thread::sleep(Duration::from_millis(300));
+    for _ in 0..20 {
+        b2.send_raw(&good);
+    }
+    let (_, other, closed) = texts(&b2.replies());
+    assert!(closed && other[0].contains("server busy"), "{other:?}");
     a.send(&Message::Close);
     let (info, _, closed) = texts(&a.replies());
     assert!(closed && info.len() == 1);

@@ -54,7 +54,33 @@ fn refuse(mut stream: TcpStream, reason: &str) {
     let _ = write_message(&mut stream, &Message::Text(format!("ERROR {reason}")))
         .and_then(|_| write_message(&mut stream, &Message::Close))
         .and_then(|_| stream.flush());
+    // Closing with unread bytes from a client that sent first resets the
+    // connection, and the reset can discard the reply before the client reads
+    // it: read and drop what it sends (on a thread, at most REFUSE_DRAIN).
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    let _ = std::thread::Builder::new()
+        .name("organflow-refuse".into())
+        .spawn(move || {
+            let start = std::time::Instant::now();
+            let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
+            let mut buf = [0u8; 1 << 14];
+            while start.elapsed() < REFUSE_DRAIN {
+                match std::io::Read::read(&mut stream, &mut buf) {
+                    Ok(0) => break,
+                    Ok(_) => {}
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        ) => {}
+                    Err(_) => break,
+                }
+            }
+        });
 }
+
+/// How long a refused connection's incoming bytes are read and dropped.
+const REFUSE_DRAIN: Duration = Duration::from_secs(2);
 
 impl Server {
     /// Binds the listening socket.
