@@ -149,6 +149,16 @@ fn implausible_sizes_are_refused_before_allocating() {
         matches!(e, TrackError::BadTarget(_)) && e.to_string().contains("not an organ"),
         "{e}"
     );
+    // An organ-sized surface 1e20 mm from the origin (a wrong image position):
+    // grid indices would lose their precision (a panic before).
+    let offset = Vec3::new(1e20, 0.0, 0.0);
+    let shifted: Vec<Vec3> = cube_sphere(6, 15.0, Vec3::zeros())
+        .positions
+        .iter()
+        .map(|p| p + offset)
+        .collect();
+    let e = Target::from_points(&shifted, None, &cfg).unwrap_err();
+    assert!(e.to_string().contains("not world millimetres"), "{e}");
     let fine = TrackConfig {
         kernel_width: 1.5,
         ..small_cfg()

@@ -173,11 +173,6 @@ fn extension(path: &Path) -> Option<String> {
         .map(|e| e.to_ascii_lowercase())
 }
 
-/// Largest |coordinate| a mesh file may hold, mm (a kilometre): beyond, a
-/// corrupt file or wrong units; squares of such values overflow to inf in
-/// the descriptors.
-const MAX_COORDINATE_MM: f64 = 1e6;
-
 fn validate(m: &PolyMesh) -> Result<(), String> {
     if let Some(i) = m
         .positions
@@ -189,12 +184,13 @@ fn validate(m: &PolyMesh) -> Result<(), String> {
     if let Some(i) = m
         .positions
         .iter()
-        .position(|p| p.iter().any(|c| c.abs() > MAX_COORDINATE_MM))
+        .position(|p| p.iter().any(|c| c.abs() > super::MAX_COORDINATE_MM))
     {
         return Err(format!(
             "vertex {i} is {:.3e} mm from the origin, beyond {MAX_COORDINATE_MM:.0e} mm: \
              not a mesh in millimetres",
-            m.positions[i].norm()
+            m.positions[i].norm(),
+            MAX_COORDINATE_MM = super::MAX_COORDINATE_MM
         ));
     }
     let n = m.positions.len();

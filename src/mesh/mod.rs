@@ -8,6 +8,11 @@ pub mod quality;
 pub mod remesh;
 
 pub use distance::SurfaceDistance;
+
+/// Largest |coordinate| (world mm, a kilometre) a surface may have: beyond,
+/// a corrupt file or a wrong affine, not an organ; squares of such values
+/// overflow in the descriptors and grid indices lose their precision.
+pub const MAX_COORDINATE_MM: f64 = 1e6;
 pub use io::{read_mesh, write_mesh, PolyMesh};
 pub use marching_cubes::{marching_cubes, marching_cubes_field};
 pub use quality::MeshReport;

@@ -89,7 +89,7 @@ pub enum TrackError {
     #[error("source mesh is empty (no vertices or zero area)")]
     EmptySource,
     /// A source vertex is NaN or infinite.
-    #[error("source mesh vertex {0} has a non-finite position")]
+    #[error("source mesh vertex {0} has a non-finite position, or one beyond 1e6 mm")]
     NonFiniteSource(usize),
     /// The target surface is empty (empty mask?).
     #[error("target surface is empty (empty mask?)")]

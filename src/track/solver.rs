@@ -364,7 +364,8 @@ impl Tracker {
         if x0.is_empty() || topo.quads().is_empty() {
             return Err(TrackError::EmptySource);
         }
-        if let Some(i) = x0.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+        let limit = crate::mesh::MAX_COORDINATE_MM;
+        if let Some(i) = x0.iter().position(|p| !p.iter().all(|c| c.abs() <= limit)) {
             return Err(TrackError::NonFiniteSource(i));
         }
         let n0 = area_vectors(source);
