@@ -167,6 +167,31 @@ fn a_frame_failing_after_tracking_is_not_tracked_from() {
     assert_eq!((s.ok, s.errors, s.reference_frame), (7, 2, Some(1)));
 }
 
+/// A frame 0 that solves its geodesic PDE but fails later (a 7 mm ball: too
+/// small a surface for the 200-vertex quad mesh) must not fix the sequence's
+/// R: frame 1 fixes it, and every later frame is ok (before, R = 0.8 x 14 mm
+/// stayed, and every ellipsoid frame reached beyond the sphere).
+#[test]
+fn a_failed_frame_does_not_fix_the_radius() {
+    let dir = tempfile::tempdir().unwrap();
+    let rest = breathing_mask(0.0, 0.2, 2.0);
+    let tiny = organflow::simulate::shapes::rasterize(&rest.grid, |p| p.norm() <= 7.0);
+    let frames = (0..6).map(|i| {
+        let mask = if i == 0 {
+            tiny.clone()
+        } else {
+            breathing_mask(i as f64 / 16.0, 0.2, 2.0)
+        };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(mask))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    assert_eq!(recs[0].status, Status::Error);
+    for r in &recs[1..] {
+        assert_eq!(r.status, Status::Ok, "frame {}: {:?}", r.frame, r.error);
+    }
+    assert_eq!(s.reference_frame, Some(1));
+}
+
 #[test]
 fn in_memory_masks_are_cleaned_like_files() {
     // A detached voxel (segmentation noise) in every frame: without the mask

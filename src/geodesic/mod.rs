@@ -299,6 +299,12 @@ impl GeodesicSolver {
         self.radius = Some(radius_mm);
     }
 
+    /// Forgets R unless the configuration fixes it (the next solve computes
+    /// it again, e.g. when the frame that fixed it turned out bad).
+    pub fn forget_radius(&mut self) {
+        self.radius = self.cfg.radius_mm;
+    }
+
     /// Forgets the previous h (the next solve starts cold).
     pub fn reset_warm_start(&mut self) {
         self.prev = None;

@@ -69,6 +69,8 @@ struct GeoOut {
     ms: f64,
     cpu: f64,
     field: Option<Result<stages::GeodesicField, String>>,
+    /// This solve fixed the sequence's R (its frame's verdict is awaited).
+    fixed_radius: bool,
 }
 
 struct TrackOut {
@@ -130,8 +132,10 @@ impl Pipeline {
     /// Creates OUTDIR (and meshes/, plots/), opens frames.ndjson and starts the threads.
     pub fn start(cfg: PipelineConfig, out: OutputOptions) -> Result<Pipeline, StreamError> {
         cfg.validate().map_err(StreamError::Setup)?;
-        // The join stage's verdict on each frame that built a reference mesh.
+        // The join stage's verdicts: on each frame the tracker tracked, and on
+        // the frame whose geodesic solve fixed R.
         let (verdict_tx, verdict_rx) = unbounded::<bool>();
+        let (radius_verdict_tx, radius_verdict_rx) = unbounded::<bool>();
         let track_stage = TrackStage::new(
             &cfg.mesh,
             &cfg.track,
@@ -167,23 +171,25 @@ impl Pipeline {
             ));
         }
         {
-            let mut stage = GeodesicStage::new(&cfg.geodesic, recycle_rx);
+            let mut stage = GeodesicStage::new(&cfg.geodesic, recycle_rx, radius_verdict_rx);
             threads.push((
                 "geodesic",
                 spawn("geodesic", move || {
                     for item in geo_in_rx {
                         let sw = Stopwatch::start();
-                        let field = item.mask.as_ref().map(|mask| {
+                        let solved = item.mask.as_ref().map(|mask| {
                             let _s = tracing::debug_span!("geodesic", frame = item.index).entered();
                             stage.solve(mask)
                         });
                         let (ms, cpu) = sw.stop();
                         tracing::debug!(frame = item.index, ms, cpu, "geodesic");
+                        let fixed_radius = matches!(solved, Some(Ok((_, true))));
                         let out = GeoOut {
                             index: item.index,
                             ms,
                             cpu,
-                            field,
+                            field: solved.map(|r| r.map(|(field, _)| field)),
+                            fixed_radius,
                         };
                         if geo_out_tx.send(out).is_err() {
                             break;
@@ -230,6 +236,7 @@ impl Pipeline {
                 let back = Feedback {
                     recycle: recycle_tx,
                     verdicts: verdict_tx,
+                    radius_verdicts: radius_verdict_tx,
                 };
                 join_loop(&cfg, save, outputs, trk_out_rx, geo_out_rx, back, rec_tx)
             })?
@@ -434,6 +441,8 @@ struct Feedback {
     recycle: Sender<stages::GeodesicField>,
     /// Whether each frame the tracker tracked came out ok.
     verdicts: Sender<bool>,
+    /// Whether the frame whose geodesic solve fixed R came out ok.
+    radius_verdicts: Sender<bool>,
 }
 
 /// Pairs the tracker and geodesic results of each frame, describes, analyses,
@@ -534,6 +543,9 @@ fn join_loop(
         }
         if verdict_due {
             let _ = back.verdicts.send(rec.status == Status::Ok);
+        }
+        if g.fixed_radius {
+            let _ = back.radius_verdicts.send(rec.status == Status::Ok);
         }
         rec.latency_ms = ms_since(item.created);
         fin.frames += 1;

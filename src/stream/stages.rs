@@ -77,6 +77,10 @@ pub(crate) struct GeodesicStage {
     out: usize,
     /// The solver holds a returned field's arrays for its next output.
     spare: bool,
+    /// Verdicts (record ok?) on the frames whose solve fixed R.
+    verdicts: Receiver<bool>,
+    /// The last solve fixed R and its frame's verdict has not come yet.
+    unconfirmed: bool,
 }
 
 /// Longest wait for the previous frame's field to come back when the solver
@@ -86,16 +90,30 @@ pub(crate) struct GeodesicStage {
 const RETURN_WAIT: std::time::Duration = std::time::Duration::from_millis(15);
 
 impl GeodesicStage {
-    pub fn new(cfg: &GeodesicConfig, returned: Receiver<GeodesicField>) -> Self {
+    pub fn new(
+        cfg: &GeodesicConfig,
+        returned: Receiver<GeodesicField>,
+        verdicts: Receiver<bool>,
+    ) -> Self {
         GeodesicStage {
             solver: GeodesicSolver::new(cfg.clone()),
             returned,
             out: 0,
             spare: false,
+            verdicts,
+            unconfirmed: false,
         }
     }
 
-    pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, String> {
+    /// Solves one frame; the flag says whether this solve fixed R (the join
+    /// stage then sends its frame's verdict: R of a frame that failed later,
+    /// in the tracker say, must not stay the sequence's).
+    pub fn solve(&mut self, mask: &Mask) -> Result<(GeodesicField, bool), String> {
+        // No verdict (Err): the join stage is gone, the stream is ending.
+        if std::mem::take(&mut self.unconfirmed) && self.verdicts.recv() == Ok(false) {
+            self.solver.forget_radius();
+            self.solver.reset_warm_start();
+        }
         while let Ok(f) = self.returned.try_recv() {
             self.take_back(f);
         }
@@ -104,11 +122,13 @@ impl GeodesicStage {
                 self.take_back(f);
             }
         }
+        let fixes_radius = self.solver.radius().is_none();
         let field = self.solver.solve(mask).map_err(|e| e.to_string())?;
         // A failed solve leaves the solver its spare arrays; this one used them.
         self.spare = false;
         self.out += 1;
-        Ok(field)
+        self.unconfirmed = fixes_radius;
+        Ok((field, fixes_radius))
     }
 
     fn take_back(&mut self, field: GeodesicField) {
