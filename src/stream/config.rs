@@ -73,6 +73,45 @@ impl PipelineConfig {
                 r.reanchor_mm
             ));
         }
+        let g = &self.geodesic;
+        if !(g.tolerance > 0.0 && g.tolerance < 1.0) {
+            return Err(format!(
+                "geodesic.tolerance must be in (0, 1), got {}",
+                g.tolerance
+            ));
+        }
+        if !(g.radius_factor.is_finite() && g.radius_factor > 0.0) {
+            return Err(format!(
+                "geodesic.radius_factor must be positive, got {}",
+                g.radius_factor
+            ));
+        }
+        let a = &self.analysis;
+        if a.peak_history < 2 {
+            return Err(format!(
+                "analysis.peak_history must be at least 2 (one interval), got {}",
+                a.peak_history
+            ));
+        }
+        let p = &a.peaks;
+        for (name, v) in [
+            ("prominence", p.prominence),
+            ("range_window_s", p.range_window_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("analysis.peaks.{name} must be positive, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("min_prominence", p.min_prominence),
+            ("min_spacing_s", p.min_spacing_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!(
+                    "analysis.peaks.{name} must be a number >= 0, got {v}"
+                ));
+            }
+        }
         let (min, max) = (crate::mesh::MIN_VERTICES, crate::mesh::remesh::MAX_VERTICES);
         if !(min..=max).contains(&self.mesh.vertices) {
             return Err(format!(
@@ -212,6 +251,17 @@ mod tests {
             ("[runtime]\nfps = -3\n", "runtime.fps"),
             ("[runtime]\nqueue = 0\n", "runtime.queue"),
             ("[mesh]\nvertices = 8\n", "mesh.vertices"),
+            ("[geodesic]\nradius_factor = 0\n", "geodesic.radius_factor"),
+            ("[geodesic]\ntolerance = 0\n", "geodesic.tolerance"),
+            ("[analysis]\npeak_history = 1\n", "analysis.peak_history"),
+            (
+                "[analysis.peaks]\nprominence = 0\n",
+                "analysis.peaks.prominence",
+            ),
+            (
+                "[analysis.peaks]\nrange_window_s = 0\n",
+                "analysis.peaks.range_window_s",
+            ),
         ];
         for (text, word) in cases {
             let p = dir.path().join("c.toml");
