@@ -231,31 +231,32 @@ fn sigint_mid_replay_leaves_a_valid_summary() {
     assert_eq!(records(&out).len(), s.frames);
 }
 
-#[test]
-fn watch_takes_complete_files_in_order_until_end() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("incoming");
+/// Starts `organflow watch` on `tmp`/incoming (created) into `tmp`/out with
+/// the light config, a 20 s idle timeout, no meshes, and `extra` arguments.
+fn spawn_watch(tmp: &Path, extra: &[&str]) -> (PathBuf, PathBuf, std::process::Child) {
+    let dir = tmp.join("incoming");
     std::fs::create_dir(&dir).unwrap();
-    let out = tmp.path().join("out");
-    let mut child = Command::new(BIN)
+    let out = tmp.join("out");
+    let child = Command::new(BIN)
         .arg("watch")
         .arg(&dir)
         .arg("--out")
         .arg(&out)
         .arg("--config")
-        .arg(config_file(tmp.path()))
-        .args([
-            "--fps",
-            "4",
-            "--idle-timeout",
-            "20",
-            "--save-meshes",
-            "none",
-        ])
+        .arg(config_file(tmp))
+        .args(["--idle-timeout", "20", "--save-meshes", "none"])
+        .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    (dir, out, child)
+}
+
+#[test]
+fn watch_takes_complete_files_in_order_until_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &["--fps", "4"]);
     // The host writes each frame under a temporary name and renames it into
     // place; frame 4 comes late, after frame 5.
     for i in [0usize, 1, 2, 5, 4, 6] {
@@ -427,20 +428,7 @@ fn out_of_range_timeouts_are_refused() {
 #[test]
 fn watch_retries_a_file_whose_writer_paused() {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("incoming");
-    std::fs::create_dir(&dir).unwrap();
-    let out = tmp.path().join("out");
-    let mut child = Command::new(BIN)
-        .arg("watch")
-        .arg(&dir)
-        .args(["--out", out.to_str().unwrap(), "--idle-timeout", "20"])
-        .arg("--config")
-        .arg(config_file(tmp.path()))
-        .args(["--save-meshes", "none"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
     let bytes = encode_volume(&mask(0.0, 2.5));
     let half = bytes.len() / 2;
     let mut f = std::fs::File::create(dir.join("frame_0000.nii")).unwrap();
