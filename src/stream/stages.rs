@@ -144,8 +144,8 @@ pub(crate) struct Tracked {
     pub mean_dist_mm: f64,
     /// Tracked from the reference mesh (a revisited rest shape), not chained.
     pub reanchored: bool,
-    /// This frame built the reference mesh: the join stage tells the tracker
-    /// whether the frame came out ok (see [`TrackStage`]).
+    /// This frame built the reference mesh (if its record fails, the join
+    /// stage forgets the reference descriptors too; see [`TrackStage`]).
     pub new_reference: bool,
 }
 
