@@ -446,3 +446,21 @@ fn watch_retries_a_file_whose_writer_paused() {
     assert_eq!(recs[0].status, Status::Ok, "{:?}", recs[0].error);
     assert_eq!(recs[1].status, Status::Error);
 }
+
+/// An empty placeholder file (a frame that never comes) holds the frames
+/// after it up for at most a second, not for ever.
+#[test]
+fn an_empty_placeholder_does_not_stall_watch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    std::fs::write(dir.join("frame_0000.nii"), b"").unwrap();
+    write_volume(&dir.join("frame_0001.nii"), &mask(0.0, 2.5)).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let recs = records(&out);
+    assert_eq!(recs.iter().map(|r| r.frame).collect::<Vec<_>>(), vec![1]);
+}

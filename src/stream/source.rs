@@ -399,7 +399,9 @@ pub fn watch(
             let n = frame_number(&path).unwrap_or(usize::MAX);
             if size > 0 && now.duration_since(entry.1) >= opts.settle {
                 ready.insert((n, path), ());
-            } else {
+            } else if now.duration_since(entry.1) < opts.retry {
+                // (A file that stopped changing, e.g. an empty placeholder,
+                // holds nothing up for longer than `retry`.)
                 writing = writing.min(n);
             }
         }
