@@ -464,3 +464,21 @@ fn an_empty_placeholder_does_not_stall_watch() {
     let recs = records(&out);
     assert_eq!(recs.iter().map(|r| r.frame).collect::<Vec<_>>(), vec![1]);
 }
+
+/// An output path that is a file: the OS error is said once (the error chain
+/// repeated it).
+#[test]
+fn an_unusable_output_path_is_reported_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("taken");
+    std::fs::write(&file, "").unwrap();
+    let o = Command::new(BIN)
+        .args(["replay", "fixtures/breath_small", "--out"])
+        .arg(&file)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert_eq!(err.matches("os error").count(), 1, "{err}");
+}

@@ -41,10 +41,18 @@ pub enum DescribeError {
     /// Sampling the geodesic field at the vertices failed (e.g. a vertex
     /// outside the field's domain: the mesh does not belong to that mask).
     #[error("geodesic feature at the mesh vertices: {0}")]
-    Geodesic(#[from] crate::geodesic::GeodesicError),
+    Geodesic(crate::geodesic::GeodesicError),
     /// The configuration is unusable.
     #[error("invalid describe configuration: {0}")]
     Config(String),
+}
+
+// By hand, not `#[from]` (which would also make it the error's source): the
+// message already holds it, and the CLI's error chain would print it twice.
+impl From<crate::geodesic::GeodesicError> for DescribeError {
+    fn from(e: crate::geodesic::GeodesicError) -> Self {
+        DescribeError::Geodesic(e)
+    }
 }
 
 /// The descriptors of one frame, one value per vertex of its quad mesh.

@@ -20,7 +20,7 @@ pub use session::{run_session, FrameConsumer, SessionConfig, SessionFrame, Sessi
 pub enum ProtocolError {
     /// The socket failed.
     #[error("connection error: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
     /// The client closed the connection in the middle of a message.
     #[error("truncated stream: {what}")]
     Truncated {
@@ -49,4 +49,12 @@ pub enum ProtocolError {
     /// An image `data_type` that is not an MRD type (its data size is unknown).
     #[error("unknown MRD image data_type {0}")]
     UnknownDataType(u16),
+}
+
+// By hand, not `#[from]` (which would also make it the error's source): the
+// message already holds it, and an error chain would print it twice.
+impl From<std::io::Error> for ProtocolError {
+    fn from(e: std::io::Error) -> Self {
+        ProtocolError::Io(e)
+    }
 }

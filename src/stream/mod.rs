@@ -32,12 +32,13 @@ use std::time::Instant;
 #[derive(Debug, thiserror::Error)]
 pub enum StreamError {
     /// An output could not be written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// File or directory concerned.
         path: PathBuf,
-        /// Underlying error.
-        source: std::io::Error,
+        /// Underlying error (in the message, not a separate source: the
+        /// CLI prints error chains, which would repeat it).
+        error: std::io::Error,
     },
     /// The configuration file could not be read or parsed.
     #[error("config {path}: {reason}")]

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StreamError + '_ {
     move |source| StreamError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     }
 }
 
@@ -49,7 +49,7 @@ impl Outputs {
     pub fn write_record(&mut self, rec: &FrameRecord) -> Result<(), StreamError> {
         let line = serde_json::to_string(rec).map_err(|e| StreamError::Io {
             path: self.ndjson_path.clone(),
-            source: e.into(),
+            error: e.into(),
         })?;
         writeln!(self.ndjson, "{line}")
             .and_then(|_| self.ndjson.flush())
@@ -175,7 +175,7 @@ pub(crate) fn finish(
     let path = dir.join("summary.json");
     let text = serde_json::to_string_pretty(&summary).map_err(|e| StreamError::Io {
         path: path.clone(),
-        source: e.into(),
+        error: e.into(),
     })?;
     std::fs::write(&path, text + "\n").map_err(io_err(&path))?;
     Ok(summary)

@@ -95,7 +95,7 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
     };
     let entries = std::fs::read_dir(&dir).map_err(|source| StreamError::Io {
         path: dir.clone(),
-        source,
+        error: source,
     })?;
     let mut listing = Listing::default();
     let mut files = Vec::new();
@@ -190,14 +190,14 @@ impl Nifti4d {
         let bad = |reason: String| StreamError::Input(format!("{}: {reason}", path.display()));
         let mut f = std::fs::File::open(path).map_err(|source| StreamError::Io {
             path: path.to_path_buf(),
-            source,
+            error: source,
         })?;
         let mut magic = [0u8; 2];
         f.read_exact(&mut magic)
             .map_err(|e| bad(format!("cannot read: {e}")))?;
         let f = std::fs::File::open(path).map_err(|source| StreamError::Io {
             path: path.to_path_buf(),
-            source,
+            error: source,
         })?;
         let mut reader: Box<dyn Read + Send> = if magic == [0x1f, 0x8b] {
             Box::new(MultiGzDecoder::new(std::io::BufReader::new(f)))
@@ -370,7 +370,7 @@ pub fn watch(
         let end = dir.join("END").exists();
         let entries = std::fs::read_dir(dir).map_err(|source| StreamError::Io {
             path: dir.to_path_buf(),
-            source,
+            error: source,
         })?;
         let now = Instant::now();
         let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
