@@ -499,7 +499,6 @@ fn join_loop(
             None => None,
         };
         let verdict_due = matches!(&tracked, Some(Ok(_)));
-        let new_reference = matches!(&tracked, Some(Ok(t)) if t.new_reference);
         let result: Result<(), String> = match (item.kind, tracked, geo) {
             (Kind::Skipped, ..) => {
                 rec.status = Status::Skipped;
@@ -520,7 +519,15 @@ fn join_loop(
                     };
                     (rec.stage_ms.describe, cpu.describe) = sw.stop();
                     let sw = Stopwatch::start();
-                    analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)?;
+                    let is_reference = maps.is_reference;
+                    if let Err(e) = analyse(&mut fin, &mut rec, &tracked, maps, save, &mut outputs)
+                    {
+                        // A frame that fails is not the reference.
+                        if is_reference {
+                            describe.forget_reference();
+                        }
+                        return Err(e);
+                    }
                     (rec.stage_ms.analysis, cpu.analysis) = sw.stop();
                     Ok(())
                 })();
@@ -536,11 +543,7 @@ fn join_loop(
             rec.status = Status::Error;
             rec.error = Some(e);
         }
-        // A frame that failed here is neither the tracker's next source nor
-        // (the first one) the reference.
-        if new_reference && rec.status != Status::Ok {
-            describe.forget_reference();
-        }
+        // A frame that failed here is not the tracker's next source.
         if verdict_due {
             let _ = back.verdicts.send(rec.status == Status::Ok);
         }

@@ -144,9 +144,6 @@ pub(crate) struct Tracked {
     pub mean_dist_mm: f64,
     /// Tracked from the reference mesh (a revisited rest shape), not chained.
     pub reanchored: bool,
-    /// This frame built the reference mesh (if its record fails, the join
-    /// stage forgets the reference descriptors too; see [`TrackStage`]).
-    pub new_reference: bool,
 }
 
 /// The reference frame's mesh and cleaned mask, for re-anchoring.
@@ -273,7 +270,6 @@ impl TrackStage {
             mesh,
             mean_dist_mm,
             reanchored,
-            new_reference,
         })
     }
 }
@@ -283,6 +279,8 @@ impl TrackStage {
 pub(crate) struct Maps {
     pub corr: PerDescriptor<Vec<f64>>,
     pub point_data: Vec<(&'static str, Vec<f64>)>,
+    /// These descriptors became the reference (the first frame described).
+    pub is_reference: bool,
 }
 
 /// Descriptors of each tracked mesh plus the geodesic feature sampled at its
@@ -321,10 +319,15 @@ impl DescribeStage {
             elongation: d.neighbour_distance.values.clone(),
             distortion: d.max_dihedral_deg.values.clone(),
         };
-        if self.reference.is_none() {
+        let is_reference = self.reference.is_none();
+        if is_reference {
             self.reference = Some(d);
         }
-        Ok(Maps { corr, point_data })
+        Ok(Maps {
+            corr,
+            point_data,
+            is_reference,
+        })
     }
 
     /// Forgets the reference descriptors (their frame did not come out ok).
