@@ -6,11 +6,13 @@
 //! per-vertex scatter that grows as the edges shrink (3.1 % at 354 vertices,
 //! 11.5 % at 1,412 with the vertices on the dense surface). The remesher's
 //! final curvature diffusion takes them off the terraces (measured: 1.3 % at
-//! 354 and 1.35 % at 1,412 vertices).
+//! 354 and 1.08 % at 1,412 vertices).
 
 use organflow::describe::{DescribeConfig, DescriptorSolver};
 use organflow::mesh::{quad_remesh, RemeshConfig};
 use organflow::simulate::shapes::{shape_mask, Shape};
+use organflow::simulate::{SimConfig, Simulator};
+use organflow::volume::{clean_binary_mask, Mask, MaskConfig};
 use organflow::Vec3;
 
 const R: f64 = 30.0;
@@ -19,11 +21,28 @@ const R: f64 = 30.0;
 fn remeshed_ball(vertices: usize, spacing: f64) -> (usize, f64, f64) {
     let centre = Vec3::new(0.3, -0.2, 0.1);
     let mask = shape_mask(&Shape::Ball { radius: R }, centre, [spacing; 3]);
+    remeshed_ball_of(&mask, vertices)
+}
+
+/// The simulator's rest ball (r = 30 mm, 1 mm): its grid puts the centre
+/// between voxels along x and on voxel centres along y and z, so the mask
+/// has wide flat facets at four of its six axis poles.
+fn simulator_ball() -> Mask {
+    let sim = Simulator::new(SimConfig {
+        shape: "ball".into(),
+        frames: Some(1),
+        ..SimConfig::default()
+    })
+    .unwrap();
+    clean_binary_mask(sim.frame(0).unwrap(), &MaskConfig::default()).unwrap()
+}
+
+fn remeshed_ball_of(mask: &Mask, vertices: usize) -> (usize, f64, f64) {
     let cfg = RemeshConfig {
         vertices,
         ..RemeshConfig::default()
     };
-    let mesh = quad_remesh(&mask, &cfg).unwrap();
+    let mesh = quad_remesh(mask, &cfg).unwrap();
     let h = DescriptorSolver::new(DescribeConfig::default())
         .compute(&mesh, None, None)
         .unwrap()
@@ -33,8 +52,9 @@ fn remeshed_ball(vertices: usize, spacing: f64) -> (usize, f64, f64) {
     let err = h.iter().map(|h| (h * R - 1.0).abs()).sum::<f64>() / n;
     let mean = h.iter().sum::<f64>() / n * R;
     println!(
-        "{} vertices, {spacing} mm voxels: mean |H r - 1| {err:.4}, mean H r {mean:.4}",
-        h.len()
+        "{} vertices, {:?} mm voxels: mean |H r - 1| {err:.4}, mean H r {mean:.4}",
+        h.len(),
+        mask.grid.spacing()
     );
     (h.len(), err, mean)
 }
@@ -56,11 +76,17 @@ fn remeshed_ball_curvature_is_unbiased() {
 #[test]
 fn remeshed_ball_curvature_meets_issue_targets() {
     // Issue #5: <= 3 % at 350 and <= 1.5 % at 1,400 vertices (measured
-    // 1.30 % and 1.35 %; 1.2-1.4 % at other grid offsets of the ball).
+    // 1.30 % and 1.08 %; the simulator's ball 1.17 % and 1.34 %, which was
+    // 1.72 % before the diffusion ran until settled on fine meshes).
     let (_, err, _) = remeshed_ball(350, 1.0);
     assert!(err <= 0.03, "350: mean |H r - 1| {err}");
     let (_, err, _) = remeshed_ball(1400, 1.0);
     assert!(err <= 0.015, "1400: mean |H r - 1| {err}");
+    let sim = simulator_ball();
+    let (_, err, _) = remeshed_ball_of(&sim, 350);
+    assert!(err <= 0.03, "simulator ball, 350: mean |H r - 1| {err}");
+    let (_, err, _) = remeshed_ball_of(&sim, 1400);
+    assert!(err <= 0.015, "simulator ball, 1400: mean |H r - 1| {err}");
 }
 
 /// Closed-form mean curvature of the ellipsoid with semi-axes `ax` at the

@@ -7,6 +7,7 @@ use crate::stream::{
     Frame, FramePayload, FrameRecord, LatencyHistogram, LivePolicy, OutputOptions, Percentiles,
     Pipeline, PipelineConfig, SaveMeshes, Status, Summary,
 };
+use crate::volume::{Grid, Mask};
 use std::time::Instant;
 
 /// Arguments of `organflow bench`.
@@ -43,6 +44,7 @@ pub(crate) fn stream_simulated(
     let sim = Simulator::new(sim)?;
     let frames = sim.n_frames();
     let true_hz = sim.truth().true_hz;
+    let rendered = Rendered::new(&sim)?;
     let pipeline = Pipeline::start(cfg, out)?;
     let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
     let stop = super::replay::stop_flag();
@@ -54,7 +56,7 @@ pub(crate) fn stream_simulated(
             break;
         }
         // Generate ahead of the due time, then wait: the frame "arrives" on time.
-        let mask = sim.frame(i)?;
+        let mask = rendered.frame(i)?;
         crate::stream::source::pace(start, i, fps, true);
         if tx
             .send(Frame::new(i, i as f64 / fps, FramePayload::Mask(mask)))
@@ -71,6 +73,47 @@ pub(crate) fn stream_simulated(
 }
 
 /// Runs `organflow bench`.
+/// The simulated frames, rendered before the clock starts and kept at one
+/// bit per voxel (simulated masks are 0/1; 45 kB a frame by default): the
+/// simulator's ~7 ms per frame would otherwise compete with the pipeline for
+/// the cores, whereas live masks come from the reconstruction host.
+struct Rendered {
+    grid: Grid,
+    frames: Vec<Vec<u64>>,
+}
+
+impl Rendered {
+    fn new(sim: &Simulator) -> anyhow::Result<Rendered> {
+        let n = sim.n_frames();
+        tracing::info!(frames = n, "rendering the simulated frames");
+        let frames = (0..n)
+            .map(|i| {
+                let m = sim.frame(i)?;
+                let mut bits = vec![0u64; m.data.len().div_ceil(64)];
+                for (x, &v) in m.data.iter().enumerate() {
+                    bits[x / 64] |= u64::from(v != 0) << (x % 64);
+                }
+                Ok(bits)
+            })
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Rendered {
+            grid: sim.grid().clone(),
+            frames,
+        })
+    }
+
+    fn frame(&self, i: usize) -> anyhow::Result<Mask> {
+        let [a, b, c] = self.grid.dims;
+        let data = (0..a * b * c)
+            .map(|x| ((self.frames[i][x / 64] >> (x % 64)) & 1) as u8)
+            .collect();
+        Ok(Mask {
+            grid: self.grid.clone(),
+            data: ndarray::Array3::from_shape_vec((a, b, c), data)?,
+        })
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
     let tmp;
@@ -186,5 +229,31 @@ fn tempdir() -> anyhow::Result<TempDir> {
 impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rendered_frames_are_the_simulated_masks() {
+        // Boundary noise makes every frame differ; the bit packing must give
+        // each one back voxel for voxel, on the simulator's grid.
+        let sim = Simulator::new(SimConfig {
+            frames: Some(3),
+            noise: 0.05,
+            spacing: [2.0; 3],
+            ..SimConfig::default()
+        })
+        .unwrap();
+        let rendered = Rendered::new(&sim).unwrap();
+        for i in 0..3 {
+            let (a, b) = (sim.frame(i).unwrap(), rendered.frame(i).unwrap());
+            assert_eq!(a.grid, b.grid);
+            assert!(a.data.iter().any(|&v| v != 0));
+            assert_eq!(a.data, b.data, "frame {i}");
+        }
+        assert_ne!(sim.frame(0).unwrap().data, sim.frame(1).unwrap().data);
     }
 }

@@ -2,15 +2,15 @@
 //! Prince 2003; METHOD.md §3 steps 4-5), by an ordered upwind pass.
 //!
 //! Order: the total order of (h, node index). A term of the upwind stencil
-//! whose neighbour is not earlier in that order is dropped (flat spots of h
-//! only); every node then depends only on earlier nodes, so visiting the
-//! nodes in any order in which each node comes after the nodes it depends
-//! on solves the discrete system exactly, with the same values as a pass in
-//! sorted order. The pass here needs no sort: nodes are grouped in thin
-//! slabs of h (a counting sort, grid order kept inside a slab), and inside a
-//! slab each node is computed as soon as the nodes it depends on are (grid
-//! order, then the few deferred nodes again), which keeps the memory
-//! accesses in grid order.
+//! whose neighbour is not earlier in that order is dropped (where h is not
+//! monotone along that axis, next to the staircase of S_e); every node then
+//! depends only on earlier nodes, so visiting the nodes in any order in
+//! which each node comes after the nodes it depends on solves the discrete
+//! system exactly, with the same values as a pass in sorted order. The pass
+//! here needs no sort: nodes are grouped in thin slabs of h (a counting
+//! sort, grid order kept inside a slab), and inside a slab each node is
+//! computed as soon as the nodes it depends on are (grid order, then the few
+//! deferred nodes again), which keeps the memory accesses in grid order.
 
 /// Per-node data of the upwind passes (no padding: a zeroed buffer is a memset).
 #[derive(Debug, Clone, Copy, Default)]

@@ -152,7 +152,7 @@ pub struct SolveStats {
     /// Unknown voxels (between S_e and the sphere).
     pub domain_voxels: usize,
     /// Upwind terms dropped because their neighbour was not earlier in the
-    /// pass order (flat spots of h; see `lengths`).
+    /// pass order (h not monotone along that axis, near S_e; see `lengths`).
     pub upwind_dropped: usize,
     /// Time per step.
     pub ms: StepTimes,

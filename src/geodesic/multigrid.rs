@@ -81,6 +81,19 @@ fn stencil<T>(u: &[T], p: usize, n: usize, si: usize, sj: usize) -> [&[T]; 7] {
     ]
 }
 
+/// u on one run as the first (colour 0) half-sweep from u = 0 leaves it:
+/// f / diag at the colour-0 nodes, 0 at the others. Every level starts its
+/// smoothing from u = 0, so this saves that sweep's stencil pass.
+fn start_run(u: &mut [f32], f: &[f32], inv_diag: f32, run: &Run) {
+    let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+    let first = (run.i as usize + run.j as usize + run.k as usize) & 1;
+    let (u, f) = (&mut u[p..p + n], &f[t..t + n]);
+    u.fill(0.0);
+    for x in (first..n).step_by(2) {
+        u[x] = f[x] * inv_diag;
+    }
+}
+
 impl Level {
     fn new(dims: [usize; 3], spacing: [f64; 3]) -> Level {
         let n = dims[0] * dims[1] * dims[2];
@@ -423,21 +436,24 @@ impl Multigrid {
             return;
         }
         let init = usize::from(l == 0);
-        let n_sweeps = 2 * SWEEPS;
+        // The first half-sweep is done by `start_run` (here, or in the
+        // restriction that wrote this level's f).
+        let n_sweeps = 2 * SWEEPS - 1;
         let (lower, upper) = self.levels.split_at_mut(l + 1);
         let (lev, coarse) = (&mut lower[l], &mut upper[0]);
         let res = &self.res;
         pipeline(lev.dims[0], init + n_sweeps + 1, |s, i| {
             if s < init {
                 for run in &lev.runs[lev.plane_runs(i)] {
-                    let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
+                    let t = run.t as usize;
+                    let n = run.len as usize;
                     for (f, &r) in lev.f[t..t + n].iter_mut().zip(&res[t..t + n]) {
                         *f = r as f32;
                     }
-                    lev.u[p..p + n].fill(0.0);
+                    start_run(&mut lev.u, &lev.f, lev.inv_diag, run);
                 }
             } else if s < init + n_sweeps {
-                lev.gs_plane(i, (s - init) % 2);
+                lev.gs_plane(i, (s - init + 1) % 2);
             } else {
                 lev.residual_plane(i);
                 if i % 2 == 1 {
@@ -496,22 +512,27 @@ impl Multigrid {
         }
         let mut rz = self.precondition();
         let mut beta = 0.0;
+        // The step h += alpha dir of the previous iteration, applied when dir
+        // is next read (one pass over dir instead of two).
+        let mut pending = 0.0;
         while it < max_iter {
             it += 1;
-            // dir = z + beta dir, then adir = A dir one plane behind (dir is
-            // 0 off the domain: homogeneous boundaries).
+            // h += pending dir and dir = z + beta dir, then adir = A dir one
+            // plane behind (dir is 0 off the domain: homogeneous boundaries).
             let fine = &self.levels[0];
             let [si, sj, _] = fine.strides;
             let w = fine.w.map(|w| w as f64);
             let diag = fine.diag as f64;
-            let (dir, adir) = (&mut self.dir, &mut self.adir);
+            let (h, dir, adir) = (&mut self.h, &mut self.dir, &mut self.adir);
             let mut pq = 0.0;
             pipeline(fine.dims[0], 2, |s, i| {
                 for run in &fine.runs[fine.plane_runs(i)] {
                     let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
                     if s == 0 {
-                        for (d, &z) in dir[p..p + n].iter_mut().zip(&fine.u[p..p + n]) {
-                            *d = z as f64 + beta * *d;
+                        let (h, dir, z) = (&mut h[p..p + n], &mut dir[p..p + n], &fine.u[p..p + n]);
+                        for x in 0..n {
+                            h[x] += pending * dir[x];
+                            dir[x] = z[x] as f64 + beta * dir[x];
                         }
                     } else {
                         let [c, a, b, d, e, g, h] = stencil(dir, p, n, si, sj);
@@ -527,29 +548,33 @@ impl Multigrid {
                     }
                 }
             });
+            pending = 0.0;
             // A non-positive (or NaN) curvature p.Ap: nothing left to reduce.
             if pq.is_nan() || pq <= 0.0 {
                 break;
             }
             let alpha = rz / pq;
-            rr = 0.0;
-            for run in &fine.runs {
-                let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
-                for (h, &d) in self.h[p..p + n].iter_mut().zip(&self.dir[p..p + n]) {
-                    *h += alpha * d;
-                }
-                let (res, ad) = (&mut self.res[t..t + n], &self.adir[t..t + n]);
-                rr += sum_of(n, |x| {
-                    res[x] -= alpha * ad[x];
-                    res[x] * res[x]
-                });
-            }
+            pending = alpha;
+            let n = fine.nodes;
+            let (res, ad) = (&mut self.res[..n], &self.adir[..n]);
+            rr = sum_of(n, |x| {
+                res[x] -= alpha * ad[x];
+                res[x] * res[x]
+            });
             if rel(rr, b) <= tol {
                 break;
             }
             let rz_new = self.precondition();
             beta = rz_new / rz;
             rz = rz_new;
+        }
+        if pending != 0.0 {
+            for run in &self.levels[0].runs {
+                let (p, n) = (run.p as usize, run.len as usize);
+                for (h, &d) in self.h[p..p + n].iter_mut().zip(&self.dir[p..p + n]) {
+                    *h += pending * d;
+                }
+            }
         }
         // The recursively updated residual drifts from the true one by
         // rounding only; report the true one.
@@ -563,20 +588,20 @@ impl Multigrid {
 }
 
 /// Coarse plane I: f = full weighting of the fine residual at the unknowns,
-/// u = 0 (needs the fine residual of planes 2I - 1 .. 2I + 1).
+/// u = its first half-sweep from 0 (needs the fine residual of planes 2I - 1 .. 2I + 1).
 fn restrict_plane(f: &Level, c: &mut Level, ci: usize) {
     let [si, sj, sk] = f.strides;
     let r = &f.r;
     let line = |q: usize| 0.5 * r[q] + 0.25 * (r[q - sk] + r[q + sk]);
     let plane = |q: usize| 0.5 * line(q) + 0.25 * (line(q - sj) + line(q + sj));
     for run in &c.runs[c.plane_runs(ci)] {
-        let (cp, n, ct) = (run.p as usize, run.len as usize, run.t as usize);
+        let (n, ct) = (run.len as usize, run.t as usize);
         let fp0 = 2 * (run.i as usize * si + run.j as usize * sj + run.k as usize * sk);
         for (x, f) in c.f[ct..ct + n].iter_mut().enumerate() {
             let fp = fp0 + 2 * x;
             *f = 0.5 * plane(fp) + 0.25 * (plane(fp - si) + plane(fp + si));
         }
-        c.u[cp..cp + n].fill(0.0);
+        start_run(&mut c.u, &c.f, c.inv_diag, run);
     }
 }
 

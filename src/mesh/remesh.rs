@@ -58,8 +58,10 @@ pub struct RemeshConfig {
     /// Final curvature-diffusion iterations along the normals (see
     /// `diffuse_curvature`): they take the vertices off the voxel terraces
     /// of the dense surface, which would otherwise scatter curvature from
-    /// normal differences, without shrinking the organ. Default 100; 0 keeps
-    /// the vertices exactly on the dense surface.
+    /// normal differences, without shrinking the organ. Default 100, and
+    /// more on fine meshes until the pull to the dense surface has settled
+    /// (about 1,000 at 1,400 vertices on a 30 mm ball); 0 keeps the
+    /// vertices exactly on the dense surface.
     pub smooth_iterations: usize,
 }
 
@@ -223,7 +225,10 @@ pub fn quad_remesh_surface(
 }
 
 /// Largest distance of a smoothed vertex from the dense surface, in voxels
-/// (the terraces are ~0.1 voxel rms; issue #3 allows 0.5 mm at 1 mm voxels).
+/// (the terraces are ~0.1 voxel rms; issue #3 allows 0.5 mm at 1 mm voxels
+/// and a mean of 0.15 mm: 0.4 would lower the curvature scatter at 1,412
+/// vertices on the simulator's ball from 1.34 to 1.12 %, but took the mean
+/// distance of a 0.8 x 1 x 2.5 mm bladder to 0.166 mm).
 const MAX_SMOOTH_SHIFT: f64 = 0.3;
 
 /// Vertex count of the coarsest grid of the coarse-to-fine relaxation.
@@ -762,6 +767,12 @@ fn diffuse_curvature(topo: &QuadTopology, pos: &mut [Vec3], iterations: usize, s
         .sum::<f64>()
         / edges.len().max(1) as f64;
     let beta = (mean_edge / (CUTOFF * voxel)).powi(4).min(1.0);
+    // The pull settles as (1 - step beta)^k: on fine meshes (small beta)
+    // the default count stops long before (1,412 vertices on the
+    // simulator's 30 mm ball: mean |H r - 1| 1.72 % after 100 iterations,
+    // 1.34 % after the 1,064 that settle it).
+    let settle = (SETTLE / (DIFFUSION_STEP * beta)).ceil() as usize;
+    let iterations = iterations.max(settle.min(MAX_DIFFUSION_ITERATIONS));
     let mut normals = vec![Vec3::zeros(); n];
     let mut h = vec![0.0; n];
     let mut scale = vec![0.0; n];
@@ -805,6 +816,12 @@ fn diffuse_curvature(topo: &QuadTopology, pos: &mut [Vec3], iterations: usize, s
         }
     }
 }
+
+/// Decay (in e-folds) of the pull's slowest transient the diffusion runs
+/// for at least (e^-4: 2 %).
+const SETTLE: f64 = 4.0;
+/// Bound on the settled count (a 200,000-vertex mesh would ask for ~10^6).
+const MAX_DIFFUSION_ITERATIONS: usize = 5000;
 
 /// Jacobi step of the diffusion (a checkerboard bump is amplified by
 /// 1 - 4 step per iteration: stable below 0.5).

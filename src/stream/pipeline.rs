@@ -182,7 +182,19 @@ impl Pipeline {
                             stage.solve(mask)
                         });
                         let (ms, cpu) = sw.stop();
-                        tracing::debug!(frame = item.index, ms, cpu, "geodesic");
+                        let stats = match &solved {
+                            Some(Ok((f, _))) => Some(f.stats),
+                            _ => None,
+                        };
+                        tracing::debug!(
+                            frame = item.index,
+                            ms,
+                            cpu,
+                            cycles = stats.map(|s| s.cycles),
+                            warm = stats.map(|s| s.warm_started),
+                            initial_residual = stats.map(|s| s.initial_residual),
+                            "geodesic"
+                        );
                         let fixed_radius = matches!(solved, Some(Ok((_, true))));
                         let out = GeoOut {
                             index: item.index,

@@ -224,26 +224,39 @@ fn plot_correlation(
             .label(d.name())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
     }
-    // The detector run again over the recorded c(t) gives the peaks it found live.
+    // The detector run again over the recorded c(t) gives the peaks it found
+    // live. Each is marked at the time the frequency uses (the flank centre,
+    // not the highest sample) and at the highest sample's value; the maximum
+    // still pending at the end, which the error ratio uses when there is
+    // one, is hollow.
     let fd = cfg.analysis.frequency_descriptor;
     let mut det = PeakDetector::new(cfg.analysis.peaks.clone());
-    let mut first = true;
-    let peaks = records(ndjson)?
+    let mut peaks = Vec::new();
+    for (i, (t, c)) in records(ndjson)?
         .filter(ok)
-        .filter_map(move |r| r.corr.get(fd).map(|c| (r.time_s, c)))
-        .filter_map(move |(t, c)| {
-            if std::mem::take(&mut first) {
-                det.push_reference(t, c);
-                None
-            } else {
-                det.push(t, c)
-            }
-        })
-        .map(|p| Circle::new((p.sample_time_s, p.value), 5, BLACK.filled()));
+        .filter_map(|r| r.corr.get(fd).map(|c| (r.time_s, c)))
+        .enumerate()
+    {
+        if i == 0 {
+            det.push_reference(t, c);
+        } else {
+            peaks.extend(det.push(t, c));
+        }
+    }
     chart
-        .draw_series(peaks)?
-        .label(format!("peaks ({})", fd.name()))
+        .draw_series(
+            peaks
+                .iter()
+                .map(|p| Circle::new((p.time_s, p.value), 5, BLACK.filled())),
+        )?
+        .label(format!("peaks ({}), at the times used", fd.name()))
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.filled()));
+    if let Some(p) = det.pending() {
+        chart
+            .draw_series([Circle::new((p.time_s, p.value), 5, BLACK.stroke_width(2))])?
+            .label("pending maximum (error ratio)")
+            .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.stroke_width(2)));
+    }
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
