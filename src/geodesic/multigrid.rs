@@ -3,9 +3,9 @@
 //! multigrid V-cycle per iteration (MGCG: plain V-cycles lose much of their
 //! speed at the staircase boundaries of an organ; CG recovers it).
 //! Multigrid: vertex-centred coarsening (coarse node I = fine node 2I),
-//! symmetric red-black Gauss-Seidel, full-weighting restriction, trilinear
-//! prolongation, the 7-point stencil with weights 1/spacing^2 (anisotropic
-//! spacing honoured), re-discretised on each level.
+//! symmetric red-black over-relaxed Gauss-Seidel (SOR), full-weighting
+//! restriction, trilinear prolongation, the 7-point stencil with weights
+//! 1/spacing^2 (anisotropic spacing honoured), re-discretised on each level.
 //!
 //! Layout: the unknowns of a level are runs of consecutive domain nodes along
 //! k (flat indexing, neighbours at fixed offsets, no per-node branching);
@@ -82,7 +82,7 @@ fn stencil<T>(u: &[T], p: usize, n: usize, si: usize, sj: usize) -> [&[T]; 7] {
 }
 
 /// u on one run as the first (colour 0) half-sweep from u = 0 leaves it:
-/// f / diag at the colour-0 nodes, 0 at the others. Every level starts its
+/// OMEGA f / diag at the colour-0 nodes, 0 at the others. Every level starts its
 /// smoothing from u = 0, so this saves that sweep's stencil pass.
 fn start_run(u: &mut [f32], f: &[f32], inv_diag: f32, run: &Run) {
     let (p, n, t) = (run.p as usize, run.len as usize, run.t as usize);
@@ -90,7 +90,7 @@ fn start_run(u: &mut [f32], f: &[f32], inv_diag: f32, run: &Run) {
     let (u, f) = (&mut u[p..p + n], &f[t..t + n]);
     u.fill(0.0);
     for x in (first..n).step_by(2) {
-        u[x] = f[x] * inv_diag;
+        u[x] = OMEGA * f[x] * inv_diag;
     }
 }
 
@@ -196,7 +196,7 @@ impl Level {
             let first = (colour ^ (run.i as usize + run.j as usize + run.k as usize)) & 1;
             let u = &mut self.u[p..p + n];
             for x in (first..n).step_by(2) {
-                u[x] = tmp[x];
+                u[x] += OMEGA * (tmp[x] - u[x]);
             }
         }
     }
@@ -290,6 +290,13 @@ pub struct SolveReport {
 
 /// Pre- and post-smoothing sweeps per level.
 const SWEEPS: usize = 2;
+/// Over-relaxation of the red-black sweeps (symmetric: the post-smoothing
+/// runs the colours in reverse, so the V-cycle stays a CG preconditioner).
+/// Measured, CG iterations to 5e-5 at 1.0 / 1.4: bladder cold 5 / 5 (final
+/// residual 2.4e-5 / 7.5e-6), warm 4 / 3; ellipsoid 5 / 4; ellipsoid at
+/// 1 x 1 x 2 mm 7 / 5, at 0.9 x 0.9 x 3 mm 11 / 9; ball 5 / 4. 1.6 was
+/// worse again (warm 4).
+const OMEGA: f32 = 1.4;
 /// Sweeps on the coarsest level (a few hundred unknowns at most).
 const COARSE_SWEEPS: usize = 40;
 
