@@ -402,10 +402,16 @@ fn utf8(bytes: Vec<u8>) -> String {
     String::from_utf8(bytes).unwrap_or_else(|e| String::from_utf8_lossy(e.as_bytes()).into_owned())
 }
 
+/// A length-prefixed text. python-ismrmrd-server's senders append a NUL
+/// (the ismrmrd library's do not): the text ends at the first NUL.
 fn read_text(r: &mut impl Read, what: &str, limits: &Limits) -> Result<String, ProtocolError> {
     let len = u32::from_le_bytes(read_array(r, what)?) as u64;
     let len = bounded(what, len, limits.max_text_bytes)?;
-    Ok(utf8(read_bounded(r, len, what)?))
+    let mut bytes = read_bounded(r, len, what)?;
+    if let Some(end) = bytes.iter().position(|&b| b == 0) {
+        bytes.truncate(end);
+    }
+    Ok(utf8(bytes))
 }
 
 /// Reads the next message. `Ok(None)` when the connection closed cleanly before
@@ -617,6 +623,33 @@ mod tests {
             );
         }
         assert_eq!(read_message(&mut r, &Limits::default()).unwrap(), None);
+    }
+
+    #[test]
+    fn nul_terminated_texts_end_at_the_nul() {
+        // python-ismrmrd-server's senders count a trailing NUL in the length.
+        for (id, text) in [
+            (MRD_TEXT, "hello"),
+            (MRD_METADATA_XML_TEXT, "<ismrmrdHeader/>"),
+        ] {
+            let mut b = id.to_le_bytes().to_vec();
+            b.extend((text.len() as u32 + 1).to_le_bytes());
+            b.extend(text.as_bytes());
+            b.push(0);
+            b.extend(MRD_CLOSE.to_le_bytes());
+            let mut r = b.as_slice();
+            let m = read_message(&mut r, &Limits::default()).unwrap().unwrap();
+            let got = match m {
+                Message::Text(t) | Message::MetadataXml(t) => t,
+                other => panic!("{other:?}"),
+            };
+            assert_eq!(got, text);
+            // The NUL was consumed with the text: the next message is intact.
+            assert_eq!(
+                read_message(&mut r, &Limits::default()).unwrap(),
+                Some(Message::Close)
+            );
+        }
     }
 
     #[test]
