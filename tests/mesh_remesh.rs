@@ -177,6 +177,14 @@ fn bad_inputs_are_refused_with_messages() {
     });
     let e = err(&two, 100);
     assert!(e.contains("2 separate surfaces"), "{e}");
+    // A disc 7 voxels thick: its map squeezed the mesh into a 1-6 mm patch
+    // that lay on the surface (distances fine) but covered 3-5 % of it.
+    let grid = Grid::axis_aligned([64, 64, 16], [1.0; 3], Vec3::zeros());
+    let disc = organflow::simulate::shapes::rasterize(&grid, |p| {
+        (p.x - 31.6).powi(2) + (p.y - 31.4).powi(2) <= 625.0 && (p.z - 7.5).abs() <= 3.0
+    });
+    let e = err(&disc, 350);
+    assert!(e.contains("covers only") && e.contains("too thin"), "{e}");
     // Small but valid: N = 24 gives a mesh that has not collapsed (every
     // edge longer than a tenth of the ball's radius).
     let q = quad_remesh(

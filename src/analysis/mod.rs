@@ -173,6 +173,9 @@ pub struct MotionAnalysis {
     frequency: FrequencyEstimator,
     frames: usize,
     reference_time: f64,
+    /// The reference's c = 1 maximum is a rest peak of the frequency (the
+    /// sequence starts at rest); not when earlier frames failed.
+    reference_at_rest: bool,
 }
 
 impl MotionAnalysis {
@@ -185,6 +188,19 @@ impl MotionAnalysis {
             frequency,
             frames: 0,
             reference_time: 0.0,
+            reference_at_rest: true,
+        }
+    }
+
+    /// Says, before the first frame is pushed, that the reference will not be
+    /// the sequence's first frame (those before it failed): its phase is then
+    /// unknown, and the maximum of c at its own time (c = 1 by definition)
+    /// is left out of the respiratory intervals. Counted as a peak, a
+    /// mid-breath reference shortened the first interval (5 failed frames of
+    /// a 3.9 s breath: 3.25 s, +9 % on the frequency).
+    pub fn reference_not_at_rest(&mut self) {
+        if self.frames == 0 {
+            self.reference_at_rest = false;
         }
     }
 
@@ -251,7 +267,10 @@ impl MotionAnalysis {
                     if pk.sample_time_s > self.reference_time {
                         ch.last_peak_c = Some(pk.value);
                     }
-                    if d == self.cfg.frequency_descriptor {
+                    let at_reference = pk.sample_time_s <= self.reference_time;
+                    if d == self.cfg.frequency_descriptor
+                        && (self.reference_at_rest || !at_reference)
+                    {
                         self.frequency.push(pk.time_s);
                         peak = Some(pk);
                     }

@@ -106,6 +106,35 @@ fn noise_free_sequence_has_closed_form_depth_error_ratio_and_pattern() {
 }
 
 #[test]
+fn a_reference_after_failed_frames_is_not_a_rest_peak() {
+    // The first 5 frames failed: the reference is frame 5, 0.625 s into the
+    // first breath. Its own maximum (c = 1) counted as a rest peak made the
+    // first interval 3.375 s instead of 4 s; with 3 breaths (two intervals)
+    // the median was 8 % off. Without it the rests at 4 and 8 s give one
+    // interval: not estimable at min_cycles 2 rather than biased; with 4
+    // breaths, two exact intervals.
+    let mut rng = Rng(11);
+    let (r, p) = orthogonal_pair(300, &mut rng);
+    for (cycles, expect) in [(3, None), (4, Some(0.25))] {
+        let (a, _) = breathing(8.0, cycles, 4.0, 0.0, 0.75, &mut rng);
+        let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+        ma.reference_not_at_rest();
+        for (i, &ai) in a.iter().enumerate().skip(5) {
+            let f: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + ai * y).collect();
+            push_same(&mut ma, i as f64 / 8.0, &f);
+        }
+        let hz = ma.frequency().map(|f| f.hz);
+        match expect {
+            None => assert!(hz.is_none(), "{cycles} breaths: {hz:?}"),
+            Some(truth) => {
+                let hz = hz.expect("estimable");
+                assert!((hz - truth).abs() < 1e-9, "{cycles} breaths: {hz}");
+            }
+        }
+    }
+}
+
+#[test]
 fn jittered_noisy_rhythm_within_two_percent() {
     // 5 % period jitter, per-vertex noise of 10 % of the pattern amplitude at
     // every frame (segmentation noise on the maps); 12 cycles at 8 fps.

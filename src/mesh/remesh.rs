@@ -214,6 +214,17 @@ pub fn quad_remesh_surface(
         lap("curvature diffusion");
     }
     let mesh = QuadMesh::new(topology, positions)?;
+    // A map that squeezed part of the organ into a few cells leaves a mesh
+    // that lies on the surface but covers only part of it (a 7-voxel-thick
+    // disc: a 1 mm patch of a 50 mm disc), which no distance check sees.
+    let coverage = mesh.triangulate().area() / dense.area();
+    if coverage < MIN_COVERAGE {
+        return Err(MeshError::Surface(format!(
+            "the quad mesh covers only {:.0} % of the surface's area: the organ is too thin, \
+             elongated or bent for one box chart at N = {n} (see the mesh README)",
+            100.0 * coverage
+        )));
+    }
     let cv = super::quality::edge_cv(&mesh);
     if cv > 0.2 {
         tracing::warn!(
@@ -230,6 +241,11 @@ pub fn quad_remesh_surface(
 /// vertices on the simulator's ball from 1.34 to 1.12 %, but took the mean
 /// distance of a 0.8 x 1 x 2.5 mm bladder to 0.166 mm).
 const MAX_SMOOTH_SHIFT: f64 = 0.3;
+
+/// Smallest quad-mesh area, as a fraction of the dense surface's, accepted
+/// (inscribed quads lose ~1-2 % on the test shapes; a cigar with semi-axes
+/// 40, 7, 7 mm got 63 %, a 7-voxel-thick disc 3 %).
+const MIN_COVERAGE: f64 = 0.8;
 
 /// Vertex count of the coarsest grid of the coarse-to-fine relaxation.
 const COARSEST: usize = 120;

@@ -614,6 +614,9 @@ fn analyse(
     save: super::SaveMeshes,
     outputs: &mut Outputs,
 ) -> Result<(), String> {
+    if fin.reference.is_none() && rec.frame > 0 {
+        fin.analysis.reference_not_at_rest();
+    }
     let step = fin
         .analysis
         .push(
