@@ -8,6 +8,7 @@ use crate::stream::{
     Pipeline, PipelineConfig, SaveMeshes, Status, Summary,
 };
 use crate::volume::{Grid, Mask};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// Arguments of `organflow bench`.
@@ -44,18 +45,19 @@ pub(crate) fn stream_simulated(
     let sim = Simulator::new(sim)?;
     let frames = sim.n_frames();
     let true_hz = sim.truth().true_hz;
-    let rendered = Rendered::new(&sim)?;
+    // Installed first: SIGINT while rendering still ends with a summary.
+    let stop = super::replay::stop_flag();
+    let rendered = Rendered::new(&sim, &stop)?;
     let pipeline = Pipeline::start(cfg, out)?;
     let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
-    let stop = super::replay::stop_flag();
     let tx = pipeline.sender();
     let start = Instant::now();
     for i in 0..frames {
-        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+        if stop.load(Ordering::SeqCst) || i >= rendered.frames.len() {
             pipeline.mark_interrupted();
             break;
         }
-        // Generate ahead of the due time, then wait: the frame "arrives" on time.
+        // Unpacked ahead of the due time, then sent on it: the frame "arrives" on time.
         let mask = rendered.frame(i)?;
         crate::stream::source::pace(start, i, fps, true);
         if tx
@@ -83,10 +85,12 @@ struct Rendered {
 }
 
 impl Rendered {
-    fn new(sim: &Simulator) -> anyhow::Result<Rendered> {
+    /// Renders every frame, or those before `stop` is set.
+    fn new(sim: &Simulator, stop: &AtomicBool) -> anyhow::Result<Rendered> {
         let n = sim.n_frames();
         tracing::info!(frames = n, "rendering the simulated frames");
         let frames = (0..n)
+            .take_while(|_| !stop.load(Ordering::SeqCst))
             .map(|i| {
                 let m = sim.frame(i)?;
                 let mut bits = vec![0u64; m.data.len().div_ceil(64)];
@@ -116,6 +120,14 @@ impl Rendered {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    let breath_hz = SimConfig::default().breath_hz;
+    anyhow::ensure!(
+        args.fps >= 4.0 * breath_hz,
+        "--fps {} is too low: the simulated {breath_hz} Hz breath needs at least 4 frames \
+         per cycle (--fps >= {})",
+        args.fps,
+        4.0 * breath_hz
+    );
     let tmp;
     let dir = match &args.out {
         Some(d) => d.clone(),
@@ -156,6 +168,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         c.prepare.p50 + c.geodesic.p50 + c.track.p50 + c.describe.p50 + c.analysis.p50;
     let json = serde_json::json!({
         "frames": s.frames,
+        "interrupted": s.interrupted,
         "ok": s.ok,
         "errors": s.errors,
         "fps": args.fps,
@@ -247,7 +260,7 @@ mod tests {
             ..SimConfig::default()
         })
         .unwrap();
-        let rendered = Rendered::new(&sim).unwrap();
+        let rendered = Rendered::new(&sim, &AtomicBool::new(false)).unwrap();
         for i in 0..3 {
             let (a, b) = (sim.frame(i).unwrap(), rendered.frame(i).unwrap());
             assert_eq!(a.grid, b.grid);
