@@ -156,14 +156,16 @@ fn bad_inputs_are_errors_with_messages() {
     };
     let e = compute_feature(&m, &small).unwrap_err().to_string();
     assert!(e.contains("beyond the sphere radius R = 8.00 mm"), "{e}");
-    let bad_tol = GeodesicConfig {
-        tolerance: 0.0,
-        ..Default::default()
-    };
-    assert!(compute_feature(&m, &bad_tol)
-        .unwrap_err()
-        .to_string()
-        .contains("tolerance"));
+    // 0, and a tolerance under the residual's rounding floor (which ran
+    // all 100 cycles, 15 s at 1e-300), are refused before solving.
+    for tolerance in [0.0, 1e-300, f64::NAN] {
+        let bad_tol = GeodesicConfig {
+            tolerance,
+            ..Default::default()
+        };
+        let e = compute_feature(&m, &bad_tol).unwrap_err().to_string();
+        assert!(e.contains("tolerance") && e.contains("[1e-14, 1)"), "{e}");
+    }
 
     let f = compute_feature(&m, &GeodesicConfig::default()).unwrap();
     let pts = [

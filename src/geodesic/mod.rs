@@ -46,6 +46,11 @@ pub struct GeodesicConfig {
     pub warm_start_max_shift_mm: f64,
 }
 
+/// Smallest Laplace tolerance accepted: the f64 residual stops falling at
+/// ~2e-15 of |b| (bladder, 113³), and a tolerance below it ran all
+/// `max_cycles` on ever smaller corrections (15 s at 1e-300).
+pub const MIN_TOLERANCE: f64 = 1e-14;
+
 impl Default for GeodesicConfig {
     fn default() -> Self {
         GeodesicConfig {
@@ -314,9 +319,10 @@ impl GeodesicSolver {
     pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, GeodesicError> {
         let t_all = Instant::now();
         let cfg = self.cfg.clone();
-        if !(cfg.tolerance > 0.0 && cfg.tolerance < 1.0) {
+        if !(cfg.tolerance >= MIN_TOLERANCE && cfg.tolerance < 1.0) {
             return Err(GeodesicError::Config(format!(
-                "tolerance {} is not in (0, 1)",
+                "tolerance {:e} is not in [{MIN_TOLERANCE:e}, 1) (the relative residual's rounding \
+                 floor is ~2e-15)",
                 cfg.tolerance
             )));
         }

@@ -74,9 +74,10 @@ impl PipelineConfig {
             ));
         }
         let g = &self.geodesic;
-        if !(g.tolerance > 0.0 && g.tolerance < 1.0) {
+        if !(g.tolerance >= crate::geodesic::MIN_TOLERANCE && g.tolerance < 1.0) {
             return Err(format!(
-                "geodesic.tolerance must be in (0, 1), got {}",
+                "geodesic.tolerance must be in [{:e}, 1), got {:e}",
+                crate::geodesic::MIN_TOLERANCE,
                 g.tolerance
             ));
         }
