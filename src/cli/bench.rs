@@ -217,7 +217,7 @@ const WARMUP_S: f64 = 2.0;
 
 /// End-to-end latency percentiles of the ok frames acquired at or after
 /// `warmup_s`, read back from frames.ndjson.
-fn steady_latency(path: &std::path::Path, warmup_s: f64) -> anyhow::Result<Percentiles> {
+fn steady_latency(path: &std::path::Path, warmup_s: f64) -> anyhow::Result<Option<Percentiles>> {
     let text =
         std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let mut h = LatencyHistogram::default();
@@ -227,7 +227,8 @@ fn steady_latency(path: &std::path::Path, warmup_s: f64) -> anyhow::Result<Perce
             h.record(r.latency_ms);
         }
     }
-    Ok(h.percentiles())
+    // No frame after the warm-up (a short run): null, not a 0 ms latency.
+    Ok((h.count() > 0).then(|| h.percentiles()))
 }
 
 /// A temporary directory removed on drop.
