@@ -8,6 +8,7 @@ use crate::stream::{
     Pipeline, PipelineConfig, SaveMeshes, Status, Summary,
 };
 use crate::volume::{Grid, Mask};
+use anyhow::Context;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -120,14 +121,6 @@ impl Rendered {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
-    let breath_hz = SimConfig::default().breath_hz;
-    anyhow::ensure!(
-        args.fps >= 4.0 * breath_hz,
-        "--fps {} is too low: the simulated {breath_hz} Hz breath needs at least 4 frames \
-         per cycle (--fps >= {})",
-        args.fps,
-        4.0 * breath_hz
-    );
     let tmp;
     let dir = match &args.out {
         Some(d) => d.clone(),
@@ -148,7 +141,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         fps: args.fps,
         ..SimConfig::default()
     };
-    let (s, wall, true_hz) = stream_simulated(cfg, sim, out, false)?;
+    // The simulator checks --fps against its breath (at least 4 frames a cycle).
+    let (s, wall, true_hz) = stream_simulated(cfg, sim, out, false)
+        .with_context(|| format!("the simulated sequence at --fps {}", args.fps))?;
     let steady = steady_latency(&dir.join("frames.ndjson"), WARMUP_S)?;
     let st = &s.stage_latency_ms;
     // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.

@@ -452,8 +452,7 @@ impl Multigrid {
         pipeline(lev.dims[0], init + n_sweeps + 1, |s, i| {
             if s < init {
                 for run in &lev.runs[lev.plane_runs(i)] {
-                    let t = run.t as usize;
-                    let n = run.len as usize;
+                    let (n, t) = (run.len as usize, run.t as usize);
                     for (f, &r) in lev.f[t..t + n].iter_mut().zip(&res[t..t + n]) {
                         *f = r as f32;
                     }

@@ -181,11 +181,7 @@ fn validate(m: &PolyMesh) -> Result<(), String> {
     {
         return Err(format!("vertex {i} has a non-finite coordinate"));
     }
-    if let Some(i) = m
-        .positions
-        .iter()
-        .position(|p| p.iter().any(|c| c.abs() > super::MAX_COORDINATE_MM))
-    {
+    if let Some(i) = m.positions.iter().position(super::beyond_world) {
         return Err(format!(
             "vertex {i} is {:.3e} mm from the origin, beyond {MAX_COORDINATE_MM:.0e} mm: \
              not a mesh in millimetres",

@@ -8,17 +8,23 @@ pub mod quality;
 pub mod remesh;
 
 pub use distance::SurfaceDistance;
-
-/// Largest |coordinate| (world mm, a kilometre) a surface may have: beyond,
-/// a corrupt file or a wrong affine, not an organ; squares of such values
-/// overflow in the descriptors and grid indices lose their precision.
-pub const MAX_COORDINATE_MM: f64 = 1e6;
 pub use io::{read_mesh, write_mesh, PolyMesh};
 pub use marching_cubes::{marching_cubes, marching_cubes_field};
 pub use quality::MeshReport;
 pub use remesh::{quad_remesh, quad_remesh_surface, RemeshConfig, MIN_VERTICES};
 
 use crate::Vec3;
+
+/// Largest |coordinate| (world mm, a kilometre) a surface may have: beyond,
+/// a corrupt file or a wrong affine, not an organ; squares of such values
+/// overflow in the descriptors and grid indices lose their precision.
+pub const MAX_COORDINATE_MM: f64 = 1e6;
+
+/// A point not in world millimetres: a non-finite coordinate or one beyond
+/// [`MAX_COORDINATE_MM`].
+pub fn beyond_world(p: &Vec3) -> bool {
+    !p.iter().all(|c| c.abs() <= MAX_COORDINATE_MM)
+}
 use std::collections::HashMap;
 use std::sync::Arc;
 

@@ -117,12 +117,12 @@ impl Target {
         if area <= 0.0 {
             return Err(TrackError::EmptyTarget);
         }
-        let limit = crate::mesh::MAX_COORDINATE_MM;
-        if let Some(p) = centres.iter().find(|p| p.iter().any(|c| c.abs() > limit)) {
+        if let Some(p) = centres.iter().find(|p| crate::mesh::beyond_world(p)) {
             return Err(TrackError::BadTarget(format!(
-                "a surface point lies {:.3e} mm from the origin, beyond {limit:.0e} mm: \
+                "a surface point lies {:.3e} mm from the origin, beyond {:.0e} mm: \
                  not world millimetres (check the image position)",
-                p.norm()
+                p.norm(),
+                crate::mesh::MAX_COORDINATE_MM
             )));
         }
         let centroid = centres

@@ -364,8 +364,7 @@ impl Tracker {
         if x0.is_empty() || topo.quads().is_empty() {
             return Err(TrackError::EmptySource);
         }
-        let limit = crate::mesh::MAX_COORDINATE_MM;
-        if let Some(i) = x0.iter().position(|p| !p.iter().all(|c| c.abs() <= limit)) {
+        if let Some(i) = x0.iter().position(crate::mesh::beyond_world) {
             return Err(TrackError::NonFiniteSource(i));
         }
         let n0 = area_vectors(source);
