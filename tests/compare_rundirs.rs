@@ -300,3 +300,161 @@ fn genus_one_reference_is_refused_with_the_reason() {
     );
     assert!(msg.contains("not a closed genus-0 surface"), "{msg}");
 }
+
+#[test]
+fn labels_must_name_distinct_rows() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let cfg = CompareConfig::default();
+    let two = [dirs[0].clone(), dirs[1].clone()];
+    let msg = compare_runs(&two, Some(&["a".into(), "a".into()]), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("have the same label \"a\": labels must differ"),
+        "{msg}"
+    );
+    let msg = compare_runs(&two, Some(&["a".into(), " ".into()]), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("label 2") && msg.contains("is empty"), "{msg}");
+    // One directory twice, unlabelled: no way to tell the rows apart.
+    let msg = compare_runs(&[dirs[0].clone(), dirs[0].clone()], None, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("pass --labels"), "{msg}");
+    // Equal directory names elsewhere: the paths as given tell them apart.
+    let other = root.path().join("elsewhere").join("normal1");
+    let (mesh, unit) = ellipsoid(10);
+    write_run(&other, &mesh, &unit, 0.4, Vec3::new(0.3, 0.3, 1.0), false);
+    let c = compare_runs(&[dirs[0].clone(), other.clone()], None, &cfg).unwrap();
+    assert_eq!(
+        c.labels,
+        [dirs[0].display().to_string(), other.display().to_string()]
+    );
+    // "." is named after the directory it is.
+    let here = Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .current_dir(&dirs[1])
+        .args([
+            "compare",
+            ".",
+            "../normal3",
+            "--descriptor",
+            "geodesic",
+            "--out",
+        ])
+        .arg(root.path().join("dot"))
+        .output()
+        .unwrap();
+    assert!(
+        here.status.success(),
+        "{}",
+        String::from_utf8_lossy(&here.stderr)
+    );
+    let csv = std::fs::read_to_string(root.path().join("dot/depth_geodesic.csv")).unwrap();
+    assert!(csv.starts_with(",normal2,normal3\n"), "{csv}");
+}
+
+#[test]
+fn a_path_that_is_not_a_run_directory_is_named_as_such() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let cfg = CompareConfig::default();
+    let nope = root.path().join("nope");
+    let msg = compare_runs(&[dirs[0].clone(), nope], None, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.ends_with("nope does not exist"), "{msg}");
+    let file = dirs[0].join("summary.json");
+    let msg = compare_runs(&[dirs[1].clone(), file], None, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.ends_with("summary.json not a directory"), "{msg}");
+}
+
+#[test]
+fn a_depth_outside_0_2_is_skipped_with_the_reason() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let summary =
+        serde_json::json!({"depth": {"geodesic": 1.7e308, "curvature": -0.1, "elongation": 0.2}});
+    std::fs::write(dirs[1].join("summary.json"), summary.to_string()).unwrap();
+    let c = compare_runs(&dirs, None, &CompareConfig::default()).unwrap();
+    for d in ["geodesic", "curvature"] {
+        assert!(!c.depth.contains_key(d), "{d}");
+        let why = &c.skipped[&format!("depth_{d}")];
+        assert!(
+            why.contains("a number in [0, 2]") && why.contains("normal2"),
+            "{why}"
+        );
+    }
+    assert!(c.depth["elongation"]
+        .iter()
+        .flatten()
+        .all(|v| v.is_finite()));
+}
+
+#[test]
+fn motion_patterns_must_sit_on_the_reference_mesh_under_one_name() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let cfg = CompareConfig::default();
+    let (mesh, unit) = ellipsoid(12);
+    let g: Vec<f64> = unit.iter().map(|u| u.z).collect();
+    let pattern = dirs[0].join("motion_pattern.vtk");
+    // Twice the size: the same connectivity, other vertices.
+    let doubled = mesh
+        .with_positions(mesh.positions.iter().map(|p| 2.0 * p).collect())
+        .unwrap();
+    write_vtk(&pattern, &doubled, &[("geodesic", &g)], false).unwrap();
+    let msg = compare_runs(&dirs, None, &cfg).unwrap_err().to_string();
+    assert!(
+        msg.contains("motion_pattern.vtk") && msg.contains("not the reference mesh"),
+        "{msg}"
+    );
+    // Both accepted names of one map: which one is meant is unknown.
+    write_vtk(
+        &pattern,
+        &mesh,
+        &[("geodesic", &g), ("geodesic_feature", &g)],
+        false,
+    )
+    .unwrap();
+    let msg = compare_runs(&dirs, None, &cfg).unwrap_err().to_string();
+    assert!(
+        msg.contains("arrays geodesic and geodesic_feature both name the geodesic map"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_later_comparison_leaves_no_stale_matrix() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let out = root.path().join("cmp");
+    let run = |descriptor: &str| {
+        let res = Command::new(env!("CARGO_BIN_EXE_organflow"))
+            .arg("compare")
+            .args(&dirs)
+            .args(["--descriptor", descriptor, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+    };
+    run("all");
+    assert!(out.join("depth_curvature.csv").is_file());
+    run("geodesic");
+    assert!(out.join("depth_geodesic.csv").is_file() && out.join("compare.json").is_file());
+    for f in [
+        "depth_curvature.csv",
+        "depth_curvature.svg",
+        "sphere_elongation.csv",
+    ] {
+        assert!(!out.join(f).exists(), "{f} left from the first comparison");
+    }
+}

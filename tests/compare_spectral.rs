@@ -3,7 +3,7 @@
 
 use organflow::compare::eigen::smallest_eigenpairs;
 use organflow::compare::laplacian::LaplaceBeltrami;
-use organflow::compare::spherical::spherical_map;
+use organflow::compare::spherical::{spherical_map, spherical_map_of_triangles};
 use organflow::mesh::{cube_sphere, QuadMesh};
 use organflow::Vec3;
 
@@ -107,6 +107,19 @@ fn ellipsoid_map_has_no_flipped_triangles_and_follows_the_axes() {
         map.used, map.eigenvalues, map.nodal_domains
     );
     assert_eq!(map.inverted_triangles, 0, "flipped triangles");
+    // The same surface with every face reversed: the same map (eigenfunctions
+    // do not see orientation) and still no inverted triangle (counted
+    // against the mesh's own orientation, not a fixed outward one).
+    let mut reversed = mesh.triangulate();
+    reversed.triangles.iter_mut().for_each(|t| t.swap(1, 2));
+    let rmap = spherical_map_of_triangles(&reversed).unwrap();
+    assert_eq!(rmap.inverted_triangles, 0);
+    let moved = rmap
+        .points
+        .iter()
+        .zip(&map.points)
+        .map(|(a, b)| (a - b).norm());
+    assert!(moved.fold(0.0, f64::max) < 1e-9);
     // Distinct axes: the first three eigenfunctions (two nodal domains each) are
     // along x, y, z in the order of decreasing axis length.
     assert_eq!(map.used, [1, 2, 3]);

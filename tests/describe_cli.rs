@@ -137,7 +137,11 @@ fn user_errors_are_clear() {
         p("--out"),
         &f("d.csv"),
     ]));
-    assert!(e.contains("reference has a different connectivity"), "{e}");
+    assert!(
+        e.contains(&format!("against {}", f("a.vtk").display()))
+            && e.contains("the reference has another connectivity (152 vertices and 150 quads"),
+        "{e}"
+    );
     assert!(!f("d.csv").exists(), "no output on error");
     let e = stderr(organflow(&[&f("a.vtk"), p("--out"), &f("d.txt")]));
     assert!(e.contains("use a .csv or .vtk"), "{e}");
@@ -151,4 +155,78 @@ fn user_errors_are_clear() {
         &f("d.csv"),
     ]));
     assert!(e.contains("--mask"), "{e}");
+}
+
+/// Writes `quads` over the positions of a cube-sphere as an OBJ file.
+fn write_obj(path: &Path, positions: &[Vec3], quads: &[[u32; 4]]) {
+    let mut text = String::new();
+    for q in positions {
+        text.push_str(&format!("v {} {} {}\n", q.x, q.y, q.z));
+    }
+    for f in quads {
+        text.push_str(&format!(
+            "f {} {} {} {}\n",
+            f[0] + 1,
+            f[1] + 1,
+            f[2] + 1,
+            f[3] + 1
+        ));
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+#[test]
+fn surfaces_that_are_not_closed_oriented_manifolds_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = |n: &str| dir.path().join(n);
+    let m = cube_sphere(5, 30.0, Vec3::zeros());
+    let (pos, quads) = (m.positions.clone(), m.topology().quads().to_vec());
+    let refused = |name: &str, pos: &[Vec3], quads: &[[u32; 4]], what: &str| {
+        write_obj(&f(name), pos, quads);
+        let o = organflow(&[&f(name), p("--out"), &f("d.csv")]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {e}");
+        assert!(e.contains(name) && e.contains(what), "{name}: {e}");
+        assert!(!f("d.csv").exists(), "{name}: no output on error");
+    };
+    let not_closed = "not a closed, consistently oriented quad surface";
+    // One quad missing: a hole.
+    refused("open.obj", &pos, &quads[1..], "boundary edge");
+    // One quad turned over (its dihedral angles near 180 degrees otherwise).
+    let mut flipped = quads.clone();
+    flipped[4].reverse();
+    refused("flipped.obj", &pos, &flipped, not_closed);
+    // Two balls sharing one vertex (a pinched, non-manifold vertex).
+    let n = pos.len() as u32;
+    let mut pinched_pos = pos.clone();
+    pinched_pos.extend(pos.iter().map(|q| q + Vec3::new(60.0, 0.0, 0.0)));
+    let shared = quads[0][0];
+    let mut pinched = quads.clone();
+    pinched.extend(
+        quads
+            .iter()
+            .map(|q| q.map(|v| if v == shared { v } else { v + n })),
+    );
+    refused("pinched.obj", &pinched_pos, &pinched, not_closed);
+    // A vertex no face uses.
+    let mut extra = pos.clone();
+    extra.push(Vec3::new(100.0, 0.0, 0.0));
+    refused(
+        "unused.obj",
+        &extra,
+        &quads,
+        &format!("vertex {} belongs to no face", pos.len()),
+    );
+    // Inward faces are accepted: the curvature stays > 0 on the convex ball.
+    let inward: Vec<[u32; 4]> = quads.iter().map(|q| [q[3], q[2], q[1], q[0]]).collect();
+    write_obj(&f("inward.obj"), &pos, &inward);
+    let o = organflow(&[&f("inward.obj"), p("--out"), &f("d.csv")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("the faces turn inwards"));
+    let text = std::fs::read_to_string(f("d.csv")).unwrap();
+    for line in text.lines().skip(1) {
+        let h: f64 = line.split(',').nth(3).unwrap().parse().unwrap();
+        // Within the 3 % of the outward cube-sphere above.
+        assert!((h * 30.0 - 1.0).abs() < 0.03, "H {h}");
+    }
 }

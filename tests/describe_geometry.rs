@@ -49,9 +49,10 @@ fn ball_mean_curvature_is_one_over_r() {
 }
 
 #[test]
-fn curvature_sign_follows_orientation() {
-    // Positive on convex parts of an outward surface; flipping every quad
-    // (inward normals) must flip the sign.
+fn curvature_sign_does_not_follow_orientation() {
+    // Positive on convex parts of an outward surface; with every quad
+    // flipped (inward normals, as other tools may write) it is still
+    // positive there: the enclosed volume's sign says which side is out.
     let m = cube_sphere(7, 30.0, Vec3::zeros());
     let flipped: Vec<[u32; 4]> = m
         .topology()
@@ -65,8 +66,8 @@ fn curvature_sign_follows_orientation() {
     let h_in = describe(&inward, None).mean_curvature.values;
     for (a, b) in h_out.iter().zip(&h_in) {
         assert!(*a > 0.0, "outward sphere has H = {a}");
-        // Same geometry, opposite normals: the same magnitude to rounding.
-        assert!((a + b).abs() < 1e-9 * a, "H {a} vs flipped {b}");
+        // Same geometry, opposite normals: the same value to rounding.
+        assert!((a - b).abs() < 1e-9 * a, "H {a} vs flipped {b}");
     }
 }
 

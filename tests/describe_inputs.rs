@@ -68,19 +68,42 @@ fn reference_with_other_connectivity_is_a_clear_error_and_solver_survives() {
     assert!(matches!(err, DescribeError::ConnectivityMismatch { .. }));
     let msg = err.to_string();
     assert!(
-        msg.contains("different connectivity")
-            && msg.contains("152 vertices, 150 quads")
-            && msg.contains("218 vertices, 216 quads"),
+        msg.contains("another connectivity")
+            && msg.contains("152 vertices and 150 quads in the reference, 218 and 216 in the mesh"),
         "{msg}"
     );
-    // Same vertex count, different quads (one face rotated) is also refused.
+    // The same faces, one listed from another corner: the same connectivity.
+    let with_quads = |quads: Vec<[u32; 4]>| {
+        let topo = std::sync::Arc::new(
+            organflow::mesh::QuadTopology::new(coarse.positions.len(), quads).unwrap(),
+        );
+        organflow::mesh::QuadMesh::new(topo, coarse.positions.clone()).unwrap()
+    };
     let mut quads = coarse.topology().quads().to_vec();
-    quads[0].rotate_left(1);
-    let topo = std::sync::Arc::new(
-        organflow::mesh::QuadTopology::new(coarse.positions.len(), quads).unwrap(),
+    quads[3].rotate_left(1);
+    let rotated = solver
+        .compute(&with_quads(quads.clone()), Some(&reference), None)
+        .unwrap();
+    assert!(rotated
+        .elongation
+        .unwrap()
+        .values
+        .iter()
+        .all(|e| e.abs() < 1e-12));
+    // A face turned over is another connectivity: named.
+    quads[3].reverse();
+    let msg = solver
+        .compute(&with_quads(quads.clone()), Some(&reference), None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains(&format!(
+            "quad 3 is {:?} in the reference, {:?} in the mesh",
+            coarse.topology().quads()[3],
+            quads[3]
+        )),
+        "{msg}"
     );
-    let other = organflow::mesh::QuadMesh::new(topo, coarse.positions.clone()).unwrap();
-    assert!(solver.compute(&other, Some(&reference), None).is_err());
     // The stream goes on: the next good frame works.
     assert!(solver.compute(&coarse, Some(&reference), None).is_ok());
 }

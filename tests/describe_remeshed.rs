@@ -101,16 +101,16 @@ fn ellipsoid_h(ax: [f64; 3], p: &Vec3) -> f64 {
     (q.norm_squared() - a * a - b * b - c * c).abs() / (2.0 * (a * b * c).powi(2) * w.powf(1.5))
 }
 
-#[test]
-fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
-    // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
-    // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
-    // at the default 350 vertices we measure 0.973 (0.992 at 1,388
-    // vertices; 0.970 / 0.895 with the vertices on the terraced dense
-    // surface).
+/// (Pearson of H with the closed form, vertices with H < 0) on the
+/// (34, 24, 17) mm ellipsoid's mask at `spacing`, remeshed at `vertices`.
+fn remeshed_ellipsoid(spacing: [f64; 3], vertices: usize) -> (f64, usize) {
     let ax = [34.0, 24.0, 17.0];
-    let mask = shape_mask(&Shape::Ellipsoid { semi_axes: ax }, Vec3::zeros(), [1.0; 3]);
-    let mesh = quad_remesh(&mask, &RemeshConfig::default()).unwrap();
+    let mask = shape_mask(&Shape::Ellipsoid { semi_axes: ax }, Vec3::zeros(), spacing);
+    let cfg = RemeshConfig {
+        vertices,
+        ..RemeshConfig::default()
+    };
+    let mesh = quad_remesh(&mask, &cfg).unwrap();
     let h = DescriptorSolver::new(DescribeConfig::default())
         .compute(&mesh, None, None)
         .unwrap()
@@ -126,6 +126,41 @@ fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
         syy += (y - mt).powi(2);
     }
     let r = sxy / (sxx * syy).sqrt();
-    println!("remeshed ellipsoid, {} vertices: Pearson {r:.4}", h.len());
+    let negative = h.iter().filter(|&&x| x < 0.0).count();
+    println!(
+        "remeshed ellipsoid, {spacing:?} mm, {} vertices: Pearson {r:.4}, {negative} with H < 0",
+        h.len()
+    );
+    (r, negative)
+}
+
+#[test]
+fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
+    // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
+    // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
+    // at the default 350 vertices we measure 0.973 (0.992 at 1,388
+    // vertices; 0.970 / 0.895 with the vertices on the terraced dense
+    // surface).
+    let (r, _) = remeshed_ellipsoid([1.0; 3], 350);
     assert!(r >= 0.97, "Pearson {r}");
+}
+
+#[test]
+fn thick_slices_keep_the_curvature_of_a_convex_organ_positive() {
+    // 2.5 mm slices (dynamic MRI is often thicker across than in plane):
+    // the terraces at the poles are 2.5 mm tall. With the smoothing capped
+    // at 0.3 of the smallest spacing they stayed in: Pearson 0.62 and 75
+    // vertices with H < 0 at 1,400 vertices (0.93 at 350). Capped along the
+    // normal, measured 0.919 / 0 and 0.965 at 350; the bound leaves ~0.05
+    // for other centre placements.
+    let (r, negative) = remeshed_ellipsoid([0.8, 0.8, 2.5], 1400);
+    assert!(
+        r >= 0.87 && negative == 0,
+        "Pearson {r}, {negative} with H < 0"
+    );
+    let (r, negative) = remeshed_ellipsoid([0.8, 0.8, 2.5], 350);
+    assert!(
+        r >= 0.93 && negative == 0,
+        "Pearson {r}, {negative} with H < 0"
+    );
 }

@@ -178,7 +178,7 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
         bytes.extend_from_slice(&e[e.len() - n3..]);
     }
     let file = tmp.path().join("seq.nii");
-    std::fs::write(&file, bytes).unwrap();
+    std::fs::write(&file, &bytes).unwrap();
     let out = tmp.path().join("out");
     let o = replay(&file, &out, &config_file(tmp.path()), &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -191,6 +191,43 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     for (a, b) in v.iter().zip(&want) {
         assert!((a - b).abs() < 1e-9);
     }
+    // The header states 0.5 s per volume (pixdim[4], time units seconds):
+    // without --fps that sets the frame times, with another --fps a note.
+    bytes[92..96].copy_from_slice(&0.5f32.to_le_bytes());
+    bytes[123] = 2 | 8; // mm, s
+    std::fs::write(&file, &bytes).unwrap();
+    let cfg = config_file(tmp.path());
+    let summary_notes = |out: &Path| -> Vec<String> {
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        serde_json::from_value(s["notes"].clone()).unwrap()
+    };
+    let out = tmp.path().join("timed");
+    let o = replay_command(&file, &out, &cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t: Vec<f64> = records(&out).iter().map(|r| r.time_s).collect();
+    assert_eq!(t, [0.0, 0.5, 1.0, 1.5]);
+    let notes = summary_notes(&out);
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("2.0000 frames/s from the header's 0.5 s")),
+        "{notes:?}"
+    );
+    let out = tmp.path().join("forced");
+    let o = replay(&file, &out, &cfg, &[]);
+    assert!(o.status.success());
+    assert_eq!(records(&out)[1].time_s, 0.25);
+    let notes = summary_notes(&out);
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("--fps 4 used, but the header gives 0.5 s")),
+        "{notes:?}"
+    );
 }
 
 #[test]

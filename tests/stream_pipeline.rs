@@ -150,7 +150,11 @@ fn a_frame_failing_after_tracking_is_not_tracked_from() {
         };
         Frame::new(i, i as f64 / 8.0, FramePayload::Mask(mask))
     });
-    let (recs, s) = run(config(8.0), dir.path(), frames);
+    // Without the volume check, which would refuse frame 5 before tracking
+    // it (the case here is a frame the tracker did track).
+    let mut cfg = config(8.0);
+    cfg.runtime.max_volume_change = 0.0;
+    let (recs, s) = run(cfg, dir.path(), frames);
     for r in &recs {
         let bad = r.frame == 0 || r.frame == 5;
         if bad {
@@ -165,6 +169,66 @@ fn a_frame_failing_after_tracking_is_not_tracked_from() {
         }
     }
     assert_eq!((s.ok, s.errors, s.reference_frame), (7, 2, Some(1)));
+}
+
+/// A frame that tracking could still follow but that is not the organ at
+/// its volume (half of it cut away, a smaller ball: a failed segmentation)
+/// is an error record and is not tracked from; the frames after it are
+/// tracked exactly as without it.
+#[test]
+fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
+    let frame = |i: usize| breathing_mask(i as f64 / 16.0, 0.2, 2.0);
+    let mut half = frame(4);
+    let nx = half.grid.dims[0];
+    half.data.slice_mut(ndarray::s![nx / 2.., .., ..]).fill(0);
+    let ball = organflow::simulate::shapes::rasterize(&half.grid, |p| p.norm() <= 18.0);
+    let clean = tempfile::tempdir().unwrap();
+    let (base, _) = run(
+        config(8.0),
+        clean.path(),
+        (0..8).map(|i| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(frame(i)))),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..8).map(|i| {
+        let mask = match i {
+            4 => half.clone(),
+            6 => ball.clone(),
+            _ => frame(i),
+        };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(mask))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    for i in [4, 6] {
+        let e = recs[i].error.as_deref().unwrap_or_default();
+        assert!(
+            recs[i].status == Status::Error
+                && e.contains("% below the reference frame's")
+                && e.contains("max_volume_change"),
+            "frame {i}: {e}"
+        );
+    }
+    assert_eq!((s.ok, s.errors), (6, 2));
+    // Frame 5 is tracked from frame 3's mesh, frame 7 from 5's: not the same
+    // as the clean run (chained from 4, 6), but as close to the surface.
+    for i in [5, 7] {
+        let (a, b) = (
+            recs[i].track_mean_dist_mm.unwrap(),
+            base[i].track_mean_dist_mm.unwrap(),
+        );
+        assert!(
+            a < 0.5 && (a - b).abs() < 0.1,
+            "frame {i}: {a} vs clean {b} mm"
+        );
+    }
+    // 0 disables the check: the half organ is tracked (and reported ok).
+    let mut off = config(8.0);
+    off.runtime.max_volume_change = 0.0;
+    let frames = (0..5).map(|i| {
+        let mask = if i == 4 { half.clone() } else { frame(i) };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(mask))
+    });
+    let (recs, _) = run(off, tempfile::tempdir().unwrap().path(), frames);
+    assert_eq!(recs[4].status, Status::Ok, "{:?}", recs[4].error);
 }
 
 /// A frame 0 that solves its geodesic PDE but fails later (a 7 mm ball: too
@@ -285,6 +349,27 @@ fn periodic_sequence_frequency_and_depth() {
     }
 }
 
+/// A period under twice the peak detector's minimum spacing gets a note:
+/// there, a breath twice as fast would have read as this one.
+#[test]
+fn a_period_near_the_minimum_peak_spacing_is_noted() {
+    let note = "under twice analysis.peaks.min_spacing_s";
+    let (_, s) = periodic(config(4.0), 3);
+    assert!(!s.notes.iter().any(|n| n.contains(note)), "{:?}", s.notes);
+    let mut cfg = config(4.0);
+    cfg.analysis.peaks.min_spacing_s = 1.5;
+    let (_, s) = periodic(cfg, 3);
+    let hz = s.resp_hz.unwrap_or(f64::NAN);
+    assert!((hz - 0.5).abs() < 0.01, "resp_hz {hz}");
+    assert!(
+        s.notes
+            .iter()
+            .any(|n| n.contains(note) && n.contains("0.67 Hz")),
+        "{:?}",
+        s.notes
+    );
+}
+
 /// The criterion: geodesic c >= 0.99 at every revisited rest frame,
 /// error ratio <= 0.01. Chaining alone drifts (with the paper's tracker, c at
 /// the first revisited rest was 0.989, the vertices 1.2-2 mm from where they
@@ -308,6 +393,16 @@ fn noise_free_periodic_sequence_revisits_rest() {
         .filter(|r| r.frame % 8 == 4)
         .all(|r| !r.reanchored));
     assert_eq!(s.reanchored, recs.iter().filter(|r| r.reanchored).count());
+    // A re-anchored frame starts from zero momenta, so every breath after a
+    // revisited rest is tracked from the same state: cycles 2 and 3 repeat
+    // exactly (their warm starts once carried history: drift grew by cycle).
+    for j in 0..8 {
+        let (a, b) = (&recs[8 + j].corr, &recs[16 + j].corr);
+        for d in organflow::analysis::Descriptor::ALL {
+            let (x, y) = (a.get(d).unwrap(), b.get(d).unwrap());
+            assert!((x - y).abs() <= 1e-9, "phase {j}, {d:?}: {x} vs {y}");
+        }
+    }
     // reanchor_mm = 0 disables the closure, also for identical masks.
     let mut off = config(4.0);
     off.runtime.reanchor_mm = 0.0;

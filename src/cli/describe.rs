@@ -5,7 +5,7 @@
 use crate::describe::{DescribeConfig, DescriptorSolver, Descriptors};
 use crate::geodesic::{compute_feature, GeodesicConfig};
 use crate::mesh::io::{read_mesh, write_vtk};
-use crate::mesh::QuadMesh;
+use crate::mesh::{polygon_check_closed_manifold, QuadMesh};
 use crate::volume::{read_mask, MaskConfig};
 use anyhow::{bail, Context};
 use std::io::Write;
@@ -61,8 +61,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let field = match &args.mask {
         Some(path) => {
-            let mask = read_mask(path, &MaskConfig::default())
-                .with_context(|| format!("mask {}", path.display()))?;
+            // Its errors name the file.
+            let mask = read_mask(path, &MaskConfig::default())?;
             let cfg = GeodesicConfig {
                 radius_mm: args.radius,
                 ..GeodesicConfig::default()
@@ -75,7 +75,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let d = solver
         .compute(&mesh, reference.as_ref(), field.as_ref())
-        .with_context(|| format!("describing {}", args.mesh.display()))?;
+        .with_context(|| match &args.reference {
+            Some(r) => format!("describing {} against {}", args.mesh.display(), r.display()),
+            None => format!("describing {}", args.mesh.display()),
+        })?;
     if d.degenerate_faces > 0 {
         tracing::warn!(
             "{}: {} degenerate (zero-area) face(s) left out of the dihedral angles and curvature",
@@ -98,10 +101,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Reads a pure quad mesh: a closed, consistently oriented 2-manifold (the
+/// dihedral angles and the curvature are meaningless across a boundary, a
+/// flipped face or a pinched vertex). Faces turned inwards are accepted
+/// (the curvature's sign does not depend on it) with a note.
 fn read_quad_mesh(path: &Path) -> anyhow::Result<QuadMesh> {
     let poly = read_mesh(path)?;
-    poly.to_quad_mesh()
-        .with_context(|| format!("{}: not a pure quad mesh", path.display()))
+    let mesh = poly
+        .to_quad_mesh()
+        .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
+    let topo = mesh.topology();
+    polygon_check_closed_manifold(topo.n_vertices(), topo.quads().iter().map(|q| &q[..]))
+        .with_context(|| {
+            format!(
+                "{}: not a closed, consistently oriented quad surface",
+                path.display()
+            )
+        })?;
+    if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
+        bail!("{}: vertex {v} belongs to no face", path.display());
+    }
+    if mesh.triangulate().signed_volume() < 0.0 {
+        tracing::warn!(
+            "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
+            path.display()
+        );
+    }
+    Ok(mesh)
 }
 
 /// One row per vertex: x,y,z then the descriptor columns (shortest

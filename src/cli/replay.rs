@@ -218,13 +218,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // Not live: as fast as the pipeline goes, nothing skipped.
         cfg.runtime.policy = LivePolicy::Block;
     }
-    let fps = cfg.runtime.fps;
     // 4D file, or a directory / glob of frames.
     let four_d = if args.input.is_file() {
         Nifti4d::open(&args.input)?
     } else {
         None
     };
+    // A 4D file states its rate: it sets the frame times unless --fps does
+    // (forgetting --fps for a 5 fps file read its breathing 1.6x too fast).
+    let mut rate_note = None;
+    if let Some(dt) = four_d.as_ref().and_then(|v| v.time_step_s()) {
+        let header_fps = 1.0 / dt;
+        match args.pipeline.fps {
+            None => {
+                cfg.runtime.fps = header_fps;
+                rate_note = Some(format!(
+                    "{}: {header_fps:.4} frames/s from the header's {dt} s per volume",
+                    args.input.display()
+                ));
+            }
+            Some(f) if (f / header_fps - 1.0).abs() > 0.01 => {
+                rate_note = Some(format!(
+                    "{}: --fps {f} used, but the header gives {dt} s per volume ({header_fps:.4} frames/s)",
+                    args.input.display()
+                ));
+            }
+            Some(_) => {}
+        }
+    }
+    let fps = cfg.runtime.fps;
     let (frames, notes): (
         Box<dyn Iterator<Item = (usize, crate::stream::FramePayload)>>,
         _,
@@ -245,7 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let total = frames.size_hint().1;
     let pipeline = Pipeline::start(cfg, args.pipeline.output()).context("starting the pipeline")?;
-    for n in notes {
+    for n in notes.into_iter().chain(rate_note) {
         pipeline.note(n);
     }
     let printer = spawn_printer(&pipeline, total, false);

@@ -204,7 +204,10 @@ pub fn compare_subjects(
             }
             None => {
                 let who = subjects.iter().find(|s| s.depth.get(d).is_none());
-                let reason = format!("no {name} depth in {}", who.map_or("?", |s| &s.source));
+                let reason = format!(
+                    "no {name} depth (a number in [0, 2]) in {}",
+                    who.map_or("?", |s| &s.source)
+                );
                 tracing::warn!("depth matrix of {name} skipped: {reason}");
                 out.skipped.insert(format!("depth_{name}"), reason);
             }
@@ -300,6 +303,17 @@ pub fn matrix_csv(labels: &[String], m: &[Vec<f64>]) -> String {
     s
 }
 
+/// Removes a previous output file (absent is fine).
+fn remove_stale(path: &std::path::Path) -> Result<(), CompareError> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(CompareError::Output {
+            path: path.to_path_buf(),
+            reason: format!("removing the previous comparison's file: {e}"),
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// Writes `depth_<d>.csv`/`.svg`, `sphere_<d>.csv`/`.svg` for every matrix and
 /// `compare.json` into `out` (created if needed); returns the files written.
 pub fn write_outputs(
@@ -311,6 +325,17 @@ pub fn write_outputs(
         reason: e.to_string(),
     };
     std::fs::create_dir_all(out).map_err(|e| fail(out, &e))?;
+    // An earlier comparison's files would otherwise stand beside this one's
+    // as if computed now (e.g. a matrix this run skips); compare.json, last,
+    // marks a complete set.
+    for name in Descriptor::ALL.iter().map(|d| d.name()) {
+        for kind in ["depth", "sphere"] {
+            for ext in ["csv", "svg"] {
+                remove_stale(&out.join(format!("{kind}_{name}.{ext}")))?;
+            }
+        }
+    }
+    remove_stale(&out.join("compare.json"))?;
     let mut written = Vec::new();
     for (kind, matrices, what) in [
         ("depth", &c.depth, "|depth_i - depth_j| / max"),

@@ -35,6 +35,17 @@ pub enum CompareError {
         /// The missing file name.
         file: String,
     },
+    /// A run directory path that does not exist or is not a directory.
+    #[error("run directory {path} {reason}")]
+    NotADirectory {
+        /// The path given.
+        path: PathBuf,
+        /// "does not exist" or "not a directory".
+        reason: &'static str,
+    },
+    /// Labels that cannot name the matrices' rows (empty or repeated).
+    #[error("{0}")]
+    Labels(String),
     /// A file of a run directory could not be read or parsed.
     #[error("{path}: {reason}")]
     File {

@@ -18,8 +18,13 @@ pub const REFERENCE: &str = "reference.vtk";
 /// The reference mesh with the motion-pattern maps.
 pub const MOTION_PATTERN: &str = "motion_pattern.vtk";
 
+/// Largest distance (mm) between a motion_pattern.vtk vertex and the same
+/// reference.vtk vertex (both written from one mesh; rounding of an ASCII
+/// rewrite stays far below).
+const POSITION_TOLERANCE_MM: f64 = 1e-3;
+
 /// Accepted names of each descriptor's motion-pattern array in
-/// motion_pattern.vtk, first match wins: the descriptor name, or the name the
+/// motion_pattern.vtk, at most one present: the descriptor name, or the name the
 /// streaming pipeline's writer uses.
 pub const ARRAY_NAMES: [(Descriptor, &[&str]); 4] = [
     (Descriptor::Geodesic, &["geodesic", "geodesic_feature"]),
@@ -30,6 +35,16 @@ pub const ARRAY_NAMES: [(Descriptor, &[&str]); 4] = [
 
 /// Reads one run directory; `label` names it in the matrices.
 pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
+    if !dir.is_dir() {
+        return Err(CompareError::NotADirectory {
+            path: dir.to_path_buf(),
+            reason: if dir.exists() {
+                "not a directory"
+            } else {
+                "does not exist"
+            },
+        });
+    }
     for file in [SUMMARY, REFERENCE, MOTION_PATTERN] {
         if !dir.join(file).is_file() {
             return Err(CompareError::MissingFile {
@@ -50,7 +65,20 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
         .get("depth")
         .and_then(|d| d.as_object())
         .ok_or_else(|| file_err(SUMMARY, "no \"depth\" object".into()))?;
-    let depth = PerDescriptor::from_fn(|d| depth_obj.get(d.name()).and_then(|v| v.as_f64()));
+    // A depth is 1 - min c(t), c a correlation: anything outside [0, 2] is not one.
+    let depth = PerDescriptor::from_fn(|d| {
+        let v = depth_obj.get(d.name()).and_then(|v| v.as_f64())?;
+        if (0.0..=2.0).contains(&v) {
+            Some(v)
+        } else {
+            tracing::warn!(
+                "{}: {} depth {v} is not in [0, 2]; ignored",
+                dir.join(SUMMARY).display(),
+                d.name()
+            );
+            None
+        }
+    });
 
     let poly = read_mesh(&dir.join(REFERENCE)).map_err(|e| file_err(REFERENCE, e.to_string()))?;
     // Quads split along their shorter diagonal, as everywhere else in organflow.
@@ -73,16 +101,42 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
             ),
         ));
     }
-    let patterns: PerDescriptor<Option<Vec<f64>>> = PerDescriptor::from_fn(|d| {
-        let names = ARRAY_NAMES
+    // The maps must sit on the reference's vertices (same mesh, same order).
+    let moved = pattern_mesh
+        .positions
+        .iter()
+        .zip(&poly.positions)
+        .map(|(a, b)| (a - b).norm())
+        .enumerate()
+        .find(|(_, d)| !(*d <= POSITION_TOLERANCE_MM));
+    if let Some((v, d)) = moved {
+        return Err(file_err(
+            MOTION_PATTERN,
+            format!("vertex {v} is {d:.3e} mm from {REFERENCE}'s: not the reference mesh"),
+        ));
+    }
+    let mut patterns: PerDescriptor<Option<Vec<f64>>> = PerDescriptor::from_fn(|_| None);
+    for (d, names) in ARRAY_NAMES {
+        let found: Vec<&str> = names
             .iter()
-            .find(|(e, _)| *e == d)
-            .map_or(&[][..], |(_, n)| *n);
-        names
-            .iter()
-            .find_map(|n| pattern_mesh.scalar(n))
-            .map(|v| v.to_vec())
-    });
+            .copied()
+            .filter(|n| pattern_mesh.scalar(n).is_some())
+            .collect();
+        if found.len() > 1 {
+            return Err(file_err(
+                MOTION_PATTERN,
+                format!(
+                    "arrays {} both name the {} map",
+                    found.join(" and "),
+                    d.name()
+                ),
+            ));
+        }
+        *patterns.get_mut(d) = found
+            .first()
+            .and_then(|n| pattern_mesh.scalar(n))
+            .map(|v| v.to_vec());
+    }
     Ok(Subject {
         label: label.to_string(),
         source: dir.display().to_string(),
@@ -92,23 +146,67 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
     })
 }
 
-/// Labels for `dirs`: the given ones (one per run) or each directory's name.
+/// Labels for `dirs`: the given ones (one per run, distinct and non-empty),
+/// or each directory's name (of its canonical path, so `.` gets a name),
+/// falling back to the paths as given where names collide.
 pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<String>, CompareError> {
-    match given {
-        Some(labels) if labels.len() != dirs.len() => Err(CompareError::LabelCount {
-            labels: labels.len(),
-            runs: dirs.len(),
-        }),
-        Some(labels) => Ok(labels.to_vec()),
-        None => Ok(dirs
-            .iter()
-            .map(|d| {
-                d.file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_else(|| d.display().to_string())
+    let labels = match given {
+        Some(labels) if labels.len() != dirs.len() => {
+            return Err(CompareError::LabelCount {
+                labels: labels.len(),
+                runs: dirs.len(),
             })
-            .collect()),
+        }
+        Some(labels) => labels.to_vec(),
+        None => {
+            let names: Vec<String> = dirs
+                .iter()
+                .map(|d| {
+                    std::fs::canonicalize(d)
+                        .ok()
+                        .and_then(|c| c.file_name().map(|n| n.to_string_lossy().into_owned()))
+                        .unwrap_or_else(|| d.display().to_string())
+                })
+                .collect();
+            let paths = dirs.iter().map(|d| d.display().to_string());
+            names
+                .iter()
+                .zip(paths)
+                .map(|(n, p)| {
+                    if names.iter().filter(|m| *m == n).count() > 1 {
+                        p
+                    } else {
+                        n.clone()
+                    }
+                })
+                .collect()
+        }
+    };
+    // The matrices' rows and columns are known only by their labels.
+    if let Some(i) = labels.iter().position(|l| l.trim().is_empty()) {
+        return Err(CompareError::Labels(format!(
+            "label {} (of run {}) is empty",
+            i + 1,
+            dirs[i].display()
+        )));
     }
+    for (i, l) in labels.iter().enumerate() {
+        if let Some(j) = labels[..i].iter().position(|m| m == l) {
+            let hint = if given.is_some() {
+                "labels must differ"
+            } else {
+                "pass --labels to name them"
+            };
+            return Err(CompareError::Labels(format!(
+                "runs {} and {} ({} and {}) have the same label \"{l}\": {hint}",
+                j + 1,
+                i + 1,
+                dirs[j].display(),
+                dirs[i].display()
+            )));
+        }
+    }
+    Ok(labels)
 }
 
 /// Reads and compares run directories (at least two).

@@ -188,15 +188,22 @@ fn align_degenerate(
     rotated
 }
 
-/// Triangles whose image on the unit sphere faces inwards (signed volume with
-/// the centre <= 0): a bijective orientation-preserving map has none.
+/// Triangles whose image on the unit sphere is oriented against the mesh
+/// (signed volume with the centre of the opposite sign to the mesh's own
+/// enclosed volume, or 0): a bijective orientation-preserving map has none,
+/// whichever way the mesh's faces turn.
 pub fn inverted_triangles(mesh: &TriMesh, sphere: &[Vec3]) -> usize {
+    let signed = |p: &[Vec3], t: &[u32; 3]| {
+        let [a, b, c] = t.map(|i| p[i as usize]);
+        a.dot(&b.cross(&c))
+    };
+    let centre = mesh.positions.iter().sum::<Vec3>() / mesh.positions.len().max(1) as f64;
+    let centred: Vec<Vec3> = mesh.positions.iter().map(|p| p - centre).collect();
+    let volume: f64 = mesh.triangles.iter().map(|t| signed(&centred, t)).sum();
+    let side = if volume < 0.0 { -1.0 } else { 1.0 };
     mesh.triangles
         .iter()
-        .filter(|t| {
-            let [a, b, c] = t.map(|i| sphere[i as usize]);
-            a.dot(&b.cross(&c)) <= 0.0
-        })
+        .filter(|t| side * signed(sphere, t) <= 0.0)
         .count()
 }
 

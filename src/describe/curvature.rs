@@ -31,7 +31,8 @@ pub struct CurvatureEstimator {
 impl CurvatureEstimator {
     /// Writes the mean curvature of each vertex into `out` (length = vertex
     /// count). Triangles with (near) zero area are left out; a vertex with no
-    /// remaining triangle gets H = 0.
+    /// remaining triangle gets H = 0. H > 0 where the surface is convex,
+    /// whichever way its faces turn.
     pub fn mean_curvature(&mut self, mesh: &QuadMesh, tol: f64, out: &mut [f64]) {
         let n = mesh.positions.len();
         triangulate_into(mesh, &mut self.triangles);
@@ -122,8 +123,23 @@ impl CurvatureEstimator {
             }
         }
 
+        // H > 0 on convex parts for outward faces; faces turned inwards (a
+        // negative enclosed volume) would flip every sign, so undo that.
+        let volume: f64 = self
+            .triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| p[i as usize]);
+                a.dot(&b.cross(&c))
+            })
+            .sum();
+        let sign = if volume < 0.0 { -0.5 } else { 0.5 };
         for ((h, k), &area) in out.iter_mut().zip(&self.tensors).zip(&self.point_areas) {
-            *h = if area > 0.0 { 0.5 * (k[0] + k[2]) } else { 0.0 };
+            *h = if area > 0.0 {
+                sign * (k[0] + k[2])
+            } else {
+                0.0
+            };
         }
     }
 }

@@ -21,19 +21,12 @@ pub enum DescribeError {
     /// Elongation and distortion compare homologous vertices, so the reference
     /// must be the same quad mesh (same connectivity) at another time.
     #[error(
-        "reference has a different connectivity ({ref_vertices} vertices, {ref_faces} quads) \
-         from the mesh ({vertices} vertices, {faces} quads); elongation and distortion need \
+        "the reference has another connectivity ({detail}); elongation and distortion need \
          the same tracked quad mesh at two times"
     )]
     ConnectivityMismatch {
-        /// Vertices of the mesh.
-        vertices: usize,
-        /// Quads of the mesh.
-        faces: usize,
-        /// Vertices of the reference.
-        ref_vertices: usize,
-        /// Quads of the reference.
-        ref_faces: usize,
+        /// The first difference found (counts, or a quad's vertices).
+        detail: String,
     },
     /// A vertex position is NaN or infinite.
     #[error("vertex {0} has a non-finite position")]

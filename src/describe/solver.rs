@@ -74,12 +74,9 @@ impl DescriptorSolver {
         }
         if let Some(r) = reference {
             if !same_topology(r.topology(), topo) {
-                return Err(DescribeError::ConnectivityMismatch {
-                    vertices: topo.n_vertices(),
-                    faces: topo.quads().len(),
-                    ref_vertices: r.topology().n_vertices(),
-                    ref_faces: r.topology().quads().len(),
-                });
+                if let Some(detail) = topology_difference(topo, r.topology()) {
+                    return Err(DescribeError::ConnectivityMismatch { detail });
+                }
             }
         }
 
@@ -133,6 +130,28 @@ impl DescriptorSolver {
         }
         Ok(())
     }
+}
+
+/// Where the reference's connectivity `r` differs from the mesh's `m`, or
+/// None when they agree; a quad listed from another corner (the same cycle)
+/// is the same face.
+fn topology_difference(m: &QuadTopology, r: &QuadTopology) -> Option<String> {
+    let (nm, nr) = (m.n_vertices(), r.n_vertices());
+    let (qm, qr) = (m.quads(), r.quads());
+    if nm != nr || qm.len() != qr.len() {
+        return Some(format!(
+            "{nr} vertices and {} quads in the reference, {nm} and {} in the mesh",
+            qr.len(),
+            qm.len()
+        ));
+    }
+    let same_cycle =
+        |a: &[u32; 4], b: &[u32; 4]| (0..4).any(|s| (0..4).all(|c| a[c] == b[(c + s) % 4]));
+    let q = (0..qm.len()).find(|&q| !same_cycle(&qm[q], &qr[q]))?;
+    Some(format!(
+        "quad {q} is {:?} in the reference, {:?} in the mesh",
+        qr[q], qm[q]
+    ))
 }
 
 fn same_topology(a: &Arc<QuadTopology>, b: &Arc<QuadTopology>) -> bool {

@@ -23,8 +23,9 @@
 //!    surface follows the voxel terraces (~0.1 mm rms at 1 mm voxels), which
 //!    one-ring curvature estimators on the quad mesh turn into H scatter
 //!    growing as 1 / edge^2 (11 % at 1,400 vertices on a 30 mm ball). The
-//!    vertices move off the terraces, at most 0.3 voxel from the dense
-//!    surface, which stays the tracking target.
+//!    vertices move off the terraces, at most 0.3 voxel (the voxel's length
+//!    along the normal: the slice thickness at the poles of a thick-slice
+//!    axis) from the dense surface, which stays the tracking target.
 
 use super::distance::SurfaceDistance;
 use super::{box_lattice, marching_cubes, MeshError, QuadMesh, QuadTopology, TriMesh};
@@ -34,6 +35,7 @@ use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Mat, Side};
+use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -113,6 +115,15 @@ pub fn quad_remesh_surface(
         return Err(MeshError::Surface(
             "the mask is empty: no surface to mesh".into(),
         ));
+    }
+    // The readers refuse such meshes; do not write one they would refuse.
+    if let Some(p) = dense.positions.iter().find(|p| super::beyond_world(p)) {
+        return Err(MeshError::Surface(format!(
+            "the surface reaches {:.3e} mm from the origin, beyond {:.0e} mm: not an organ in \
+             world millimetres (check the voxel spacing and the affine)",
+            p.norm(),
+            super::MAX_COORDINATE_MM
+        )));
     }
     let used = dense.positions.len();
     if n > used / 2 {
@@ -209,7 +220,7 @@ pub fn quad_remesh_surface(
             &topology,
             &mut positions,
             cfg.smooth_iterations,
-            mask.grid.spacing(),
+            &mask.grid.affine.fixed_view::<3, 3>(0, 0).into_owned(),
         );
         lap("curvature diffusion");
     }
@@ -235,11 +246,15 @@ pub fn quad_remesh_surface(
     Ok(mesh)
 }
 
-/// Largest distance of a smoothed vertex from the dense surface, in voxels
-/// (the terraces are ~0.1 voxel rms; issue #3 allows 0.5 mm at 1 mm voxels
-/// and a mean of 0.15 mm: 0.4 would lower the curvature scatter at 1,412
-/// vertices on the simulator's ball from 1.34 to 1.12 %, but took the mean
-/// distance of a 0.8 x 1 x 2.5 mm bladder to 0.166 mm).
+/// Largest distance of a smoothed vertex from the dense surface, in voxel
+/// lengths along its normal (the terraces are ~0.1 voxel rms; issue #3
+/// allows 0.5 mm at 1 mm voxels and a mean of 0.15 mm: 0.4 would lower the
+/// curvature scatter at 1,412 vertices on the simulator's ball from 1.34 to
+/// 1.12 %). Measured along the normal, not as the smallest spacing: on
+/// thick slices the terraces at the poles are as tall as the slice, and a
+/// 0.24 mm cap at 0.8 x 0.8 x 2.5 mm left them in (ellipsoid at 1,400
+/// vertices: mean |H / H_true - 1| 37 %, 75 vertices with H < 0; now 13 %,
+/// none, and 0.16 instead of 0.20 mm from the true surface).
 const MAX_SMOOTH_SHIFT: f64 = 0.3;
 
 /// Smallest quad-mesh area, as a fraction of the dense surface's, accepted
@@ -771,11 +786,20 @@ fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, itera
 /// converge to constant H (a sphere), so a pull back to the dense surface
 /// (weight `beta`, see [`CUTOFF`]) keeps the organ's shape at wavelengths
 /// above the cut-off, and every vertex stays within [`MAX_SMOOTH_SHIFT`]
-/// voxels of its start `pos` on the dense surface.
-fn diffuse_curvature(topo: &QuadTopology, pos: &mut [Vec3], iterations: usize, spacing: [f64; 3]) {
+/// voxel lengths (along its normal; `axes` = the grid's voxel axes in world
+/// mm) of its start `pos` on the dense surface.
+fn diffuse_curvature(
+    topo: &QuadTopology,
+    pos: &mut [Vec3],
+    iterations: usize,
+    axes: &Matrix3<f64>,
+) {
     let n = pos.len();
-    let cap = MAX_SMOOTH_SHIFT * spacing.iter().copied().fold(f64::INFINITY, f64::min);
-    let voxel = (spacing[0] * spacing[1] * spacing[2]).cbrt();
+    // The terraces are as tall as the voxel is long along the normal (the
+    // slice thickness at the poles of a thick-slice axis): the cap follows.
+    // `axes` (the affine's columns) gives that length on oblique grids too.
+    let cap = |n: &Vec3| MAX_SMOOTH_SHIFT * (axes.transpose() * n).norm();
+    let voxel = axes.determinant().abs().cbrt();
     let edges = topo.edges();
     let mean_edge = edges
         .iter()
@@ -828,6 +852,7 @@ fn diffuse_curvature(topo: &QuadTopology, pos: &mut [Vec3], iterations: usize, s
                 pos[v] + DIFFUSION_STEP * (0.5 * (target - h[v]) * scale[v] + pull) * normals[v];
             let d = p - start[v];
             let l = d.norm();
+            let cap = cap(&normals[v]);
             pos[v] = if l > cap { start[v] + cap / l * d } else { p };
         }
     }
@@ -866,7 +891,7 @@ mod tests {
         let topo = sphere.topology().clone();
         // An exact sphere is (nearly) a fixed point: no shrinkage.
         let mut pos = sphere.positions.clone();
-        diffuse_curvature(&topo, &mut pos, 100, [1.0; 3]);
+        diffuse_curvature(&topo, &mut pos, 100, &Matrix3::identity());
         let mean = pos.iter().map(|p| p.norm()).sum::<f64>() / pos.len() as f64;
         assert!((mean - r).abs() < 0.01, "mean radius {mean}");
         assert!(radial_rms(&pos, r) < 0.01, "rms {}", radial_rms(&pos, r));
@@ -880,7 +905,7 @@ mod tests {
         }
         let before = radial_rms(&noisy, r);
         let mut pos = noisy.clone();
-        diffuse_curvature(&topo, &mut pos, 100, [1.0; 3]);
+        diffuse_curvature(&topo, &mut pos, 100, &Matrix3::identity());
         let after = radial_rms(&pos, r);
         assert!(after < 0.4 * before, "rms {before} -> {after}");
         for (a, b) in pos.iter().zip(&noisy) {

@@ -73,6 +73,12 @@ impl PipelineConfig {
                 r.reanchor_mm
             ));
         }
+        if !(r.max_volume_change.is_finite() && r.max_volume_change >= 0.0) {
+            return Err(format!(
+                "runtime.max_volume_change must be a number >= 0, got {}",
+                r.max_volume_change
+            ));
+        }
         let g = &self.geodesic;
         if !(g.tolerance >= crate::geodesic::MIN_TOLERANCE && g.tolerance < 1.0) {
             return Err(format!(
@@ -157,6 +163,12 @@ pub struct RuntimeConfig {
     /// tracked from the reference mesh instead of the previous one, so chaining
     /// drift is reset at each revisited rest shape (0 disables; README).
     pub reanchor_mm: f64,
+    /// A frame whose organ volume differs from the reference frame's by
+    /// more than this fraction is an error record and is not tracked from:
+    /// the bladder keeps its volume through a breath (METHOD.md §3 fixes R
+    /// on that ground), so such a frame is a failed segmentation or a cut
+    /// field of view, which tracking would still follow (0 disables).
+    pub max_volume_change: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -167,6 +179,7 @@ impl Default for RuntimeConfig {
             policy: LivePolicy::Block,
             max_track_dist_mm: 3.0,
             reanchor_mm: 0.25,
+            max_volume_change: 0.3,
         }
     }
 }

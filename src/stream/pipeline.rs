@@ -141,6 +141,7 @@ impl Pipeline {
             &cfg.track,
             cfg.runtime.max_track_dist_mm,
             cfg.runtime.reanchor_mm,
+            cfg.runtime.max_volume_change,
             verdict_rx,
         )
         .map_err(StreamError::Setup)?;

@@ -82,13 +82,25 @@ pub(crate) fn finish(
     cfg: &PipelineConfig,
     out: &OutputOptions,
     fin: Finished,
-    notes: Vec<String>,
+    mut notes: Vec<String>,
     interrupted: bool,
     wall_s: f64,
 ) -> Result<Summary, StreamError> {
     let dir = &out.out_dir;
     let a = &fin.analysis;
     let freq = a.frequency();
+    // Maxima closer than min_spacing_s are one peak: a faster breath reads
+    // as every other maximum, at half its rate (1.14 Hz read as 0.57 Hz).
+    let spacing = cfg.analysis.peaks.min_spacing_s;
+    if let Some(f) = freq.filter(|f| f.period_s < 2.0 * spacing) {
+        notes.push(format!(
+            "period {:.2} s is under twice analysis.peaks.min_spacing_s ({spacing} s): maxima \
+             closer than {spacing} s count as one, so breathing faster than {:.2} Hz would \
+             read as half its rate; lower min_spacing_s if it can be that fast",
+            f.period_s,
+            1.0 / spacing
+        ));
+    }
     if let (Some((_, mesh, data)), Some(pattern), Some(reference)) =
         (&fin.reference, a.motion_pattern(), a.reference())
     {

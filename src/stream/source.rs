@@ -182,6 +182,21 @@ pub struct Nifti4d {
     volume_bytes: usize,
     volumes: usize,
     next: usize,
+    time_step_s: Option<f64>,
+}
+
+/// Seconds per volume from pixdim[4] and the time units of `xyzt_units`
+/// (None when the units are unknown or the step is not positive).
+fn time_step_s(pixdim4: f32, xyzt_units: u8) -> Option<f64> {
+    let unit = match xyzt_units & 0o70 {
+        0o10 => 1.0,
+        0o20 => 1e-3,
+        0o30 => 1e-6,
+        _ => return None,
+    };
+    // Through the f32's shortest decimal form: 0.2 s stays 0.2, not 0.2000000030.
+    let dt = pixdim4.to_string().parse::<f64>().ok()? * unit;
+    (dt.is_finite() && dt > 0.0).then_some(dt)
 }
 
 impl Nifti4d {
@@ -245,12 +260,19 @@ impl Nifti4d {
             volume_bytes,
             volumes,
             next: 0,
+            time_step_s: time_step_s(h.pixdim[4], h.xyzt_units),
         }))
     }
 
     /// Number of volumes.
     pub fn volumes(&self) -> usize {
         self.volumes
+    }
+
+    /// Time between volumes from the header (pixdim[4] in its stated time
+    /// units), when it gives one.
+    pub fn time_step_s(&self) -> Option<f64> {
+        self.time_step_s
     }
 }
 

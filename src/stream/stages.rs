@@ -151,6 +151,7 @@ struct Reference {
     mesh: QuadMesh,
     mask: Arc<Mask>,
     area_mm2: f64,
+    volume_ml: f64,
 }
 
 /// Frame 0 (the first good frame) builds the quad mesh; later frames are
@@ -162,15 +163,14 @@ struct Reference {
 /// reference mesh instead, so chaining drift does not outlive a breath.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
-    /// Frame-to-frame tracker (its warm start: the previous frame's momenta).
-    chain: Tracker,
-    /// Reference-to-frame tracker of the re-anchored frames (its warm start:
-    /// the last re-anchored frame's momenta, from the same source mesh).
-    anchor: Tracker,
+    /// The tracker (its warm start: the previous frame's momenta; none for
+    /// a re-anchored frame).
+    tracker: Tracker,
     last_good: Option<QuadMesh>,
     reference: Option<Reference>,
     max_dist_mm: f64,
     reanchor_mm: f64,
+    max_volume_change: f64,
     /// Verdicts (record ok?) on the frames this stage tracked, in order.
     verdicts: Receiver<bool>,
     /// The last tracked mesh (and the reference it builds), awaiting its verdict.
@@ -187,16 +187,17 @@ impl TrackStage {
         track: &TrackConfig,
         max_dist_mm: f64,
         reanchor_mm: f64,
+        max_volume_change: f64,
         verdicts: Receiver<bool>,
     ) -> Result<Self, String> {
         Ok(TrackStage {
             remesh: remesh.clone(),
-            chain: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
-            anchor: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
+            tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
             last_good: None,
             reference: None,
             max_dist_mm,
             reanchor_mm,
+            max_volume_change,
             verdicts,
             pending: None,
         })
@@ -206,14 +207,32 @@ impl TrackStage {
         if let Some((mesh, reference)) = self.pending.take() {
             // No verdict (Err): the join stage is gone, the stream is ending.
             if self.verdicts.recv() == Ok(false) {
-                // The warm starts came from that frame's target.
-                self.chain.reset();
-                self.anchor.reset();
+                // The warm start came from that frame's target.
+                self.tracker.reset();
             } else {
                 self.last_good = Some(mesh);
                 if reference.is_some() {
                     self.reference = reference;
                 }
+            }
+        }
+        if let Some(reference) = self
+            .reference
+            .as_ref()
+            .filter(|_| self.max_volume_change > 0.0)
+        {
+            let change = p.volume_ml / reference.volume_ml - 1.0;
+            if !(change.abs() <= self.max_volume_change) {
+                return Err(format!(
+                    "volume {:.1} mL is {:.0} % {} the reference frame's {:.1} mL (more than \
+                     runtime.max_volume_change = {}): a failed segmentation or a cut field of \
+                     view, not tracked from",
+                    p.volume_ml,
+                    100.0 * change.abs(),
+                    if change < 0.0 { "below" } else { "above" },
+                    reference.volume_ml,
+                    self.max_volume_change
+                ));
             }
         }
         let mut reanchored = false;
@@ -228,15 +247,23 @@ impl TrackStage {
                         REANCHOR_BLUR_VOXELS,
                     )
                     .is_some_and(|d| d <= self.reanchor_mm);
-                let (tracker, source) = if reanchored {
-                    (&mut self.anchor, &reference.mesh)
+                let source = if reanchored {
+                    // From zero momenta: a re-anchored mesh (and the warm start
+                    // it leaves the next frame) is then a function of the
+                    // reference and this frame alone, so identical rest masks
+                    // give identical meshes and every breath from a revisited
+                    // rest is tracked as the first was. A warm start here
+                    // carried history: a mesh 1.7 mm off after an identical
+                    // mask and source, the drift growing over 25 cycles.
+                    self.tracker.reset();
+                    &reference.mesh
                 } else {
-                    (&mut self.chain, prev)
+                    prev
                 };
-                match tracker.track(source, &p.target) {
+                match self.tracker.track(source, &p.target) {
                     Ok(r) => r.mesh,
                     Err(e) => {
-                        tracker.reset();
+                        self.tracker.reset();
                         return Err(format!("tracking failed: {e}"));
                     }
                 }
@@ -251,8 +278,7 @@ impl TrackStage {
             .sum::<f64>()
             / mesh.positions.len().max(1) as f64;
         if self.last_good.is_some() && !(mean_dist_mm <= self.max_dist_mm) {
-            self.chain.reset();
-            self.anchor.reset();
+            self.tracker.reset();
             return Err(format!(
                 "tracking lost: mean vertex distance {mean_dist_mm:.2} mm to the surface \
                  exceeds {:.2} mm; resuming from the last good mesh",
@@ -264,6 +290,7 @@ impl TrackStage {
             mesh: mesh.clone(),
             mask: p.mask.clone(),
             area_mm2: p.target.area_mm2(),
+            volume_ml: p.volume_ml,
         });
         self.pending = Some((mesh.clone(), reference));
         Ok(Tracked {

@@ -110,7 +110,16 @@ fn clean_flat(
         let sub_dims = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         let mut sub = copy_box(&m, dims, lo, sub_dims);
         if cfg.keep_largest {
-            keep_largest_component(&mut sub, sub_dims);
+            let (kept, dropped) = keep_largest_component(&mut sub, sub_dims);
+            // Boundary noise makes specks; a piece this large is a second
+            // organ or a split one, which the user should hear about.
+            if dropped as f64 >= 0.1 * kept as f64 {
+                tracing::warn!(
+                    "{name}: kept the largest connected component ({kept} voxels); dropped one \
+                     of {dropped} voxels ({:.0} % of it)",
+                    100.0 * dropped as f64 / kept as f64
+                );
+            }
         }
         if cfg.fill_holes {
             fill_holes(&mut sub, sub_dims);
@@ -295,7 +304,9 @@ impl Runs {
 
 /// Zeroes every 6-connected component but the largest (the one holding the
 /// first voxel in C order on ties).
-fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
+/// Returns the sizes (voxels) of the kept component and of the largest
+/// dropped one (0 when there was one component).
+fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> (usize, usize) {
     let runs = Runs::of(m, dims, true);
     let comp = runs.components(dims);
     let mut size = vec![0usize; comp.len()];
@@ -304,8 +315,13 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
     }
     // Representatives are their component's first run: ties go to the earliest.
     let Some(best) = (0..comp.len()).max_by_key(|&c| (size[c], usize::MAX - c)) else {
-        return;
+        return (0, 0);
     };
+    let dropped = (0..comp.len())
+        .filter(|&c| c != best)
+        .map(|c| size[c])
+        .max()
+        .unwrap_or(0);
     for r in 0..dims[0] * dims[1] {
         for x in runs.of_row(r) {
             if comp[x] as usize != best {
@@ -313,6 +329,7 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) {
             }
         }
     }
+    (size[best], dropped)
 }
 
 /// Sets background voxels not face-connected (6-connected) to the image
