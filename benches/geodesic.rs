@@ -187,9 +187,12 @@ fn main() {
             if which == "cold" {
                 solver.reset_warm_start();
             }
-            solver
+            let f = solver
                 .solve(if i % 2 == 0 { &a } else { &b })
                 .expect("solve");
+            // As the stream and the CPU figures do (fresh output arrays would
+            // profile as page faults).
+            solver.recycle(f);
         }
         return;
     }
