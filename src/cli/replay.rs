@@ -227,7 +227,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // A 4D file states its rate: it sets the frame times unless --fps does
     // (forgetting --fps for a 5 fps file read its breathing 1.6x too fast).
     let mut rate_note = None;
-    if let Some(dt) = four_d.as_ref().and_then(|v| v.time_step_s()) {
+    let step = four_d.as_ref().map_or(Ok(None), |v| v.time_step_s());
+    if let Err(why) = &step {
+        rate_note = Some(format!(
+            "{}: {why}; not used (times at {} frames/s)",
+            args.input.display(),
+            cfg.runtime.fps
+        ));
+    }
+    if let Ok(Some(dt)) = step {
         let header_fps = 1.0 / dt;
         match args.pipeline.fps {
             None => {

@@ -182,21 +182,41 @@ pub struct Nifti4d {
     volume_bytes: usize,
     volumes: usize,
     next: usize,
-    time_step_s: Option<f64>,
+    time_step_s: Result<Option<f64>, String>,
 }
 
-/// Seconds per volume from pixdim[4] and the time units of `xyzt_units`
-/// (None when the units are unknown or the step is not positive).
-fn time_step_s(pixdim4: f32, xyzt_units: u8) -> Option<f64> {
+/// Seconds per volume from pixdim[4] and the time units of `xyzt_units`:
+/// Ok(None) when the header gives no step (pixdim[4] <= 0 or NaN, or the
+/// placeholder 1 without units); Err(why) when it gives one that cannot be
+/// used (no time units, or outside 1 ms .. 60 s per volume).
+fn time_step_s(pixdim4: f32, xyzt_units: u8) -> Result<Option<f64>, String> {
     let unit = match xyzt_units & 0o70 {
-        0o10 => 1.0,
-        0o20 => 1e-3,
-        0o30 => 1e-6,
-        _ => return None,
+        0o10 => Some(1.0),
+        0o20 => Some(1e-3),
+        0o30 => Some(1e-6),
+        _ => None,
+    };
+    if !(pixdim4 > 0.0) || (unit.is_none() && pixdim4 == 1.0) {
+        return Ok(None);
+    }
+    let Some(unit) = unit else {
+        return Err(format!(
+            "the header gives {pixdim4} per volume without time units"
+        ));
     };
     // Through the f32's shortest decimal form: 0.2 s stays 0.2, not 0.2000000030.
-    let dt = pixdim4.to_string().parse::<f64>().ok()? * unit;
-    (dt.is_finite() && dt > 0.0).then_some(dt)
+    let dt = pixdim4
+        .to_string()
+        .parse::<f64>()
+        .map_err(|e| e.to_string())?
+        * unit;
+    if (1e-3..=60.0).contains(&dt) {
+        Ok(Some(dt))
+    } else {
+        Err(format!(
+            "the header's {dt} s per volume is not a dynamic sequence's (1 ms .. 60 s)"
+        ))
+    }
 }
 
 impl Nifti4d {
@@ -270,9 +290,10 @@ impl Nifti4d {
     }
 
     /// Time between volumes from the header (pixdim[4] in its stated time
-    /// units), when it gives one.
-    pub fn time_step_s(&self) -> Option<f64> {
-        self.time_step_s
+    /// units): None when it gives none, Err(why) when it gives one that
+    /// cannot be used.
+    pub fn time_step_s(&self) -> Result<Option<f64>, String> {
+        self.time_step_s.clone()
     }
 }
 
@@ -508,6 +529,25 @@ pub fn watch(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn header_time_steps() {
+        // xyzt_units: mm (2) plus s (8), ms (16) or us (24).
+        assert_eq!(time_step_s(0.2, 2 | 8), Ok(Some(0.2)));
+        assert_eq!(time_step_s(200.0, 2 | 16), Ok(Some(0.2)));
+        assert_eq!(time_step_s(125_000.0, 2 | 24), Ok(Some(0.125)));
+        // No step: zero, negative, NaN, or the unitless placeholder 1.
+        for (p, u) in [(0.0, 10), (-0.2, 10), (f32::NAN, 10), (1.0, 2)] {
+            assert_eq!(time_step_s(p, u), Ok(None), "{p} {u}");
+        }
+        // A step that cannot be used says why.
+        let e = time_step_s(0.2, 2).unwrap_err();
+        assert!(e.contains("without time units"), "{e}");
+        for p in [1e9, 1e-5] {
+            let e = time_step_s(p, 10).unwrap_err();
+            assert!(e.contains("not a dynamic sequence's"), "{e}");
+        }
+    }
 
     #[test]
     fn numbers_and_wildcards() {
