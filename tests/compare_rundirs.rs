@@ -318,11 +318,22 @@ fn labels_must_name_distinct_rows() {
         .unwrap_err()
         .to_string();
     assert!(msg.contains("label 2") && msg.contains("is empty"), "{msg}");
-    // One directory twice, unlabelled: no way to tell the rows apart.
-    let msg = compare_runs(&[dirs[0].clone(), dirs[0].clone()], None, &cfg)
-        .unwrap_err()
-        .to_string();
-    assert!(msg.contains("pass --labels"), "{msg}");
+    // One directory twice, unlabelled, however spelt: no way to tell the
+    // rows apart.
+    let spellings = [
+        dirs[0].clone(),
+        dirs[0].join(""),
+        dirs[0].join("..").join("normal1"),
+    ];
+    for other in &spellings {
+        let msg = compare_runs(&[dirs[0].clone(), other.clone()], None, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("are one directory: pass --labels"),
+            "{other:?}: {msg}"
+        );
+    }
     // Equal directory names elsewhere: the paths as given tell them apart.
     let other = root.path().join("elsewhere").join("normal1");
     let (mesh, unit) = ellipsoid(10);
@@ -369,7 +380,7 @@ fn a_path_that_is_not_a_run_directory_is_named_as_such() {
     let msg = compare_runs(&[dirs[1].clone(), file], None, &cfg)
         .unwrap_err()
         .to_string();
-    assert!(msg.ends_with("summary.json not a directory"), "{msg}");
+    assert!(msg.ends_with("summary.json is not a directory"), "{msg}");
 }
 
 #[test]

@@ -238,3 +238,37 @@ fn oblique_anisotropic_affine_is_honoured() {
         assert!((s.l0 - 15.0).abs() < 1.6, "L0 {} at {p:?}", s.l0);
     }
 }
+
+#[test]
+fn an_organ_far_smaller_than_the_one_that_fixed_r_is_refused() {
+    // The same ellipsoid in voxels a tenth the size (a frame at a wrong
+    // spacing): R from the first frame is ~16 times its half-extent, and the
+    // grid around that R would be 1000 times the organ's. Refused before
+    // solving; a configured R is the user's choice and is not checked (here
+    // the grid-size limit refuses it).
+    let a = ellipsoid(AX, Vec3::zeros());
+    let mut small = a.clone();
+    small.grid = Grid::axis_aligned([50, 36, 30], [0.1; 3], Vec3::new(-2.45, -1.75, -1.45));
+    let mut solver = GeodesicSolver::new(GeodesicConfig::default());
+    let r = solver.solve(&a).unwrap().radius_mm;
+    let err = solver.solve(&small).unwrap_err();
+    assert!(matches!(err, GeodesicError::RadiusOffScale { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("fixed by an earlier frame") && msg.contains("another scale"),
+        "{msg}"
+    );
+    // The solver goes on: the organ at its own scale still solves with that R.
+    assert_eq!(solver.solve(&a).unwrap().radius_mm, r);
+    let cfg = GeodesicConfig {
+        radius_mm: Some(r),
+        ..GeodesicConfig::default()
+    };
+    let mut fixed = GeodesicSolver::new(cfg);
+    let other = fixed.solve(&small).map(|_| ()).unwrap_err();
+    assert!(
+        !matches!(other, GeodesicError::RadiusOffScale { .. }),
+        "{other}"
+    );
+    println!("configured R on the small organ: {other}");
+}

@@ -174,7 +174,8 @@ fn a_frame_failing_after_tracking_is_not_tracked_from() {
 /// A frame that tracking could still follow but that is not the organ at
 /// its volume (half of it cut away, a smaller ball: a failed segmentation)
 /// is an error record and is not tracked from; the frames after it are
-/// tracked exactly as without it.
+/// tracked as without it. The check compares with the median volume of the
+/// last frames, so slow filling passes and a wrong first frame costs one.
 #[test]
 fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
     let frame = |i: usize| breathing_mask(i as f64 / 16.0, 0.2, 2.0);
@@ -202,7 +203,8 @@ fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
         let e = recs[i].error.as_deref().unwrap_or_default();
         assert!(
             recs[i].status == Status::Error
-                && e.contains("% below the reference frame's")
+                && e.contains("% below the")
+                && e.contains("mL of the last frames (median")
                 && e.contains("max_volume_change"),
             "frame {i}: {e}"
         );
@@ -220,6 +222,42 @@ fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
             "frame {i}: {a} vs clean {b} mm"
         );
     }
+    // A slowly filling organ (+1 % a frame, +27 % in all) is followed; a
+    // wrong first frame (50 % larger) costs one frame, not the stream.
+    let grown = |i: usize, g: f64| {
+        let shape = Shape::Ellipsoid {
+            semi_axes: [30.0, 24.0, 20.0].map(|a| a * g.cbrt()),
+        };
+        let grid = grid_around(
+            &Shape::Ellipsoid {
+                semi_axes: [36.0, 29.0, 24.0],
+            },
+            Vec3::zeros(),
+            [2.0; 3],
+            8.0,
+        );
+        let s = 1.0 + 0.2 * (std::f64::consts::PI * i as f64 / 16.0).sin().powi(2);
+        let q = 1.0 / s.sqrt();
+        rasterize(&grid, |p| {
+            shape.contains(Vec3::new(p.x / s, p.y / q, p.z / q))
+        })
+    };
+    let frames = (0..25).map(|i| {
+        let g = if i == 0 { 1.5 } else { 1.01f64.powi(i as i32) };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(grown(i, g)))
+    });
+    let (recs, _) = run(config(8.0), tempfile::tempdir().unwrap().path(), frames);
+    let errors: Vec<usize> = recs
+        .iter()
+        .filter(|r| r.status != Status::Ok)
+        .map(|r| r.frame)
+        .collect();
+    assert_eq!(
+        errors,
+        [1],
+        "{:?}",
+        recs.iter().map(|r| &r.error).collect::<Vec<_>>()
+    );
     // 0 disables the check: the half organ is tracked (and reported ok).
     let mut off = config(8.0);
     off.runtime.max_volume_change = 0.0;

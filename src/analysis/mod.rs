@@ -8,6 +8,7 @@ mod frequency;
 mod peaks;
 mod pearson;
 
+pub(crate) use frequency::median;
 pub use frequency::{FrequencyEstimate, FrequencyEstimator};
 pub use peaks::{Peak, PeakConfig, PeakDetector};
 pub use pearson::OnlinePearson;
@@ -271,7 +272,11 @@ impl MotionAnalysis {
                     if d == self.cfg.frequency_descriptor
                         && (self.reference_at_rest || !at_reference)
                     {
-                        self.frequency.push(pk.time_s);
+                        if at_reference {
+                            self.frequency.push_reference(pk.time_s);
+                        } else {
+                            self.frequency.push(pk.time_s);
+                        }
                         peak = Some(pk);
                     }
                 }

@@ -86,6 +86,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             d.degenerate_faces
         );
     }
+    if let Some(k) = &d.implicit_curvature {
+        let undefined = k.values.iter().filter(|v| v.is_nan()).count();
+        if undefined > 0 {
+            tracing::warn!(
+                "{}: {undefined} vertex(es) have no implicit curvature (no clean stencil beyond \
+                 them, e.g. where the organ is cut by the image border): written as NaN",
+                args.mesh.display()
+            );
+        }
+    }
     if vtk {
         write_vtk(&args.out, &mesh, &d.columns(), true)?;
     } else {

@@ -40,7 +40,7 @@ pub enum CompareError {
     NotADirectory {
         /// The path given.
         path: PathBuf,
-        /// "does not exist" or "not a directory".
+        /// "does not exist" or "is not a directory".
         reason: &'static str,
     },
     /// Labels that cannot name the matrices' rows (empty or repeated).

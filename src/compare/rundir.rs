@@ -39,7 +39,7 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
         return Err(CompareError::NotADirectory {
             path: dir.to_path_buf(),
             reason: if dir.exists() {
-                "not a directory"
+                "is not a directory"
             } else {
                 "does not exist"
             },
@@ -72,7 +72,7 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
             Some(v)
         } else {
             tracing::warn!(
-                "{}: {} depth {v} is not in [0, 2]; ignored",
+                "{}: {} depth {v:.6e} is not in [0, 2]; ignored",
                 dir.join(SUMMARY).display(),
                 d.name()
             );
@@ -159,11 +159,28 @@ pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<Stri
         }
         Some(labels) => labels.to_vec(),
         None => {
+            // One directory given twice (by any path): no label can tell them apart.
+            let canonical: Vec<Option<PathBuf>> =
+                dirs.iter().map(|d| std::fs::canonicalize(d).ok()).collect();
+            for (i, c) in canonical.iter().enumerate() {
+                if let Some(j) = c
+                    .as_ref()
+                    .and_then(|c| canonical[..i].iter().position(|o| o.as_ref() == Some(c)))
+                {
+                    return Err(CompareError::Labels(format!(
+                        "runs {} and {} ({} and {}) are one directory: pass --labels to name them",
+                        j + 1,
+                        i + 1,
+                        dirs[j].display(),
+                        dirs[i].display()
+                    )));
+                }
+            }
             let names: Vec<String> = dirs
                 .iter()
-                .map(|d| {
-                    std::fs::canonicalize(d)
-                        .ok()
+                .zip(&canonical)
+                .map(|(d, c)| {
+                    c.as_ref()
                         .and_then(|c| c.file_name().map(|n| n.to_string_lossy().into_owned()))
                         .unwrap_or_else(|| d.display().to_string())
                 })

@@ -95,6 +95,18 @@ pub enum GeodesicError {
         /// Farthest S_e voxel centre from the sphere centre (mm).
         reach_mm: f64,
     },
+    /// R, fixed by an earlier frame, is far larger than this organ: that
+    /// frame had another scale (a wrong spacing), and the solver grid around
+    /// R would be huge (20-70 s a frame at 10x).
+    #[error("the sphere radius R = {radius_mm:.1} mm, fixed by an earlier frame, is {ratio:.1} times this organ's half-extent of {extent_mm:.1} mm (at most {MAX_RADIUS_RATIO}): that frame had another scale; not solved")]
+    RadiusOffScale {
+        /// R (mm).
+        radius_mm: f64,
+        /// Half the diagonal of the organ's bounding box (mm).
+        extent_mm: f64,
+        /// R / extent.
+        ratio: f64,
+    },
     /// The Laplace solve did not reach its tolerance.
     #[error("the Laplace solve stopped at relative residual {residual:.3e} after {cycles} V-cycles (tolerance {tolerance:.1e})")]
     NotConverged {
@@ -260,6 +272,11 @@ impl Spare {
     }
 }
 
+/// Largest R / (half the organ's bounding-box diagonal) for an R fixed by an
+/// earlier frame (1.6 at most for the organ that fixed it; breathing changes
+/// it little, a frame at another scale by its scale factor).
+pub const MAX_RADIUS_RATIO: f64 = 4.0;
+
 /// Coarse multigrid levels at most (coarsest spacing 8 voxels: little
 /// padding of the grid, and a coarsest level of a few thousand nodes).
 const MAX_LEVELS: usize = 3;
@@ -362,6 +379,24 @@ impl GeodesicSolver {
             return Err(GeodesicError::Config(format!(
                 "sphere radius {radius} mm is not a positive number"
             )));
+        }
+        // R = 0.8 l <= 1.6 x the half-extent for the organ that fixed it.
+        if self.cfg.radius_mm.is_none() && self.radius.is_some() {
+            let d = mask.grid.dims;
+            let s = mask.grid.spacing();
+            let extent_mm = 0.5
+                * (0..3)
+                    .map(|a| (d[a] as f64 * s[a]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+            let ratio = radius / extent_mm;
+            if !(ratio <= MAX_RADIUS_RATIO) {
+                return Err(GeodesicError::RadiusOffScale {
+                    radius_mm: radius,
+                    extent_mm,
+                    ratio,
+                });
+            }
         }
         let centre = match cfg.centre_mm {
             Some(c) => Vec3::from(c),
@@ -751,7 +786,10 @@ impl GeodesicField {
     /// from nodes whose whole stencil is in the domain, and moved back to x
     /// as if the isosurfaces were parallel surfaces: kappa(x) = kappa(q) /
     /// (1 - delta kappa(q)) (exact for concentric spheres; first order in
-    /// delta otherwise, where it smooths the curvature slightly).
+    /// delta otherwise, where it smooths the curvature slightly). Where no
+    /// node beyond x has a clean stencil at 3 voxels, 2 and then 1 are
+    /// tried; a point with none at all gets NaN (an outside check: on an
+    /// organ cut by the image border this failed 67 of 200 frames).
     pub fn implicit_curvature(&self, points: &[Vec3]) -> Result<Vec<f64>, GeodesicError> {
         let (h, kind) = match (self.h.as_slice(), self.kind.as_slice()) {
             (Some(h), Some(k)) => (h, k),
@@ -810,22 +848,31 @@ impl GeodesicField {
                     .grid
                     .to_index(p)
                     .ok_or_else(|| Self::outside(i, p, "singular grid"))?;
-                let q = q0 + Vec3::new(n[0] / sp[0], n[1] / sp[1], n[2] / sp[2]) * (delta_mm / m);
-                let (idx, w) = self.stencil_index(q).map_err(|r| Self::outside(i, p, r))?;
-                let (mut s, mut ws) = (0.0, 0.0);
-                for c in 0..8 {
-                    if clean(idx[c]) {
-                        s += w[c] * kappa(idx[c]);
-                        ws += w[c];
+                // Nearer offsets where the full one finds no clean stencil
+                // (a flat cap where the organ is cut by the image border),
+                // NaN where none does: an optional column must not fail a frame.
+                for voxels in [CURVATURE_OFFSET_VOXELS, 2.0, 1.0] {
+                    let delta_mm = voxels / CURVATURE_OFFSET_VOXELS * delta_mm;
+                    let q =
+                        q0 + Vec3::new(n[0] / sp[0], n[1] / sp[1], n[2] / sp[2]) * (delta_mm / m);
+                    let Ok((idx, w)) = self.stencil_index(q) else {
+                        continue;
+                    };
+                    let (mut s, mut ws) = (0.0, 0.0);
+                    for c in 0..8 {
+                        if clean(idx[c]) {
+                            s += w[c] * kappa(idx[c]);
+                            ws += w[c];
+                        }
+                    }
+                    if ws > 1e-9 {
+                        let kq = s / ws;
+                        // Parallel-surface transport back to x; the guard only matters
+                        // for radii of curvature below ~delta (below the voxel scale).
+                        return Ok(kq / (1.0 - delta_mm * kq).max(0.1));
                     }
                 }
-                if ws <= 1e-9 {
-                    return Err(Self::outside(i, p, "no clean curvature stencil beyond it"));
-                }
-                let kq = s / ws;
-                // Parallel-surface transport back to x; the guard only matters
-                // for radii of curvature below ~delta (below the voxel scale).
-                Ok(kq / (1.0 - delta_mm * kq).max(0.1))
+                Ok(f64::NAN)
             })
             .collect()
     }

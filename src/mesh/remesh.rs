@@ -119,9 +119,9 @@ pub fn quad_remesh_surface(
     // The readers refuse such meshes; do not write one they would refuse.
     if let Some(p) = dense.positions.iter().find(|p| super::beyond_world(p)) {
         return Err(MeshError::Surface(format!(
-            "the surface reaches {:.3e} mm from the origin, beyond {:.0e} mm: not an organ in \
+            "the surface reaches a coordinate of {:.3e} mm, beyond {:.0e} mm: not an organ in \
              world millimetres (check the voxel spacing and the affine)",
-            p.norm(),
+            p.amax(),
             super::MAX_COORDINATE_MM
         )));
     }

@@ -162,6 +162,8 @@ pub struct RuntimeConfig {
     /// difference volume / reference surface area, mm; same grid only) is
     /// tracked from the reference mesh instead of the previous one, so chaining
     /// drift is reset at each revisited rest shape (0 disables; README).
+    /// Default 0.5 mm: realistic segmentation noise puts rest frames 0.28-0.33
+    /// mm apart, where 0.25 mm never closed the loop.
     pub reanchor_mm: f64,
     /// A frame whose organ volume differs from the reference frame's by
     /// more than this fraction is an error record and is not tracked from:
@@ -178,7 +180,7 @@ impl Default for RuntimeConfig {
             queue: 16,
             policy: LivePolicy::Block,
             max_track_dist_mm: 3.0,
-            reanchor_mm: 0.25,
+            reanchor_mm: 0.5,
             max_volume_change: 0.3,
         }
     }

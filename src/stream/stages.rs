@@ -151,7 +151,6 @@ struct Reference {
     mesh: QuadMesh,
     mask: Arc<Mask>,
     area_mm2: f64,
-    volume_ml: f64,
 }
 
 /// Frame 0 (the first good frame) builds the quad mesh; later frames are
@@ -171,11 +170,17 @@ pub(crate) struct TrackStage {
     max_dist_mm: f64,
     reanchor_mm: f64,
     max_volume_change: f64,
+    /// Organ volumes of the last frames that reached this stage (mL), for
+    /// the volume check.
+    recent_volumes: std::collections::VecDeque<f64>,
     /// Verdicts (record ok?) on the frames this stage tracked, in order.
     verdicts: Receiver<bool>,
     /// The last tracked mesh (and the reference it builds), awaiting its verdict.
     pending: Option<(QuadMesh, Option<Reference>)>,
 }
+
+/// Frames whose median volume the volume check compares with.
+const RECENT_VOLUMES: usize = 5;
 
 /// Reach of the averaging in the loop-closure test, voxels: a 5^3 box
 /// brings 5 % boundary-voxel flips at 2 mm down from 0.31 to 0.14 mm.
@@ -198,6 +203,7 @@ impl TrackStage {
             max_dist_mm,
             reanchor_mm,
             max_volume_change,
+            recent_volumes: std::collections::VecDeque::with_capacity(RECENT_VOLUMES),
             verdicts,
             pending: None,
         })
@@ -216,21 +222,35 @@ impl TrackStage {
                 }
             }
         }
-        if let Some(reference) = self
-            .reference
-            .as_ref()
-            .filter(|_| self.max_volume_change > 0.0)
-        {
-            let change = p.volume_ml / reference.volume_ml - 1.0;
+        // Against the median of the last frames (whatever their verdicts), not
+        // the reference: a slowly filling bladder is followed, a wrong first
+        // frame costs one or two frames, a lasting change is taken after
+        // three, and one bad frame cannot move the median.
+        // Until a frame has become the reference, the history starts afresh
+        // (a failed first frame of another size must not judge the next).
+        if self.reference.is_none() {
+            self.recent_volumes.clear();
+        }
+        let typical =
+            (!self.recent_volumes.is_empty() && self.max_volume_change > 0.0).then(|| {
+                let mut v: Vec<f64> = self.recent_volumes.iter().copied().collect();
+                crate::analysis::median(&mut v)
+            });
+        if self.recent_volumes.len() == RECENT_VOLUMES {
+            self.recent_volumes.pop_front();
+        }
+        self.recent_volumes.push_back(p.volume_ml);
+        if let Some(typical) = typical {
+            let change = p.volume_ml / typical - 1.0;
             if !(change.abs() <= self.max_volume_change) {
                 return Err(format!(
-                    "volume {:.1} mL is {:.0} % {} the reference frame's {:.1} mL (more than \
-                     runtime.max_volume_change = {}): a failed segmentation or a cut field of \
-                     view, not tracked from",
+                    "volume {:.1} mL is {:.1} % {} the {:.1} mL of the last frames (median; more \
+                     than runtime.max_volume_change = {}): a failed segmentation or a cut field \
+                     of view, not tracked from",
                     p.volume_ml,
                     100.0 * change.abs(),
                     if change < 0.0 { "below" } else { "above" },
-                    reference.volume_ml,
+                    typical,
                     self.max_volume_change
                 ));
             }
@@ -290,7 +310,6 @@ impl TrackStage {
             mesh: mesh.clone(),
             mask: p.mask.clone(),
             area_mm2: p.target.area_mm2(),
-            volume_ml: p.volume_ml,
         });
         self.pending = Some((mesh.clone(), reference));
         Ok(Tracked {
