@@ -209,6 +209,42 @@ impl TrackStage {
         })
     }
 
+    /// The volume check: against the median of the last frames (whatever
+    /// their verdicts), not the reference: a slowly filling bladder is
+    /// followed, a wrong first frame costs one or two frames, a lasting
+    /// change is taken after three, and one bad frame cannot move the median.
+    /// Until a frame has become the reference, the history starts afresh (a
+    /// failed first frame of another size must not judge the next).
+    fn check_volume(&mut self, volume_ml: f64) -> Result<(), String> {
+        if self.reference.is_none() {
+            self.recent_volumes.clear();
+        }
+        let typical =
+            (!self.recent_volumes.is_empty() && self.max_volume_change > 0.0).then(|| {
+                let mut v: Vec<f64> = self.recent_volumes.iter().copied().collect();
+                crate::analysis::median(&mut v)
+            });
+        if self.recent_volumes.len() == RECENT_VOLUMES {
+            self.recent_volumes.pop_front();
+        }
+        self.recent_volumes.push_back(volume_ml);
+        let Some(typical) = typical else {
+            return Ok(());
+        };
+        let change = volume_ml / typical - 1.0;
+        if change.abs() <= self.max_volume_change {
+            return Ok(());
+        }
+        Err(format!(
+            "volume {volume_ml:.1} mL is {:.1} % {} the {typical:.1} mL of the last frames \
+             (median; more than runtime.max_volume_change = {}): a failed segmentation or a cut \
+             field of view, not tracked from",
+            100.0 * change.abs(),
+            if change < 0.0 { "below" } else { "above" },
+            self.max_volume_change
+        ))
+    }
+
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
         if let Some((mesh, reference)) = self.pending.take() {
             // No verdict (Err): the join stage is gone, the stream is ending.
@@ -222,39 +258,7 @@ impl TrackStage {
                 }
             }
         }
-        // Against the median of the last frames (whatever their verdicts), not
-        // the reference: a slowly filling bladder is followed, a wrong first
-        // frame costs one or two frames, a lasting change is taken after
-        // three, and one bad frame cannot move the median.
-        // Until a frame has become the reference, the history starts afresh
-        // (a failed first frame of another size must not judge the next).
-        if self.reference.is_none() {
-            self.recent_volumes.clear();
-        }
-        let typical =
-            (!self.recent_volumes.is_empty() && self.max_volume_change > 0.0).then(|| {
-                let mut v: Vec<f64> = self.recent_volumes.iter().copied().collect();
-                crate::analysis::median(&mut v)
-            });
-        if self.recent_volumes.len() == RECENT_VOLUMES {
-            self.recent_volumes.pop_front();
-        }
-        self.recent_volumes.push_back(p.volume_ml);
-        if let Some(typical) = typical {
-            let change = p.volume_ml / typical - 1.0;
-            if !(change.abs() <= self.max_volume_change) {
-                return Err(format!(
-                    "volume {:.1} mL is {:.1} % {} the {:.1} mL of the last frames (median; more \
-                     than runtime.max_volume_change = {}): a failed segmentation or a cut field \
-                     of view, not tracked from",
-                    p.volume_ml,
-                    100.0 * change.abs(),
-                    if change < 0.0 { "below" } else { "above" },
-                    typical,
-                    self.max_volume_change
-                ));
-            }
-        }
+        self.check_volume(p.volume_ml)?;
         let mut reanchored = false;
         let mesh = match (&self.last_good, &self.reference) {
             (Some(prev), Some(reference)) => {
