@@ -204,7 +204,7 @@ fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
         assert!(
             recs[i].status == Status::Error
                 && e.contains("% below the")
-                && e.contains("mL of the last frames (median")
+                && e.contains("mL of the last accepted frames (median")
                 && e.contains("max_volume_change"),
             "frame {i}: {e}"
         );
@@ -222,8 +222,11 @@ fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
             "frame {i}: {a} vs clean {b} mm"
         );
     }
-    // A slowly filling organ (+1 % a frame, +27 % in all) is followed; a
-    // wrong first frame (50 % larger) costs one frame, not the stream.
+    // A slowly filling organ (+1 % a frame, +27 % in all) is followed; a run
+    // of 6 half-cut frames is refused whole and the good frames after it are
+    // not (refused frames stay out of the median); a wrong first frame (60 %
+    // larger) costs the 7 frames before 8 agreeing ones are taken as the
+    // organ's volume, not the stream.
     let grown = |i: usize, g: f64| {
         let shape = Shape::Ellipsoid {
             semi_axes: [30.0, 24.0, 20.0].map(|a| a * g.cbrt()),
@@ -242,22 +245,29 @@ fn a_frame_off_the_reference_volume_is_refused_and_not_tracked_from() {
             shape.contains(Vec3::new(p.x / s, p.y / q, p.z / q))
         })
     };
-    let frames = (0..25).map(|i| {
-        let g = if i == 0 { 1.5 } else { 1.01f64.powi(i as i32) };
-        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(grown(i, g)))
+    let errors = |frames: Vec<Frame>| -> Vec<usize> {
+        let (recs, _) = run(config(8.0), tempfile::tempdir().unwrap().path(), frames);
+        recs.iter()
+            .filter(|r| r.status != Status::Ok)
+            .map(|r| r.frame)
+            .collect()
+    };
+    let mask = |i: usize, m: Mask| Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m));
+    let filling = (0..25).map(|i| mask(i, grown(i, 1.01f64.powi(i as i32))));
+    assert_eq!(errors(filling.collect()), Vec::<usize>::new());
+    let cut = (0..16).map(|i| {
+        mask(
+            i,
+            if (4..10).contains(&i) {
+                half.clone()
+            } else {
+                frame(i)
+            },
+        )
     });
-    let (recs, _) = run(config(8.0), tempfile::tempdir().unwrap().path(), frames);
-    let errors: Vec<usize> = recs
-        .iter()
-        .filter(|r| r.status != Status::Ok)
-        .map(|r| r.frame)
-        .collect();
-    assert_eq!(
-        errors,
-        [1],
-        "{:?}",
-        recs.iter().map(|r| &r.error).collect::<Vec<_>>()
-    );
+    assert_eq!(errors(cut.collect()), (4..10).collect::<Vec<_>>());
+    let wrong_first = (0..14).map(|i| mask(i, grown(i, if i == 0 { 1.6 } else { 1.0 })));
+    assert_eq!(errors(wrong_first.collect()), (1..8).collect::<Vec<_>>());
     // 0 disables the check: the half organ is tracked (and reported ok).
     let mut off = config(8.0);
     off.runtime.max_volume_change = 0.0;

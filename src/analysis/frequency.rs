@@ -1,6 +1,6 @@
 //! Respiratory frequency from the times of the last K maxima of c(t).
 
-use ringbuf::traits::{Consumer, Observer, RingBuffer};
+use ringbuf::traits::{Consumer, RingBuffer};
 use ringbuf::HeapRb;
 use serde::{Deserialize, Serialize};
 
@@ -29,8 +29,6 @@ pub struct FrequencyEstimate {
 pub struct FrequencyEstimator {
     times: HeapRb<f64>,
     min_cycles: usize,
-    /// The reference frame's time, when it was pushed as a peak.
-    reference: Option<f64>,
 }
 
 impl std::fmt::Debug for FrequencyEstimator {
@@ -49,20 +47,7 @@ impl FrequencyEstimator {
         FrequencyEstimator {
             times: HeapRb::new(history.max(2)),
             min_cycles: min_cycles.max(1),
-            reference: None,
         }
-    }
-
-    /// Records the reference frame (c = 1 at its own time) as the first peak.
-    /// Its time is exact while the others are flank centres, which sit off
-    /// the rest where c(t) is asymmetric about it (the frames after a rest
-    /// are tracked from it, those before it chained through the breath: on a
-    /// shallow ellipsoid sequence the first peak came 0.12 s early, +2.4 %
-    /// on the frequency from 2 intervals). So the reference's interval is
-    /// used only while the others are fewer than `min_cycles`.
-    pub fn push_reference(&mut self, time_s: f64) {
-        self.reference = Some(time_s);
-        self.push(time_s);
     }
 
     /// Records a peak time (s, increasing); the oldest is forgotten when full.
@@ -77,12 +62,9 @@ impl FrequencyEstimator {
 
     /// The estimate, or `None` with fewer than `min_cycles` intervals.
     pub fn estimate(&self) -> Option<FrequencyEstimate> {
-        let mut t: Vec<f64> = self.times.iter().copied().collect();
-        if t.first() == self.reference.as_ref() && t.len() >= self.min_cycles + 2 {
-            t.remove(0);
-        }
+        let t: Vec<f64> = self.times.iter().copied().collect();
         let mut iv: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
-        if iv.len() < self.min_cycles || self.times.is_empty() {
+        if iv.len() < self.min_cycles {
             return None;
         }
         let med = median(&mut iv);
@@ -100,6 +82,12 @@ impl FrequencyEstimator {
             .copied()
             .filter(|x| (x - med).abs() <= INLIER * med)
             .collect();
+        // Scattered intervals can leave fewer than min_cycles near their
+        // median (none for 1 and 3 s: the median 2 is 50 % off both), which
+        // once gave a NaN frequency: no consistent rhythm yet.
+        if inliers.len() < self.min_cycles {
+            return None;
+        }
         let period_s = inliers.iter().sum::<f64>() / inliers.len() as f64;
         Some(FrequencyEstimate {
             hz: 1.0 / period_s,
@@ -153,25 +141,12 @@ mod tests {
     }
 
     #[test]
-    fn the_reference_interval_is_used_only_while_needed() {
-        // Flank centres 0.12 s before the rests at 2.5, 5, 7.5 s; the
-        // reference at its own time 0.
+    fn scattered_intervals_are_not_a_rhythm() {
+        // Intervals 1 and 3 s: their median (2) has neither within 25 %.
         let mut f = FrequencyEstimator::new(16, 2);
-        f.push_reference(0.0);
-        f.push(2.38);
-        f.push(4.88);
-        // Two intervals in all: the reference's is needed (2.38, 2.5).
-        let e = f.estimate().unwrap();
-        assert!((e.period_s - 2.44).abs() < 1e-12 && e.cycles == 2, "{e:?}");
-        // Two without it: 2.5 exactly.
-        f.push(7.38);
-        let e = f.estimate().unwrap();
-        assert!((e.period_s - 2.5).abs() < 1e-12 && e.cycles == 2, "{e:?}");
-        // A plain first peak (not the reference) is kept.
-        let mut g = FrequencyEstimator::new(16, 2);
-        for t in [0.0, 2.38, 4.88, 7.38] {
-            g.push(t);
+        for t in [0.0, 1.0, 4.0] {
+            f.push(t);
         }
-        assert_eq!(g.estimate().unwrap().cycles, 3);
+        assert_eq!(f.estimate(), None);
     }
 }

@@ -272,11 +272,7 @@ impl MotionAnalysis {
                     if d == self.cfg.frequency_descriptor
                         && (self.reference_at_rest || !at_reference)
                     {
-                        if at_reference {
-                            self.frequency.push_reference(pk.time_s);
-                        } else {
-                            self.frequency.push(pk.time_s);
-                        }
+                        self.frequency.push(pk.time_s);
                         peak = Some(pk);
                     }
                 }

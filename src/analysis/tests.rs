@@ -138,7 +138,7 @@ fn a_reference_after_failed_frames_is_not_a_rest_peak() {
 fn jittered_noisy_rhythm_within_two_percent() {
     // 5 % period jitter, per-vertex noise of 10 % of the pattern amplitude at
     // every frame (segmentation noise on the maps); 12 cycles at 8 fps.
-    // 2 % is the tolerance; the median of 10 jittered intervals is within
+    // 2 % is the tolerance; the median of 11 jittered intervals is within
     // about 1 % of the mean frequency for this jitter.
     let mut rng = Rng(2024);
     let (r, p) = orthogonal_pair(350, &mut rng);
@@ -158,9 +158,7 @@ fn jittered_noisy_rhythm_within_two_percent() {
     let est = ma.frequency().unwrap();
     let rel = (est.hz - true_hz).abs() / true_hz;
     assert!(rel < 0.02, "estimate {est:?} truth {true_hz} rel {rel}");
-    // The 10 intervals between the revisits (the reference's own is left
-    // out once there are enough without it).
-    assert_eq!(est.cycles, 10);
+    assert_eq!(est.cycles, 11);
     assert!(est.period_spread_s < 0.5);
     assert!(ma.depth().geodesic.unwrap() > 0.15);
     // Noise keeps c(rest) slightly below 1: error ratio small but positive.

@@ -186,20 +186,26 @@ pub struct Nifti4d {
 }
 
 /// Seconds per volume from pixdim[4] and the time units of `xyzt_units`:
-/// Ok(None) when the header gives no step (pixdim[4] <= 0 or NaN, or the
+/// Ok(None) when the header gives no step (pixdim[4] = 0, or the
 /// placeholder 1 without units); Err(why) when it gives one that cannot be
-/// used (no time units, or outside 1 ms .. 60 s per volume).
+/// used (negative or NaN, no time units, or outside 1 ms .. 60 s per volume).
 fn time_step_s(pixdim4: f32, xyzt_units: u8) -> Result<Option<f64>, String> {
-    let unit = match xyzt_units & 0o70 {
+    // Divisors, exact powers of ten: 200000 us / 1e6 is 0.2 s, not 0.19999...
+    let per_second = match xyzt_units & 0o70 {
         0o10 => Some(1.0),
-        0o20 => Some(1e-3),
-        0o30 => Some(1e-6),
+        0o20 => Some(1e3),
+        0o30 => Some(1e6),
         _ => None,
     };
-    if !(pixdim4 > 0.0) || (unit.is_none() && pixdim4 == 1.0) {
+    if pixdim4 == 0.0 || (per_second.is_none() && pixdim4 == 1.0) {
         return Ok(None);
     }
-    let Some(unit) = unit else {
+    if !(pixdim4 > 0.0) {
+        return Err(format!(
+            "the header gives {pixdim4} per volume: not a time step"
+        ));
+    }
+    let Some(per_second) = per_second else {
         return Err(format!(
             "the header gives {pixdim4} per volume without time units"
         ));
@@ -209,7 +215,7 @@ fn time_step_s(pixdim4: f32, xyzt_units: u8) -> Result<Option<f64>, String> {
         .to_string()
         .parse::<f64>()
         .map_err(|e| e.to_string())?
-        * unit;
+        / per_second;
     if (1e-3..=60.0).contains(&dt) {
         Ok(Some(dt))
     } else {
@@ -536,9 +542,14 @@ mod tests {
         assert_eq!(time_step_s(0.2, 2 | 8), Ok(Some(0.2)));
         assert_eq!(time_step_s(200.0, 2 | 16), Ok(Some(0.2)));
         assert_eq!(time_step_s(125_000.0, 2 | 24), Ok(Some(0.125)));
-        // No step: zero, negative, NaN, or the unitless placeholder 1.
-        for (p, u) in [(0.0, 10), (-0.2, 10), (f32::NAN, 10), (1.0, 2)] {
+        assert_eq!(time_step_s(200_000.0, 2 | 24), Ok(Some(0.2)));
+        // No step: zero, or the unitless placeholder 1.
+        for (p, u) in [(0.0, 10), (1.0, 2)] {
             assert_eq!(time_step_s(p, u), Ok(None), "{p} {u}");
+        }
+        for p in [-0.2, f32::NAN] {
+            let e = time_step_s(p, 10).unwrap_err();
+            assert!(e.contains("not a time step"), "{e}");
         }
         // A step that cannot be used says why.
         let e = time_step_s(0.2, 2).unwrap_err();

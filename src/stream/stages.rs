@@ -173,14 +173,19 @@ pub(crate) struct TrackStage {
     /// Organ volumes of the last frames that reached this stage (mL), for
     /// the volume check.
     recent_volumes: std::collections::VecDeque<f64>,
+    /// Volumes of the frames refused in a row since the last accepted one.
+    refused_volumes: Vec<f64>,
     /// Verdicts (record ok?) on the frames this stage tracked, in order.
     verdicts: Receiver<bool>,
     /// The last tracked mesh (and the reference it builds), awaiting its verdict.
     pending: Option<(QuadMesh, Option<Reference>)>,
 }
 
-/// Frames whose median volume the volume check compares with.
+/// Accepted frames whose median volume the volume check compares with.
 const RECENT_VOLUMES: usize = 5;
+/// Refused frames in a row, agreeing among themselves, after which their
+/// volume is taken as the organ's (1 s at 8 frames/s; must be >= RECENT_VOLUMES).
+const ADOPT_AFTER: usize = 8;
 
 /// Reach of the averaging in the loop-closure test, voxels: a 5^3 box
 /// brings 5 % boundary-voxel flips at 2 mm down from 0.31 to 0.14 mm.
@@ -204,41 +209,65 @@ impl TrackStage {
             reanchor_mm,
             max_volume_change,
             recent_volumes: std::collections::VecDeque::with_capacity(RECENT_VOLUMES),
+            refused_volumes: Vec::new(),
             verdicts,
             pending: None,
         })
     }
 
-    /// The volume check: against the median of the last frames (whatever
-    /// their verdicts), not the reference: a slowly filling bladder is
-    /// followed, a wrong first frame costs one or two frames, a lasting
-    /// change is taken after three, and one bad frame cannot move the median.
-    /// Until a frame has become the reference, the history starts afresh (a
-    /// failed first frame of another size must not judge the next).
+    /// The volume check: against the median volume of the last accepted
+    /// frames, not the reference's, so a slowly filling bladder is followed
+    /// and one bad frame cannot move the median. Refused frames stay out of
+    /// it (a run of half-cut frames once made the good ones after it look
+    /// wrong), until [`ADOPT_AFTER`] refused frames in a row agree among
+    /// themselves: a lasting change (or a wrong first frame) is then taken.
+    /// Until a frame has become the reference the history starts afresh.
     fn check_volume(&mut self, volume_ml: f64) -> Result<(), String> {
         if self.reference.is_none() {
             self.recent_volumes.clear();
+            self.refused_volumes.clear();
         }
-        let typical =
-            (!self.recent_volumes.is_empty() && self.max_volume_change > 0.0).then(|| {
-                let mut v: Vec<f64> = self.recent_volumes.iter().copied().collect();
-                crate::analysis::median(&mut v)
-            });
-        if self.recent_volumes.len() == RECENT_VOLUMES {
-            self.recent_volumes.pop_front();
-        }
-        self.recent_volumes.push_back(volume_ml);
-        let Some(typical) = typical else {
-            return Ok(());
+        let median = |v: &std::collections::VecDeque<f64>| {
+            let mut v: Vec<f64> = v.iter().copied().collect();
+            crate::analysis::median(&mut v)
         };
-        let change = volume_ml / typical - 1.0;
-        if change.abs() <= self.max_volume_change {
+        let within = |v: f64, typical: f64| (v / typical - 1.0).abs() <= self.max_volume_change;
+        let accept = |s: &mut Self| {
+            if s.recent_volumes.len() == RECENT_VOLUMES {
+                s.recent_volumes.pop_front();
+            }
+            s.recent_volumes.push_back(volume_ml);
+            s.refused_volumes.clear();
+        };
+        if self.recent_volumes.is_empty() || self.max_volume_change <= 0.0 {
+            accept(self);
             return Ok(());
         }
+        let typical = median(&self.recent_volumes);
+        if within(volume_ml, typical) {
+            accept(self);
+            return Ok(());
+        }
+        // The last ADOPT_AFTER refusals only (bounded memory).
+        if self.refused_volumes.len() == ADOPT_AFTER {
+            self.refused_volumes.remove(0);
+        }
+        self.refused_volumes.push(volume_ml);
+        if self.refused_volumes.len() == ADOPT_AFTER {
+            let run: std::collections::VecDeque<f64> =
+                self.refused_volumes.iter().copied().collect();
+            let level = median(&run);
+            if run.iter().all(|&v| within(v, level)) {
+                self.recent_volumes = run.into_iter().skip(ADOPT_AFTER - RECENT_VOLUMES).collect();
+                self.refused_volumes.clear();
+                return Ok(());
+            }
+        }
+        let change = volume_ml / typical - 1.0;
         Err(format!(
-            "volume {volume_ml:.1} mL is {:.1} % {} the {typical:.1} mL of the last frames \
-             (median; more than runtime.max_volume_change = {}): a failed segmentation or a cut \
-             field of view, not tracked from",
+            "volume {volume_ml:.1} mL is {:.1} % {} the {typical:.1} mL of the last accepted \
+             frames (median; more than runtime.max_volume_change = {}): a failed segmentation or \
+             a cut field of view, not tracked from",
             100.0 * change.abs(),
             if change < 0.0 { "below" } else { "above" },
             self.max_volume_change
