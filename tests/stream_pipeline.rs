@@ -401,7 +401,7 @@ fn periodic_sequence_frequency_and_depth() {
 /// there, a breath twice as fast would have read as this one.
 #[test]
 fn a_period_near_the_minimum_peak_spacing_is_noted() {
-    let note = "under twice analysis.peaks.min_spacing_s";
+    let note = "near or under twice analysis.peaks.min_spacing_s";
     let (_, s) = periodic(config(4.0), 3);
     assert!(!s.notes.iter().any(|n| n.contains(note)), "{:?}", s.notes);
     let mut cfg = config(4.0);

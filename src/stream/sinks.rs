@@ -92,9 +92,11 @@ pub(crate) fn finish(
     // Maxima closer than min_spacing_s are one peak: a faster breath reads
     // as every other maximum, at half its rate (1.14 Hz read as 0.57 Hz).
     let spacing = cfg.analysis.peaks.min_spacing_s;
-    if let Some(f) = freq.filter(|f| f.period_s < 2.0 * spacing) {
+    // (Below 1.9x: a breath at exactly 1 / (2 min_spacing_s) reads 2x,
+    // give or take the estimate's noise, and is not ambiguous.)
+    if let Some(f) = freq.filter(|f| f.period_s < 1.9 * spacing) {
         notes.push(format!(
-            "period {:.2} s is under twice analysis.peaks.min_spacing_s ({spacing} s): maxima \
+            "period {:.2} s is near or under twice analysis.peaks.min_spacing_s ({spacing} s): maxima \
              closer than {spacing} s count as one, so breathing faster than {:.2} Hz would \
              read as half its rate; lower min_spacing_s if it can be that fast",
             f.period_s,

@@ -162,9 +162,11 @@ struct Reference {
 /// reference mesh instead, so chaining drift does not outlive a breath.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
-    /// The tracker (its warm start: the previous frame's momenta; none for
-    /// a re-anchored frame).
+    /// The tracker (its warm start: the previous frame's momenta; none at
+    /// the first frame of a run of re-anchored ones).
     tracker: Tracker,
+    /// The last frame tracked was re-anchored.
+    last_reanchored: bool,
     last_good: Option<QuadMesh>,
     reference: Option<Reference>,
     max_dist_mm: f64,
@@ -203,6 +205,7 @@ impl TrackStage {
         Ok(TrackStage {
             remesh: remesh.clone(),
             tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
+            last_reanchored: false,
             last_good: None,
             reference: None,
             max_dist_mm,
@@ -301,18 +304,24 @@ impl TrackStage {
                     )
                     .is_some_and(|d| d <= self.reanchor_mm);
                 let source = if reanchored {
-                    // From zero momenta: a re-anchored mesh (and the warm start
-                    // it leaves the next frame) is then a function of the
-                    // reference and this frame alone, so identical rest masks
-                    // give identical meshes and every breath from a revisited
-                    // rest is tracked as the first was. A warm start here
-                    // carried history: a mesh 1.7 mm off after an identical
-                    // mask and source, the drift growing over 25 cycles.
-                    self.tracker.reset();
+                    // A run of re-anchored frames starts from zero momenta
+                    // (later ones in the run warm-start from the one before,
+                    // from the same source): the run, and the warm start it
+                    // leaves the next breath, then depend on the reference and
+                    // these frames alone, so every breath from a revisited rest
+                    // is tracked as the first was. A warm start from the
+                    // breath before carried history: a mesh 1.7 mm off after
+                    // an identical mask and source, the drift growing over 25
+                    // cycles. (Zero momenta at every re-anchored frame cost 12
+                    // ms of CPU a frame on the bench.)
+                    if !self.last_reanchored {
+                        self.tracker.reset();
+                    }
                     &reference.mesh
                 } else {
                     prev
                 };
+                self.last_reanchored = reanchored;
                 match self.tracker.track(source, &p.target) {
                     Ok(r) => r.mesh,
                     Err(e) => {
