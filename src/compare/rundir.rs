@@ -167,13 +167,12 @@ pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<Stri
                     .as_ref()
                     .and_then(|c| canonical[..i].iter().position(|o| o.as_ref() == Some(c)))
                 {
-                    return Err(CompareError::Labels(format!(
-                        "runs {} and {} ({} and {}) are one directory: pass --labels to name them",
-                        j + 1,
-                        i + 1,
-                        dirs[j].display(),
-                        dirs[i].display()
-                    )));
+                    return Err(two_runs(
+                        dirs,
+                        j,
+                        i,
+                        "are one directory: pass --labels to name them",
+                    ));
                 }
             }
             let names: Vec<String> = dirs
@@ -214,16 +213,26 @@ pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<Stri
             } else {
                 "pass --labels to name them"
             };
-            return Err(CompareError::Labels(format!(
-                "runs {} and {} ({} and {}) have the same label \"{l}\": {hint}",
-                j + 1,
-                i + 1,
-                dirs[j].display(),
-                dirs[i].display()
-            )));
+            return Err(two_runs(
+                dirs,
+                j,
+                i,
+                &format!("have the same label \"{l}\": {hint}"),
+            ));
         }
     }
     Ok(labels)
+}
+
+/// "runs J and I (path and path) <what>", runs counted from 1.
+fn two_runs(dirs: &[PathBuf], j: usize, i: usize, what: &str) -> CompareError {
+    CompareError::Labels(format!(
+        "runs {} and {} ({} and {}) {what}",
+        j + 1,
+        i + 1,
+        dirs[j].display(),
+        dirs[i].display()
+    ))
 }
 
 /// Reads and compares run directories (at least two).

@@ -826,7 +826,7 @@ impl GeodesicField {
                 .sum::<f64>()
                 * 0.5
         };
-        let delta_mm = CURVATURE_OFFSET_VOXELS * sp.iter().copied().fold(0.0, f64::max);
+        let voxel_mm = sp.iter().copied().fold(0.0, f64::max);
         let none = "no domain voxel around it (inside S_e or outside the sphere)";
         points
             .iter()
@@ -852,7 +852,7 @@ impl GeodesicField {
                 // (a flat cap where the organ is cut by the image border),
                 // NaN where none does: an optional column must not fail a frame.
                 for voxels in [CURVATURE_OFFSET_VOXELS, 2.0, 1.0] {
-                    let delta_mm = voxels / CURVATURE_OFFSET_VOXELS * delta_mm;
+                    let delta_mm = voxels * voxel_mm;
                     let q =
                         q0 + Vec3::new(n[0] / sp[0], n[1] / sp[1], n[2] / sp[2]) * (delta_mm / m);
                     let Ok((idx, w)) = self.stencil_index(q) else {

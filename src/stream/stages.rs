@@ -7,6 +7,7 @@ use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{boundary_displacement_mm, clean_binary_mask, clean_mask, Mask};
 use crossbeam_channel::Receiver;
+use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -172,11 +173,11 @@ pub(crate) struct TrackStage {
     max_dist_mm: f64,
     reanchor_mm: f64,
     max_volume_change: f64,
-    /// Organ volumes of the last frames that reached this stage (mL), for
-    /// the volume check.
-    recent_volumes: std::collections::VecDeque<f64>,
-    /// Volumes of the frames refused in a row since the last accepted one.
-    refused_volumes: Vec<f64>,
+    /// Organ volumes of the last accepted frames (mL), for the volume check.
+    recent_volumes: VecDeque<f64>,
+    /// Volumes of the frames refused in a row since the last accepted one
+    /// (the last ADOPT_AFTER).
+    refused_volumes: VecDeque<f64>,
     /// Verdicts (record ok?) on the frames this stage tracked, in order.
     verdicts: Receiver<bool>,
     /// The last tracked mesh (and the reference it builds), awaiting its verdict.
@@ -211,8 +212,8 @@ impl TrackStage {
             max_dist_mm,
             reanchor_mm,
             max_volume_change,
-            recent_volumes: std::collections::VecDeque::with_capacity(RECENT_VOLUMES),
-            refused_volumes: Vec::new(),
+            recent_volumes: VecDeque::with_capacity(RECENT_VOLUMES),
+            refused_volumes: VecDeque::with_capacity(ADOPT_AFTER),
             verdicts,
             pending: None,
         })
@@ -230,7 +231,7 @@ impl TrackStage {
             self.recent_volumes.clear();
             self.refused_volumes.clear();
         }
-        let median = |v: &std::collections::VecDeque<f64>| {
+        let median = |v: &VecDeque<f64>| {
             let mut v: Vec<f64> = v.iter().copied().collect();
             crate::analysis::median(&mut v)
         };
@@ -253,15 +254,16 @@ impl TrackStage {
         }
         // The last ADOPT_AFTER refusals only (bounded memory).
         if self.refused_volumes.len() == ADOPT_AFTER {
-            self.refused_volumes.remove(0);
+            self.refused_volumes.pop_front();
         }
-        self.refused_volumes.push(volume_ml);
+        self.refused_volumes.push_back(volume_ml);
         if self.refused_volumes.len() == ADOPT_AFTER {
-            let run: std::collections::VecDeque<f64> =
-                self.refused_volumes.iter().copied().collect();
-            let level = median(&run);
-            if run.iter().all(|&v| within(v, level)) {
-                self.recent_volumes = run.into_iter().skip(ADOPT_AFTER - RECENT_VOLUMES).collect();
+            let level = median(&self.refused_volumes);
+            if self.refused_volumes.iter().all(|&v| within(v, level)) {
+                self.recent_volumes = self
+                    .refused_volumes
+                    .drain(ADOPT_AFTER - RECENT_VOLUMES..)
+                    .collect();
                 self.refused_volumes.clear();
                 return Ok(());
             }
