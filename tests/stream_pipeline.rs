@@ -425,7 +425,7 @@ fn a_period_near_the_minimum_peak_spacing_is_noted() {
 /// holds it. The light tracker keeps it fast; the closure does not depend on it.
 #[test]
 fn noise_free_periodic_sequence_revisits_rest() {
-    let (recs, s) = periodic(config(4.0), 3);
+    let (recs, s) = periodic(config(4.0), 4);
     eprintln!("geodesic c(t): {}", geodesic_series(&recs));
     for r in recs.iter().filter(|r| r.frame % 8 == 0) {
         let c = r.corr.geodesic.unwrap();
@@ -441,11 +441,12 @@ fn noise_free_periodic_sequence_revisits_rest() {
         .filter(|r| r.frame % 8 == 4)
         .all(|r| !r.reanchored));
     assert_eq!(s.reanchored, recs.iter().filter(|r| r.reanchored).count());
-    // A re-anchored frame starts from zero momenta, so every breath after a
-    // revisited rest is tracked from the same state: cycles 2 and 3 repeat
-    // exactly (their warm starts once carried history: drift grew by cycle).
+    // The switches into and out of re-anchored tracking start from states
+    // fixed once taken, so every breath after the second revisited rest is
+    // tracked from the same state: cycles 3 and 4 repeat exactly (their warm
+    // starts once carried history: drift grew by cycle).
     for j in 0..8 {
-        let (a, b) = (&recs[8 + j].corr, &recs[16 + j].corr);
+        let (a, b) = (&recs[16 + j].corr, &recs[24 + j].corr);
         for d in organflow::analysis::Descriptor::ALL {
             let (x, y) = (a.get(d).unwrap(), b.get(d).unwrap());
             assert!((x - y).abs() <= 1e-9, "phase {j}, {d:?}: {x} vs {y}");

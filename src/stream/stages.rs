@@ -15,7 +15,7 @@ pub use crate::describe::DescribeConfig;
 pub use crate::geodesic::{GeodesicConfig, GeodesicField};
 pub use crate::mesh::RemeshConfig;
 pub use crate::track::TrackConfig;
-use crate::track::{Target, Tracker};
+use crate::track::{Target, Tracker, WarmStart};
 pub use crate::volume::MaskConfig;
 
 use super::FramePayload;
@@ -168,6 +168,11 @@ pub(crate) struct TrackStage {
     tracker: Tracker,
     /// The last frame tracked was re-anchored.
     last_reanchored: bool,
+    /// A frame has been tracked from the previous one (chained).
+    chained: bool,
+    /// Warm starts of the switches between chained and re-anchored tracking,
+    /// each fixed once taken: [into a run of re-anchored frames, out of one].
+    switch_starts: [Option<WarmStart>; 2],
     last_good: Option<QuadMesh>,
     reference: Option<Reference>,
     max_dist_mm: f64,
@@ -207,6 +212,8 @@ impl TrackStage {
             remesh: remesh.clone(),
             tracker: Tracker::new(track.clone()).map_err(|e| e.to_string())?,
             last_reanchored: false,
+            chained: false,
+            switch_starts: [None, None],
             last_good: None,
             reference: None,
             max_dist_mm,
@@ -294,6 +301,8 @@ impl TrackStage {
         }
         self.check_volume(p.volume_ml)?;
         let mut reanchored = false;
+        // The switch this frame makes (0: into a run of re-anchored frames, 1: out of one).
+        let mut switch = None;
         let mesh = match (&self.last_good, &self.reference) {
             (Some(prev), Some(reference)) => {
                 // Disabled (0): no displacement to compute (~4 ms per frame).
@@ -305,27 +314,39 @@ impl TrackStage {
                         REANCHOR_BLUR_VOXELS,
                     )
                     .is_some_and(|d| d <= self.reanchor_mm);
-                let source = if reanchored {
-                    // A run of re-anchored frames starts from zero momenta
-                    // (later ones in the run warm-start from the one before,
-                    // from the same source): the run, and the warm start it
-                    // leaves the next breath, then depend on the reference and
-                    // these frames alone, so every breath from a revisited rest
-                    // is tracked as the first was. A warm start from the
-                    // breath before carried history: a mesh 1.7 mm off after
-                    // an identical mask and source, the drift growing over 25
-                    // cycles. (Zero momenta at every re-anchored frame cost 12
-                    // ms of CPU a frame on the bench.)
-                    if !self.last_reanchored {
-                        self.tracker.reset();
+                // A switch between chained and re-anchored tracking starts
+                // from a fixed state: the state the first such switch of a
+                // breath left (zero momenta into the first run), so that a
+                // run of re-anchored frames, and the warm start it leaves the
+                // next breath, depend on the reference and these frames
+                // alone: from the third breath on, every breath from a
+                // revisited rest is tracked as the one before. A warm start
+                // from the breath before carried history: a mesh 1.7 mm off
+                // after an identical mask and source, the drift growing over
+                // 25 cycles. (Zero momenta at each run start cost 6-7 L-BFGS
+                // iterations instead of 2; the run's last state at its end 4-6.)
+                switch = (reanchored != self.last_reanchored).then_some(usize::from(!reanchored));
+                if let Some(k) = switch {
+                    match &self.switch_starts[k] {
+                        Some(w) => self.tracker.set_warm_start(w.clone()),
+                        None if reanchored => self.tracker.reset(),
+                        None => {}
                     }
-                    &reference.mesh
-                } else {
-                    prev
-                };
+                }
                 self.last_reanchored = reanchored;
+                let source = if reanchored { &reference.mesh } else { prev };
                 match self.tracker.track(source, &p.target) {
-                    Ok(r) => r.mesh,
+                    Ok(r) => {
+                        tracing::debug!(
+                            reanchored,
+                            warm = r.warm_started,
+                            iterations = r.iterations,
+                            evaluations = r.evaluations,
+                            ms = r.ms,
+                            "tracked"
+                        );
+                        r.mesh
+                    }
                     Err(e) => {
                         self.tracker.reset();
                         return Err(format!("tracking failed: {e}"));
@@ -349,6 +370,14 @@ impl TrackStage {
                 self.max_dist_mm
             ));
         }
+        // The stream's first run follows the reference frame, not a breath:
+        // its start is not taken.
+        if let Some(k) = switch.filter(|&k| k == 1 || self.chained) {
+            if self.switch_starts[k].is_none() {
+                self.switch_starts[k] = self.tracker.warm_start();
+            }
+        }
+        self.chained |= !reanchored && self.last_good.is_some();
         let new_reference = self.reference.is_none();
         let reference = new_reference.then(|| Reference {
             mesh: mesh.clone(),

@@ -74,7 +74,7 @@ mod solver;
 
 pub use attachment::Target;
 pub use config::{Attachment, TrackConfig};
-pub use solver::{control_grid, TrackResult, Tracker};
+pub use solver::{control_grid, TrackResult, Tracker, WarmStart};
 
 use crate::mesh::MeshError;
 use solver::MAX_CONTROL_POINTS;

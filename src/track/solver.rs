@@ -57,6 +57,10 @@ struct Carry {
     hist: History,
 }
 
+/// A tracker's warm-start state, kept to restart from it later (opaque).
+#[derive(Debug, Clone)]
+pub struct WarmStart(Carry);
+
 /// Frame-to-frame tracker (one per sequence): keeps its buffers, its control
 /// points and the previous frame's momenta for the warm start.
 #[derive(Debug)]
@@ -302,6 +306,17 @@ impl Tracker {
     /// Forgets the control points and momenta (next frame starts cold).
     pub fn reset(&mut self) {
         self.carry = None;
+    }
+
+    /// The warm-start state (control points, momenta, L-BFGS pairs) the next
+    /// frame would start from; `None` after a reset.
+    pub fn warm_start(&self) -> Option<WarmStart> {
+        self.carry.clone().map(WarmStart)
+    }
+
+    /// Makes the next frame start from `w` (a state taken by [`Tracker::warm_start`]).
+    pub fn set_warm_start(&mut self, w: WarmStart) {
+        self.carry = Some(w.0);
     }
 
     /// Control points in use (empty before the first frame).
