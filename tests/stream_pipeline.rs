@@ -128,6 +128,15 @@ fn one_record_per_frame_in_order_despite_bad_frames() {
     }
     let m = organflow::mesh::read_mesh(&dir.path().join("motion_pattern.vtk")).unwrap();
     assert!(m.scalar("geodesic_feature").is_some() && m.scalar("elongation").is_some());
+    // The reference frame's mesh holds the same arrays as later frames' (a
+    // file series in a viewer); its maps relative to itself are 0.
+    let f0 = organflow::mesh::read_mesh(&dir.path().join("meshes/frame_0000.vtk")).unwrap();
+    let names: Vec<&str> = f0.scalars.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names.len(), 7, "{names:?}");
+    for name in ["elongation", "distortion_deg"] {
+        let v = f0.scalar(name).unwrap();
+        assert!(v.iter().all(|x| x.abs() < 1e-12), "{name} at frame 0");
+    }
 }
 
 /// A frame whose geodesic feature fails (an 80 mm cube filling its image:
@@ -377,6 +386,49 @@ fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::Frame
     let (recs, s) = run(cfg, dir.path(), frames);
     assert_eq!(s.ok, n);
     (recs, s)
+}
+
+/// The same voxels stored in another order (i and j swapped, k flipped), as
+/// another writer may store them: the same world, another grid.
+fn restored(m: &Mask) -> Mask {
+    let [ni, nj, nk] = m.grid.dims;
+    let mut perm = nalgebra::Matrix4::zeros();
+    perm[(0, 1)] = 1.0;
+    perm[(1, 0)] = 1.0;
+    perm[(2, 2)] = -1.0;
+    perm[(2, 3)] = (nk - 1) as f64;
+    perm[(3, 3)] = 1.0;
+    let grid = organflow::volume::Grid {
+        dims: [nj, ni, nk],
+        affine: m.grid.affine * perm,
+    };
+    let mut out = Mask::filled(grid, 0);
+    for ((i, j, k), &v) in m.data.indexed_iter() {
+        out.data[[j, i, nk - 1 - k]] = v;
+    }
+    out
+}
+
+/// A grid change mid-sequence (frames 8 on stored in another voxel order)
+/// keeps the loop closure: the rests after it are re-anchored (the reference
+/// mask is resampled onto the new grid). Before, none was, and geodesic c at
+/// the rests fell to 0.99 / 0.97.
+#[test]
+fn loop_closure_survives_a_grid_change() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..17).map(|i| {
+        let m = breathing_mask(i as f64 / 8.0, 0.2, 2.0);
+        let m = if i >= 8 { restored(&m) } else { m };
+        Frame::new(i, i as f64 / 4.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(4.0), dir.path(), frames);
+    assert_eq!(s.ok, 17);
+    assert!(s.notes.iter().any(|n| n.contains("grid")), "{:?}", s.notes);
+    for f in [8, 16] {
+        assert!(recs[f].reanchored, "frame {f} not re-anchored");
+        let c = recs[f].corr.geodesic.unwrap();
+        assert!(c >= 0.999, "frame {f}: geodesic c = {c}");
+    }
 }
 
 /// Frequency (within 2 %) and depth through the whole pipeline with a light

@@ -5,7 +5,9 @@ use crate::analysis::PerDescriptor;
 use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
-use crate::volume::{boundary_displacement_mm, clean_binary_mask, clean_mask, Mask};
+use crate::volume::{
+    boundary_displacement_mm, clean_binary_mask, clean_mask, resample_nearest, Mask,
+};
 use crossbeam_channel::Receiver;
 use std::collections::VecDeque;
 use std::path::Path;
@@ -152,6 +154,23 @@ struct Reference {
     mesh: QuadMesh,
     mask: Arc<Mask>,
     area_mm2: f64,
+    /// The mask resampled onto the grid of the latest frame on another grid
+    /// (a grid change mid-sequence), for the loop-closure test.
+    on_other_grid: Option<Mask>,
+}
+
+impl Reference {
+    /// The reference mask on `grid`: itself, or resampled (nearest voxel;
+    /// exact for the same voxels stored in another order), once per grid.
+    fn mask_on(&mut self, grid: &crate::volume::Grid) -> Option<&Mask> {
+        if self.mask.grid == *grid {
+            return Some(&self.mask);
+        }
+        if self.on_other_grid.as_ref().is_none_or(|m| m.grid != *grid) {
+            self.on_other_grid = resample_nearest(&self.mask, grid);
+        }
+        self.on_other_grid.as_ref()
+    }
 }
 
 /// Frame 0 (the first good frame) builds the quad mesh; later frames are
@@ -303,17 +322,15 @@ impl TrackStage {
         let mut reanchored = false;
         // The switch this frame makes (0: into a run of re-anchored frames, 1: out of one).
         let mut switch = None;
-        let mesh = match (&self.last_good, &self.reference) {
+        let mesh = match (&self.last_good, &mut self.reference) {
             (Some(prev), Some(reference)) => {
                 // Disabled (0): no displacement to compute (~4 ms per frame).
+                let area_mm2 = reference.area_mm2;
                 reanchored = self.reanchor_mm > 0.0
-                    && boundary_displacement_mm(
-                        &p.mask,
-                        &reference.mask,
-                        reference.area_mm2,
-                        REANCHOR_BLUR_VOXELS,
-                    )
-                    .is_some_and(|d| d <= self.reanchor_mm);
+                    && reference.mask_on(&p.mask.grid).is_some_and(|rest| {
+                        boundary_displacement_mm(&p.mask, rest, area_mm2, REANCHOR_BLUR_VOXELS)
+                            .is_some_and(|d| d <= self.reanchor_mm)
+                    });
                 // A switch between chained and re-anchored tracking starts
                 // from a fixed state: the state the first such switch of a
                 // breath left (zero momenta into the first run), so that a
@@ -383,6 +400,7 @@ impl TrackStage {
             mesh: mesh.clone(),
             mask: p.mask.clone(),
             area_mm2: p.target.area_mm2(),
+            on_other_grid: None,
         });
         self.pending = Some((mesh.clone(), reference));
         Ok(Tracked {
@@ -418,10 +436,19 @@ impl DescribeStage {
     }
 
     pub fn describe(&mut self, mesh: &QuadMesh, geo: &GeodesicField) -> Result<Maps, String> {
-        let d = self
+        let mut d = self
             .solver
             .compute(mesh, self.reference.as_ref(), Some(geo))
             .map_err(|e| e.to_string())?;
+        if self.reference.is_none() {
+            // The reference frame's maps relative to itself, so that every
+            // frame's VTK has the same arrays (elongation and distortion are
+            // defined against a reference).
+            d = self
+                .solver
+                .compute(mesh, Some(&d), Some(geo))
+                .map_err(|e| e.to_string())?;
+        }
         let feature = d
             .geodesic_feature
             .as_ref()

@@ -50,6 +50,24 @@ pub fn boundary_displacement_mm(a: &Mask, b: &Mask, area_mm2: f64, radius: usize
     Some(volume / area_mm2)
 }
 
+/// `mask` sampled on `grid` by nearest voxel in world coordinates (0 outside
+/// it): exact when `grid` holds the same voxel centres in another storage
+/// order (permuted or flipped axes). `None` when an affine is singular.
+pub fn resample_nearest(mask: &Mask, grid: &super::Grid) -> Option<Mask> {
+    // World -> source index, composed once: source_inv * grid affine.
+    let to_src = mask.grid.affine.try_inverse()? * grid.affine;
+    let d = mask.grid.dims;
+    let mut out = Mask::filled(grid.clone(), 0);
+    for ((i, j, k), v) in out.data.indexed_iter_mut() {
+        let h = to_src * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
+        let idx = [h.x.round(), h.y.round(), h.z.round()];
+        if (0..3).all(|a| idx[a] >= 0.0 && idx[a] < d[a] as f64) {
+            *v = mask.data[[idx[0] as usize, idx[1] as usize, idx[2] as usize]];
+        }
+    }
+    Some(out)
+}
+
 /// Moving average over 2 r + 1 samples (zero beyond the ends), in place.
 fn box_average(mut lane: ndarray::ArrayViewMut1<f32>, buf: &mut Vec<f32>, r: usize) {
     buf.clear();
@@ -98,6 +116,37 @@ mod tests {
             boundary_displacement_mm(&a, &ball(&other_grid, 20.0), area, 2),
             None
         );
+    }
+
+    /// The same voxels stored with k flipped and i, j swapped: resampled onto
+    /// the first grid they are the first mask exactly.
+    #[test]
+    fn nearest_resampling_undoes_a_storage_permutation() {
+        let grid = grid_around(
+            &Shape::Ball { radius: 22.0 },
+            Vec3::new(3.3, -1.2, 0.4),
+            [1.0, 1.2, 2.0],
+            3.0,
+        );
+        let a = rasterize(&grid, |p| (p - Vec3::new(6.0, 0.0, 0.0)).norm() <= 18.0);
+        let [ni, nj, nk] = grid.dims;
+        // New index (j, i, nk - 1 - k) holds old voxel (i, j, k).
+        let mut perm = nalgebra::Matrix4::zeros();
+        perm[(0, 1)] = 1.0;
+        perm[(1, 0)] = 1.0;
+        perm[(2, 2)] = -1.0;
+        perm[(2, 3)] = (nk - 1) as f64;
+        perm[(3, 3)] = 1.0;
+        let other = crate::volume::Grid {
+            dims: [nj, ni, nk],
+            affine: grid.affine * perm,
+        };
+        let mut b = Mask::filled(other.clone(), 0);
+        for ((i, j, k), &v) in a.data.indexed_iter() {
+            b.data[[j, i, nk - 1 - k]] = v;
+        }
+        let back = resample_nearest(&b, &grid).unwrap();
+        assert_eq!(back.data, a.data);
     }
 
     #[test]

@@ -10,7 +10,7 @@ use crate::Vec3;
 use nalgebra::Matrix4;
 use ndarray::Array3;
 
-pub use displacement::boundary_displacement_mm;
+pub use displacement::{boundary_displacement_mm, resample_nearest};
 pub use mask::{clean_binary_mask, clean_mask, crop_to_content, erode, read_mask, MaskConfig};
 pub use nifti_io::{read_image, write_volume, Image, NiftiError, VoxelType};
 pub use pca::{median_centre, pca_poles, Poles};
