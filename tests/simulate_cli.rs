@@ -81,6 +81,35 @@ fn uncompressed_format_and_frame_count() {
         assert!(dir.path().join(format!("frame_{i:04}.nii")).exists());
     }
     assert!(!dir.path().join("frame_0003.nii").exists());
+    // A shorter sequence into the same folder replaces the frames of the
+    // first (a replay would have streamed both); other files stay.
+    std::fs::write(dir.path().join("frame_notes.txt"), "mine").unwrap();
+    let o = organflow(&[
+        "simulate",
+        "--shape",
+        "torus",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--frames",
+        "2",
+        "--spacing",
+        "4",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "frame_0000.nii.gz",
+            "frame_0001.nii.gz",
+            "frame_notes.txt",
+            "truth.json"
+        ]
+    );
 }
 
 #[test]

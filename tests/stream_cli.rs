@@ -152,6 +152,46 @@ fn replay_survives_bad_files_gaps_and_grid_changes() {
     assert_eq!(s.config.mesh.vertices, 100);
 }
 
+/// A second run into the same OUTDIR removes the first run's outputs (they
+/// mixed: meshes of frames the second run failed, a summary of another
+/// sequence), keeps other files, and says "wrote" only of what it wrote.
+#[test]
+fn a_rerun_into_an_outdir_removes_the_earlier_outputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (good, bad, out) = (
+        tmp.path().join("good"),
+        tmp.path().join("bad"),
+        tmp.path().join("out"),
+    );
+    write_frames(&good, 3);
+    std::fs::create_dir(&bad).unwrap();
+    std::fs::write(bad.join("f0.nii"), b"not a NIfTI").unwrap();
+    let cfg = config_file(tmp.path());
+    let o = replay_command(&good, &out, &cfg, &["--fps", "4", "--save-meshes", "all"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("meshes/frame_0002.vtk").is_file() && out.join("reference.vtk").is_file());
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    let o = replay(&bad, &out, &cfg, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for f in [
+        "reference.vtk",
+        "motion_pattern.vtk",
+        "meshes/frame_0000.vtk",
+        "meshes/frame_0002.vtk",
+    ] {
+        assert!(!out.join(f).exists(), "{f} left from the first run");
+    }
+    assert!(
+        !text.contains("reference.vtk") && !text.contains("meshes"),
+        "{text}"
+    );
+    assert!(text.contains("summary.json") && out.join("notes.txt").is_file());
+    assert_eq!((summary(&out).frames, records_written(&out)), (1, 1));
+}
+
 #[test]
 fn replay_empty_directory_is_a_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
@@ -414,6 +454,47 @@ fn demo_prints_a_line_per_frame_and_the_paths_written() {
     assert_eq!(s.frames, 16);
     assert_eq!(s.ok + s.skipped, 16);
     assert!(out.join("plots/correlation.svg").is_file());
+}
+
+/// bench takes the mesh size and rate from its --config unless the flags say
+/// otherwise (it used its own defaults, 350 and 8, over the file's); a rate
+/// the simulated breath cannot be sampled at is refused before any output.
+#[test]
+fn bench_honours_its_config_and_refuses_a_too_slow_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("b.toml");
+    std::fs::write(&cfg, "[mesh]\nvertices = 100\n[runtime]\nfps = 6.0\n").unwrap();
+    let bench = |extra: &[&str]| {
+        let o = Command::new(BIN)
+            .args(["bench", "--frames", "3", "--config"])
+            .arg(&cfg)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (v["vertices"].as_u64().unwrap(), v["fps"].as_f64().unwrap())
+    };
+    assert_eq!(bench(&[]), (100, 6.0));
+    assert_eq!(bench(&["--vertices", "120", "--fps", "8"]), (120, 8.0));
+    for cmd in ["bench", "demo"] {
+        let o = Command::new(BIN)
+            .args([cmd, "--fps", "0.9", "--out"])
+            .arg(dir.path().join(cmd))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success());
+        assert!(
+            o.stdout.is_empty(),
+            "{cmd}: {}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        assert!(
+            err.contains("--fps 0.9") && err.contains("at least 1 frames/s"),
+            "{cmd}: {err}"
+        );
+    }
 }
 
 /// Timeouts beyond what a duration holds are refused with a message, not a

@@ -18,12 +18,13 @@ pub struct Args {
     /// Frames to stream.
     #[arg(long, default_value_t = 120)]
     pub frames: usize,
-    /// Acquisition rate, frames/s (the source is paced at it).
-    #[arg(long, default_value_t = 8.0)]
-    pub fps: f64,
-    /// Vertex count of the quad mesh.
-    #[arg(long, default_value_t = 350)]
-    pub vertices: usize,
+    /// Acquisition rate, frames/s (the source is paced at it) [default: the
+    /// config's runtime.fps, 8]
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Vertex count of the quad mesh [default: the config's mesh.vertices, 350]
+    #[arg(long)]
+    pub vertices: Option<usize>,
     /// Output directory (default: a temporary directory, removed afterwards).
     #[arg(long)]
     pub out: Option<std::path::PathBuf>,
@@ -32,23 +33,36 @@ pub struct Args {
     pub config: Option<std::path::PathBuf>,
 }
 
+/// The simulator of `sim`, its errors said to be the simulated sequence's
+/// (the simulator checks the frame rate against its breath: at least 4
+/// frames a cycle).
+pub(crate) fn simulator(sim: SimConfig) -> anyhow::Result<Simulator> {
+    let (fps, hz) = (sim.fps, sim.breath_hz);
+    anyhow::ensure!(
+        !(fps < 4.0 * hz),
+        "--fps {fps}: the simulated breathing ({hz} Hz) needs at least 4 frames a cycle, \
+         so at least {} frames/s",
+        4.0 * hz
+    );
+    Simulator::new(sim).with_context(|| format!("the simulated sequence at {fps} frames/s"))
+}
+
 /// Streams the simulated sequence `sim` through a pipeline configured by
-/// `cfg`, paced at `sim.fps` (the acquisition rate), writing to `out`; `line`
-/// prints a line per record. Returns the summary, the wall time and the true
-/// frequency.
+/// `cfg`, paced at the simulator's rate (the acquisition rate), writing to
+/// `out`; `line` prints a line per record. Returns the summary, the wall time
+/// and the true frequency.
 pub(crate) fn stream_simulated(
     cfg: PipelineConfig,
-    sim: SimConfig,
+    sim: &Simulator,
     out: OutputOptions,
     line: bool,
 ) -> anyhow::Result<(Summary, f64, f64)> {
-    let fps = sim.fps;
-    let sim = Simulator::new(sim)?;
+    let fps = sim.config().fps;
     let frames = sim.n_frames();
     let true_hz = sim.truth().true_hz;
     // Installed first: SIGINT while rendering still ends with a summary.
     let stop = super::replay::stop_flag();
-    let rendered = Rendered::new(&sim, &stop)?;
+    let rendered = Rendered::new(sim, &stop)?;
     let pipeline = Pipeline::start(cfg, out)?;
     let printer = super::replay::spawn_printer(&pipeline, Some(frames), line);
     let tx = pipeline.sender();
@@ -134,16 +148,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::None,
         plots: false,
     };
-    let mut cfg = load_config(args.config.as_deref(), Some(args.fps), Some(args.vertices))?;
+    // --fps / --vertices override the config's values (as for replay).
+    let mut cfg = load_config(args.config.as_deref(), args.fps, args.vertices)?;
     cfg.runtime.policy = LivePolicy::Skip;
-    let sim = SimConfig {
+    let fps = cfg.runtime.fps;
+    let sim = simulator(SimConfig {
         frames: Some(args.frames),
-        fps: args.fps,
+        fps,
         ..SimConfig::default()
-    };
-    // The simulator checks --fps against its breath (at least 4 frames a cycle).
-    let (s, wall, true_hz) = stream_simulated(cfg, sim, out, false)
-        .with_context(|| format!("the simulated sequence at --fps {}", args.fps))?;
+    })?;
+    let vertices = cfg.mesh.vertices;
+    let (s, wall, true_hz) = stream_simulated(cfg, &sim, out, false)?;
     let steady = steady_latency(&dir.join("frames.ndjson"), WARMUP_S)?;
     let st = &s.stage_latency_ms;
     // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.
@@ -166,8 +181,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "interrupted": s.interrupted,
         "ok": s.ok,
         "errors": s.errors,
-        "fps": args.fps,
-        "vertices": args.vertices,
+        "fps": fps,
+        "vertices": vertices,
         "throughput_fps": s.ok as f64 / wall,
         "wall_s": wall,
         "latency_ms": {

@@ -1,7 +1,7 @@
 //! `organflow demo` (issue #7): simulate a bladder-like breathing sequence in
 //! memory and stream it through the full pipeline at the acquisition rate.
 
-use super::bench::stream_simulated;
+use super::bench::{simulator, stream_simulated};
 use crate::simulate::SimConfig;
 use crate::stream::{LivePolicy, OutputOptions, PipelineConfig, SaveMeshes};
 use std::path::PathBuf;
@@ -60,12 +60,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     cfg.runtime.fps = args.fps;
     cfg.runtime.policy = LivePolicy::Skip;
-    let sim = SimConfig {
+    // Built before anything is printed: a rate the simulator refuses is the only output.
+    let sim = simulator(SimConfig {
         frames: Some(args.frames),
         fps: args.fps,
         spacing: [spacing; 3],
         ..SimConfig::default()
-    };
+    })?;
     println!(
         "organflow demo: {} simulated frames at {} fps (bladder-like, {} mm voxels, 0.25 Hz breathing, 5 % jitter) -> {}",
         args.frames,
@@ -87,7 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         save_meshes: SaveMeshes::Every(8),
         plots: true,
     };
-    let (summary, wall, true_hz) = stream_simulated(cfg, sim, out, true)?;
+    let (summary, wall, true_hz) = stream_simulated(cfg, &sim, out, true)?;
     println!("streamed in {wall:.1} s");
     match summary.resp_hz {
         Some(hz) => println!(

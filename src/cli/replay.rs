@@ -190,25 +190,39 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
             d(v.distortion)
         );
     }
+    let latency = if s.frames == 0 {
+        "no frame received".to_string()
+    } else {
+        format!(
+            "latency p50 {:.0} ms, p99 {:.0} ms",
+            s.latency_ms.p50, s.latency_ms.p99
+        )
+    };
     println!(
-        "latency p50 {:.0} ms, p99 {:.0} ms; tracking distance last {} mm; \
+        "{latency}; tracking distance last {} mm; \
          {} frames tracked from the reference at revisited rests",
-        s.latency_ms.p50,
-        s.latency_ms.p99,
         d(s.track_mean_dist_mm.last),
         s.reanchored
     );
+    // Only what this run wrote (no reference.vtk without a good frame; the
+    // outputs of an earlier run in OUTDIR were removed at the start).
     for f in [
         "summary.json",
         "frames.ndjson",
         "reference.vtk",
         "motion_pattern.vtk",
+        "plots/correlation.svg",
+        "plots/track_error.svg",
     ] {
-        println!("wrote {}", out.join(f).display());
+        if out.join(f).is_file() {
+            println!("wrote {}", out.join(f).display());
+        }
     }
-    println!("wrote {}", out.join("plots/correlation.svg").display());
-    println!("wrote {}", out.join("plots/track_error.svg").display());
-    println!("wrote {}", out.join("meshes/").display());
+    let meshes = out.join("meshes");
+    let n = std::fs::read_dir(&meshes).map_or(0, |d| d.count());
+    if n > 0 {
+        println!("wrote {} ({n} meshes)", meshes.display());
+    }
 }
 
 /// Runs `organflow replay`.

@@ -128,6 +128,32 @@ impl Args {
     }
 }
 
+/// Removes the frames (`frame_NNNN.nii[.gz]`) and truth.json of an earlier
+/// sequence in `dir`: a replay of the folder would stream both sequences.
+fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
+    let is_frame = |name: &str| {
+        name.strip_prefix("frame_")
+            .and_then(|n| n.strip_suffix(".nii.gz").or_else(|| n.strip_suffix(".nii")))
+            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+    };
+    let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+    let mut removed = 0;
+    for p in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if is_frame(name) || name == "truth.json" {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+            removed += 1;
+        }
+    }
+    if removed > 0 {
+        tracing::info!(
+            "{}: removed {removed} file(s) of an earlier sequence",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 /// Runs `organflow simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sim = Simulator::new(args.config())?;
@@ -137,6 +163,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         FormatArg::Nii => "nii",
         FormatArg::NiiGz => "nii.gz",
     };
+    remove_earlier_sequence(&args.out)?;
     let n = sim.n_frames();
     let bar = if std::io::stderr().is_terminal() {
         indicatif::ProgressBar::new(n as u64)

@@ -31,10 +31,40 @@ pub(crate) struct Outputs {
 }
 
 impl Outputs {
+    /// Creates OUTDIR and its folders, removing the outputs of an earlier run
+    /// there first (they would mix with this run's: meshes of frames this run
+    /// did not write, a summary of another sequence). Other files are kept.
     pub fn create(out: &OutputOptions) -> Result<Outputs, StreamError> {
         let meshes = out.out_dir.join("meshes");
         for d in [&out.out_dir, &meshes, &out.out_dir.join("plots")] {
             std::fs::create_dir_all(d).map_err(io_err(d))?;
+        }
+        let mut stale: Vec<PathBuf> = [
+            "summary.json",
+            "reference.vtk",
+            "motion_pattern.vtk",
+            "plots/correlation.svg",
+            "plots/track_error.svg",
+        ]
+        .iter()
+        .map(|f| out.out_dir.join(f))
+        .filter(|p| p.is_file())
+        .collect();
+        let dir = std::fs::read_dir(&meshes).map_err(io_err(&meshes))?;
+        stale.extend(dir.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(is_frame_mesh)
+        }));
+        for p in &stale {
+            std::fs::remove_file(p).map_err(io_err(p))?;
+        }
+        if !stale.is_empty() {
+            tracing::info!(
+                "{}: removed {} output file(s) of an earlier run",
+                out.out_dir.display(),
+                stale.len()
+            );
         }
         let ndjson_path = out.out_dir.join("frames.ndjson");
         let f = File::create(&ndjson_path).map_err(io_err(&ndjson_path))?;
@@ -66,6 +96,13 @@ impl Outputs {
         let data: Vec<(&str, &[f64])> = data.iter().map(|(n, v)| (*n, &v[..])).collect();
         stages::write_mesh(&path, mesh, &data)
     }
+}
+
+/// A per-frame mesh's file name, `frame_NNNN.vtk`.
+fn is_frame_mesh(name: &str) -> bool {
+    name.strip_prefix("frame_")
+        .and_then(|n| n.strip_suffix(".vtk"))
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
 }
 
 /// Reads frames.ndjson back, one record at a time.
