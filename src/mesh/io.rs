@@ -1,6 +1,15 @@
 //! Mesh files: VTK legacy POLYDATA (ASCII and binary), Wavefront OBJ and PLY,
 //! with named per-vertex scalar arrays (the descriptor maps).
 //!
+//! Coordinates are RAS+ world millimetres (NIfTI's frame). Writers say so
+//! with 3D Slicer's tag `SPACE=RAS` (VTK title line, OBJ comment, PLY
+//! comment); readers convert files tagged `SPACE=LPS` and take untagged ones
+//! as RAS. The VTK reader takes what vtkPolyDataWriter (VTK 9, ParaView,
+//! Slicer) writes in file versions up to 5.1: dataset-level FIELD data, every
+//! point/cell attribute section, all array types (strings, bits, variants and
+//! vtkIdType included) and METADATA blocks; it keeps points, polygons
+//! (triangle strips split) and the one-component point arrays.
+//!
 //! Writers print doubles with Rust's shortest round-trip formatting, so even
 //! the ASCII formats read back bit-exactly. Readers accept any polygon mesh
 //! and reject, with a message naming the file: truncated or garbage content,
@@ -153,16 +162,31 @@ pub fn write_mesh<M: Polygons + ?Sized>(
     }
 }
 
-/// Reads a `.vtk`, `.obj` or `.ply` polygon mesh (by extension).
+/// Reads a `.vtk`, `.obj` or `.ply` polygon mesh (by extension), in RAS+
+/// world millimetres: a file declaring `SPACE=LPS` (3D Slicer's tag, in the
+/// VTK title line, an OBJ `#` comment or a PLY `comment`) has x and y negated;
+/// `SPACE=RAS` or no tag is read as is (RAS is our convention and the
+/// default). A file declaring both is refused.
 pub fn read_mesh(path: &Path) -> Result<PolyMesh, MeshError> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e.to_string()))?;
-    let mesh = match extension(path).as_deref() {
+    let (mut mesh, space) = match extension(path).as_deref() {
         Some("vtk") => parse_vtk(&bytes),
         Some("obj") => parse_obj(&bytes),
         Some("ply") => parse_ply(&bytes),
         _ => Err("unknown mesh format (use .vtk, .obj or .ply)".into()),
     }
     .map_err(|r| file_err(path, r))?;
+    if space == Some(Space::Lps) {
+        // LPS -> RAS (our NIfTI world frame): x and y change sign.
+        for p in &mut mesh.positions {
+            p.x = -p.x;
+            p.y = -p.y;
+        }
+        tracing::info!(
+            "{}: SPACE=LPS coordinates converted to RAS (x and y negated)",
+            path.display()
+        );
+    }
     validate(&mesh).map_err(|r| file_err(path, r))?;
     Ok(mesh)
 }
@@ -244,7 +268,8 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> MeshError + '_ {
     move |e| file_err(path, e.to_string())
 }
 
-/// Writes VTK legacy POLYDATA (version 3.0, read by ParaView and 3D Slicer):
+/// Writes VTK legacy POLYDATA (version 3.0, read by ParaView and 3D Slicer;
+/// the title line `organflow mesh SPACE=RAS` tells Slicer the frame):
 /// POINTS double, POLYGONS, and each scalar as
 /// `POINT_DATA n / SCALARS name double 1 / LOOKUP_TABLE default`.
 /// Binary data are big-endian, as the format requires.
@@ -263,7 +288,7 @@ pub fn write_vtk<M: Polygons + ?Sized>(
     let mode = if binary { "BINARY" } else { "ASCII" };
     write!(
         w,
-        "# vtk DataFile Version 3.0\norganflow mesh\n{mode}\nDATASET POLYDATA\nPOINTS {} double\n",
+        "# vtk DataFile Version 3.0\norganflow mesh SPACE=RAS\n{mode}\nDATASET POLYDATA\nPOINTS {} double\n",
         pts.len()
     )
     .map_err(&e)?;
@@ -320,11 +345,12 @@ pub fn write_vtk<M: Polygons + ?Sized>(
     w.flush().map_err(&e)
 }
 
-/// Writes Wavefront OBJ (`v x y z`, `f a b c ...`, 1-based).
+/// Writes Wavefront OBJ (`v x y z`, `f a b c ...`, 1-based) after the
+/// comment `# organflow mesh SPACE=RAS`.
 pub fn write_obj<M: Polygons + ?Sized>(path: &Path, mesh: &M) -> Result<(), MeshError> {
     let mut w = create(path)?;
     let e = io_err(path);
-    writeln!(w, "# organflow mesh").map_err(&e)?;
+    writeln!(w, "# organflow mesh SPACE=RAS").map_err(&e)?;
     for p in mesh.vertices() {
         writeln!(w, "v {} {} {}", p.x, p.y, p.z).map_err(&e)?;
     }
@@ -357,7 +383,7 @@ pub fn write_ply<M: Polygons + ?Sized>(
     let mut w = create(path)?;
     let e = io_err(path);
     let mut header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment organflow mesh\nelement vertex {}\n\
+        "ply\nformat binary_little_endian 1.0\ncomment organflow mesh SPACE=RAS\nelement vertex {}\n\
          property double x\nproperty double y\nproperty double z\n",
         pts.len()
     );
@@ -470,11 +496,14 @@ impl<'a> Cursor<'a> {
         Ok(s)
     }
 
-    /// Errors unless `count` items of at least `min_bytes` each can still fit.
+    /// Errors unless `count` items of at least `min_bytes` each can still fit
+    /// (checked before allocating from a count read in the file).
     fn fits(&self, count: usize, min_bytes: usize, what: &str) -> R<()> {
-        if count.saturating_mul(min_bytes) > self.remaining() {
+        let need = count.saturating_mul(min_bytes);
+        if need > self.remaining() {
             Err(format!(
-                "{what}: count {count} does not fit in the {} bytes left (truncated or garbage)",
+                "{what}: {count} values need at least {need} bytes, which does not fit in the \
+                 {} bytes left (a truncated file, or a wrong count or type)",
                 self.remaining()
             ))
         } else {
@@ -506,13 +535,16 @@ enum Num {
 impl Num {
     fn vtk(name: &str) -> R<Num> {
         Ok(match name.to_ascii_lowercase().as_str() {
-            "char" => Num::I8,
+            "char" | "signed_char" => Num::I8,
             "unsigned_char" => Num::U8,
             "short" => Num::I16,
             "unsigned_short" => Num::U16,
-            "int" | "vtktypeint32" => Num::I32,
+            // vtkDataWriter stores vtkIdType arrays as 4-byte ints, in file
+            // versions 4.2 and 5.1 alike (checked with VTK 9.7).
+            "int" | "vtktypeint32" | "vtkidtype" => Num::I32,
             "unsigned_int" | "vtktypeuint32" => Num::U32,
-            "long" | "vtkidtype" | "vtktypeint64" => Num::I64,
+            // `long` is the writer's sizeof(long): 8 bytes on Linux and macOS.
+            "long" | "vtktypeint64" => Num::I64,
             "unsigned_long" | "vtktypeuint64" => Num::U64,
             "float" => Num::F32,
             "double" => Num::F64,
@@ -595,13 +627,190 @@ fn read_nums(c: &mut Cursor, n: usize, t: Num, enc: Encoding, what: &str) -> R<V
     (0..n).map(|_| read_num(c, t, enc, what)).collect()
 }
 
-fn parse_vtk(b: &[u8]) -> R<PolyMesh> {
+/// The coordinate system a file declares, 3D Slicer's convention (>= 4.11):
+/// the text `SPACE=RAS` or `SPACE=LPS` in the VTK title line, an OBJ `#`
+/// comment or a PLY `comment` line. Untagged files are RAS, our convention.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Space {
+    Ras,
+    Lps,
+}
+
+/// The tag in `text`, if any; an error when both are present.
+fn space_tag(text: &str) -> R<Option<Space>> {
+    match (text.contains("SPACE=RAS"), text.contains("SPACE=LPS")) {
+        (true, true) => Err("declares both SPACE=RAS and SPACE=LPS".into()),
+        (true, false) => Ok(Some(Space::Ras)),
+        (false, true) => Ok(Some(Space::Lps)),
+        (false, false) => Ok(None),
+    }
+}
+
+/// Merges the tags of several header lines or comments (they must agree).
+fn merge_space(a: Option<Space>, b: Option<Space>) -> R<Option<Space>> {
+    match (a, b) {
+        (Some(x), Some(y)) if x != y => Err("declares both SPACE=RAS and SPACE=LPS".into()),
+        _ => Ok(a.or(b)),
+    }
+}
+
+/// VTK writes names with `%XX` escapes for blanks and other special bytes.
+fn vtk_decode(name: &str) -> String {
+    let b = name.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = b
+            .get(i + 1..i + 3)
+            .and_then(|h| std::str::from_utf8(h).ok())
+            .and_then(|h| u8::from_str_radix(h, 16).ok());
+        match (b[i], hex) {
+            (b'%', Some(v)) => {
+                out.push(v);
+                i += 3;
+            }
+            (c, _) => {
+                out.push(c);
+                i += 1;
+            }
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// Reads one VTK data array of `tuples` x `comps` values of type `ty` (the
+/// data start on the line after its header), then any METADATA block after
+/// it. Numeric arrays come back as values; string, variant and bit arrays
+/// are skipped (`None`): nothing of a polygon mesh is stored in them.
+fn read_vtk_array(
+    c: &mut Cursor,
+    ty: &str,
+    tuples: usize,
+    comps: usize,
+    enc: Encoding,
+    what: &str,
+) -> R<Option<Vec<f64>>> {
+    let n = tuples.saturating_mul(comps);
+    let values = match ty.to_ascii_lowercase().as_str() {
+        "string" | "utf8_string" => {
+            skip_vtk_strings(c, n, enc, what)?;
+            None
+        }
+        "variant" => {
+            // Written as text in both encodings: `type value` per entry.
+            c.fits(n, 4, what)?;
+            for _ in 0..n {
+                c.token(what)?;
+                c.token(what)?;
+            }
+            None
+        }
+        "bit" => {
+            skip_vtk_bits(c, tuples, comps, enc, what)?;
+            None
+        }
+        t => Some(read_nums(c, n, Num::vtk(t)?, enc, what)?),
+    };
+    if enc != Encoding::Ascii {
+        skip_newline(c);
+    }
+    skip_vtk_metadata(c, comps)?;
+    Ok(values)
+}
+
+/// String arrays: one `%XX`-escaped string per line (ASCII, possibly empty),
+/// or per value a big-endian length whose top two bits give its width
+/// (11: 6-bit length in 1 byte, 10: 14 bits in 2, 01: 30 bits in 4, 00: 8
+/// bytes) and then the bytes (binary), as vtkDataWriter writes them.
+fn skip_vtk_strings(c: &mut Cursor, n: usize, enc: Encoding, what: &str) -> R<()> {
+    c.fits(n, 1, what)?;
+    for _ in 0..n {
+        if enc == Encoding::Ascii {
+            c.line()
+                .ok_or(format!("truncated: file ends inside {what}"))?;
+            continue;
+        }
+        let first = *c.bytes(1, what)?.first().unwrap_or(&0);
+        let len = match first >> 6 {
+            3 => u64::from(first & 0x3f),
+            2 => u64::from(u16::from_be_bytes([first, c.bytes(1, what)?[0]]) & 0x3fff),
+            1 => {
+                let r = c.bytes(3, what)?;
+                u64::from(u32::from_be_bytes([first, r[0], r[1], r[2]]) & 0x3fff_ffff)
+            }
+            _ => {
+                let r = c.bytes(7, what)?;
+                u64::from_be_bytes([first, r[0], r[1], r[2], r[3], r[4], r[5], r[6]])
+            }
+        };
+        let len = usize::try_from(len).map_err(|_| format!("{what}: string length {len}"))?;
+        c.bytes(len, what)?;
+    }
+    Ok(())
+}
+
+/// Bit arrays: 0/1 per value (ASCII) or packed bits (binary). VTK's reader
+/// expects ceil(values / 8) bytes but its writer packs ceil(tuples / 8) for a
+/// multi-component array (checked with VTK 9.7): take the length that ends
+/// where the writer's line end is.
+fn skip_vtk_bits(c: &mut Cursor, tuples: usize, comps: usize, enc: Encoding, what: &str) -> R<()> {
+    let n = tuples.saturating_mul(comps);
+    if enc == Encoding::Ascii {
+        read_nums(c, n, Num::U8, enc, what)?;
+        return Ok(());
+    }
+    for len in [n.div_ceil(8), tuples.saturating_sub(1) / 8 + 1] {
+        if len <= c.remaining() && matches!(c.b.get(c.pos + len), None | Some(b'\n')) {
+            c.pos += len;
+            return Ok(());
+        }
+    }
+    Err(format!(
+        "{what}: bit array of {n} values does not end in a line end (truncated or garbage)"
+    ))
+}
+
+/// An optional METADATA block after an array (COMPONENT_NAMES: one line per
+/// component, possibly blank; INFORMATION: key lines), ended by a blank
+/// line, as vtkDataReader reads it. Blank lines before it are skipped too.
+fn skip_vtk_metadata(c: &mut Cursor, comps: usize) -> R<()> {
+    let start = (c.pos, c.line_no);
+    let mut at = start;
+    let header = loop {
+        match c.line() {
+            Some(l) if l.trim().is_empty() => at = (c.pos, c.line_no),
+            other => break other,
+        }
+    };
+    if !header.is_some_and(|h| h.trim().eq_ignore_ascii_case("METADATA")) {
+        (c.pos, c.line_no) = at;
+        return Ok(());
+    }
+    while let Some(l) = c.line() {
+        let l = l.trim();
+        if l.is_empty() {
+            return Ok(());
+        }
+        if l.eq_ignore_ascii_case("COMPONENT_NAMES") {
+            for _ in 0..comps {
+                c.line()
+                    .ok_or("truncated: file ends inside COMPONENT_NAMES")?;
+            }
+        }
+        // INFORMATION keys are one NAME line and one or more DATA lines:
+        // consumed here until the blank line.
+    }
+    Ok(())
+}
+
+fn parse_vtk(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
     let mut c = Cursor::new(b);
     let magic = c.line().unwrap_or_default();
     if !magic.starts_with("# vtk DataFile Version") {
         return Err("not a VTK legacy file (no '# vtk DataFile Version' line)".into());
     }
-    c.line().ok_or("truncated: no title line")?;
+    let space = space_tag(c.line().ok_or("truncated: no title line")?)
+        .map_err(|e| format!("title line {e}"))?;
     let enc = match c
         .content_line("ASCII or BINARY")?
         .to_ascii_uppercase()
@@ -612,34 +821,44 @@ fn parse_vtk(b: &[u8]) -> R<PolyMesh> {
         other => return Err(format!("expected ASCII or BINARY, found {other:?}")),
     };
     let ds = c.content_line("DATASET")?;
-    if !ds.eq_ignore_ascii_case("DATASET POLYDATA") {
+    if !ds
+        .split_whitespace()
+        .map(str::to_ascii_uppercase)
+        .eq(["DATASET", "POLYDATA"])
+    {
         return Err(format!("only DATASET POLYDATA is supported, found {ds:?}"));
     }
     let mut mesh = PolyMesh::default();
     let mut have_points = false;
-    // Which attribute section we are in: Some(true) point data, Some(false) cell data.
+    // The attribute section we are in: (point data?, its tuple count); None
+    // before the first POINT_DATA/CELL_DATA (a FIELD there is dataset-level).
     let mut section: Option<(bool, usize)> = None;
+    let in_section = |section: Option<(bool, usize)>, kw: &str| {
+        section.ok_or(format!("{kw} outside POINT_DATA/CELL_DATA"))
+    };
     while let Some(line) = c.line() {
         let l = line.trim();
         if l.is_empty() {
             continue;
         }
         let w: Vec<&str> = l.split_whitespace().collect();
-        match w[0].to_ascii_uppercase().as_str() {
+        let kw = w[0].to_ascii_uppercase();
+        match kw.as_str() {
             "POINTS" if w.len() >= 3 => {
                 let n = parse_count(w[1], "point count")?;
-                let t = Num::vtk(w[2])?;
-                let v = read_nums(&mut c, 3 * n, t, enc, "POINTS")?;
+                let v = read_vtk_array(&mut c, w[2], n, 3, enc, "POINTS")?
+                    .ok_or(format!("POINTS of type {:?}", w[2]))?;
                 mesh.positions = v.chunks(3).map(|p| Vec3::new(p[0], p[1], p[2])).collect();
                 have_points = true;
             }
-            kw @ ("POLYGONS" | "VERTICES" | "LINES" | "TRIANGLE_STRIPS") if w.len() >= 3 => {
-                let faces = read_vtk_cells(&mut c, &w, enc)?;
-                match kw {
-                    "POLYGONS" => mesh.faces.extend(faces),
+            "POLYGONS" | "VERTICES" | "LINES" | "TRIANGLE_STRIPS" if w.len() >= 3 => {
+                let cells = read_vtk_cells(&mut c, &w, enc)?;
+                match kw.as_str() {
+                    "POLYGONS" => mesh.faces.extend(cells),
                     "TRIANGLE_STRIPS" => {
-                        for s in faces {
+                        for s in cells {
                             for i in 0..s.len().saturating_sub(2) {
+                                // Every second strip triangle flips to keep the orientation.
                                 let t = if i % 2 == 0 {
                                     vec![s[i], s[i + 1], s[i + 2]]
                                 } else {
@@ -653,72 +872,104 @@ fn parse_vtk(b: &[u8]) -> R<PolyMesh> {
                 }
             }
             "POINT_DATA" | "CELL_DATA" if w.len() >= 2 => {
-                section = Some((
-                    w[0].eq_ignore_ascii_case("POINT_DATA"),
-                    parse_count(w[1], "attribute count")?,
-                ));
+                section = Some((kw == "POINT_DATA", parse_count(w[1], "attribute count")?));
             }
             "SCALARS" if w.len() >= 3 => {
-                let (is_point, n) = section.ok_or("SCALARS outside POINT_DATA/CELL_DATA")?;
-                let t = Num::vtk(w[2])?;
-                let comps = w
-                    .get(3)
-                    .map_or(Ok(1), |s| parse_count(s, "component count"))?;
-                if !(1..=4).contains(&comps) {
-                    return Err(format!("SCALARS {}: {comps} components", w[1]));
+                let (is_point, n) = in_section(section, "SCALARS")?;
+                // `SCALARS name type [components]`, then `LOOKUP_TABLE name`
+                // (on the next line as VTK writes it; VTK parses tokens).
+                let mut rest = w[3..].iter().peekable();
+                let comps = match rest.peek() {
+                    Some(t) if !t.eq_ignore_ascii_case("LOOKUP_TABLE") => {
+                        let k = parse_count(t, "component count")?;
+                        rest.next();
+                        k
+                    }
+                    _ => 1,
+                };
+                if comps == 0 {
+                    return Err(format!("SCALARS {}: 0 components", w[1]));
                 }
-                // Optional LOOKUP_TABLE line (ASCII header even in binary files).
-                let save = (c.pos, c.line_no);
-                match c.line() {
-                    Some(l) if l.trim_start().starts_with("LOOKUP_TABLE") => {}
-                    _ => (c.pos, c.line_no) = save,
+                if rest.next().is_none() {
+                    let save = (c.pos, c.line_no);
+                    match c.line() {
+                        Some(l)
+                            if l.trim_start()
+                                .to_ascii_uppercase()
+                                .starts_with("LOOKUP_TABLE") => {}
+                        _ => (c.pos, c.line_no) = save,
+                    }
                 }
-                let v = read_nums(&mut c, n.saturating_mul(comps), t, enc, w[1])?;
-                if enc != Encoding::Ascii {
-                    skip_newline(&mut c);
-                }
-                if is_point && comps == 1 {
-                    mesh.scalars.push((w[1].to_string(), v));
+                let v = read_vtk_array(&mut c, w[2], n, comps, enc, w[1])?;
+                if let (true, 1, Some(v)) = (is_point, comps, v) {
+                    mesh.scalars.push((vtk_decode(w[1]), v));
                 }
             }
+            "COLOR_SCALARS" if w.len() >= 3 => {
+                let (_, n) = in_section(section, "COLOR_SCALARS")?;
+                let comps = parse_count(w[2], "colour component count")?;
+                // Bytes in binary files, floats in [0, 1] in ASCII ones.
+                let ty = if enc == Encoding::Ascii {
+                    "float"
+                } else {
+                    "unsigned_char"
+                };
+                read_vtk_array(&mut c, ty, n, comps, enc, w[1])?;
+            }
+            "LOOKUP_TABLE" if w.len() >= 3 => {
+                in_section(section, "LOOKUP_TABLE")?;
+                // RGBA per entry: bytes (binary) or floats (ASCII); no metadata.
+                let size = parse_count(w[2], "lookup table size")?;
+                if enc == Encoding::Ascii {
+                    read_nums(&mut c, size.saturating_mul(4), Num::F32, enc, w[1])?;
+                } else {
+                    c.fits(size, 4, "LOOKUP_TABLE")?;
+                    c.bytes(size * 4, "LOOKUP_TABLE")?;
+                    skip_newline(&mut c);
+                }
+            }
+            "VECTORS" | "NORMALS" | "TENSORS" | "TENSORS6" | "GLOBAL_IDS" | "PEDIGREE_IDS"
+            | "EDGE_FLAGS"
+                if w.len() >= 3 =>
+            {
+                let (_, n) = in_section(section, &kw)?;
+                let comps = match kw.as_str() {
+                    "VECTORS" | "NORMALS" => 3,
+                    "TENSORS" => 9,
+                    "TENSORS6" => 6,
+                    _ => 1,
+                };
+                read_vtk_array(&mut c, w[2], n, comps, enc, w[1])?;
+            }
+            "TEXTURE_COORDINATES" if w.len() >= 4 => {
+                let (_, n) = in_section(section, "TEXTURE_COORDINATES")?;
+                let d = parse_count(w[2], "dimension")?;
+                read_vtk_array(&mut c, w[3], n, d, enc, w[1])?;
+            }
             "FIELD" if w.len() >= 3 => {
-                let (is_point, _) = section.ok_or("FIELD outside POINT_DATA/CELL_DATA")?;
                 let arrays = parse_count(w[2], "FIELD array count")?;
                 c.fits(arrays, 8, "FIELD arrays")?;
                 for _ in 0..arrays {
                     let h = c.content_line("FIELD array header")?;
+                    if h == "NULL_ARRAY" {
+                        continue;
+                    }
                     let a: Vec<&str> = h.split_whitespace().collect();
                     if a.len() < 4 {
-                        return Err(format!("bad FIELD array header {h:?}"));
+                        return Err(format!("line {}: bad FIELD array header {h:?}", c.line_no));
                     }
                     let comps = parse_count(a[1], "component count")?;
                     let tuples = parse_count(a[2], "tuple count")?;
-                    let t = Num::vtk(a[3])?;
-                    let v = read_nums(&mut c, comps.saturating_mul(tuples), t, enc, a[0])?;
-                    if enc != Encoding::Ascii {
-                        skip_newline(&mut c);
+                    let v = read_vtk_array(&mut c, a[3], tuples, comps, enc, a[0])?;
+                    // Point arrays of one component are per-vertex scalars;
+                    // dataset-level FIELD data (before POINT_DATA) is not.
+                    if let (Some((true, n)), 1, Some(v)) = (section, comps, v) {
+                        if tuples == n {
+                            mesh.scalars.push((vtk_decode(a[0]), v));
+                        }
                     }
-                    if is_point && comps == 1 {
-                        mesh.scalars.push((a[0].to_string(), v));
-                    }
                 }
             }
-            kw @ ("VECTORS" | "NORMALS") if w.len() >= 3 => {
-                let (_, n) = section.ok_or(format!("{kw} outside POINT_DATA/CELL_DATA"))?;
-                read_nums(&mut c, n.saturating_mul(3), Num::vtk(w[2])?, enc, w[1])?;
-                if enc != Encoding::Ascii {
-                    skip_newline(&mut c);
-                }
-            }
-            "TEXTURE_COORDINATES" if w.len() >= 4 => {
-                let (_, n) = section.ok_or("TEXTURE_COORDINATES outside POINT_DATA")?;
-                let d = parse_count(w[2], "dimension")?;
-                read_nums(&mut c, n.saturating_mul(d), Num::vtk(w[3])?, enc, w[1])?;
-                if enc != Encoding::Ascii {
-                    skip_newline(&mut c);
-                }
-            }
-            "METADATA" => skip_metadata(&mut c),
             _ => {
                 return Err(format!(
                     "line {}: unexpected or unsupported content {:?}",
@@ -734,7 +985,7 @@ fn parse_vtk(b: &[u8]) -> R<PolyMesh> {
     if mesh.faces.is_empty() {
         return Err("no POLYGONS".into());
     }
-    Ok(mesh)
+    Ok((mesh, space))
 }
 
 fn skip_newline(c: &mut Cursor) {
@@ -743,37 +994,25 @@ fn skip_newline(c: &mut Cursor) {
     }
 }
 
-/// METADATA blocks end at a blank line.
-fn skip_metadata(c: &mut Cursor) {
-    while let Some(l) = c.line() {
-        if l.trim().is_empty() {
-            break;
-        }
-    }
-}
-
-/// A cell section, either legacy (`n size` then `k i0 .. ik-1` per cell) or
-/// VTK 5.1 (`n_offsets n_conn` then OFFSETS and CONNECTIVITY arrays).
+/// A cell section, either legacy (`n size` then `k i0 .. ik-1` per cell, as
+/// 4-byte ints in binary) or VTK 5.1 (`n_offsets n_conn` then OFFSETS and
+/// CONNECTIVITY arrays of the type their headers name).
 fn read_vtk_cells(c: &mut Cursor, w: &[&str], enc: Encoding) -> R<Vec<Vec<u32>>> {
     let a = parse_count(w[1], "cell count")?;
     let b = parse_count(w[2], "cell size")?;
     let save = (c.pos, c.line_no);
     let next = c.line().unwrap_or_default().trim().to_string();
     if next.to_ascii_uppercase().starts_with("OFFSETS") {
-        let t = Num::vtk(next.split_whitespace().nth(1).unwrap_or("vtktypeint64"))?;
-        let offsets = read_nums(c, a, t, enc, "OFFSETS")?;
-        if enc != Encoding::Ascii {
-            skip_newline(c);
-        }
+        let array = |c: &mut Cursor, header: &str, n: usize, what: &str| {
+            let t = header.split_whitespace().nth(1).unwrap_or("vtktypeint64");
+            read_vtk_array(c, t, n, 1, enc, what)?.ok_or(format!("{what} of type {t:?}"))
+        };
+        let offsets = array(c, &next, a, "OFFSETS")?;
         let h = c.content_line("CONNECTIVITY")?.to_string();
         if !h.to_ascii_uppercase().starts_with("CONNECTIVITY") {
             return Err(format!("expected CONNECTIVITY, found {h:?}"));
         }
-        let t = Num::vtk(h.split_whitespace().nth(1).unwrap_or("vtktypeint64"))?;
-        let conn = read_nums(c, b, t, enc, "CONNECTIVITY")?;
-        if enc != Encoding::Ascii {
-            skip_newline(c);
-        }
+        let conn = array(c, &h, b, "CONNECTIVITY")?;
         let offs: Vec<usize> = offsets
             .iter()
             .map(|&o| as_index(o, "offset").map(|o| o as usize))
@@ -859,11 +1098,14 @@ const OBJ_IGNORED: &[&str] = &[
     "maplib",
 ];
 
-fn parse_obj(b: &[u8]) -> R<PolyMesh> {
+fn parse_obj(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
     let text = std::str::from_utf8(b).map_err(|_| "garbage: not a text file")?;
     let mut mesh = PolyMesh::default();
+    let mut space = None;
     for (no, line) in text.lines().enumerate() {
-        let l = line.split('#').next().unwrap_or("").trim();
+        let (l, comment) = line.split_once('#').unwrap_or((line, ""));
+        space = merge_space(space, space_tag(comment)?)?;
+        let l = l.trim();
         if l.is_empty() {
             continue;
         }
@@ -918,7 +1160,7 @@ fn parse_obj(b: &[u8]) -> R<PolyMesh> {
     if mesh.positions.is_empty() || mesh.faces.is_empty() {
         return Err("no vertices or no faces".into());
     }
-    Ok(mesh)
+    Ok((mesh, space))
 }
 
 #[derive(Debug)]
@@ -927,12 +1169,13 @@ enum PlyProp {
     List(String, Num, Num),
 }
 
-fn parse_ply(b: &[u8]) -> R<PolyMesh> {
+fn parse_ply(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
     let mut c = Cursor::new(b);
     if c.line() != Some("ply") {
         return Err("not a PLY file (no 'ply' line)".into());
     }
     let mut enc = None;
+    let mut space = None;
     let mut elements: Vec<(String, usize, Vec<PlyProp>)> = Vec::new();
     loop {
         let l = c.content_line("end_header")?;
@@ -946,7 +1189,8 @@ fn parse_ply(b: &[u8]) -> R<PolyMesh> {
                     f => return Err(format!("unknown PLY format {f:?}")),
                 })
             }
-            "comment" | "obj_info" => {}
+            "comment" => space = merge_space(space, space_tag(l)?)?,
+            "obj_info" => {}
             "element" if w.len() >= 3 => elements.push((
                 w[1].to_string(),
                 parse_count(w[2], "element count")?,
@@ -1045,5 +1289,5 @@ fn parse_ply(b: &[u8]) -> R<PolyMesh> {
     if mesh.faces.is_empty() {
         return Err("no faces".into());
     }
-    Ok(mesh)
+    Ok((mesh, space))
 }
