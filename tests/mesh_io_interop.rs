@@ -9,7 +9,7 @@
 //! (doubles are stored verbatim or in shortest round-trip text).
 
 use organflow::mesh::io::{write_obj, write_ply, write_vtk};
-use organflow::mesh::{read_mesh, PolyMesh};
+use organflow::mesh::{read_mesh, write_mesh, PolyMesh};
 use organflow::Vec3;
 use std::path::Path;
 
@@ -502,4 +502,106 @@ fn written_files_declare_space_ras_and_round_trip_unchanged() {
     let back = read_mesh(&path).expect("read ply");
     assert_eq!((&back.positions, &back.faces), (&p, &q));
     assert_eq!(back.scalar("s"), Some(&s[..]));
+}
+
+// ------------------------------------------------------------ ASCII PLY
+
+#[test]
+fn ascii_ply_has_the_binary_properties_and_round_trips_exactly() {
+    // Shortest round-trip decimals: the values come back bit for bit.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (p, q) = cube();
+    let mesh = PolyMesh {
+        positions: p.iter().map(|v| v * (1.0 / 3.0)).collect(),
+        faces: q.clone(),
+        scalars: vec![],
+    };
+    let s = ramp(p.len(), -1e-7, 1.0 / 7.0);
+    let headers: Vec<String> = [true, false]
+        .iter()
+        .map(|&binary| {
+            let path = dir.path().join(format!("m{binary}.ply"));
+            write_mesh(&path, &mesh, &[("mean curvature", &s)], binary).expect("write");
+            let back = read_mesh(&path).expect("read back");
+            assert_eq!(back.positions, mesh.positions, "binary={binary}");
+            assert_eq!(back.faces, q, "binary={binary}");
+            assert_eq!(
+                back.scalar("mean_curvature"),
+                Some(&s[..]),
+                "binary={binary}"
+            );
+            let bytes = std::fs::read(&path).expect("read");
+            let end = bytes
+                .windows(11)
+                .position(|w| w == b"end_header\n")
+                .expect("end_header");
+            String::from_utf8(bytes[..end].to_vec()).expect("text header")
+        })
+        .collect();
+    assert!(headers[0].contains("\nformat binary_little_endian 1.0\n"));
+    assert!(
+        headers[1].contains("\nformat ascii 1.0\n"),
+        "{}",
+        headers[1]
+    );
+    // Same elements and properties in both.
+    assert_eq!(
+        headers[0].replace("binary_little_endian", "ascii"),
+        headers[1]
+    );
+}
+
+#[test]
+fn mesh_command_ascii_flag_writes_ascii_ply() {
+    use organflow::simulate::shapes::{shape_mask, Shape};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mask = dir.path().join("b.nii.gz");
+    organflow::volume::write_volume(&mask, &shape_mask(&Shape::Bladder, Vec3::zeros(), [1.0; 3]))
+        .expect("mask");
+    for (ascii, format) in [
+        (true, "format ascii 1.0\n"),
+        (false, "format binary_little_endian 1.0\n"),
+    ] {
+        let out = dir.path().join(format!("m{ascii}.ply"));
+        let mut args = vec![
+            "mesh",
+            mask.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if ascii {
+            args.push("--ascii");
+        }
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_organflow"))
+            .args(&args)
+            .output()
+            .expect("run organflow");
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let bytes = std::fs::read(&out).expect("output");
+        assert!(
+            bytes.starts_with(format!("ply\n{format}").as_bytes()),
+            "--ascii={ascii}"
+        );
+        let m = read_mesh(&out).expect("reads back");
+        let quads = m.to_quad_mesh().expect("pure quad mesh");
+        // The default target is 350 vertices, within +-10 %.
+        assert!(
+            (315..=385).contains(&quads.positions.len()),
+            "{}",
+            quads.positions.len()
+        );
+    }
+    let help = std::process::Command::new(env!("CARGO_BIN_EXE_organflow"))
+        .args(["mesh", "--help"])
+        .output()
+        .expect("help");
+    let help = String::from_utf8_lossy(&help.stdout);
+    assert!(
+        help.contains("Write VTK or PLY as ASCII instead of binary (OBJ is always text)"),
+        "{help}"
+    );
 }

@@ -17,13 +17,14 @@ pub struct Args {
     /// Target vertex count N (the result is within +-10 %).
     #[arg(long, default_value_t = 350)]
     pub vertices: usize,
-    /// Output mesh: `.vtk` (legacy POLYDATA), `.obj` or `.ply` (binary little-endian).
+    /// Output mesh: `.vtk` (legacy POLYDATA), `.obj` or `.ply`; VTK and PLY
+    /// are binary (PLY little-endian) unless `--ascii`.
     #[arg(long)]
     pub out: PathBuf,
     /// Write the quality report (JSON) here.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Write VTK as ASCII instead of binary.
+    /// Write VTK or PLY as ASCII instead of binary (OBJ is always text).
     #[arg(long)]
     pub ascii: bool,
 }

@@ -133,9 +133,10 @@ fn file_err(path: &Path, reason: impl Into<String>) -> MeshError {
 pub type Scalars<'a> = [(&'a str, &'a [f64])];
 
 /// Writes `mesh` with its scalars in the format given by the extension:
-/// `.vtk` (binary when `binary`, else ASCII), `.obj` (no scalar arrays: the
-/// format has none, they are dropped with a warning) or `.ply` (binary
-/// little-endian, scalars as double vertex properties).
+/// `.vtk` and `.ply` binary when `binary`, else ASCII (PLY binary is
+/// little-endian; its scalars are double vertex properties), `.obj` always
+/// text (no scalar arrays: the format has none, they are dropped with a
+/// warning).
 pub fn write_mesh<M: Polygons + ?Sized>(
     path: &Path,
     mesh: &M,
@@ -154,7 +155,7 @@ pub fn write_mesh<M: Polygons + ?Sized>(
             }
             write_obj(path, mesh)
         }
-        Some("ply") => write_ply(path, mesh, scalars),
+        Some("ply") => write_ply_as(path, mesh, scalars, binary),
         _ => Err(file_err(
             path,
             "unknown mesh format (use .vtk, .obj or .ply)",
@@ -319,12 +320,7 @@ pub fn write_vtk<M: Polygons + ?Sized>(
                 w.write_all(&(v as i32).to_be_bytes()).map_err(&e)?;
             }
         } else {
-            let mut line = face.len().to_string();
-            for &v in face {
-                line.push(' ');
-                line.push_str(&v.to_string());
-            }
-            writeln!(w, "{line}").map_err(&e)?;
+            writeln!(w, "{}", face_line(face)).map_err(&e)?;
         }
     }
     if binary {
@@ -343,6 +339,16 @@ pub fn write_vtk<M: Polygons + ?Sized>(
         }
     }
     w.flush().map_err(&e)
+}
+
+/// A face as VTK and PLY ASCII write it: `k i0 i1 ... ik-1` (0-based).
+fn face_line(face: &[u32]) -> String {
+    let mut line = face.len().to_string();
+    for &v in face {
+        line.push(' ');
+        line.push_str(&v.to_string());
+    }
+    line
 }
 
 /// Writes Wavefront OBJ (`v x y z`, `f a b c ...`, 1-based) after the
@@ -365,12 +371,24 @@ pub fn write_obj<M: Polygons + ?Sized>(path: &Path, mesh: &M) -> Result<(), Mesh
     w.flush().map_err(&e)
 }
 
-/// Writes PLY binary little-endian: vertex x, y, z and each scalar as double
-/// properties, faces as `list uchar int vertex_indices`.
+/// Writes PLY binary little-endian (see [`write_ply_as`]).
 pub fn write_ply<M: Polygons + ?Sized>(
     path: &Path,
     mesh: &M,
     scalars: &Scalars,
+) -> Result<(), MeshError> {
+    write_ply_as(path, mesh, scalars, true)
+}
+
+/// Writes PLY, binary little-endian when `binary`, else ASCII (`format ascii
+/// 1.0`, shortest round-trip decimals): vertex x, y, z and each scalar as
+/// double properties, faces as `list uchar int vertex_indices`, after the
+/// comment `organflow mesh SPACE=RAS`.
+pub fn write_ply_as<M: Polygons + ?Sized>(
+    path: &Path,
+    mesh: &M,
+    scalars: &Scalars,
+    binary: bool,
 ) -> Result<(), MeshError> {
     let pts = mesh.vertices();
     check_scalars(path, pts.len(), scalars)?;
@@ -382,8 +400,13 @@ pub fn write_ply<M: Polygons + ?Sized>(
     }
     let mut w = create(path)?;
     let e = io_err(path);
+    let format = if binary {
+        "binary_little_endian"
+    } else {
+        "ascii"
+    };
     let mut header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment organflow mesh SPACE=RAS\nelement vertex {}\n\
+        "ply\nformat {format} 1.0\ncomment organflow mesh SPACE=RAS\nelement vertex {}\n\
          property double x\nproperty double y\nproperty double z\n",
         pts.len()
     );
@@ -396,18 +419,27 @@ pub fn write_ply<M: Polygons + ?Sized>(
     ));
     w.write_all(header.as_bytes()).map_err(&e)?;
     for (i, p) in pts.iter().enumerate() {
-        for c in [p.x, p.y, p.z] {
-            w.write_all(&c.to_le_bytes()).map_err(&e)?;
-        }
-        for (_, vals) in scalars {
-            w.write_all(&vals[i].to_le_bytes()).map_err(&e)?;
+        let row = [p.x, p.y, p.z]
+            .into_iter()
+            .chain(scalars.iter().map(|(_, vals)| vals[i]));
+        if binary {
+            for v in row {
+                w.write_all(&v.to_le_bytes()).map_err(&e)?;
+            }
+        } else {
+            let line: Vec<String> = row.map(|v| v.to_string()).collect();
+            writeln!(w, "{}", line.join(" ")).map_err(&e)?;
         }
     }
     for f in 0..mesh.n_faces() {
         let face = mesh.face(f);
-        w.write_all(&[face.len() as u8]).map_err(&e)?;
-        for &v in face {
-            w.write_all(&(v as i32).to_le_bytes()).map_err(&e)?;
+        if binary {
+            w.write_all(&[face.len() as u8]).map_err(&e)?;
+            for &v in face {
+                w.write_all(&(v as i32).to_le_bytes()).map_err(&e)?;
+            }
+        } else {
+            writeln!(w, "{}", face_line(face)).map_err(&e)?;
         }
     }
     w.flush().map_err(&e)
