@@ -190,6 +190,9 @@ fn a_rerun_into_an_outdir_removes_the_earlier_outputs() {
     );
     assert!(text.contains("summary.json") && out.join("notes.txt").is_file());
     assert_eq!((summary(&out).frames, records_written(&out)), (1, 1));
+    // Each record names its input file.
+    let src = records(&out)[0].source.clone().unwrap_or_default();
+    assert!(src.ends_with("f0.nii"), "{src}");
 }
 
 #[test]
@@ -231,6 +234,8 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     for (a, b) in v.iter().zip(&want) {
         assert!((a - b).abs() < 1e-9);
     }
+    let src = recs[3].source.clone().unwrap_or_default();
+    assert!(src.ends_with(".nii volume 3"), "{src}");
     // The header states 0.5 s per volume (pixdim[4], time units seconds):
     // without --fps that sets the frame times, with another --fps a note.
     bytes[92..96].copy_from_slice(&0.5f32.to_le_bytes());

@@ -269,21 +269,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let fps = cfg.runtime.fps;
-    let (frames, notes): (
-        Box<dyn Iterator<Item = (usize, crate::stream::FramePayload)>>,
-        _,
-    ) = match four_d {
-        Some(v) => (Box::new(v.enumerate()), Vec::new()),
+    // (index, payload, the input it came from: named in its record)
+    type Input = (usize, crate::stream::FramePayload, String);
+    let name = args.input.display().to_string();
+    let (frames, notes): (Box<dyn Iterator<Item = Input>>, _) = match four_d {
+        Some(v) => (
+            Box::new(
+                v.enumerate()
+                    .map(move |(i, p)| (i, p, format!("{name} volume {i}"))),
+            ),
+            Vec::new(),
+        ),
         None if args.input.is_file() => (
-            Box::new(std::iter::once((0, source::read_frame(&args.input)))),
+            Box::new(std::iter::once((0, source::read_frame(&args.input), name))),
             Vec::new(),
         ),
         None => {
             let l = list_frames(&args.input)?;
-            let it = l
-                .frames
-                .into_iter()
-                .map(|f| (f.index, source::read_frame(&f.path)));
+            let it = l.frames.into_iter().map(|f| {
+                let p = source::read_frame(&f.path);
+                (f.index, p, f.path.display().to_string())
+            });
             (Box::new(it), l.notes)
         }
     };
@@ -296,14 +302,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = stop_flag();
     let tx = pipeline.sender();
     let start = Instant::now();
-    for (i, (index, payload)) in frames.enumerate() {
+    for (i, (index, payload, from)) in frames.enumerate() {
         if stop.load(Ordering::SeqCst) {
             pipeline.mark_interrupted();
             break;
         }
         source::pace(start, i, fps, args.realtime);
         if tx
-            .send(Frame::new(index, index as f64 / fps, payload))
+            .send(Frame::new(index, index as f64 / fps, payload).with_source(from))
             .is_err()
         {
             break;

@@ -69,6 +69,7 @@ impl FrameConsumer for PipelineConsumer {
             time_s: f.time_s,
             payload,
             created: f.received,
+            source: None,
         };
         self.input
             .send(frame)

@@ -81,6 +81,8 @@ pub struct Frame {
     pub payload: FramePayload,
     /// When the frame was produced; latency is measured from here.
     pub created: Instant,
+    /// Where it came from (the file; `FILE volume N` in a 4D file), for the record.
+    pub source: Option<String>,
 }
 
 impl Frame {
@@ -91,6 +93,13 @@ impl Frame {
             time_s,
             payload,
             created: Instant::now(),
+            source: None,
         }
+    }
+
+    /// The frame with its origin named (its record carries it).
+    pub fn with_source(mut self, source: impl Into<String>) -> Self {
+        self.source = Some(source.into());
+        self
     }
 }

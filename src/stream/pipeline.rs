@@ -40,6 +40,7 @@ pub struct Pipeline {
 struct Item {
     index: usize,
     time_s: f64,
+    source: Option<String>,
     created: Instant,
     ms: StageMs,
     /// CPU time of the stage threads, ms (the wall times in `ms` include
@@ -405,6 +406,7 @@ fn prepare_loop(
         let item = Item {
             index: f.index,
             time_s: f.time_s,
+            source: f.source,
             created: f.created,
             ms,
             cpu,
@@ -496,6 +498,7 @@ fn join_loop(
         let mut rec = FrameRecord {
             frame: item.index,
             time_s: item.time_s,
+            source: item.source,
             status: Status::Ok,
             error: None,
             latency_ms: 0.0,

@@ -41,6 +41,10 @@ pub struct FrameRecord {
     pub frame: usize,
     /// Acquisition time, s.
     pub time_s: f64,
+    /// The input it came from (the file; `FILE volume N` in a 4D file);
+    /// absent for in-memory and MRD frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
     /// ok | error | skipped.
     pub status: Status,
     /// Why the frame is not ok.

@@ -510,10 +510,9 @@ pub fn watch(
             done.insert(path.clone());
             seen.remove(&path);
             last_new = Instant::now();
-            if tx
-                .send(Frame::new(index, index as f64 / opts.fps, payload))
-                .is_err()
-            {
+            let frame = Frame::new(index, index as f64 / opts.fps, payload)
+                .with_source(path.display().to_string());
+            if tx.send(frame).is_err() {
                 return Ok(WatchEnd::Closed);
             }
         }
