@@ -7,6 +7,7 @@
 //! analysis (online correlation, depth, frequency) -> sinks.
 
 pub mod analysis;
+pub mod bounds;
 pub mod cli;
 pub mod compare;
 pub mod describe;

@@ -124,6 +124,36 @@ impl Default for AnalysisConfig {
     }
 }
 
+/// Largest `peak_history`: 1000 breaths are over an hour at 0.25 Hz (the
+/// frequency follows the last K; 10^15 asked for 8 PB).
+pub const MAX_PEAK_HISTORY: usize = 1000;
+
+impl AnalysisConfig {
+    /// Checks every setting (keys without the `analysis.` prefix).
+    pub fn validate(&self) -> Result<(), crate::bounds::BadValue> {
+        use crate::bounds::count;
+        count(
+            "min_cycles",
+            self.min_cycles,
+            1..=MAX_PEAK_HISTORY - 1,
+            "intervals needed for a frequency",
+        )?;
+        // K peak times give K - 1 intervals: fewer than min_cycles + 1 never
+        // give a frequency.
+        count(
+            "peak_history",
+            self.peak_history,
+            self.min_cycles + 1..=MAX_PEAK_HISTORY,
+            &format!(
+                "peak times kept; K of them give K - 1 intervals and analysis.min_cycles = {} \
+                 are needed",
+                self.min_cycles
+            ),
+        )?;
+        self.peaks.validate().map_err(|e| e.in_section("peaks"))
+    }
+}
+
 /// Errors of the analysis.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum AnalysisError {

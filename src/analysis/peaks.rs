@@ -34,6 +34,32 @@ impl Default for PeakConfig {
     }
 }
 
+impl PeakConfig {
+    /// Checks the thresholds (keys without the `analysis.peaks.` prefix).
+    /// c(t) is a correlation, in [-1, 1]: it cannot fall by more than 2.
+    pub fn validate(&self) -> Result<(), crate::bounds::BadValue> {
+        use crate::bounds::{non_negative, number, positive};
+        use std::ops::Bound::{Excluded, Included};
+        // Above 1, c would have to fall by more than its own range.
+        number(
+            "prominence",
+            self.prominence,
+            Excluded(0.0),
+            Included(1.0),
+            "fraction of the recent range of c",
+        )?;
+        number(
+            "min_prominence",
+            self.min_prominence,
+            Included(0.0),
+            Excluded(2.0),
+            "absolute fall of the correlation c",
+        )?;
+        non_negative("min_spacing_s", self.min_spacing_s, "s")?;
+        positive("range_window_s", self.range_window_s, "s")
+    }
+}
+
 /// A confirmed maximum of the signal.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Peak {

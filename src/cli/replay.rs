@@ -75,15 +75,17 @@ pub(crate) fn load_config(
         Some(p) => PipelineConfig::from_toml_file(p)?,
         None => PipelineConfig::default(),
     };
+    // The flags share their config key's range and message style.
     if let Some(f) = fps {
-        anyhow::ensure!(f.is_finite() && f > 0.0, "--fps must be positive, got {f}");
+        crate::stream::check_fps("--fps", f)?;
         cfg.runtime.fps = f;
     }
     if let Some(v) = vertices {
-        let min = crate::mesh::MIN_VERTICES;
-        anyhow::ensure!(v >= min, "--vertices must be at least {min}, got {v}");
+        crate::mesh::check_vertices("--vertices", v)?;
         cfg.mesh.vertices = v;
     }
+    // Without a file nothing has been checked yet.
+    cfg.validate().map_err(anyhow::Error::msg)?;
     Ok(cfg)
 }
 

@@ -20,3 +20,17 @@ impl Default for DescribeConfig {
         }
     }
 }
+
+impl DescribeConfig {
+    /// Checks the tolerance (keys without the `describe.` prefix); the solver
+    /// also runs this before each frame.
+    pub fn validate(&self) -> Result<(), crate::bounds::BadValue> {
+        crate::bounds::number(
+            "degenerate_tolerance",
+            self.degenerate_tolerance,
+            std::ops::Bound::Included(0.0),
+            std::ops::Bound::Excluded(1.0),
+            "2 x face area / sum of squared edges at which a face is degenerate",
+        )
+    }
+}

@@ -58,12 +58,10 @@ impl DescriptorSolver {
         geodesic: Option<&GeodesicField>,
         out: &mut Descriptors,
     ) -> Result<(), DescribeError> {
+        self.cfg
+            .validate()
+            .map_err(|e| DescribeError::Config(e.to_string()))?;
         let tol = self.cfg.degenerate_tolerance;
-        if !(0.0..1.0).contains(&tol) {
-            return Err(DescribeError::Config(format!(
-                "degenerate_tolerance must be in [0, 1), got {tol}"
-            )));
-        }
         let topo = mesh.topology();
         if let Some(i) = mesh
             .positions

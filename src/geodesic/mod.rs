@@ -7,6 +7,7 @@
 mod lengths;
 mod multigrid;
 
+use crate::bounds::{self, BadValue};
 use crate::volume::{crop_to_content, erode, median_centre, pca_poles, Grid, Mask, VolumeError};
 use crate::Vec3;
 use multigrid::{Multigrid, DOMAIN, INNER, OUTSIDE};
@@ -50,6 +51,80 @@ pub struct GeodesicConfig {
 /// ~2e-15 of |b| (bladder, 113³), and a tolerance below it ran all
 /// `max_cycles` on ever smaller corrections (15 s at 1e-300).
 pub const MIN_TOLERANCE: f64 = 1e-14;
+
+/// Largest `erosion_steps`: 50 voxel layers (5 cm at 1 mm) erode any organ to
+/// nothing; the paper erodes once.
+pub const MAX_EROSION_STEPS: usize = 50;
+
+/// Largest `margin_voxels`: the stencil needs none; more only grows the grid.
+pub const MAX_MARGIN_VOXELS: usize = 32;
+
+/// Largest `max_cycles`: a cold solve takes ~10 V-cycles and a warm one 3.
+pub const MAX_CYCLES: usize = 1000;
+
+/// Range of `radius_factor`: at 0.5 or less the sphere (radius f x the
+/// pole-to-pole length, about the median centre) cannot hold the farther
+/// pole; beyond 2 the solver grid only grows (8x the nodes per doubling).
+pub const RADIUS_FACTOR_RANGE: (f64, f64) = (0.5, 2.0);
+
+impl GeodesicConfig {
+    /// Checks every setting (keys without the `geodesic.` prefix); the solver
+    /// also runs this before each solve.
+    pub fn validate(&self) -> Result<(), BadValue> {
+        use std::ops::Bound::{Excluded, Included};
+        let (f_lo, f_hi) = RADIUS_FACTOR_RANGE;
+        bounds::number(
+            "radius_factor",
+            self.radius_factor,
+            Excluded(f_lo),
+            Included(f_hi),
+            "R / pole-to-pole length",
+        )?;
+        let max_mm = crate::mesh::MAX_COORDINATE_MM;
+        if let Some(r) = self.radius_mm {
+            bounds::number("radius_mm", r, Excluded(0.0), Included(max_mm), "mm")?;
+        }
+        if let Some(c) = self.centre_mm {
+            if !c.iter().all(|x| x.abs() <= max_mm) {
+                return Err(BadValue::new(
+                    "centre_mm",
+                    c,
+                    format!("three finite world coordinates within +-{max_mm:e} mm"),
+                ));
+            }
+        }
+        bounds::count(
+            "erosion_steps",
+            self.erosion_steps,
+            1..=MAX_EROSION_STEPS,
+            "erosions of the mask giving S_e; at least 1, so the surface lies outside S_e",
+        )?;
+        bounds::number(
+            "tolerance",
+            self.tolerance,
+            Included(MIN_TOLERANCE),
+            Excluded(1.0),
+            "relative Laplace residual; the f64 residual stops falling at ~2e-15",
+        )?;
+        bounds::count(
+            "margin_voxels",
+            self.margin_voxels,
+            0..=MAX_MARGIN_VOXELS,
+            "background voxels around the sphere",
+        )?;
+        bounds::count(
+            "max_cycles",
+            self.max_cycles,
+            1..=MAX_CYCLES,
+            "V-cycles per solve",
+        )?;
+        bounds::non_negative(
+            "warm_start_max_shift_mm",
+            self.warm_start_max_shift_mm,
+            "mm; 0 reuses h only when the centre stays put",
+        )
+    }
+}
 
 impl Default for GeodesicConfig {
     fn default() -> Self {
@@ -336,13 +411,8 @@ impl GeodesicSolver {
     pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, GeodesicError> {
         let t_all = Instant::now();
         let cfg = self.cfg.clone();
-        if !(cfg.tolerance >= MIN_TOLERANCE && cfg.tolerance < 1.0) {
-            return Err(GeodesicError::Config(format!(
-                "tolerance {:e} is not in [{MIN_TOLERANCE:e}, 1) (the relative residual's rounding \
-                 floor is ~2e-15)",
-                cfg.tolerance
-            )));
-        }
+        cfg.validate()
+            .map_err(|e| GeodesicError::Config(e.to_string()))?;
         // A shear of |cos| <= MAX_SHEAR changes the solver's lengths by < 0.1 %.
         let cosine = mask.grid.shear();
         if cosine > MAX_SHEAR {

@@ -11,7 +11,7 @@ pub use distance::SurfaceDistance;
 pub use io::{read_mesh, write_mesh, PolyMesh};
 pub use marching_cubes::{marching_cubes, marching_cubes_field};
 pub use quality::MeshReport;
-pub use remesh::{quad_remesh, quad_remesh_surface, RemeshConfig, MIN_VERTICES};
+pub use remesh::{check_vertices, quad_remesh, quad_remesh_surface, RemeshConfig, MIN_VERTICES};
 
 use crate::Vec3;
 

@@ -103,6 +103,14 @@ pub fn is_closed_quad_manifold(topo: &QuadTopology) -> bool {
 
 /// Number of connected components of a triangle surface (by shared vertices).
 pub fn components(mesh: &TriMesh) -> usize {
+    component_volumes(mesh).len()
+}
+
+/// Signed enclosed volume (mm^3) of each connected component of a triangle
+/// surface (by shared vertices), in the order of their first triangles:
+/// positive for a surface facing outwards, negative for one facing inwards
+/// (the wall of a cavity inside an organ, as marching cubes orients it).
+pub fn component_volumes(mesh: &TriMesh) -> Vec<f64> {
     let n = mesh.positions.len();
     let mut parent: Vec<u32> = (0..n as u32).collect();
     fn find(p: &mut [u32], mut x: u32) -> u32 {
@@ -112,19 +120,26 @@ pub fn components(mesh: &TriMesh) -> usize {
         }
         x
     }
-    let mut used = vec![false; n];
     for t in &mesh.triangles {
         for c in 0..3 {
-            used[t[c] as usize] = true;
             let (a, b) = (find(&mut parent, t[c]), find(&mut parent, t[(c + 1) % 3]));
             if a != b {
                 parent[a as usize] = b;
             }
         }
     }
-    (0..n as u32)
-        .filter(|&v| used[v as usize] && find(&mut parent, v) == v)
-        .count()
+    let mut slot = vec![usize::MAX; n];
+    let mut volumes = Vec::new();
+    for t in &mesh.triangles {
+        let r = find(&mut parent, t[0]) as usize;
+        if slot[r] == usize::MAX {
+            slot[r] = volumes.len();
+            volumes.push(0.0);
+        }
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+        volumes[slot[r]] += a.dot(&b.cross(&c)) / 6.0;
+    }
+    volumes
 }
 
 #[cfg(test)]

@@ -29,6 +29,7 @@
 
 use super::distance::SurfaceDistance;
 use super::{box_lattice, marching_cubes, MeshError, QuadMesh, QuadTopology, TriMesh};
+use crate::bounds::{self, BadValue};
 use crate::volume::{Grid, Mask};
 use crate::Vec3;
 use faer::linalg::solvers::Solve;
@@ -87,6 +88,63 @@ pub const MAX_VERTICES: usize = 200_000;
 /// 8 vertices) collapse on organ shapes, and no tracking could follow them.
 pub const MIN_VERTICES: usize = 24;
 
+/// Largest `relax_iterations` (each projects every vertex onto the dense
+/// surface; the edge lengths even out within the default 30).
+pub const MAX_RELAX_ITERATIONS: usize = 1000;
+
+/// Largest `flow_steps` (the flow rounds a bladder out in fewer than 40).
+pub const MAX_FLOW_STEPS: usize = 1000;
+
+/// Smallest `param_vertices`: the block-averaged surface is never coarser.
+pub const MIN_PARAM_VERTICES: usize = 100;
+
+impl RemeshConfig {
+    /// Checks every setting (keys without the `mesh.` prefix).
+    pub fn validate(&self) -> Result<(), BadValue> {
+        check_vertices("vertices", self.vertices)?;
+        bounds::count(
+            "relax_iterations",
+            self.relax_iterations,
+            0..=MAX_RELAX_ITERATIONS,
+            "tangential relaxation iterations per level",
+        )?;
+        bounds::count(
+            "flow_steps",
+            self.flow_steps,
+            1..=MAX_FLOW_STEPS,
+            "mean-curvature-flow steps of the spherical map",
+        )?;
+        bounds::positive(
+            "flow_step",
+            self.flow_step,
+            "flow time step, unit-sphere area units",
+        )?;
+        bounds::count(
+            "param_vertices",
+            self.param_vertices,
+            MIN_PARAM_VERTICES..=MAX_VERTICES,
+            "vertices of the surface the spherical map is computed on",
+        )?;
+        bounds::count(
+            "smooth_iterations",
+            self.smooth_iterations,
+            0..=MAX_DIFFUSION_ITERATIONS,
+            "curvature-diffusion iterations at least",
+        )
+    }
+}
+
+/// The range of the quad mesh's vertex count, for `mesh.vertices` and the
+/// `--vertices` flags.
+pub fn check_vertices(key: &str, n: usize) -> Result<(), BadValue> {
+    bounds::count(
+        key,
+        n,
+        MIN_VERTICES..=MAX_VERTICES,
+        "target vertex count of the quad mesh",
+    )
+}
+
 /// Pure quad mesh of the organ surface of `mask` (see the module doc).
 pub fn quad_remesh(mask: &Mask, cfg: &RemeshConfig) -> Result<QuadMesh, MeshError> {
     let dense = marching_cubes(mask);
@@ -138,10 +196,7 @@ pub fn quad_remesh_surface(
     let topo = surface_topology(dense)?;
     lap("topology");
     if topo.components != 1 {
-        return Err(MeshError::Surface(format!(
-            "the mask has {} separate surfaces; keep the largest component first",
-            topo.components
-        )));
+        return Err(MeshError::Surface(separate_surfaces(dense)));
     }
     if topo.genus != 0 {
         return Err(MeshError::Surface(format!(
@@ -308,6 +363,32 @@ fn upsample(
         .collect()
 }
 
+/// What to change when the dense surface has several components: inward-
+/// facing ones are the walls of cavities inside the organ (mask.fill_holes
+/// false), outward-facing ones separate pieces (mask.keep_largest false).
+fn separate_surfaces(dense: &TriMesh) -> String {
+    let volumes = super::quality::component_volumes(dense);
+    let cavities = volumes.iter().filter(|&&v| v < 0.0).count();
+    let pieces = volumes.len() - cavities;
+    let surfaces = volumes.len();
+    match (pieces, cavities) {
+        (_, 0) => format!(
+            "the mask has {surfaces} separate surfaces ({pieces} pieces); keep the largest \
+             component first (mask.keep_largest = true, the default)"
+        ),
+        (1, c) => format!(
+            "the mask has {surfaces} separate surfaces: the organ encloses {c} cavit{}; fill \
+             enclosed holes first (mask.fill_holes = true, the default)",
+            if c == 1 { "y" } else { "ies" }
+        ),
+        (p, c) => format!(
+            "the mask has {surfaces} separate surfaces ({p} pieces, {c} enclosed cavities); \
+             keep the largest component and fill enclosed holes first \
+             (mask.keep_largest = true, mask.fill_holes = true, the defaults)"
+        ),
+    }
+}
+
 /// Euler characteristic, component count and genus of a closed surface.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SurfaceTopology {
@@ -355,7 +436,7 @@ fn parameterisation_surface(
     dense: &TriMesh,
     cfg: &RemeshConfig,
 ) -> Result<TriMesh, MeshError> {
-    let want = cfg.param_vertices.max(100) as f64;
+    let want = cfg.param_vertices.max(MIN_PARAM_VERTICES) as f64;
     let mut factor = (dense.positions.len() as f64 / want).sqrt().floor() as usize;
     while factor >= 2 {
         let coarse = marching_cubes(&downsample(mask, factor));
@@ -861,8 +942,9 @@ fn diffuse_curvature(
 /// Decay (in e-folds) of the pull's slowest transient the diffusion runs
 /// for at least (e^-4: 2 %).
 const SETTLE: f64 = 4.0;
-/// Bound on the settled count (a 200,000-vertex mesh would ask for ~10^6).
-const MAX_DIFFUSION_ITERATIONS: usize = 5000;
+/// Bound on the settled count (a 200,000-vertex mesh would ask for ~10^6)
+/// and on `smooth_iterations`.
+pub const MAX_DIFFUSION_ITERATIONS: usize = 5000;
 
 /// Jacobi step of the diffusion (a checkerboard bump is amplified by
 /// 1 - 4 step per iteration: stable below 0.5).

@@ -2,7 +2,9 @@
 
 use super::stages::{DescribeConfig, GeodesicConfig, MaskConfig, RemeshConfig, TrackConfig};
 use crate::analysis::AnalysisConfig;
+use crate::bounds::{self, BadValue};
 use serde::{Deserialize, Serialize};
+use std::ops::Bound;
 use std::path::PathBuf;
 
 /// Every stage's parameters; each section defaults to the paper's values, so
@@ -28,106 +30,100 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
-    /// Reads a TOML file (missing sections and keys take their defaults).
+    /// Reads a TOML file (missing sections and keys take their defaults) and
+    /// validates it; every error names the file.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Self, super::StreamError> {
-        let text = std::fs::read_to_string(path).map_err(|e| super::StreamError::Config {
+        let bad = |reason: String| super::StreamError::Config {
             path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        let cfg: PipelineConfig =
-            toml::from_str(&text).map_err(|e| super::StreamError::Config {
-                path: path.to_path_buf(),
-                reason: e.to_string(),
-            })?;
-        cfg.validate()
-            .map_err(|reason| super::StreamError::Config {
-                path: path.to_path_buf(),
-                reason,
-            })?;
+            reason,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        // Syntax first, then sections written as arrays of tables (`[[runtime]]`),
+        // which serde would report as "invalid type: map, expected f64".
+        let table: toml::Table = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        no_table_arrays(&table, "").map_err(bad)?;
+        let cfg: PipelineConfig = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        cfg.validate().map_err(bad)?;
         Ok(cfg)
     }
 
-    /// Checks the values a stream cannot run with (the stages check their
-    /// own settings when built; these would otherwise fail every frame or
-    /// give nonsense times).
+    /// Checks every value of every section against its documented range
+    /// (README, config table): values no stream can run with, that would make
+    /// every frame fail, or counts that would exhaust memory or time. The
+    /// message names `section.key = value` and the accepted range.
     pub fn validate(&self) -> Result<(), String> {
-        let r = &self.runtime;
-        if !(r.fps.is_finite() && r.fps > 0.0) {
-            return Err(format!(
-                "runtime.fps must be a positive number, got {}",
-                r.fps
-            ));
-        }
-        if r.queue == 0 {
-            return Err("runtime.queue must be at least 1".into());
-        }
-        if !(r.max_track_dist_mm > 0.0) {
-            return Err(format!(
-                "runtime.max_track_dist_mm must be positive, got {}",
-                r.max_track_dist_mm
-            ));
-        }
-        if !(r.reanchor_mm.is_finite() && r.reanchor_mm >= 0.0) {
-            return Err(format!(
-                "runtime.reanchor_mm must be a number >= 0, got {}",
-                r.reanchor_mm
-            ));
-        }
-        if !(r.max_volume_change.is_finite() && r.max_volume_change >= 0.0) {
-            return Err(format!(
-                "runtime.max_volume_change must be a number >= 0, got {}",
-                r.max_volume_change
-            ));
-        }
-        let g = &self.geodesic;
-        if !(g.tolerance >= crate::geodesic::MIN_TOLERANCE && g.tolerance < 1.0) {
-            return Err(format!(
-                "geodesic.tolerance must be in [{:e}, 1), got {:e}",
-                crate::geodesic::MIN_TOLERANCE,
-                g.tolerance
-            ));
-        }
-        if !(g.radius_factor.is_finite() && g.radius_factor > 0.0) {
-            return Err(format!(
-                "geodesic.radius_factor must be positive, got {}",
-                g.radius_factor
-            ));
-        }
-        let a = &self.analysis;
-        if a.peak_history < 2 {
-            return Err(format!(
-                "analysis.peak_history must be at least 2 (one interval), got {}",
-                a.peak_history
-            ));
-        }
-        let p = &a.peaks;
-        for (name, v) in [
-            ("prominence", p.prominence),
-            ("range_window_s", p.range_window_s),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("analysis.peaks.{name} must be positive, got {v}"));
-            }
-        }
-        for (name, v) in [
-            ("min_prominence", p.min_prominence),
-            ("min_spacing_s", p.min_spacing_s),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!(
-                    "analysis.peaks.{name} must be a number >= 0, got {v}"
-                ));
-            }
-        }
-        let (min, max) = (crate::mesh::MIN_VERTICES, crate::mesh::remesh::MAX_VERTICES);
-        if !(min..=max).contains(&self.mesh.vertices) {
-            return Err(format!(
-                "mesh.vertices must be in {min}..={max}, got {}",
-                self.mesh.vertices
-            ));
+        let checks = [
+            ("mask", self.mask.validate()),
+            ("geodesic", self.geodesic.validate()),
+            ("mesh", self.mesh.validate()),
+            ("track", self.track.validate()),
+            ("describe", self.describe.validate()),
+            ("analysis", self.analysis.validate()),
+            ("runtime", self.runtime.validate()),
+        ];
+        for (section, check) in checks {
+            check.map_err(|e| e.in_section(section).to_string())?;
         }
         Ok(())
     }
+}
+
+/// Refuses arrays of tables (`[[section]]`) anywhere: every section of the
+/// configuration is a single table.
+fn no_table_arrays(table: &toml::Table, prefix: &str) -> Result<(), String> {
+    for (key, value) in table {
+        let path = format!("{prefix}{key}");
+        match value {
+            toml::Value::Array(items) if items.iter().any(|v| v.is_table()) => {
+                return Err(format!(
+                    "[[{path}]] is an array of tables; write the section once as [{path}]"
+                ));
+            }
+            toml::Value::Table(t) => no_table_arrays(t, &format!("{path}."))?,
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// Largest `runtime.queue`: each waiting frame holds a whole volume (about
+/// 300 KB at 1 mm, 28.8 GB were asked for at 10^8); 1024 frames are two
+/// minutes of acquisition at 8 frames/s.
+pub const MAX_QUEUE: usize = 1024;
+
+/// Largest `runtime.fps` (and `--fps`): no MRI acquisition gives more than
+/// 1000 volumes/s (the target host gives 8).
+pub const MAX_FPS: f64 = 1000.0;
+
+impl RuntimeConfig {
+    /// Checks every runtime value (keys without the `runtime.` prefix).
+    pub fn validate(&self) -> Result<(), BadValue> {
+        check_fps("fps", self.fps)?;
+        bounds::count("queue", self.queue, 1..=MAX_QUEUE, "frames waiting")?;
+        bounds::positive(
+            "max_track_dist_mm",
+            self.max_track_dist_mm,
+            "mean vertex distance to the surface, mm",
+        )?;
+        bounds::non_negative("reanchor_mm", self.reanchor_mm, "mm; 0 disables")?;
+        bounds::non_negative(
+            "max_volume_change",
+            self.max_volume_change,
+            "fraction of the reference volume; 0 disables",
+        )?;
+        Ok(())
+    }
+}
+
+/// The range of a frame rate, for `runtime.fps` and the `--fps` flags.
+pub fn check_fps(key: &str, fps: f64) -> Result<(), BadValue> {
+    bounds::number(
+        key,
+        fps,
+        Bound::Excluded(0.0),
+        Bound::Included(MAX_FPS),
+        "frames/s",
+    )
 }
 
 /// What to do when frames arrive faster than the pipeline processes them.

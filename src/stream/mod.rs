@@ -15,7 +15,10 @@ mod sinks;
 pub mod source;
 mod stages;
 
-pub use config::{LivePolicy, OutputOptions, PipelineConfig, RuntimeConfig, SaveMeshes};
+pub use config::{
+    check_fps, LivePolicy, OutputOptions, PipelineConfig, RuntimeConfig, SaveMeshes, MAX_FPS,
+    MAX_QUEUE,
+};
 pub use pipeline::Pipeline;
 pub use record::{
     peak_rss_mb, thread_cpu_ms, FrameRecord, LatencyHistogram, Percentiles, StageMs,

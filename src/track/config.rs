@@ -1,5 +1,6 @@
 //! Tracking parameters (defaults = the paper's Deformetrica settings).
 
+use crate::bounds::{self, BadValue};
 use serde::{Deserialize, Serialize};
 
 /// Data attachment between the moved quad mesh and the next frame's surface.
@@ -70,6 +71,13 @@ pub struct TrackConfig {
     pub warm_start: bool,
 }
 
+/// Largest `timepoints`: the paper's 15 already land within 0.05 mm of 5
+/// (README); each costs a kernel evaluation per iteration, and 10^9 asked for 216 GB.
+pub const MAX_TIMEPOINTS: usize = 100;
+
+/// Largest `max_iter`: 10x the paper's 100 (a frame pair converges in a few).
+pub const MAX_ITER: usize = 1000;
+
 /// Time points of [`TrackConfig::live`].
 pub const LIVE_TIMEPOINTS: usize = 5;
 
@@ -105,42 +113,60 @@ impl TrackConfig {
         }
     }
 
-    /// Checks that every parameter is usable.
-    pub fn validate(&self) -> Result<(), super::TrackError> {
-        let bad = |m: &str| Err(super::TrackError::Config(m.to_string()));
-        let pos = |x: f64| x.is_finite() && x > 0.0;
-        if !pos(self.kernel_width) {
-            return bad("kernel_width must be a positive number of mm");
+    /// Checks every parameter (keys without the `track.` prefix).
+    pub fn validate(&self) -> Result<(), BadValue> {
+        use std::ops::Bound::{Excluded, Included};
+        bounds::positive(
+            "kernel_width",
+            self.kernel_width,
+            "deformation kernel width, mm",
+        )?;
+        bounds::positive(
+            "attachment_width",
+            self.attachment_width,
+            "attachment kernel width, mm",
+        )?;
+        bounds::positive("noise_std", self.noise_std, "data-term noise")?;
+        bounds::count(
+            "timepoints",
+            self.timepoints,
+            2..=MAX_TIMEPOINTS,
+            "time points of the shooting, ends included",
+        )?;
+        bounds::count(
+            "max_iter",
+            self.max_iter,
+            1..=MAX_ITER,
+            "optimiser iterations per frame pair",
+        )?;
+        if let Some(s) = self.control_spacing {
+            bounds::positive("control_spacing", s, "control-point spacing, mm")?;
         }
-        if !pos(self.attachment_width) {
-            return bad("attachment_width must be a positive number of mm");
+        bounds::non_negative("control_margin", self.control_margin, "mm")?;
+        if let Some(f) = self.prune_factor {
+            bounds::positive("prune_factor", f, "kernel widths")?;
         }
-        if !pos(self.noise_std) {
-            return bad("noise_std must be positive");
-        }
-        if self.timepoints < 2 {
-            return bad("timepoints must be at least 2");
-        }
-        if self.prune_factor.is_some_and(|f| !pos(f)) {
-            return bad("prune_factor must be a positive number of kernel widths");
-        }
-        if self.control_spacing.is_some_and(|s| !pos(s)) {
-            return bad("control_spacing must be positive");
-        }
-        if self
-            .field_spacing
-            .is_some_and(|s| !pos(s) || s > 0.5 * self.attachment_width)
-        {
-            return bad("field_spacing must be positive and at most attachment_width / 2");
-        }
-        if !(self.control_margin.is_finite() && self.control_margin >= 0.0) {
-            return bad("control_margin must be >= 0");
-        }
-        if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
-            return bad("tolerance must be >= 0");
-        }
-        if !(self.step_tolerance_mm.is_finite() && self.step_tolerance_mm >= 0.0) {
-            return bad("step_tolerance_mm must be >= 0");
+        bounds::number(
+            "tolerance",
+            self.tolerance,
+            Included(0.0),
+            Excluded(1.0),
+            "relative cost decrease at which the optimiser stops",
+        )?;
+        bounds::non_negative(
+            "step_tolerance_mm",
+            self.step_tolerance_mm,
+            "mm; 0 disables",
+        )?;
+        if let Some(s) = self.field_spacing {
+            // Coarser than w / 2 the grid no longer resolves the attachment kernel.
+            bounds::number(
+                "field_spacing",
+                s,
+                Excluded(0.0),
+                Included(0.5 * self.attachment_width),
+                "mm, at most attachment_width / 2",
+            )?;
         }
         Ok(())
     }

@@ -85,6 +85,9 @@ pub enum TrackError {
     /// A configuration value is unusable.
     #[error("invalid tracking configuration: {0}")]
     Config(String),
+    /// A configuration value is outside its range (`TrackConfig::validate`).
+    #[error("invalid tracking configuration: {0}")]
+    Range(#[from] crate::bounds::BadValue),
     /// The source mesh has no vertices or no (non-degenerate) faces.
     #[error("source mesh is empty (no vertices or zero area)")]
     EmptySource,

@@ -19,6 +19,26 @@ pub struct MaskConfig {
     pub fill_holes: bool,
 }
 
+/// Largest `mask.label`: voxel values are compared as f64, which holds every
+/// integer exactly up to 2^53.
+pub const MAX_LABEL: i64 = 1 << 53;
+
+impl MaskConfig {
+    /// Checks the label (keys without the `mask.` prefix).
+    pub fn validate(&self) -> Result<(), crate::bounds::BadValue> {
+        match self.label {
+            // Label 0 is the background of a label image: selecting it would
+            // make the organ everything but the organs.
+            Some(l) if !(1..=MAX_LABEL).contains(&l) => Err(crate::bounds::BadValue::new(
+                "label",
+                l,
+                format!("in 1..={MAX_LABEL} (a positive organ label; 0 is the background)"),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
 impl Default for MaskConfig {
     fn default() -> Self {
         MaskConfig {
@@ -384,12 +404,17 @@ pub fn crop_to_content(mask: &Mask) -> Mask {
 
 /// Erodes the mask `steps` times with the 6-connected cross: a voxel stays
 /// when it and its 6 face neighbours are set. Voxels outside the image count
-/// as background, so a mask touching the border erodes there too.
+/// as background, so a mask touching the border erodes there too. Stops once
+/// the mask is empty (any step count then costs at most half the largest
+/// dimension in passes).
 pub fn erode(mask: &Mask, steps: usize) -> Mask {
     let dims = mask.grid.dims;
     let mut cur: Vec<u8> = mask.data.iter().map(|&v| (v != 0) as u8).collect();
     let [nx, ny, nz] = dims;
     for _ in 0..steps {
+        if !cur.contains(&1) {
+            break;
+        }
         let mut next = vec![0u8; cur.len()];
         for (p, out) in next.iter_mut().enumerate() {
             if cur[p] == 0 {

@@ -1,0 +1,153 @@
+//! Accepted ranges of configuration values, and the error naming a value
+//! outside its range (`section.key = value: must be ...`). Every stage's
+//! `Config::validate` checks its fields with these, so all messages read alike.
+
+use std::fmt::Debug;
+use std::ops::{Bound, RangeInclusive};
+
+/// A configuration value outside its accepted range.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+// A flag reads `--vertices 23`, a key `mesh.vertices = 23`.
+#[error("{key}{}{value}: must be {expected}", if .key.starts_with("--") { " " } else { " = " })]
+pub struct BadValue {
+    /// `section.key` once [`BadValue::in_section`] has added the section
+    /// (the stage's own key name before), or a command-line flag.
+    pub key: String,
+    /// The value as given (floats keep their exponent; NaN and inf are spelt out).
+    pub value: String,
+    /// The accepted range and what the value means.
+    pub expected: String,
+}
+
+impl BadValue {
+    /// `key = value` is not `expected`.
+    pub fn new(key: &str, value: impl Debug, expected: impl Into<String>) -> Self {
+        BadValue {
+            key: key.to_string(),
+            value: format!("{value:?}"),
+            expected: expected.into(),
+        }
+    }
+
+    /// The key prefixed with its TOML section (`track` + `kernel_width` ->
+    /// `track.kernel_width`).
+    pub fn in_section(mut self, section: &str) -> Self {
+        self.key = format!("{section}.{}", self.key);
+        self
+    }
+}
+
+/// A whole number in `range`; `what` says what it counts (appended in brackets).
+pub fn count(
+    key: &str,
+    v: usize,
+    range: RangeInclusive<usize>,
+    what: &str,
+) -> Result<(), BadValue> {
+    if range.contains(&v) {
+        return Ok(());
+    }
+    Err(BadValue::new(
+        key,
+        v,
+        format!("in {}..={} ({what})", range.start(), range.end()),
+    ))
+}
+
+/// A finite number between `lo` and `hi` (each bound open, closed or absent).
+pub fn number(
+    key: &str,
+    v: f64,
+    lo: Bound<f64>,
+    hi: Bound<f64>,
+    what: &str,
+) -> Result<(), BadValue> {
+    let above = match lo {
+        Bound::Included(a) => v >= a,
+        Bound::Excluded(a) => v > a,
+        Bound::Unbounded => true,
+    };
+    let below = match hi {
+        Bound::Included(b) => v <= b,
+        Bound::Excluded(b) => v < b,
+        Bound::Unbounded => true,
+    };
+    // NaN fails every comparison; infinities pass open-ended ones, hence is_finite.
+    if v.is_finite() && above && below {
+        return Ok(());
+    }
+    let range = match (lo, hi) {
+        (Bound::Included(a), Bound::Unbounded) => format!("a finite number >= {}", show(a)),
+        (Bound::Excluded(a), Bound::Unbounded) => format!("a finite number > {}", show(a)),
+        (lo, hi) => {
+            let open = match lo {
+                Bound::Included(a) => format!("[{}", show(a)),
+                Bound::Excluded(a) => format!("({}", show(a)),
+                Bound::Unbounded => "(-inf".to_string(),
+            };
+            let close = match hi {
+                Bound::Included(b) => format!("{}]", show(b)),
+                Bound::Excluded(b) => format!("{})", show(b)),
+                Bound::Unbounded => "inf)".to_string(),
+            };
+            format!("in {open}, {close}")
+        }
+    };
+    Err(BadValue::new(key, v, format!("{range} ({what})")))
+}
+
+/// A finite number > 0.
+pub fn positive(key: &str, v: f64, what: &str) -> Result<(), BadValue> {
+    number(key, v, Bound::Excluded(0.0), Bound::Unbounded, what)
+}
+
+/// A finite number >= 0.
+pub fn non_negative(key: &str, v: f64, what: &str) -> Result<(), BadValue> {
+    number(key, v, Bound::Included(0.0), Bound::Unbounded, what)
+}
+
+/// A bound as a reader writes it: `1e-14`, not `0.00000000000001`.
+fn show(x: f64) -> String {
+    if x == 0.0 || (1e-3..1e6).contains(&x.abs()) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The messages name the key, the value as given and the range with its
+    /// open or closed ends (what the README table and the errors promise).
+    #[test]
+    fn messages_name_key_value_and_range() {
+        let e = count("queue", 0, 1..=1024, "frames").unwrap_err();
+        assert_eq!(
+            e.in_section("runtime").to_string(),
+            "runtime.queue = 0: must be in 1..=1024 (frames)"
+        );
+        let e = number(
+            "tolerance",
+            0.0,
+            Bound::Included(1e-14),
+            Bound::Excluded(1.0),
+            "x",
+        );
+        assert_eq!(
+            e.unwrap_err().to_string(),
+            "tolerance = 0.0: must be in [1e-14, 1) (x)"
+        );
+        let e = positive("fps", f64::INFINITY, "frames/s").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "fps = inf: must be a finite number > 0 (frames/s)"
+        );
+        assert!(non_negative("m", f64::NAN, "mm")
+            .unwrap_err()
+            .to_string()
+            .contains("NaN"));
+        assert!(non_negative("m", 0.0, "mm").is_ok() && count("n", 1024, 1..=1024, "").is_ok());
+    }
+}
