@@ -101,6 +101,10 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
         ),
         ("[mesh]\nflow_step = inf", "mesh.flow_step = inf"),
         (
+            "[mesh]\nflow_step = 1e15",
+            "mesh.flow_step = 1000000000000000.0",
+        ),
+        (
             "[describe]\ndegenerate_tolerance = nan",
             "describe.degenerate_tolerance = NaN",
         ),
@@ -195,7 +199,7 @@ fn defaults_and_range_ends_are_accepted() {
         radius_factor = 2.0\nradius_mm = 40.0\ncentre_mm = [1.0, -2.0, 3.0]\n\
         warm_start_max_shift_mm = 0.0\ntolerance = 1e-14\n\
         [mesh]\nvertices = 24\nflow_steps = 1\nparam_vertices = 100\n\
-        relax_iterations = 0\nsmooth_iterations = 0\n\
+        relax_iterations = 0\nsmooth_iterations = 0\nflow_step = 1000.0\n\
         [track]\ntimepoints = 100\nmax_iter = 1\ntolerance = 0.0\n\
         step_tolerance_mm = 0.0\nfield_spacing = 4.0\n\
         [describe]\ndegenerate_tolerance = 0.0\n\

@@ -95,6 +95,11 @@ pub const MAX_RELAX_ITERATIONS: usize = 1000;
 /// Largest `flow_steps` (the flow rounds a bladder out in fewer than 40).
 pub const MAX_FLOW_STEPS: usize = 1000;
 
+/// Largest `flow_step`: the lumped mass (~1e-3 per vertex) must stay above
+/// the rounding of dt x stiffness; at 1e15 it no longer did (NonPositivePivot
+/// in the flow's Cholesky on the tester's bladder), at 1e12 it still solved.
+pub const MAX_FLOW_STEP: f64 = 1e3;
+
 /// Smallest `param_vertices`: the block-averaged surface is never coarser.
 pub const MIN_PARAM_VERTICES: usize = 100;
 
@@ -114,9 +119,11 @@ impl RemeshConfig {
             1..=MAX_FLOW_STEPS,
             "mean-curvature-flow steps of the spherical map",
         )?;
-        bounds::positive(
+        bounds::number(
             "flow_step",
             self.flow_step,
+            std::ops::Bound::Excluded(0.0),
+            std::ops::Bound::Included(MAX_FLOW_STEP),
             "flow time step, unit-sphere area units",
         )?;
         bounds::count(
@@ -169,6 +176,9 @@ pub fn quad_remesh_surface(
             "--vertices {n} is absurdly large (at most {MAX_VERTICES})"
         )));
     }
+    // The rest of the settings (the vertex count has its own messages above).
+    cfg.validate()
+        .map_err(|e| MeshError::Surface(e.to_string()))?;
     if dense.triangles.is_empty() {
         return Err(MeshError::Surface(
             "the mask is empty: no surface to mesh".into(),
