@@ -159,10 +159,11 @@ fn early_refusals_write_the_report_too() {
 
 /// Target points without an area column, sampled 4x more sparsely than the
 /// surface (1/N weights: each point would count 1 mm^2 and the target look
-/// 3x too small): each point weighs the source's area / N, so the size check
-/// passes and the sphere tracks onto the 16 mm sphere the points lie on.
+/// 3x too small): each point's area is estimated from the point density, so
+/// the size check passes and the sphere tracks onto the 16 mm sphere the
+/// points lie on.
 #[test]
-fn target_points_without_areas_weigh_the_source_area() {
+fn target_points_without_areas_get_areas_from_the_density() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src.vtk");
     write_mesh(&src, &cube_sphere(5, 15.0, Vec3::zeros()), &[], true).unwrap();

@@ -1,6 +1,7 @@
 //! `organflow feature` (issue #2): the geodesic shape feature of one mask,
 //! sampled at surface points and written as CSV.
 
+use super::points_csv::{read_points_csv, Header};
 use crate::geodesic::{GeodesicConfig, GeodesicField, GeodesicSolver};
 use crate::volume::{clean_mask, read_image, write_volume, MaskConfig, Volume};
 use crate::Vec3;
@@ -28,7 +29,8 @@ pub struct Args {
         value_name = "X,Y,Z"
     )]
     pub center: Option<Vec<f64>>,
-    /// Sample at these world points (CSV with header `x,y,z`) instead of the
+    /// Sample at these world points (CSV whose header names the columns x,
+    /// y, z, in any order, other columns ignored) instead of the
     /// vertices of the mask's marching-cubes surface (level 0.5).
     #[arg(long)]
     pub points: Option<PathBuf>,
@@ -151,43 +153,10 @@ fn strip_name(msg: &str) -> &str {
     msg.strip_prefix("mask: ").unwrap_or(msg)
 }
 
-/// Reads a points CSV with header `x,y,z`.
+/// Reads a points CSV whose header names the columns x, y, z (any order,
+/// quoted or not, other columns ignored: [`super::points_csv`]).
 pub fn read_points(path: &Path) -> anyhow::Result<Vec<Vec3>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let header = lines
-        .next()
-        .map(|(_, l)| l.trim().to_ascii_lowercase().replace(' ', ""));
-    if header.as_deref() != Some("x,y,z") {
-        bail!(
-            "{}: the first line must be the header x,y,z",
-            path.display()
-        );
-    }
-    let mut pts = Vec::new();
-    for (n, line) in lines {
-        let v: Vec<f64> = line
-            .split(',')
-            .map(|s| s.trim().parse::<f64>())
-            .collect::<Result<_, _>>()
-            .ok()
-            .filter(|v: &Vec<f64>| v.len() == 3 && v.iter().all(|x| x.is_finite()))
-            .with_context(|| {
-                format!(
-                    "{} line {}: expected three finite numbers x,y,z, got {line:?}",
-                    path.display(),
-                    n + 1
-                )
-            })?;
-        pts.push(Vec3::new(v[0], v[1], v[2]));
-    }
-    if pts.is_empty() {
-        bail!("{}: no points", path.display());
-    }
-    Ok(pts)
+    Ok(read_points_csv(path, Header::Required)?.points)
 }
 
 fn write_csv(

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod describe;
 pub mod feature;
 pub mod mesh;
+pub mod points_csv;
 pub mod replay;
 pub mod serve;
 pub mod simulate;

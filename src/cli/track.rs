@@ -1,12 +1,13 @@
 //! `organflow track` (issue #4): one frame pair, quad mesh -> next mask.
 
+use super::points_csv::{read_points_csv, Header, PointsCsv, AREA_COLUMN};
 use crate::mesh::{marching_cubes, read_mesh, write_mesh, SurfaceDistance};
 use crate::stream::peak_rss_mb;
-use crate::track::{Attachment, Target, TrackConfig, Tracker};
+use crate::track::{point_areas, Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
 use crate::Vec3;
 use anyhow::{bail, Context};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Data attachment choice on the command line.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -26,8 +27,10 @@ pub struct Args {
     /// surface is the target.
     #[arg(required_unless_present = "target_points")]
     pub target: Option<PathBuf>,
-    /// Target points instead of a mask: CSV lines `x,y,z[,area_mm2]` (world
-    /// mm); without areas every point weighs the same (biased, see README).
+    /// Target points instead of a mask (world mm): a CSV whose header names
+    /// the columns x, y, z and optionally area_mm2 (any order, others
+    /// ignored), or headerless lines x,y,z[,area_mm2]; without areas each
+    /// point's area is estimated from the local point density.
     #[arg(long, conflicts_with = "target")]
     pub target_points: Option<PathBuf>,
     /// Output mesh (same connectivity as the source; format by extension).
@@ -37,13 +40,13 @@ pub struct Args {
     #[arg(long)]
     pub report: Option<PathBuf>,
     /// Deformation kernel width sigma, mm.
-    #[arg(long, default_value_t = 8.0)]
+    #[arg(long, default_value_t = 8.0, allow_negative_numbers = true)]
     pub kernel_width: f64,
     /// Attachment kernel width, mm.
-    #[arg(long, default_value_t = 8.0)]
+    #[arg(long, default_value_t = 8.0, allow_negative_numbers = true)]
     pub attachment_width: f64,
     /// Noise standard deviation of the data term.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     pub noise: f64,
     /// Time points of the RK2 shooting.
     #[arg(long, default_value_t = 15)]
@@ -56,56 +59,34 @@ pub struct Args {
     pub attachment: AttachmentArg,
     /// Tracking fails (no output mesh, non-zero exit, the report says why)
     /// when the tracked vertices end farther than this from the target on
-    /// average, mm (the stream's `runtime.max_track_dist_mm`).
-    #[arg(long, default_value_t = 3.0)]
+    /// average (point targets: the points from the tracked mesh), mm (the
+    /// stream's `runtime.max_track_dist_mm`).
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
     pub max_dist: f64,
 }
 
-/// Reads `x,y,z[,area]` lines (a non-numeric first line is a header).
-fn read_points(path: &Path) -> anyhow::Result<(Vec<Vec3>, Option<Vec<f64>>)> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let (mut pts, mut areas) = (Vec::new(), Vec::new());
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let vals: Result<Vec<f64>, _> = line
-            .split([',', ' ', '\t', ';'])
-            .filter(|s| !s.is_empty())
-            .map(str::parse::<f64>)
-            .collect();
-        let vals = match vals {
-            Ok(v) => v,
-            Err(_) if pts.is_empty() && i == 0 => continue, // header
-            Err(e) => bail!("{}:{}: {e}", path.display(), i + 1),
-        };
-        match vals.len() {
-            3 | 4 => {
-                pts.push(Vec3::new(vals[0], vals[1], vals[2]));
-                if vals.len() == 4 {
-                    areas.push(vals[3]);
-                }
-            }
-            n => bail!(
-                "{}:{}: expected 3 or 4 numbers, got {n}",
-                path.display(),
-                i + 1
-            ),
+/// Refuses option values the tracker cannot use before any file is read,
+/// naming the option (the library's check speaks of config fields).
+fn check_options(args: &Args) -> anyhow::Result<()> {
+    for (name, v) in [
+        ("--kernel-width", args.kernel_width),
+        ("--attachment-width", args.attachment_width),
+        ("--noise", args.noise),
+        ("--max-dist", args.max_dist),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{name} must be a positive number, got {v}");
         }
     }
-    if !areas.is_empty() && areas.len() != pts.len() {
-        bail!(
-            "{}: some lines have an area column and some do not",
-            path.display()
-        );
+    if args.timepoints < 2 {
+        bail!("--timepoints must be at least 2, got {}", args.timepoints);
     }
-    Ok((pts, (!areas.is_empty()).then_some(areas)))
+    Ok(())
 }
 
 /// Runs `organflow track`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    check_options(&args)?;
     let cfg = TrackConfig {
         kernel_width: args.kernel_width,
         attachment_width: args.attachment_width,
@@ -118,13 +99,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
+    cfg.validate().context("tracker options")?;
     let source = read_mesh(&args.source)
         .and_then(|m| m.to_quad_mesh())
         .with_context(|| format!("source mesh {}", args.source.display()))?;
     // The target and what the report measures distances against.
     enum Truth {
         Surface(SurfaceDistance),
-        Points(Vec<Vec3>),
+        Points(Vec<Vec3>, Vec<f64>),
     }
     let (target, truth) = match (&args.target, &args.target_points) {
         (Some(path), _) => {
@@ -136,21 +118,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (target, Truth::Surface(SurfaceDistance::new(&surface)))
         }
         (None, Some(path)) => {
-            let (pts, areas) = read_points(path)?;
-            // Without areas every point weighs the same: the source's area
-            // over the point count, so that both measures have the same mass.
-            let areas = areas.unwrap_or_else(|| {
-                tracing::warn!(
-                    "{}: no area column; every point weighs the same (the 1/N measure, biased \
-                     when the sampling density varies)",
-                    path.display()
-                );
-                let each = source.triangulate().area() / pts.len().max(1) as f64;
-                vec![each; pts.len()]
-            });
-            let target = Target::from_points(&pts, Some(&areas), &cfg)
+            let PointsCsv { points, areas } = read_points_csv(path, Header::Optional)?;
+            let areas = match areas {
+                Some(a) => a,
+                None => {
+                    // Equal 1/N weights are biased by the sampling density (METHOD.md §2).
+                    let a = point_areas(&points)
+                        .with_context(|| format!("target points {}", path.display()))?;
+                    tracing::info!(
+                        "{}: no {AREA_COLUMN} column; areas estimated from the local point \
+                         density: {:.0} mm^2 in all (source mesh {:.0} mm^2)",
+                        path.display(),
+                        a.iter().sum::<f64>(),
+                        source.triangulate().area()
+                    );
+                    a
+                }
+            };
+            let target = Target::from_points(&points, Some(&areas), &cfg)
                 .with_context(|| format!("target points {}", path.display()))?;
-            (target, Truth::Points(pts))
+            (target, Truth::Points(points, areas))
         }
         (None, None) => bail!("give a target mask or --target-points"),
     };
@@ -166,41 +153,76 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             return Err(e.into());
         }
     };
-    let dist: Vec<f64> = r
-        .mesh
-        .positions
-        .iter()
-        .map(|&p| match &truth {
-            Truth::Surface(sd) => sd.distance(p),
-            Truth::Points(pts) => pts
-                .iter()
-                .map(|q| (q - p).norm_squared())
-                .fold(f64::INFINITY, f64::min)
-                .sqrt(),
-        })
-        .collect();
-    let mean = dist.iter().sum::<f64>() / dist.len().max(1) as f64;
-    let max = dist.iter().cloned().fold(0.0, f64::max);
+    // Mask targets: moved vertices to the dense surface. Point targets: each
+    // point to the moved mesh (area-weighted mean), which, unlike the
+    // distance to the nearest point, does not grow with the point spacing.
+    let (mean, max, what) = match &truth {
+        Truth::Surface(sd) => {
+            let d: Vec<f64> = r.mesh.positions.iter().map(|&p| sd.distance(p)).collect();
+            let mean = d.iter().sum::<f64>() / d.len().max(1) as f64;
+            (
+                mean,
+                d.iter().cloned().fold(0.0, f64::max),
+                "tracked vertices end",
+            )
+        }
+        Truth::Points(pts, areas) => {
+            let sd = SurfaceDistance::new(&r.mesh.triangulate());
+            let d: Vec<f64> = pts.iter().map(|&p| sd.distance(p)).collect();
+            let total: f64 = areas.iter().sum();
+            let mean = d.iter().zip(areas).map(|(d, a)| d * a).sum::<f64>() / total;
+            (
+                mean,
+                d.iter().cloned().fold(0.0, f64::max),
+                "target points lie",
+            )
+        }
+    };
+    let mut problems = Vec::new();
     // Far from the target after the optimiser stopped: the prior cannot reach
-    // it (shapes too far apart); a tangled mesh must not pass for a result.
-    let failure = (!(mean <= args.max_dist)).then(|| {
+    // it (shapes too far apart).
+    if !(mean <= args.max_dist) {
+        problems.push(format!(
+            "the {what} {mean:.2} mm from the {} on average (limit --max-dist {} mm): source \
+             and target are too far apart for the deformation (kernel width {} mm): align them \
+             first or widen --kernel-width",
+            if what.starts_with("target") {
+                "tracked mesh"
+            } else {
+                "target"
+            },
+            args.max_dist,
+            args.kernel_width
+        ));
+    }
+    // A folded mesh is no correspondence, however close it lies to the target.
+    if r.flipped_faces > 0 {
+        problems.push(format!(
+            "{} faces of the tracked mesh flipped orientation (the mesh folded)",
+            r.flipped_faces
+        ));
+    }
+    let failure = (!problems.is_empty()).then(|| {
         format!(
-            "tracking failed: the tracked vertices end {mean:.2} mm from the target on average \
-             (limit --max-dist {} mm) after {} iterations (stop: {}), {} flipped faces; source \
-             and target are too far apart for the deformation (kernel width {} mm): align \
-             them first or widen --kernel-width",
-            args.max_dist, r.iterations, r.stop, r.flipped_faces, args.kernel_width
+            "tracking failed after {} iterations (stop: {}): {}",
+            r.iterations,
+            r.stop,
+            problems.join("; ")
         )
     });
+    let mut warnings = Vec::new();
+    if r.stop == "max_iter" {
+        warnings.push(format!(
+            "the optimiser stopped at --max-iter {} before converging",
+            args.max_iter
+        ));
+    }
+    for w in &warnings {
+        tracing::warn!("{w}");
+    }
     if failure.is_none() {
         write_mesh(&args.out, &r.mesh, &[], true)
             .with_context(|| format!("writing {}", args.out.display()))?;
-    }
-    if r.flipped_faces > 0 {
-        tracing::warn!(
-            "{} faces of the tracked mesh flipped orientation",
-            r.flipped_faces
-        );
     }
     tracing::info!(
         "tracked {} vertices: {} iterations, {:.1} ms, mean distance {mean:.3} mm (max {max:.3})",
@@ -215,7 +237,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "cost": { "data": r.cost_data, "regularity": r.cost_reg },
             "mean_dist_mm": mean,
             "max_dist_mm": max,
-            "distance_to": match truth { Truth::Surface(_) => "surface", Truth::Points(_) => "points" },
+            "distance_to": match truth {
+                Truth::Surface(_) => "surface",
+                Truth::Points(..) => "points_to_mesh",
+            },
             "control_points": r.control_points,
             "ms": r.ms,
             "peak_mem_mb": peak_rss_mb(),
@@ -223,6 +248,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "flipped_faces": r.flipped_faces,
             "ok": failure.is_none(),
             "failure": failure,
+            "warnings": warnings,
         });
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -69,9 +69,11 @@ impl Target {
     }
 
     /// A point-cloud target from sample points with the surface area each
-    /// represents (mm^2); `None` gives every point the same weight — the
-    /// 1/N measure whose sampling bias METHOD.md §2 warns about (use areas).
-    /// Not available for the varifold (no normals).
+    /// represents (mm^2). `None` estimates the areas from the local point
+    /// density ([`point_areas`]): equal 1/N weights are the sampling bias
+    /// METHOD.md §2 warns about (marching-cubes vertices, whose density
+    /// varies 1.7x with the surface's orientation, made a self-registration
+    /// move the vertices 4.8 mm). Not available for the varifold (no normals).
     pub fn from_points(
         points: &[Vec3],
         areas: Option<&[f64]>,
@@ -84,7 +86,7 @@ impl Target {
             ));
         }
         if points.is_empty() {
-            return Err(TrackError::EmptyTarget);
+            return Err(TrackError::BadTarget("no target points".into()));
         }
         check_finite(points)?;
         let weights: Vec<f64> = match areas {
@@ -95,13 +97,20 @@ impl Target {
                     a.len()
                 )))
             }
-            Some(a) if a.iter().any(|w| !(w.is_finite() && *w >= 0.0)) => {
+            Some(a)
+                if a.iter().any(|w| !(w.is_finite() && *w >= 0.0))
+                    || a.iter().all(|&w| w == 0.0) =>
+            {
                 return Err(TrackError::BadTarget(
-                    "point areas must be finite and >= 0".into(),
+                    "point areas must be finite and >= 0, not all zero".into(),
                 ))
             }
             Some(a) => a.to_vec(),
-            None => vec![1.0; points.len()],
+            None => {
+                // Refuse what is no organ before indexing it.
+                grid_bounds(points, cfg)?;
+                point_areas(points)?
+            }
         };
         // A point-cloud target only uses |n| as the weight.
         let normals = weights.iter().map(|&w| Vec3::new(0.0, 0.0, w)).collect();
@@ -116,14 +125,6 @@ impl Target {
         let area: f64 = normals.iter().map(|n| n.norm()).sum();
         if area <= 0.0 {
             return Err(TrackError::EmptyTarget);
-        }
-        if let Some(p) = centres.iter().find(|p| crate::mesh::beyond_world(p)) {
-            return Err(TrackError::BadTarget(format!(
-                "a surface point lies {:.3e} mm from the origin, beyond {:.0e} mm: \
-                 not world millimetres (check the image position)",
-                p.norm(),
-                crate::mesh::MAX_COORDINATE_MM
-            )));
         }
         let centroid = centres
             .iter()
@@ -145,32 +146,8 @@ impl Target {
             ),
         };
         let w = cfg.attachment_width;
-        // Bound the grid (an organ 10x too large, or cm read as mm, would
-        // otherwise ask for gigabytes): coarsen it to at most MAX_NODES.
-        let mut lo_c = Vec3::repeat(f64::INFINITY);
-        let mut hi_c = Vec3::repeat(f64::NEG_INFINITY);
-        for c in &centres {
-            lo_c = lo_c.inf(c);
-            hi_c = hi_c.sup(c);
-        }
-        let box_mm3: f64 = (hi_c - lo_c + Vec3::repeat(4.0 * w)).iter().product();
-        let h = cfg
-            .grid_spacing()
-            .max((box_mm3 / MAX_NODES).cbrt())
-            .min(0.5 * w);
-        // Coarser than w / 2 the field would be wrong: past that, refuse (an
-        // extent of metres is a spacing or unit error, not an organ).
-        if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
-            let e = hi_c - lo_c;
-            return Err(TrackError::BadTarget(format!(
-                "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
-                 holds at width {w} mm ({MAX_NODES:.0} nodes of {h} mm): not an organ in world \
-                 millimetres (check the voxel spacing)",
-                e.x, e.y, e.z
-            )));
-        }
+        let (lo, hi, h) = grid_bounds(&centres, cfg)?;
         let field = BlurredField::build(&centres, &weights, ch, w, h, 2.0 * w);
-        let (lo, hi) = (lo_c, hi_c);
         let mut target = Target {
             kind: cfg.attachment,
             inv_w2: 1.0 / (w * w),
@@ -272,6 +249,105 @@ impl Target {
             }
         }
     }
+}
+
+/// Neighbour whose distance sets each point's density kernel width.
+const DENSITY_K: usize = 8;
+
+/// Density kernel width in [`DENSITY_K`]-th neighbour distances (about 2.4
+/// point spacings).
+const DENSITY_WIDTH: f64 = 1.5;
+
+/// The surface area each of `points` (samples of one surface) represents,
+/// mm^2: the inverse of a Gaussian kernel estimate of the local density,
+/// area_i = pi h_i^2 / sum_j exp(-|x_i - x_j|^2 / h_i^2) (x_i included),
+/// with h_i = 1.5 x the distance to the 8th nearest neighbour (cut at 3 h_i).
+/// A Gaussian because on a regular lattice of spacing a its sum equals
+/// rho pi h^2 to within exp(-(pi h / a)^2), so grid-like samplings (voxel
+/// marching cubes) are measured without the ±25 % lattice ripple of a
+/// k-th-neighbour count; the areas then total the sampled surface's area
+/// (to within h^2 / 6 R^2 on a curvature radius R), not the source's: the
+/// measures are normalised anyway, and the 3x size check stays meaningful.
+pub fn point_areas(points: &[Vec3]) -> Result<Vec<f64>, TrackError> {
+    use kiddo::{ImmutableKdTree, SquaredEuclidean};
+    if points.len() <= DENSITY_K {
+        return Err(TrackError::BadTarget(format!(
+            "{} points without areas: too few to estimate the area each represents (at least \
+             {}; give an area column)",
+            points.len(),
+            DENSITY_K + 1
+        )));
+    }
+    let xyz: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+    let tree = ImmutableKdTree::new_from_slice(&xyz)
+        .map_err(|e| TrackError::BadTarget(format!("indexing the target points: {e:?}")))?;
+    let k = std::num::NonZero::<usize>::MIN.saturating_add(DENSITY_K);
+    xyz.iter()
+        .map(|q| {
+            // The query point itself is its own nearest neighbour.
+            let near = tree
+                .query(q)
+                .nearest_n::<SquaredEuclidean<f64>>(k)
+                .execute();
+            let r2 = near.last().map_or(0.0, |n| n.distance);
+            let h2 = DENSITY_WIDTH * DENSITY_WIDTH * r2;
+            if !(h2 > 0.0) {
+                return Err(TrackError::BadTarget(format!(
+                    "more than {DENSITY_K} target points coincide at ({:.3}, {:.3}, {:.3}): \
+                     cannot estimate their areas (give an area column)",
+                    q[0], q[1], q[2]
+                )));
+            }
+            let sum: f64 = tree
+                .query(q)
+                .within::<SquaredEuclidean<f64>>(9.0 * h2)
+                .unsorted()
+                .execute()
+                .iter()
+                .map(|n| (-n.distance / h2).exp())
+                .sum();
+            Ok(std::f64::consts::PI * h2 / sum)
+        })
+        .collect()
+}
+
+/// Bounds (min, max) of the target samples and the spacing of their
+/// blurred grid, refusing what is not an organ in world millimetres.
+fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64), TrackError> {
+    let w = cfg.attachment_width;
+    if let Some(p) = centres.iter().find(|p| crate::mesh::beyond_world(p)) {
+        return Err(TrackError::BadTarget(format!(
+            "a surface point lies {:.3e} mm from the origin, beyond {:.0e} mm: \
+             not world millimetres (check the image position)",
+            p.norm(),
+            crate::mesh::MAX_COORDINATE_MM
+        )));
+    }
+    // Bound the grid (an organ 10x too large, or cm read as mm, would
+    // otherwise ask for gigabytes): coarsen it to at most MAX_NODES.
+    let mut lo_c = Vec3::repeat(f64::INFINITY);
+    let mut hi_c = Vec3::repeat(f64::NEG_INFINITY);
+    for c in centres {
+        lo_c = lo_c.inf(c);
+        hi_c = hi_c.sup(c);
+    }
+    let box_mm3: f64 = (hi_c - lo_c + Vec3::repeat(4.0 * w)).iter().product();
+    let h = cfg
+        .grid_spacing()
+        .max((box_mm3 / MAX_NODES).cbrt())
+        .min(0.5 * w);
+    // Coarser than w / 2 the field would be wrong: past that, refuse (an
+    // extent of metres is a spacing or unit error, not an organ).
+    if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
+        let e = hi_c - lo_c;
+        return Err(TrackError::BadTarget(format!(
+            "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
+             holds at width {w} mm ({MAX_NODES:.0} nodes of {h} mm): not an organ in world \
+             millimetres (check the voxel spacing)",
+            e.x, e.y, e.z
+        )));
+    }
+    Ok((lo_c, hi_c, h))
 }
 
 fn check_finite(p: &[Vec3]) -> Result<(), TrackError> {
@@ -708,6 +784,59 @@ pub(crate) mod tests {
                 "{kind:?}: best radius {r_best}"
             );
         }
+    }
+
+    /// Areas estimated from the density of a cube-sphere's vertices (whose
+    /// cell areas vary 1.7x between the cube's corners and face centres),
+    /// against each vertex's quarter share of its quads' areas: the total is
+    /// the sphere's area 4 pi r^2 within 0.5 % (measured 0.08 %), each point
+    /// within 5 % of its share (measured 3.1 %), but for the 8 cube corners,
+    /// whose 3 quads make the share no local density (they are 35 % off).
+    #[test]
+    fn point_areas_follow_the_sampling_density() {
+        let r = 20.0;
+        let m = cube_sphere(24, r, Vec3::zeros());
+        let mut share = vec![0.0; m.positions.len()];
+        let mut valence = vec![0; m.positions.len()];
+        for q in m.topology().quads() {
+            let [a, b, c, d] = q.map(|i| m.positions[i as usize]);
+            let area = 0.5 * (c - a).cross(&(d - b)).norm();
+            for &i in q {
+                share[i as usize] += area / 4.0;
+                valence[i as usize] += 1;
+            }
+        }
+        let est = point_areas(&m.positions).unwrap();
+        let total: f64 = est.iter().sum();
+        let sphere = 4.0 * std::f64::consts::PI * r * r;
+        assert!(
+            (total / sphere - 1.0).abs() < 0.005,
+            "total {total} vs {sphere}"
+        );
+        let worst = (0..est.len())
+            .filter(|&i| valence[i] == 4)
+            .map(|i| (est[i] / share[i] - 1.0).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.05, "worst relative error {worst}");
+        let spread = share.iter().cloned().fold(0.0, f64::max)
+            / share.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(spread > 1.5, "vertex areas vary only {spread}x");
+    }
+
+    /// Too few points, or more than 8 at one place: an error, no NaN areas.
+    #[test]
+    fn point_areas_refuse_degenerate_clouds() {
+        let few = vec![Vec3::zeros(); 5];
+        assert!(point_areas(&few)
+            .unwrap_err()
+            .to_string()
+            .contains("too few"));
+        let mut stacked = vec![Vec3::new(1.0, 2.0, 3.0); 12];
+        stacked.push(Vec3::zeros());
+        assert!(point_areas(&stacked)
+            .unwrap_err()
+            .to_string()
+            .contains("coincide"));
     }
 
     /// <S, S> and its gradients agree between the explicit AVX-512 and AVX2

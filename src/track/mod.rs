@@ -72,7 +72,7 @@ mod lbfgs;
 mod shooting;
 mod solver;
 
-pub use attachment::Target;
+pub use attachment::{point_areas, Target};
 pub use config::{Attachment, TrackConfig};
 pub use solver::{control_grid, TrackResult, Tracker, WarmStart};
 
