@@ -198,7 +198,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // A folded mesh is no correspondence, however close it lies to the target.
     if r.flipped_faces > 0 {
         problems.push(format!(
-            "{} faces of the tracked mesh flipped orientation (the mesh folded)",
+            "{} faces of the tracked mesh flipped orientation (the mesh folded: check the \
+             target's point areas, or track smaller steps or at a wider --kernel-width)",
             r.flipped_faces
         ));
     }
