@@ -60,7 +60,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot quad mesh", args.mask.display()))?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     write_mesh(&args.out, &quad, &[], !args.ascii)?;
-    let report = MeshReport::measure(&quad, &SurfaceDistance::new(&dense), ms);
+    let report = MeshReport::measure(&quad, &dense, &SurfaceDistance::new(&dense), ms);
     let json = serde_json::to_string_pretty(&report)?;
     if let Some(r) = &args.report {
         std::fs::write(r, format!("{json}\n"))

@@ -21,6 +21,12 @@ pub struct MeshReport {
     pub mean_dist_mm: f64,
     /// Largest such distance, mm.
     pub max_dist_mm: f64,
+    /// Mean distance of the dense surface's vertices to the quad mesh, mm:
+    /// the other direction, which sees parts of the organ the mesh cuts off
+    /// (a narrow tip between vertices).
+    pub surface_to_mesh_mean_mm: f64,
+    /// Largest such distance, mm.
+    pub surface_to_mesh_max_mm: f64,
     /// Euler characteristic V - E + F.
     pub euler: i64,
     /// Genus (2 - euler) / 2 of the closed surface.
@@ -30,10 +36,16 @@ pub struct MeshReport {
 }
 
 impl MeshReport {
-    /// Measures `mesh` against the dense `surface` (distances via `distance`).
-    pub fn measure(mesh: &QuadMesh, distance: &SurfaceDistance, ms: f64) -> Self {
+    /// Measures `mesh` against the dense `surface` (distances to it via `distance`).
+    pub fn measure(
+        mesh: &QuadMesh,
+        surface: &TriMesh,
+        distance: &SurfaceDistance,
+        ms: f64,
+    ) -> Self {
         let topo = mesh.topology();
         let (mean_dist_mm, max_dist_mm) = surface_distances(&mesh.positions, distance);
+        let (surface_to_mesh_mean_mm, surface_to_mesh_max_mm) = surface_to_mesh(surface, mesh);
         let euler = topo.euler();
         MeshReport {
             vertices: topo.n_vertices(),
@@ -43,6 +55,8 @@ impl MeshReport {
             edge_cv: edge_cv(mesh),
             mean_dist_mm,
             max_dist_mm,
+            surface_to_mesh_mean_mm,
+            surface_to_mesh_max_mm,
             euler,
             genus: (2 - euler) / 2,
             ms,
@@ -92,6 +106,15 @@ pub fn surface_distances(points: &[crate::Vec3], distance: &SurfaceDistance) -> 
     (
         d.iter().sum::<f64>() / d.len() as f64,
         d.iter().copied().fold(0.0, f64::max),
+    )
+}
+
+/// Mean and max distance of the vertices of `surface` to `mesh` (its quads
+/// split into triangles).
+pub fn surface_to_mesh(surface: &TriMesh, mesh: &QuadMesh) -> (f64, f64) {
+    surface_distances(
+        &surface.positions,
+        &SurfaceDistance::new(&mesh.triangulate()),
     )
 }
 
@@ -153,14 +176,26 @@ mod tests {
         // 6 n^2 + 2 vertices, 8 of valence 3; vertices lie on their own
         // triangulation, so the distances are zero.
         let m = cube_sphere(6, 20.0, Vec3::new(1.0, 2.0, 3.0));
-        let sd = SurfaceDistance::new(&m.triangulate());
-        let r = MeshReport::measure(&m, &sd, 1.5);
+        let tri = m.triangulate();
+        let sd = SurfaceDistance::new(&tri);
+        let r = MeshReport::measure(&m, &tri, &sd, 1.5);
         assert_eq!(r.vertices, 218);
         assert_eq!(r.faces, 216);
         assert!(r.pure_quad);
         assert!((r.valence4 - (1.0 - 8.0 / 218.0)).abs() < 1e-12);
         assert_eq!((r.euler, r.genus), (2, 0));
         assert!(r.max_dist_mm < 1e-12 && r.mean_dist_mm < 1e-12);
+        assert!(r.surface_to_mesh_max_mm < 1e-12);
+        // A surface reaching 5 mm beyond one vertex (a tip the mesh cuts
+        // off): the vertex-to-surface distances stay 0 wherever the mesh
+        // lies on it, the other direction sees the tip.
+        let mut tipped = tri.clone();
+        let top = (0..tipped.positions.len())
+            .max_by(|&a, &b| tipped.positions[a].z.total_cmp(&tipped.positions[b].z))
+            .unwrap();
+        tipped.positions[top].z += 5.0;
+        let (_, max) = surface_to_mesh(&tipped, &m);
+        assert!((max - 5.0).abs() < 0.5, "{max}");
         // Equal-angle cube sphere: edges vary by cos of the angle from the
         // face centre line, a few percent, not zero.
         assert!(r.edge_cv > 0.01 && r.edge_cv < 0.15, "{}", r.edge_cv);

@@ -301,6 +301,16 @@ pub fn quad_remesh_surface(
             100.0 * coverage
         )));
     }
+    // The other direction: a narrow end the chart squeezed between a few
+    // vertices (a pear's tip: 8 mm off at 350 vertices) lies off the mesh.
+    let voxel = mask.grid.spacing().into_iter().fold(0.0, f64::max);
+    let (_, off) = super::quality::surface_to_mesh(dense, &mesh);
+    if off > 3.0 * voxel {
+        tracing::warn!(
+            "the organ's surface reaches {off:.1} mm from the quad mesh at N = {n}: a narrow \
+             part is cut off between vertices; more vertices (--vertices, mesh.vertices) follow it"
+        );
+    }
     let cv = super::quality::edge_cv(&mesh);
     if cv > 0.2 {
         tracing::warn!(
