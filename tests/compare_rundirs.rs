@@ -158,6 +158,24 @@ fn binary_writes_csv_svg_json_with_labels() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("compare.json")).unwrap()).unwrap();
     assert_eq!(json["k"], 3);
+    // More neighbours than a run has vertices (or none): refused, naming the run.
+    for (k, want) in [
+        ("100000", "neighbours exceed the"),
+        ("0", "at least 1 neighbour"),
+    ] {
+        let res = Command::new(env!("CARGO_BIN_EXE_organflow"))
+            .arg("compare")
+            .args(&dirs)
+            .args(["--k", k, "--out"])
+            .arg(root.path().join("cmp_k"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(
+            !res.status.success() && err.contains(want),
+            "--k {k}: {err}"
+        );
+    }
     assert_eq!(json["subjects"][3]["label"], "S");
     assert!(json["subjects"][3]["sphere"]["used"][0].as_u64().unwrap() >= 1);
 }

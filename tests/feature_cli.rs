@@ -214,7 +214,7 @@ fn bad_inputs_fail_cleanly() {
     let mut nifti2_size = raw.clone();
     nifti2_size[0..4].copy_from_slice(&540i32.to_le_bytes());
     std::fs::write(d.join("size540.nii"), &nifti2_size).unwrap();
-    expect_error(&d.join("size540.nii"), &["sizeof_hdr is 540"]);
+    expect_error(&d.join("size540.nii"), &["a NIfTI-2 file (sizeof_hdr 540)"]);
     let mut cplx = raw.clone();
     cplx[70..72].copy_from_slice(&32i16.to_le_bytes());
     std::fs::write(d.join("complex.nii"), &cplx).unwrap();

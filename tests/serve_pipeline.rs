@@ -93,6 +93,8 @@ fn untimed(line: &str) -> serde_json::Value {
     let o = v.as_object_mut().unwrap();
     o.remove("latency_ms");
     o.remove("stage_ms");
+    // Replay's records name their file; MRD frames have none.
+    o.remove("source");
     v
 }
 

@@ -603,5 +603,17 @@ fn an_unusable_output_path_is_reported_once() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
-    assert_eq!(err.matches("os error").count(), 1, "{err}");
+    // Said once, in words (it was the bare "File exists (os error 17)").
+    assert_eq!(err.matches("is an existing file").count(), 1, "{err}");
+    // A missing input is said to be missing.
+    let o = Command::new(BIN)
+        .args(["replay", "no_such_dir", "--out"])
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("no_such_dir: does not exist"),
+        "{err}"
+    );
 }

@@ -21,7 +21,7 @@ pub struct Args {
     /// Outer sphere radius R in mm (default 0.8 x the pole-to-pole length).
     #[arg(long)]
     pub radius: Option<f64>,
-    /// Sphere centre X,Y,Z in world mm (default: median of the mask voxels).
+    /// Sphere centre X,Y,Z in world mm (default: the coordinate-wise median of the mask region).
     #[arg(
         long,
         value_delimiter = ',',
@@ -182,6 +182,11 @@ fn write_csv(
 
 /// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the mask).
 fn save_fields(dir: &Path, field: &GeodesicField) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !dir.exists() || dir.is_dir(),
+        "--save-fields {}: an existing file, not a directory",
+        dir.display()
+    );
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let g = &field.l0 + &field.l1;
     for (name, data) in [

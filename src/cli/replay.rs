@@ -155,11 +155,17 @@ pub(crate) fn record_line(r: &FrameRecord) -> String {
             r.resp_hz.map_or("  -  ".into(), |h| format!("{h:.3} Hz")),
             r.latency_ms
         ),
-        _ => format!(
-            "frame {:4}  t {:6.2} s  {:?}: {}",
+        // (A skipped frame's reason starts with "skipped: ".)
+        Status::Skipped => format!(
+            "frame {:4}  t {:6.2} s  {}",
             r.frame,
             r.time_s,
-            r.status,
+            r.error.as_deref().unwrap_or("skipped")
+        ),
+        Status::Error => format!(
+            "frame {:4}  t {:6.2} s  error: {}",
+            r.frame,
+            r.time_s,
             r.error.as_deref().unwrap_or("")
         ),
     }

@@ -154,6 +154,22 @@ pub fn compare_subjects(
             reason: "the resampling needs at least 1 neighbour".into(),
         });
     }
+    // More neighbours than a run has vertices is not a k-NN resampling any
+    // more but a global average (the distance grew 0.139 -> 0.212 at k = 1000).
+    if let Some(s) = subjects
+        .iter()
+        .find(|s| s.reference.positions.len() < cfg.k)
+    {
+        return Err(CompareError::Data {
+            what: "--k".into(),
+            reason: format!(
+                "{} neighbours exceed the {} vertices of {}",
+                cfg.k,
+                s.reference.positions.len(),
+                s.source
+            ),
+        });
+    }
     let mut reports = Vec::with_capacity(subjects.len());
     for s in subjects {
         let t = Instant::now();

@@ -36,6 +36,12 @@ impl Outputs {
     /// did not write, a summary of another sequence). Other files are kept.
     pub fn create(out: &OutputOptions) -> Result<Outputs, StreamError> {
         let meshes = out.out_dir.join("meshes");
+        if out.out_dir.exists() && !out.out_dir.is_dir() {
+            return Err(StreamError::Input(format!(
+                "{}: the output directory is an existing file",
+                out.out_dir.display()
+            )));
+        }
         for d in [&out.out_dir, &meshes, &out.out_dir.join("plots")] {
             std::fs::create_dir_all(d).map_err(io_err(d))?;
         }

@@ -88,10 +88,12 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .unwrap_or_default();
         (dir, Some(pat))
     } else {
-        return Err(StreamError::Input(format!(
-            "{}: not a directory or a glob pattern",
-            input.display()
-        )));
+        let why = if input.exists() {
+            "not a directory or a glob pattern"
+        } else {
+            "does not exist"
+        };
+        return Err(StreamError::Input(format!("{}: {why}", input.display())));
     };
     let entries = std::fs::read_dir(&dir).map_err(|source| StreamError::Io {
         path: dir.clone(),
