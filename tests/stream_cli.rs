@@ -273,6 +273,16 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
             .any(|n| n.contains("--fps 4 used, but the header gives 0.5 s")),
         "{notes:?}"
     );
+    // Cut inside the last volume: three good records, then one saying so.
+    std::fs::write(&file, &bytes[..bytes.len() - 10]).unwrap();
+    let out = tmp.path().join("cut");
+    let o = replay(&file, &out, &cfg, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    assert_eq!(recs.len(), 4);
+    assert!(recs[..3].iter().all(|r| r.status == Status::Ok));
+    let e = recs[3].error.clone().unwrap_or_default();
+    assert!(e.contains("volume 3") && e.contains("truncated"), "{e}");
 }
 
 #[test]

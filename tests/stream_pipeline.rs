@@ -431,6 +431,28 @@ fn loop_closure_survives_a_grid_change() {
     }
 }
 
+/// A frame whose organ reaches the image border (cut by the field of view,
+/// but within the volume check) is processed and noted once.
+#[test]
+fn an_organ_touching_the_image_border_is_noted() {
+    let dir = tempfile::tempdir().unwrap();
+    let shape = Shape::Ellipsoid {
+        semi_axes: [30.0, 24.0, 20.0],
+    };
+    // x from -27 mm: the tip (to -30 mm) is cut off, a few per cent of the volume.
+    let cut_grid = organflow::volume::Grid::axis_aligned([35, 30, 26], [2.0; 3], Vec3::new(-27.0, -29.0, -25.0));
+    let cut = rasterize(&cut_grid, |p| shape.contains(p));
+    let frames = (0..4).map(|i| {
+        let m = if i == 2 { cut.clone() } else { breathing_mask(0.0, 0.2, 2.0) };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    assert!(recs.iter().all(|r| r.status == Status::Ok), "{recs:?}");
+    let touching: Vec<&String> = s.notes.iter().filter(|n| n.contains("image border")).collect();
+    assert_eq!(touching.len(), 1, "{:?}", s.notes);
+    assert!(touching[0].starts_with("frame 2:"), "{touching:?}");
+}
+
 /// Frequency (within 2 %) and depth through the whole pipeline with a light
 /// tracker, 4 exact cycles (~7 s on 2 cores).
 #[test]

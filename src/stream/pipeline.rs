@@ -343,6 +343,7 @@ fn prepare_loop(
     notes: &Mutex<Vec<String>>,
 ) {
     let mut last_grid: Option<crate::volume::Grid> = None;
+    let mut last_touching = false;
     let mut handle = |f: Frame, skipped: bool| -> bool {
         let mut ms = StageMs {
             queue: ms_since(f.created),
@@ -390,6 +391,20 @@ fn prepare_loop(
                     );
                 }
                 last_grid = Some(mask.grid.clone());
+                // Noted at the first of a run of such frames (the volume check
+                // refuses only losses beyond runtime.max_volume_change).
+                let touching = mask.touches_border();
+                if touching && !last_touching {
+                    push_note(
+                        notes,
+                        format!(
+                            "frame {}: the organ touches the image border: it may be cut by \
+                             the field of view",
+                            f.index
+                        ),
+                    );
+                }
+                last_touching = touching;
                 match stages::surface(mask, &cfg.track) {
                     Ok(p) => Kind::Ready(Arc::new(p)),
                     Err(e) => Kind::Failed(e),

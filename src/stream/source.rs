@@ -316,8 +316,17 @@ impl Iterator for Nifti4d {
         bytes.resize(self.header.len() + self.volume_bytes, 0);
         if let Err(e) = self.reader.read_exact(&mut bytes[self.header.len()..]) {
             // The rest of the file is unreadable: every remaining volume fails.
+            let why = if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                format!(
+                    "the file ends before this volume's {} bytes (truncated: the header \
+                     declares {} volumes)",
+                    self.volume_bytes, self.volumes
+                )
+            } else {
+                e.to_string()
+            };
             return Some(FramePayload::Failed(format!(
-                "{} volume {}: {e}",
+                "{} volume {}: {why}",
                 self.path.display(),
                 self.next - 1
             )));

@@ -149,4 +149,18 @@ impl Mask {
     pub fn volume_ml(&self) -> f64 {
         self.count() as f64 * self.grid.voxel_volume_mm3() / 1000.0
     }
+
+    /// True when a voxel on a face of the image is set: the organ may be cut
+    /// by the field of view.
+    pub fn touches_border(&self) -> bool {
+        (0..3).any(|a| {
+            let last = self.grid.dims[a].saturating_sub(1);
+            [0, last].into_iter().any(|i| {
+                self.data
+                    .index_axis(ndarray::Axis(a), i)
+                    .iter()
+                    .any(|&v| v != 0)
+            })
+        })
+    }
 }
