@@ -440,15 +440,27 @@ fn an_organ_touching_the_image_border_is_noted() {
         semi_axes: [30.0, 24.0, 20.0],
     };
     // x from -27 mm: the tip (to -30 mm) is cut off, a few per cent of the volume.
-    let cut_grid = organflow::volume::Grid::axis_aligned([35, 30, 26], [2.0; 3], Vec3::new(-27.0, -29.0, -25.0));
+    let cut_grid = organflow::volume::Grid::axis_aligned(
+        [35, 30, 26],
+        [2.0; 3],
+        Vec3::new(-27.0, -29.0, -25.0),
+    );
     let cut = rasterize(&cut_grid, |p| shape.contains(p));
     let frames = (0..4).map(|i| {
-        let m = if i == 2 { cut.clone() } else { breathing_mask(0.0, 0.2, 2.0) };
+        let m = if i == 2 {
+            cut.clone()
+        } else {
+            breathing_mask(0.0, 0.2, 2.0)
+        };
         Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m))
     });
     let (recs, s) = run(config(8.0), dir.path(), frames);
     assert!(recs.iter().all(|r| r.status == Status::Ok), "{recs:?}");
-    let touching: Vec<&String> = s.notes.iter().filter(|n| n.contains("image border")).collect();
+    let touching: Vec<&String> = s
+        .notes
+        .iter()
+        .filter(|n| n.contains("image border"))
+        .collect();
     assert_eq!(touching.len(), 1, "{:?}", s.notes);
     assert!(touching[0].starts_with("frame 2:"), "{touching:?}");
 }
