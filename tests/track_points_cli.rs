@@ -66,6 +66,24 @@ fn write_points(path: &Path, header: &str, rows: impl Iterator<Item = String>) {
     std::fs::write(path, text).unwrap();
 }
 
+/// Tracks `src` onto `pts` written as an `x,y,z` file (no areas) in `dir`;
+/// asserts success and returns the report and the moved mesh.
+fn track_xyz(dir: &Path, src: &QuadMesh, pts: &[Vec3]) -> (serde_json::Value, QuadMesh) {
+    let path = dir.join("pts.csv");
+    write_points(
+        &path,
+        "x,y,z",
+        pts.iter().map(|p| format!("{},{},{}", p.x, p.y, p.z)),
+    );
+    let (st, report, moved) = track_points(dir, src, &path, &[]);
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    (report.unwrap(), moved.unwrap())
+}
+
 /// Runs `organflow track SRC --target-points PTS --out out.vtk --report
 /// report.json` plus `extra` in `dir`; returns the run, the report (if
 /// written) and the output mesh (if written).
@@ -183,20 +201,8 @@ fn uneven_points_without_areas_leave_a_self_registration_still() {
     let dir = tempfile::tempdir().unwrap();
     let src = quad_ellipsoid(7, AXES);
     let pts = uneven_points(AXES);
+    let (report, moved) = track_xyz(dir.path(), &src, &pts);
     let path = dir.path().join("pts.csv");
-    write_points(
-        &path,
-        "x,y,z",
-        pts.iter().map(|p| format!("{},{},{}", p.x, p.y, p.z)),
-    );
-    let (st, report, moved) = track_points(dir.path(), &src, &path, &[]);
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let report = report.unwrap();
-    let moved = moved.unwrap();
     let m = mean_move(&src, &moved);
     assert!(m <= 0.1, "mean vertex move {m} mm: {report}");
     assert_eq!(report["flipped_faces"], 0, "{report}");
@@ -233,20 +239,7 @@ fn uneven_points_without_areas_track_a_known_scaling() {
     let scaled = [AXES[0] * s[0], AXES[1] * s[1], AXES[2] * s[2]];
     let src = quad_ellipsoid(7, AXES);
     let pts = uneven_points(scaled);
-    let path = dir.path().join("pts.csv");
-    write_points(
-        &path,
-        "x,y,z",
-        pts.iter().map(|p| format!("{},{},{}", p.x, p.y, p.z)),
-    );
-    let (st, report, moved) = track_points(dir.path(), &src, &path, &[]);
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let report = report.unwrap();
-    let moved = moved.unwrap();
+    let (report, moved) = track_xyz(dir.path(), &src, &pts);
     let d: f64 = moved
         .positions
         .iter()
