@@ -110,6 +110,26 @@ fn uncompressed_format_and_frame_count() {
             "truth.json"
         ]
     );
+    // Frames without a truth.json are not the simulator's (recorded ones):
+    // refused, nothing removed.
+    std::fs::remove_file(dir.path().join("truth.json")).unwrap();
+    let o = organflow(&[
+        "simulate",
+        "--shape",
+        "torus",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--frames",
+        "2",
+        "--spacing",
+        "4",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("no truth.json"),
+        "{err}"
+    );
+    assert!(dir.path().join("frame_0001.nii.gz").is_file());
 }
 
 #[test]

@@ -506,7 +506,7 @@ fn bench_honours_its_config_and_refuses_a_too_slow_rate() {
             String::from_utf8_lossy(&o.stdout)
         );
         assert!(
-            err.contains("--fps 0.9") && err.contains("at least 1 frames/s"),
+            err.contains("frame rate 0.9 frames/s") && err.contains("at least 1 frames/s"),
             "{cmd}: {err}"
         );
     }

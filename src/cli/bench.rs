@@ -40,8 +40,8 @@ pub(crate) fn simulator(sim: SimConfig) -> anyhow::Result<Simulator> {
     let (fps, hz) = (sim.fps, sim.breath_hz);
     anyhow::ensure!(
         !(fps < 4.0 * hz),
-        "--fps {fps}: the simulated breathing ({hz} Hz) needs at least 4 frames a cycle, \
-         so at least {} frames/s",
+        "frame rate {fps} frames/s: the simulated breathing ({hz} Hz) needs at least 4 \
+         frames a cycle, so at least {} frames/s",
         4.0 * hz
     );
     Simulator::new(sim).with_context(|| format!("the simulated sequence at {fps} frames/s"))

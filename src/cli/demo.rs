@@ -50,7 +50,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
     anyhow::ensure!(
         args.fps.is_finite() && args.fps > 0.0,
-        "--fps must be positive, got {}",
+        "--fps must be a positive finite number, got {}",
         args.fps
     );
     let (mut cfg, spacing) = if args.paper {
@@ -60,7 +60,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     cfg.runtime.fps = args.fps;
     cfg.runtime.policy = LivePolicy::Skip;
-    // Built before anything is printed: a rate the simulator refuses is the only output.
+    // Checked before anything is printed: a refused rate is the only output.
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("invalid configuration: {e}"))?;
     let sim = simulator(SimConfig {
         frames: Some(args.frames),
         fps: args.fps,

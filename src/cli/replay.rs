@@ -227,7 +227,15 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
         }
     }
     let meshes = out.join("meshes");
-    let n = std::fs::read_dir(&meshes).map_or(0, |d| d.count());
+    let n = std::fs::read_dir(&meshes).map_or(0, |d| {
+        d.filter_map(|e| e.ok())
+            .filter(|e| {
+                e.file_name()
+                    .to_str()
+                    .is_some_and(crate::stream::is_frame_mesh)
+            })
+            .count()
+    });
     if n > 0 {
         println!("wrote {} ({n} meshes)", meshes.display());
     }

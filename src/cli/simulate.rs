@@ -129,7 +129,9 @@ impl Args {
 }
 
 /// Removes the frames (`frame_NNNN.nii[.gz]`) and truth.json of an earlier
-/// sequence in `dir`: a replay of the folder would stream both sequences.
+/// simulated sequence in `dir` (a replay of the folder would stream both
+/// sequences). Frame files without a truth.json beside them are not the
+/// simulator's (recorded frames, say): refused, nothing removed.
 fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
     let is_frame = |name: &str| {
         name.strip_prefix("frame_")
@@ -137,13 +139,22 @@ fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
             .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
     };
     let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+    let frames: Vec<std::path::PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(is_frame))
+        .collect();
+    let truth = dir.join("truth.json");
+    anyhow::ensure!(
+        frames.is_empty() || truth.is_file(),
+        "{} holds {} frame file(s) but no truth.json: not a simulated sequence; \
+         simulate into another --out (nothing was removed)",
+        dir.display(),
+        frames.len()
+    );
     let mut removed = 0;
-    for p in entries.filter_map(|e| e.ok().map(|e| e.path())) {
-        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if is_frame(name) || name == "truth.json" {
-            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
-            removed += 1;
-        }
+    for p in frames.iter().chain(truth.is_file().then_some(&truth)) {
+        std::fs::remove_file(p).with_context(|| format!("removing {}", p.display()))?;
+        removed += 1;
     }
     if removed > 0 {
         tracing::info!(
@@ -157,6 +168,11 @@ fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
 /// Runs `organflow simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sim = Simulator::new(args.config())?;
+    anyhow::ensure!(
+        !args.out.exists() || args.out.is_dir(),
+        "--out {}: an existing file, not a directory",
+        args.out.display()
+    );
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output directory {}", args.out.display()))?;
     let ext = match args.format {

@@ -199,7 +199,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if r.flipped_faces > 0 {
         problems.push(format!(
             "{} faces of the tracked mesh flipped orientation (the mesh folded: check the \
-             target's point areas, or track smaller steps or at a wider --kernel-width)",
+             target's point areas; a sparse target is over-fitted at the paper's --noise 1e-4, \
+             a larger --noise (1e-3) or a wider --kernel-width regularises it; or track \
+             smaller steps)",
             r.flipped_faces
         ));
     }

@@ -12,6 +12,7 @@ mod config;
 mod pipeline;
 mod record;
 mod sinks;
+pub(crate) use sinks::is_frame_mesh;
 pub mod source;
 mod stages;
 

@@ -105,7 +105,7 @@ impl Outputs {
 }
 
 /// A per-frame mesh's file name, `frame_NNNN.vtk`.
-fn is_frame_mesh(name: &str) -> bool {
+pub(crate) fn is_frame_mesh(name: &str) -> bool {
     name.strip_prefix("frame_")
         .and_then(|n| n.strip_suffix(".vtk"))
         .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))

@@ -251,6 +251,9 @@ impl Nifti4d {
         reader
             .read_exact(&mut header)
             .map_err(|e| bad(format!("truncated header: {e}")))?;
+        if let Some(why) = crate::volume::nifti_io::nifti2(&header) {
+            return Err(bad(why.to_string()));
+        }
         let h = nifti::NiftiHeader::from_reader(&header[..])
             .map_err(|e| bad(format!("not a NIfTI-1 header: {e}")))?;
         let nd = h.dim[0].clamp(0, 7) as usize;

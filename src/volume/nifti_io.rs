@@ -232,6 +232,16 @@ impl Layout {
     }
 }
 
+/// Why a header is refused as NIfTI-2 (it starts with sizeof_hdr = 540 in
+/// either byte order; the nifti crate would only say "invalid NIfTI-1 file").
+pub(crate) fn nifti2(header: &[u8]) -> Option<&'static str> {
+    let first: [u8; 4] = header.get(..4)?.try_into().ok()?;
+    (i32::from_le_bytes(first) == 540 || i32::from_be_bytes(first) == 540).then_some(
+        "a NIfTI-2 file (sizeof_hdr 540): only NIfTI-1 is read; save it as NIfTI-1 \
+         (e.g. nibabel's Nifti1Image)",
+    )
+}
+
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     if bytes.len() < 348 {
         return Err(invalid(
@@ -239,15 +249,8 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
             format!("truncated header ({} bytes, need 348)", bytes.len()),
         ));
     }
-    // NIfTI-2 starts with sizeof_hdr = 540 (either byte order); the crate
-    // would only say "invalid NIfTI-1 file".
-    let first = [bytes[0], bytes[1], bytes[2], bytes[3]];
-    if i32::from_le_bytes(first) == 540 || i32::from_be_bytes(first) == 540 {
-        return Err(invalid(
-            path,
-            "a NIfTI-2 file (sizeof_hdr 540): only NIfTI-1 is read; save it as NIfTI-1 \
-             (e.g. nibabel's Nifti1Image)",
-        ));
+    if let Some(why) = nifti2(bytes) {
+        return Err(invalid(path, why));
     }
     let header = nifti::NiftiHeader::from_reader(&bytes[..348])
         .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
