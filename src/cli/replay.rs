@@ -34,10 +34,11 @@ pub struct PipelineArgs {
     /// Output directory.
     #[arg(long)]
     pub out: PathBuf,
-    /// Acquisition rate, frames/s (times = index / fps).
+    /// Acquisition rate, frames/s (times = index / fps) [default: the
+    /// config's runtime.fps, 8; replay of a 4D file: its time step]
     #[arg(long)]
     pub fps: Option<f64>,
-    /// Vertex count of the quad mesh.
+    /// Vertex count of the quad mesh [default: the config's mesh.vertices, 350]
     #[arg(long)]
     pub vertices: Option<usize>,
     /// TOML file with every stage's parameters (missing keys: paper defaults;
