@@ -84,17 +84,20 @@ fn uncompressed_format_and_frame_count() {
     // A shorter sequence into the same folder replaces the frames of the
     // first (a replay would have streamed both); other files stay.
     std::fs::write(dir.path().join("frame_notes.txt"), "mine").unwrap();
-    let o = organflow(&[
-        "simulate",
-        "--shape",
-        "torus",
-        "--out",
-        dir.path().to_str().unwrap(),
-        "--frames",
-        "2",
-        "--spacing",
-        "4",
-    ]);
+    let two_frames = || {
+        organflow(&[
+            "simulate",
+            "--shape",
+            "torus",
+            "--out",
+            dir.path().to_str().unwrap(),
+            "--frames",
+            "2",
+            "--spacing",
+            "4",
+        ])
+    };
+    let o = two_frames();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mut names: Vec<String> = std::fs::read_dir(dir.path())
         .unwrap()
@@ -113,17 +116,7 @@ fn uncompressed_format_and_frame_count() {
     // Frames without a truth.json are not the simulator's (recorded ones):
     // refused, nothing removed.
     std::fs::remove_file(dir.path().join("truth.json")).unwrap();
-    let o = organflow(&[
-        "simulate",
-        "--shape",
-        "torus",
-        "--out",
-        dir.path().to_str().unwrap(),
-        "--frames",
-        "2",
-        "--spacing",
-        "4",
-    ]);
+    let o = two_frames();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("no truth.json"),
