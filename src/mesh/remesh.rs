@@ -469,29 +469,68 @@ fn parameterisation_surface(
 }
 
 /// Majority vote over `f^3` blocks (a block is inside when at least half its
-/// voxels are); the grid keeps world geometry (block centres).
+/// voxels are); the grid keeps world geometry (block centres). The blocks are
+/// laid out in world coordinates, along each index axis counted from the
+/// world origin in the direction whose largest component is positive, so the
+/// same voxels stored in another order (axes flipped or permuted) give the
+/// same blocks: blocks counted from index 0 gave another parameterisation
+/// surface, and a quad mesh 0.28 mm mean (2.2 mm max) apart.
 fn downsample(mask: &Mask, f: usize) -> Mask {
     let d = mask.grid.dims;
-    let dims = d.map(|x| x.div_ceil(f));
+    let sp = mask.grid.spacing();
+    let ff = f as f64;
+    let origin = mask.grid.to_world(Vec3::zeros());
+    // Per axis: the sign s making the axis direction u canonical, the
+    // origin's coordinate g along u in voxels, and each index's block.
+    let axes: [(f64, f64); 3] = std::array::from_fn(|a| {
+        let u = mask.grid.affine.fixed_view::<3, 1>(0, a) / sp[a];
+        let big = u
+            .iter()
+            .copied()
+            .fold(0.0f64, |m, x| if x.abs() > m.abs() { x } else { m });
+        let s = if big < 0.0 { -1.0 } else { 1.0 };
+        (s, origin.dot(&u) / sp[a])
+    });
+    // Voxel i sits at tau = s (g + i) voxels along s u; block b holds tau in
+    // [b f, (b + 1) f). (EPS: a voxel on a block boundary, whose tau the two
+    // storage orders round apart by ~1e-13, goes to the same block in both.)
+    const EPS: f64 = 1e-9;
+    let block = |a: usize, i: usize| -> i64 {
+        let (s, g) = axes[a];
+        ((s * (g + i as f64) + EPS) / ff).floor() as i64
+    };
+    let first: [i64; 3] = std::array::from_fn(|a| block(a, 0).min(block(a, d[a] - 1)));
+    let dims: [usize; 3] =
+        std::array::from_fn(|a| (block(a, 0).max(block(a, d[a] - 1)) - first[a] + 1) as usize);
+    let index: [Vec<usize>; 3] = std::array::from_fn(|a| {
+        (0..d[a])
+            .map(|i| (block(a, i) - first[a]) as usize)
+            .collect()
+    });
     let mut count = ndarray::Array3::<u32>::zeros((dims[0], dims[1], dims[2]));
     for ((i, j, k), &v) in mask.data.indexed_iter() {
         if v != 0 {
-            count[[i / f, j / f, k / f]] += 1;
+            count[[index[0][i], index[1][j], index[2][k]]] += 1;
         }
     }
     let half = (f * f * f).div_ceil(2) as u32;
     let data = count.mapv(|c| u8::from(c >= half));
-    let mut affine = mask.grid.affine;
-    let off = 0.5 * (f as f64 - 1.0);
-    let origin = mask.grid.to_world(Vec3::new(off, off, off));
+    // Coarse index c along axis a is at fine index i0 + s f c, where i0 is the
+    // centre of the first block: the voxel centres in a block are at tau =
+    // b f + delta + m (m = 0 .. f - 1, delta = frac(s g)).
+    let mut lin = nalgebra::Matrix4::<f64>::identity();
     for a in 0..3 {
-        for r in 0..3 {
-            affine[(r, a)] *= f as f64;
-        }
-        affine[(a, 3)] = origin[a];
+        let (s, g) = axes[a];
+        let delta = (s * g + EPS).rem_euclid(1.0) - EPS;
+        let centre_tau = first[a] as f64 * ff + delta + 0.5 * (ff - 1.0);
+        lin[(a, a)] = s * ff;
+        lin[(a, 3)] = s * centre_tau - g;
     }
     crate::volume::Volume {
-        grid: Grid { dims, affine },
+        grid: Grid {
+            dims,
+            affine: mask.grid.affine * lin,
+        },
         data,
     }
 }
@@ -980,6 +1019,54 @@ const CUTOFF: f64 = 9.0;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// World centres of the set voxels, sorted (to 1e-6 mm).
+    fn set_centres(m: &Mask) -> Vec<[i64; 3]> {
+        let mut v: Vec<[i64; 3]> = m
+            .data
+            .indexed_iter()
+            .filter(|(_, &x)| x != 0)
+            .map(|((i, j, k), _)| {
+                let p = m.grid.to_world(Vec3::new(i as f64, j as f64, k as f64));
+                [0, 1, 2].map(|a| (p[a] * 1e6).round() as i64)
+            })
+            .collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// The same voxels stored with i and j swapped and k flipped give the
+    /// same coarse voxels in world space, for every block factor.
+    #[test]
+    fn downsampling_does_not_depend_on_the_storage_order() {
+        let grid = Grid::axis_aligned([23, 19, 17], [1.0, 1.2, 2.0], Vec3::new(-10.3, -9.1, -15.7));
+        let c = Vec3::new(1.0, 0.5, -1.0);
+        let a = crate::simulate::shapes::rasterize(&grid, |p| {
+            ((p - c).component_div(&Vec3::new(9.0, 8.0, 12.0))).norm() <= 1.0
+        });
+        let [ni, nj, nk] = grid.dims;
+        let mut perm = nalgebra::Matrix4::zeros();
+        perm[(0, 1)] = 1.0;
+        perm[(1, 0)] = 1.0;
+        perm[(2, 2)] = -1.0;
+        perm[(2, 3)] = (nk - 1) as f64;
+        perm[(3, 3)] = 1.0;
+        let mut b = Mask::filled(
+            Grid {
+                dims: [nj, ni, nk],
+                affine: grid.affine * perm,
+            },
+            0,
+        );
+        for ((i, j, k), &v) in a.data.indexed_iter() {
+            b.data[[j, i, nk - 1 - k]] = v;
+        }
+        for f in 2..=4 {
+            let (da, db) = (downsample(&a, f), downsample(&b, f));
+            assert!(da.count() > 0);
+            assert_eq!(set_centres(&da), set_centres(&db), "factor {f}");
+        }
+    }
 
     /// rms of |p| - r over the vertices.
     fn radial_rms(pos: &[Vec3], r: f64) -> f64 {
