@@ -615,6 +615,21 @@ fn an_unusable_output_path_is_reported_once() {
     assert!(!o.status.success(), "{err}");
     // Said once, in words (it was the bare "File exists (os error 17)").
     assert_eq!(err.matches("is an existing file").count(), 1, "{err}");
+    // The other commands writing a folder say it up front too.
+    let f = file.to_str().unwrap();
+    let others: [&[&str]; 3] = [
+        &["compare", "a", "b", "--out", f],
+        &["serve", "--listen", "127.0.0.1:0", "--out", f],
+        &["simulate", "--frames", "2", "--out", f],
+    ];
+    for args in others {
+        let o = Command::new(BIN).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("is an existing file"),
+            "{args:?}: {err}"
+        );
+    }
     // A missing input is said to be missing.
     let o = Command::new(BIN)
         .args(["replay", "no_such_dir", "--out"])

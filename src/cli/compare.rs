@@ -56,6 +56,7 @@ pub struct Args {
 
 /// Runs `organflow compare`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::ensure_output_dir(&args.out)?;
     let cfg = CompareConfig {
         k: args.k,
         descriptors: args.descriptor.descriptors(),

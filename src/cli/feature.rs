@@ -182,11 +182,7 @@ fn write_csv(
 
 /// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the mask).
 fn save_fields(dir: &Path, field: &GeodesicField) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        !dir.exists() || dir.is_dir(),
-        "--save-fields {}: an existing file, not a directory",
-        dir.display()
-    );
+    super::ensure_output_dir(dir)?;
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let g = &field.l0 + &field.l1;
     for (name, data) in [

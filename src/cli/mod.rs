@@ -98,6 +98,17 @@ pub(crate) fn seconds(option: &str, s: f64) -> anyhow::Result<std::time::Duratio
         .map_err(|_| anyhow::anyhow!("{option} {s} is out of range"))
 }
 
+/// Refuses an output directory path that is an existing file (before any
+/// work: the OS would only say "File exists" once the results are ready).
+pub(crate) fn ensure_output_dir(dir: &std::path::Path) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !dir.exists() || dir.is_dir(),
+        "{}: the output directory is an existing file",
+        dir.display()
+    );
+    Ok(())
+}
+
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's
 /// M_TOP_PAD; by default freed memory at the top of a heap goes back to the
 /// kernel): the stages free and re-allocate tens of MB per frame, and memory

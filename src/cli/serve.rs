@@ -101,6 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             read_timeout,
         },
     };
+    super::ensure_output_dir(&args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let server = Server::bind(&args.listen, server_cfg)

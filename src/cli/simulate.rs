@@ -168,11 +168,7 @@ fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
 /// Runs `organflow simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sim = Simulator::new(args.config())?;
-    anyhow::ensure!(
-        !args.out.exists() || args.out.is_dir(),
-        "--out {}: an existing file, not a directory",
-        args.out.display()
-    );
+    super::ensure_output_dir(&args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output directory {}", args.out.display()))?;
     let ext = match args.format {
