@@ -391,22 +391,7 @@ fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::Frame
 /// The same voxels stored in another order (i and j swapped, k flipped), as
 /// another writer may store them: the same world, another grid.
 fn restored(m: &Mask) -> Mask {
-    let [ni, nj, nk] = m.grid.dims;
-    let mut perm = nalgebra::Matrix4::zeros();
-    perm[(0, 1)] = 1.0;
-    perm[(1, 0)] = 1.0;
-    perm[(2, 2)] = -1.0;
-    perm[(2, 3)] = (nk - 1) as f64;
-    perm[(3, 3)] = 1.0;
-    let grid = organflow::volume::Grid {
-        dims: [nj, ni, nk],
-        affine: m.grid.affine * perm,
-    };
-    let mut out = Mask::filled(grid, 0);
-    for ((i, j, k), &v) in m.data.indexed_iter() {
-        out.data[[j, i, nk - 1 - k]] = v;
-    }
-    out
+    m.restored([1, 0, 2], [false, false, true]).unwrap()
 }
 
 /// A grid change mid-sequence (frames 8 on stored in another voxel order)

@@ -1044,23 +1044,7 @@ mod tests {
         let a = crate::simulate::shapes::rasterize(&grid, |p| {
             ((p - c).component_div(&Vec3::new(9.0, 8.0, 12.0))).norm() <= 1.0
         });
-        let [ni, nj, nk] = grid.dims;
-        let mut perm = nalgebra::Matrix4::zeros();
-        perm[(0, 1)] = 1.0;
-        perm[(1, 0)] = 1.0;
-        perm[(2, 2)] = -1.0;
-        perm[(2, 3)] = (nk - 1) as f64;
-        perm[(3, 3)] = 1.0;
-        let mut b = Mask::filled(
-            Grid {
-                dims: [nj, ni, nk],
-                affine: grid.affine * perm,
-            },
-            0,
-        );
-        for ((i, j, k), &v) in a.data.indexed_iter() {
-            b.data[[j, i, nk - 1 - k]] = v;
-        }
+        let b = a.restored([1, 0, 2], [false, false, true]).unwrap();
         for f in 2..=4 {
             let (da, db) = (downsample(&a, f), downsample(&b, f));
             assert!(da.count() > 0);

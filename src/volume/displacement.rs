@@ -129,24 +129,13 @@ mod tests {
             3.0,
         );
         let a = rasterize(&grid, |p| (p - Vec3::new(6.0, 0.0, 0.0)).norm() <= 18.0);
-        let [ni, nj, nk] = grid.dims;
         // New index (j, i, nk - 1 - k) holds old voxel (i, j, k).
-        let mut perm = nalgebra::Matrix4::zeros();
-        perm[(0, 1)] = 1.0;
-        perm[(1, 0)] = 1.0;
-        perm[(2, 2)] = -1.0;
-        perm[(2, 3)] = (nk - 1) as f64;
-        perm[(3, 3)] = 1.0;
-        let other = crate::volume::Grid {
-            dims: [nj, ni, nk],
-            affine: grid.affine * perm,
-        };
-        let mut b = Mask::filled(other.clone(), 0);
-        for ((i, j, k), &v) in a.data.indexed_iter() {
-            b.data[[j, i, nk - 1 - k]] = v;
-        }
+        let b = a.restored([1, 0, 2], [false, false, true]).unwrap();
+        assert_eq!(b.grid.dims, [grid.dims[1], grid.dims[0], grid.dims[2]]);
         let back = resample_nearest(&b, &grid).unwrap();
         assert_eq!(back.data, a.data);
+        // Not a permutation of the axes.
+        assert!(a.restored([0, 0, 2], [false; 3]).is_none());
     }
 
     #[test]

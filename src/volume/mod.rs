@@ -150,6 +150,44 @@ impl Mask {
         self.count() as f64 * self.grid.voxel_volume_mm3() / 1000.0
     }
 
+    /// The same voxels stored in another order: new index axis `a` is old
+    /// axis `axes[a]`, reversed where `flip[a]`; the affine follows, so every
+    /// voxel keeps its world position (what another writer may store).
+    /// `None` when `axes` is not a permutation of 0, 1, 2.
+    pub fn restored(&self, axes: [usize; 3], flip: [bool; 3]) -> Option<Mask> {
+        let mut seen = [false; 3];
+        for &a in &axes {
+            *seen.get_mut(a)? = true;
+        }
+        if !seen.iter().all(|&s| s) {
+            return None;
+        }
+        let old = self.grid.dims;
+        let dims = axes.map(|a| old[a]);
+        // old index = P new + t
+        let mut p = nalgebra::Matrix4::zeros();
+        p[(3, 3)] = 1.0;
+        for (a, &o) in axes.iter().enumerate() {
+            p[(o, a)] = if flip[a] { -1.0 } else { 1.0 };
+            p[(o, 3)] = if flip[a] { (old[o] - 1) as f64 } else { 0.0 };
+        }
+        let data = Array3::from_shape_fn((dims[0], dims[1], dims[2]), |(i, j, k)| {
+            let n = [i, j, k];
+            let mut o = [0usize; 3];
+            for a in 0..3 {
+                o[axes[a]] = if flip[a] { dims[a] - 1 - n[a] } else { n[a] };
+            }
+            self.data[o]
+        });
+        Some(Volume {
+            grid: Grid {
+                dims,
+                affine: self.grid.affine * p,
+            },
+            data,
+        })
+    }
+
     /// True when a voxel on a face of the image is set: the organ may be cut
     /// by the field of view.
     pub fn touches_border(&self) -> bool {
