@@ -8,7 +8,6 @@ use crate::stream::{
     Pipeline, PipelineConfig, SaveMeshes, Status, Summary,
 };
 use crate::volume::{Grid, Mask};
-use anyhow::Context;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -31,20 +30,6 @@ pub struct Args {
     /// Pipeline configuration TOML (as for `replay`; default: the paper's values).
     #[arg(long)]
     pub config: Option<std::path::PathBuf>,
-}
-
-/// The simulator of `sim`, its errors said to be the simulated sequence's
-/// (the simulator checks the frame rate against its breath: at least 4
-/// frames a cycle).
-pub(crate) fn simulator(sim: SimConfig) -> anyhow::Result<Simulator> {
-    let (fps, hz) = (sim.fps, sim.breath_hz);
-    anyhow::ensure!(
-        !(fps < 4.0 * hz),
-        "frame rate {fps} frames/s: the simulated breathing ({hz} Hz) needs at least 4 \
-         frames a cycle, so at least {} frames/s",
-        4.0 * hz
-    );
-    Simulator::new(sim).with_context(|| format!("the simulated sequence at {fps} frames/s"))
 }
 
 /// Streams the simulated sequence `sim` through a pipeline configured by
@@ -152,7 +137,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = load_config(args.config.as_deref(), args.fps, args.vertices)?;
     cfg.runtime.policy = LivePolicy::Skip;
     let fps = cfg.runtime.fps;
-    let sim = simulator(SimConfig {
+    // Built before the pipeline: a rate too slow for the breath is the only output.
+    let sim = Simulator::new(SimConfig {
         frames: Some(args.frames),
         fps,
         ..SimConfig::default()

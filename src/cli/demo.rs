@@ -1,8 +1,8 @@
 //! `organflow demo` (issue #7): simulate a bladder-like breathing sequence in
 //! memory and stream it through the full pipeline at the acquisition rate.
 
-use super::bench::{simulator, stream_simulated};
-use crate::simulate::SimConfig;
+use super::bench::stream_simulated;
+use crate::simulate::{SimConfig, Simulator};
 use crate::stream::{LivePolicy, OutputOptions, PipelineConfig, SaveMeshes};
 use std::path::PathBuf;
 
@@ -48,11 +48,7 @@ pub const LIVE_GRID_MM: f64 = 2.0;
 /// Runs `organflow demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
-    anyhow::ensure!(
-        args.fps.is_finite() && args.fps > 0.0,
-        "--fps must be a positive finite number, got {}",
-        args.fps
-    );
+    crate::stream::check_fps("--fps", args.fps)?;
     let (mut cfg, spacing) = if args.paper {
         (PipelineConfig::default(), 1.0)
     } else {
@@ -60,10 +56,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     cfg.runtime.fps = args.fps;
     cfg.runtime.policy = LivePolicy::Skip;
-    // Checked before anything is printed: a refused rate is the only output.
-    cfg.validate()
-        .map_err(|e| anyhow::anyhow!("invalid configuration: {e}"))?;
-    let sim = simulator(SimConfig {
+    // Built before anything is printed: a rate too slow for the breath is the only output.
+    let sim = Simulator::new(SimConfig {
         frames: Some(args.frames),
         fps: args.fps,
         spacing: [spacing; 3],

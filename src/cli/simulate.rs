@@ -134,9 +134,7 @@ impl Args {
 /// simulator's (recorded frames, say): refused, nothing removed.
 fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
     let is_frame = |name: &str| {
-        name.strip_prefix("frame_")
-            .and_then(|n| n.strip_suffix(".nii.gz").or_else(|| n.strip_suffix(".nii")))
-            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+        crate::stream::is_frame_file(name, ".nii.gz") || crate::stream::is_frame_file(name, ".nii")
     };
     let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
     let frames: Vec<std::path::PathBuf> = entries

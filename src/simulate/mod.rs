@@ -124,6 +124,20 @@ pub enum SimError {
         /// Why it is impossible.
         reason: String,
     },
+    /// The frame rate samples a breath with fewer than 4 frames (the error
+    /// names the rate, whichever option or config key set it).
+    #[error(
+        "frame rate {fps} frames/s: the breath-hz {breath_hz} Hz is above fps/4 = {} Hz: a \
+         breathing cycle needs at least 4 frames, so at least {} frames/s",
+        fps / 4.0,
+        4.0 * breath_hz
+    )]
+    TooFewFramesPerBreath {
+        /// Frame rate, frames/s.
+        fps: f64,
+        /// Breathing frequency, Hz.
+        breath_hz: f64,
+    },
     /// The grid would be too large to allocate.
     #[error("the grid would have {voxels} voxels (more than {MAX_VOXELS}): spacing too fine")]
     GridTooLarge {
@@ -272,14 +286,10 @@ fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
         ));
     }
     if cfg.breath_hz > cfg.fps / 4.0 {
-        return Err(bad(
-            "breath-hz",
-            format!(
-                "{} Hz is above fps/4 = {} Hz: a breathing cycle needs at least 4 frames",
-                cfg.breath_hz,
-                cfg.fps / 4.0
-            ),
-        ));
+        return Err(SimError::TooFewFramesPerBreath {
+            fps: cfg.fps,
+            breath_hz: cfg.breath_hz,
+        });
     }
     if !(0.0..=4.0).contains(&cfg.depth) {
         return Err(bad(

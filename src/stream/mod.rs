@@ -12,7 +12,7 @@ mod config;
 mod pipeline;
 mod record;
 mod sinks;
-pub(crate) use sinks::is_frame_mesh;
+pub(crate) use sinks::{is_frame_file, is_frame_mesh};
 pub mod source;
 mod stages;
 

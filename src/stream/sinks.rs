@@ -104,11 +104,16 @@ impl Outputs {
     }
 }
 
+/// A per-frame file's name, `frame_NNNN` + `ext` (the names organflow writes).
+pub(crate) fn is_frame_file(name: &str, ext: &str) -> bool {
+    name.strip_prefix("frame_")
+        .and_then(|n| n.strip_suffix(ext))
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
 /// A per-frame mesh's file name, `frame_NNNN.vtk`.
 pub(crate) fn is_frame_mesh(name: &str) -> bool {
-    name.strip_prefix("frame_")
-        .and_then(|n| n.strip_suffix(".vtk"))
-        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+    is_frame_file(name, ".vtk")
 }
 
 /// Reads frames.ndjson back, one record at a time.

@@ -182,8 +182,8 @@ impl Reference {
 /// reference mesh instead, so chaining drift does not outlive a breath.
 pub(crate) struct TrackStage {
     remesh: RemeshConfig,
-    /// The tracker (its warm start: the previous frame's momenta; none at
-    /// the first frame of a run of re-anchored ones).
+    /// The tracker (its warm start: the previous frame's momenta, or at a
+    /// switch between chained and re-anchored tracking a fixed state).
     tracker: Tracker,
     /// The last frame tracked was re-anchored.
     last_reanchored: bool,
