@@ -409,6 +409,13 @@ impl GeodesicSolver {
 
     /// Solves one mask (already cleaned, e.g. by `volume::clean_mask`).
     pub fn solve(&mut self, mask: &Mask) -> Result<GeodesicField, GeodesicError> {
+        self.solve_keeping(mask, true)
+    }
+
+    /// `solve`; `keep_h` false hands the solver's own h to the field instead
+    /// of a copy (a one-shot solve: no next frame to warm-start, and the
+    /// copy of a fresh 10 MB array costs its page faults).
+    fn solve_keeping(&mut self, mask: &Mask, keep_h: bool) -> Result<GeodesicField, GeodesicError> {
         let t_all = Instant::now();
         let cfg = self.cfg.clone();
         cfg.validate()
@@ -596,7 +603,12 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let field_h = arr(self.spare.h(h))?;
+        let field_h = if keep_h {
+            arr(self.spare.h(h))?
+        } else {
+            self.prev = None;
+            arr(std::mem::take(self.mg.solution_mut()))?
+        };
         let field_l0 = arr(l0)?;
         let field_l1 = arr(l1)?;
         let kind = Array3::from_shape_vec(shape, kind_out)
@@ -745,7 +757,7 @@ fn solver_grid(
 
 /// One-shot feature of one mask (a fresh solver, cold start).
 pub fn compute_feature(mask: &Mask, cfg: &GeodesicConfig) -> Result<GeodesicField, GeodesicError> {
-    GeodesicSolver::new(cfg.clone()).solve(mask)
+    GeodesicSolver::new(cfg.clone()).solve_keeping(mask, false)
 }
 
 impl GeodesicField {

@@ -326,7 +326,8 @@ impl Multigrid {
     ) {
         let same = self.levels.first().is_some_and(|l| l.dims == dims)
             && self.spacing == spacing
-            && self.levels.len() == coarse_levels + 1;
+            && self.levels.len() == coarse_levels + 1
+            && self.h.len() == kind.len();
         if !same {
             self.levels.clear();
             let mut d = dims;
@@ -389,7 +390,8 @@ impl Multigrid {
         &self.h
     }
 
-    /// Mutable fine-level field, for warm starts (boundary values are reset by `setup`).
+    /// Mutable fine-level field, for warm starts (boundary values are reset by
+    /// `setup`; a field taken out entirely makes `setup` allocate a new one).
     pub fn solution_mut(&mut self) -> &mut Vec<f64> {
         &mut self.h
     }
