@@ -75,7 +75,9 @@ fn recycled_output_arrays_give_the_same_fields() {
     let mut recycling = GeodesicSolver::new(GeodesicConfig::default());
     // The one-shot function hands over the solver's own h instead of a copy.
     let once = compute_feature(&a, &GeodesicConfig::default()).unwrap();
-    let first = GeodesicSolver::new(GeodesicConfig::default()).solve(&a).unwrap();
+    let first = GeodesicSolver::new(GeodesicConfig::default())
+        .solve(&a)
+        .unwrap();
     assert!(once.h == first.h && once.l0 == first.l0 && once.l1 == first.l1);
     for m in [&a, &b, &a] {
         let f = plain.solve(m).unwrap();

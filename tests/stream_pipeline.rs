@@ -569,3 +569,58 @@ fn simulated_frequency_with_jitter_and_noise_within_two_percent() {
     );
     assert!(s.depth.geodesic.unwrap() > 0.0);
 }
+
+#[test]
+fn faces_the_tracking_turns_over_are_counted() {
+    // A ball, then the ball with a deep narrow dent (a failed segmentation
+    // between two frames): the paper's smooth deformation cannot follow the
+    // dent's walls and folds the mesh there (the `track` command measured
+    // 129 faces turned over at 1,400 vertices). The record says how many,
+    // also when the frame then fails (here at the feature sampling: folded
+    // vertices end up inside S_e); the frames either side have none.
+    let dir = tempfile::tempdir().unwrap();
+    let ball = Shape::Ellipsoid {
+        semi_axes: [20.0; 3],
+    };
+    let grid = grid_around(&ball, Vec3::zeros(), [1.0; 3], 6.0);
+    let round = rasterize(&grid, |p| ball.contains(p));
+    let dented = rasterize(&grid, |p| {
+        ball.contains(p) && !(p.x.hypot(p.y) < 5.0 && p.z > 4.0)
+    });
+    let frames = (0..4).map(|i| {
+        let m = if i == 2 {
+            dented.clone()
+        } else {
+            round.clone()
+        };
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m))
+    });
+    // The paper's tracker (the light test one folds only a face or two).
+    let mut cfg = config(8.0);
+    cfg.track = Default::default();
+    cfg.runtime.max_volume_change = 0.0;
+    let (recs, s) = run(cfg, dir.path(), frames);
+    assert!(recs[2].flipped_faces > 10, "{:?}", recs[2]);
+    if let Some(e) = &recs[2].error {
+        let n = recs[2].flipped_faces;
+        assert!(
+            e.ends_with(&format!("turned {n} faces over: a fold)")),
+            "{e}"
+        );
+    }
+    for i in [0, 1, 3] {
+        assert_eq!(
+            (recs[i].status, recs[i].flipped_faces),
+            (Status::Ok, 0),
+            "frame {i}"
+        );
+    }
+    let json = serde_json::to_string(&recs[1]).unwrap();
+    assert!(
+        !json.contains("flipped_faces"),
+        "written only when not 0: {json}"
+    );
+    let json = serde_json::to_string(&recs[2]).unwrap();
+    assert!(json.contains(&format!("\"flipped_faces\":{}", recs[2].flipped_faces)));
+    assert_eq!(s.flipped_frames, usize::from(recs[2].status == Status::Ok));
+}

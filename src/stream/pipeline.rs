@@ -91,6 +91,7 @@ pub(crate) struct Finished {
     pub stage_cpu: [LatencyHistogram; 6],
     pub track: RunningStats,
     pub reanchored: usize,
+    pub flipped_frames: usize,
     pub reference: Option<(usize, QuadMesh, Vec<(&'static str, Vec<f64>)>)>,
     pub time_range: Option<(f64, f64)>,
 }
@@ -498,6 +499,7 @@ fn join_loop(
         stage_cpu: Default::default(),
         track: RunningStats::default(),
         reanchored: 0,
+        flipped_frames: 0,
         reference: None,
         time_range: None,
     };
@@ -522,6 +524,7 @@ fn join_loop(
             corr: PerDescriptor::default(),
             resp_hz: None,
             reanchored: false,
+            flipped_faces: 0,
             stage_ms: ms,
         };
         let geo = match &g.field {
@@ -543,6 +546,9 @@ fn join_loop(
                 let r = (|| {
                     let tracked = tracked?;
                     rec.track_mean_dist_mm = Some(tracked.mean_dist_mm);
+                    // Also on a frame that fails later (a folded mesh often
+                    // puts vertices where the feature is not defined).
+                    rec.flipped_faces = tracked.flipped_faces;
                     let field = field?;
                     let maps = {
                         let _s = tracing::debug_span!("describe", frame = item.index).entered();
@@ -572,7 +578,10 @@ fn join_loop(
         }
         if let Err(e) = result {
             rec.status = Status::Error;
-            rec.error = Some(e);
+            rec.error = Some(match rec.flipped_faces {
+                0 => e,
+                n => format!("{e} (this frame's tracking turned {n} faces over: a fold)"),
+            });
         }
         // A frame that failed here is not the tracker's next source.
         if verdict_due {
@@ -653,6 +662,14 @@ fn analyse(
     fin.track.push(tracked.mean_dist_mm);
     rec.reanchored = tracked.reanchored;
     fin.reanchored += usize::from(tracked.reanchored);
+    if tracked.flipped_faces > 0 {
+        fin.flipped_frames += 1;
+        tracing::warn!(
+            frame = rec.frame,
+            "tracking turned {} faces over (a fold: the descriptors there are not a correspondence)",
+            tracked.flipped_faces
+        );
+    }
     if fin.reference.is_none() {
         fin.reference = Some((rec.frame, tracked.mesh.clone(), maps.point_data.clone()));
     }

@@ -65,6 +65,11 @@ pub struct FrameRecord {
     /// shape, `runtime.reanchor_mm`) instead of the previous frame's mesh.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub reanchored: bool,
+    /// Faces this frame's tracking turned over (area vector reversed against
+    /// the mesh it moved: a fold, where the descriptors are not a
+    /// correspondence); written only when not 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub flipped_faces: usize,
     /// Per-stage timings.
     pub stage_ms: StageMs,
 }
@@ -153,6 +158,9 @@ pub struct Summary {
     /// rest shape) instead of the previous frame's mesh.
     #[serde(default)]
     pub reanchored: usize,
+    /// Ok frames whose tracking turned faces over (`flipped_faces` in their records).
+    #[serde(default)]
+    pub flipped_frames: usize,
     /// The run was stopped early (SIGINT/SIGTERM or the caller).
     pub interrupted: bool,
     /// Notes on the input (numbering gaps, grid changes, skipped files), at most 100.
@@ -264,6 +272,11 @@ impl RunningStats {
             last: self.last,
         }
     }
+}
+
+/// serde's `skip_serializing_if` for counts written only when not 0.
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// CPU time consumed by the calling thread, ms (NaN where unavailable): what a

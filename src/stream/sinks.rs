@@ -229,6 +229,7 @@ pub(crate) fn finish(
         peak_rss_mb: super::peak_rss_mb(),
         reference_frame: fin.reference.as_ref().map(|r| r.0),
         reanchored: fin.reanchored,
+        flipped_frames: fin.flipped_frames,
         interrupted,
         notes,
         wall_s,

@@ -147,6 +147,8 @@ pub(crate) struct Tracked {
     pub mean_dist_mm: f64,
     /// Tracked from the reference mesh (a revisited rest shape), not chained.
     pub reanchored: bool,
+    /// Faces the tracking turned over (0 for the reference frame's remesh).
+    pub flipped_faces: usize,
 }
 
 /// The reference frame's mesh and cleaned mask, for re-anchoring.
@@ -322,7 +324,7 @@ impl TrackStage {
         let mut reanchored = false;
         // The switch this frame makes (0: into a run of re-anchored frames, 1: out of one).
         let mut switch = None;
-        let mesh = match (&self.last_good, &mut self.reference) {
+        let (mesh, flipped_faces) = match (&self.last_good, &mut self.reference) {
             (Some(prev), Some(reference)) => {
                 // Disabled (0): no displacement to compute (~4 ms per frame).
                 let area_mm2 = reference.area_mm2;
@@ -360,9 +362,10 @@ impl TrackStage {
                             iterations = r.iterations,
                             evaluations = r.evaluations,
                             ms = r.ms,
+                            flipped = r.flipped_faces,
                             "tracked"
                         );
-                        r.mesh
+                        (r.mesh, r.flipped_faces)
                     }
                     Err(e) => {
                         self.tracker.reset();
@@ -370,8 +373,11 @@ impl TrackStage {
                     }
                 }
             }
-            _ => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
-                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
+            _ => (
+                crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+                    .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
+                0,
+            ),
         };
         let mean_dist_mm = mesh
             .positions
@@ -407,6 +413,7 @@ impl TrackStage {
             mesh,
             mean_dist_mm,
             reanchored,
+            flipped_faces,
         })
     }
 }
