@@ -283,6 +283,33 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     assert!(recs[..3].iter().all(|r| r.status == Status::Ok));
     let e = recs[3].error.clone().unwrap_or_default();
     assert!(e.contains("volume 3") && e.contains("truncated"), "{e}");
+    // A header declaring 2^30 volumes (dim[4] = dim[5] = 32767) over the
+    // four: the four, then one record for all the missing ones (one each
+    // filled the disk), and the replay ends.
+    bytes[40..42].copy_from_slice(&5i16.to_le_bytes());
+    bytes[48..50].copy_from_slice(&32767i16.to_le_bytes());
+    bytes[50..52].copy_from_slice(&32767i16.to_le_bytes());
+    std::fs::write(&file, &bytes).unwrap();
+    let out = tmp.path().join("huge");
+    let o = replay(&file, &out, &cfg, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    assert_eq!(recs.len(), 5);
+    assert!(recs[..4].iter().all(|r| r.status == Status::Ok));
+    let e = recs[4].error.clone().unwrap_or_default();
+    assert!(
+        e.contains("volume 4")
+            && e.contains(
+                "declares 1073676289 volumes; this one and the 1073676284 after it are missing"
+            ),
+        "{e}"
+    );
+    // A used dim of -1 (read as 65535 volumes before) is refused.
+    bytes[48..50].copy_from_slice(&(-1i16).to_le_bytes());
+    std::fs::write(&file, &bytes).unwrap();
+    let o = replay(&file, &tmp.path().join("neg"), &cfg, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("dim[4] is -1"), "{err}");
 }
 
 #[test]

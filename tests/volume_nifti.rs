@@ -190,6 +190,26 @@ fn header_sizes_are_checked_before_allocating() {
         err.contains("z.nii") && err.contains("dim[2] is 0"),
         "{err}"
     );
+    // The stored i16, not the nifti crate's u16 reading (which said 65531).
+    let mut b = small_u8();
+    put_i16(&mut b, 42, -5);
+    let err = read("neg.nii", &b).unwrap_err();
+    assert!(
+        err.contains("dim[1] is -5: a used dimension must be at least 1"),
+        "{err}"
+    );
+    // dim[0] out of range in the byte order sizeof_hdr gives (the crate took
+    // it for a byte-swapped header: "sizeof_hdr is 1543569408").
+    let mut b = small_u8();
+    put_i16(&mut b, 40, 8);
+    let err = read("d8.nii", &b).unwrap_err();
+    assert!(err.contains("dim[0] = 8 is not in 1..7"), "{err}");
+    // A used 4th dimension of 0 (the data of several volumes behind it).
+    let mut b = small_u8();
+    put_i16(&mut b, 40, 4);
+    put_i16(&mut b, 48, 0);
+    let err = read("t0.nii", &b).unwrap_err();
+    assert!(err.contains("dim[4] is 0"), "{err}");
     let mut b = small_u8();
     for a in 0..3 {
         put_i16(&mut b, 42 + 2 * a, 2000);

@@ -254,10 +254,12 @@ impl Nifti4d {
         if let Some(why) = crate::volume::nifti_io::nifti2(&header) {
             return Err(bad(why.to_string()));
         }
+        let dim = crate::volume::nifti_io::checked_dims(&header).map_err(bad)?;
         let h = nifti::NiftiHeader::from_reader(&header[..])
             .map_err(|e| bad(format!("not a NIfTI-1 header: {e}")))?;
-        let nd = h.dim[0].clamp(0, 7) as usize;
-        let volumes: usize = (4..=nd).map(|a| (h.dim[a] as usize).max(1)).product();
+        // Each volume is read and checked as it comes; a count beyond the
+        // data ends at the first missing volume (one record, see `next`).
+        let volumes: usize = dim[4..].iter().product();
         if volumes <= 1 {
             return Ok(None);
         }
@@ -282,7 +284,7 @@ impl Nifti4d {
         };
         header[40..42].copy_from_slice(&put(3));
         header[48..50].copy_from_slice(&put(1));
-        let n3: usize = (1..=3).map(|a| (h.dim[a] as usize).max(1)).product();
+        let n3: usize = dim[1..4].iter().product();
         let volume_bytes = n3 * (h.bitpix.max(8) as usize / 8);
         Ok(Some(Nifti4d {
             path: path.to_path_buf(),
@@ -314,30 +316,36 @@ impl Iterator for Nifti4d {
         if self.next >= self.volumes {
             return None;
         }
+        let index = self.next;
         self.next += 1;
         let mut bytes = self.header.clone();
-        bytes.resize(self.header.len() + self.volume_bytes, 0);
-        if let Err(e) = self.reader.read_exact(&mut bytes[self.header.len()..]) {
-            // The rest of the file is unreadable: every remaining volume fails.
-            let why = if e.kind() == std::io::ErrorKind::UnexpectedEof {
-                format!(
+        // Grows with the data actually present (a lying header cannot make
+        // this allocate its volume size).
+        let want = self.volume_bytes as u64;
+        let read = (&mut self.reader).take(want).read_to_end(&mut bytes);
+        if !matches!(read, Ok(n) if n as u64 == want) {
+            // The rest of the file is unreadable: one record for all the
+            // volumes it lacks (a header declaring 2^30 volumes gave one
+            // record each, gigabytes of them), and the sequence ends.
+            let after = self.volumes - self.next;
+            self.next = self.volumes;
+            let why = match read {
+                Ok(_) => format!(
                     "the file ends before this volume's {} bytes (truncated: the header \
-                     declares {} volumes)",
+                     declares {} volumes; this one and the {after} after it are missing)",
                     self.volume_bytes, self.volumes
-                )
-            } else {
-                e.to_string()
+                ),
+                Err(e) => format!("{e} (this volume and the {after} after it are not read)"),
             };
             return Some(FramePayload::Failed(format!(
-                "{} volume {}: {why}",
-                self.path.display(),
-                self.next - 1
+                "{} volume {index}: {why}",
+                self.path.display()
             )));
         }
         let name = self.path.with_extension("nii");
         Some(match read_image_bytes(&name, &bytes) {
             Ok(img) => FramePayload::Image(img),
-            Err(e) => FramePayload::Failed(format!("volume {}: {e}", self.next - 1)),
+            Err(e) => FramePayload::Failed(format!("volume {index}: {e}")),
         })
     }
 }

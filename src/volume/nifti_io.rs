@@ -242,6 +242,50 @@ pub(crate) fn nifti2(header: &[u8]) -> Option<&'static str> {
     )
 }
 
+/// dim[0] ..= dim[dim[0]] as the header stores them (i16, in the byte order
+/// in which sizeof_hdr reads 348), checked: dim[0] in 1..7, every used
+/// dim >= 1; the unused ones are 1. The nifti crate reads dims as u16 (a
+/// dim of -5 became 65531) and guesses the byte order from dim[0] (dim[0] =
+/// 8 read as a byte-swapped header with a nonsense sizeof_hdr). `header`
+/// holds at least the first 56 bytes.
+pub(crate) fn checked_dims(header: &[u8]) -> Result<[usize; 8], String> {
+    let word = |at: usize| [header[at], header[at + 1], header[at + 2], header[at + 3]];
+    let little = match (i32::from_le_bytes(word(0)), i32::from_be_bytes(word(0))) {
+        (348, _) => true,
+        (_, 348) => false,
+        (le, _) => {
+            return Err(format!(
+                "sizeof_hdr is {le}, not 348: not a NIfTI-1 header (NIfTI-2 is not read)"
+            ))
+        }
+    };
+    let dim = |a: usize| {
+        let b = [header[40 + 2 * a], header[41 + 2 * a]];
+        if little {
+            i16::from_le_bytes(b)
+        } else {
+            i16::from_be_bytes(b)
+        }
+    };
+    let nd = dim(0);
+    if !(1..=7).contains(&nd) {
+        return Err(format!("dim[0] = {nd} is not in 1..7"));
+    }
+    let mut dims = [1usize; 8];
+    dims[0] = nd as usize;
+    for (a, d) in dims.iter_mut().enumerate().take(nd as usize + 1).skip(1) {
+        match dim(a) {
+            v if v >= 1 => *d = v as usize,
+            v => {
+                return Err(format!(
+                    "dim[{a}] is {v}: a used dimension must be at least 1"
+                ))
+            }
+        }
+    }
+    Ok(dims)
+}
+
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     if bytes.len() < 348 {
         return Err(invalid(
@@ -252,36 +296,12 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     if let Some(why) = nifti2(bytes) {
         return Err(invalid(path, why));
     }
+    let dim = checked_dims(bytes).map_err(|e| invalid(path, e))?;
     let header = nifti::NiftiHeader::from_reader(&bytes[..348])
         .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
-    if header.sizeof_hdr != 348 {
-        return Err(invalid(
-            path,
-            format!(
-                "sizeof_hdr is {}, not 348: not a NIfTI-1 header (NIfTI-2 is not read)",
-                header.sizeof_hdr
-            ),
-        ));
-    }
-    let nd = header.dim[0] as usize;
-    if !(1..=7).contains(&nd) {
-        return Err(invalid(
-            path,
-            format!("dim[0] = {} is not in 1..7", header.dim[0]),
-        ));
-    }
-    let mut dims = [1usize; 3];
-    for (a, d) in dims.iter_mut().enumerate().take(nd.min(3)) {
-        *d = header.dim[a + 1] as usize;
-        if *d == 0 {
-            return Err(invalid(path, format!("dim[{}] is 0", a + 1)));
-        }
-    }
-    let mut volumes = 1u64;
-    for a in 4..=nd {
-        volumes = volumes.saturating_mul((header.dim[a] as u64).max(1));
-    }
-    // dims are u16, so the 3D product fits in u64; the 4D one may saturate.
+    let dims = [dim[1], dim[2], dim[3]];
+    let volumes = dim[4..].iter().map(|&d| d as u64).product::<u64>();
+    // dims are <= 32767: the 3D product fits in u64; with the volumes it may saturate.
     let n: u64 = dims
         .iter()
         .map(|&d| d as u64)
