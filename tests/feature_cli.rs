@@ -284,3 +284,76 @@ fn four_d_uses_the_first_volume_with_a_warning_and_border_masks_work() {
     let (ok, _, stderr) = run(&[s(&p), "--out", s(&dir.path().join("c.csv"))]);
     assert!(ok, "{stderr}");
 }
+
+/// The saved fields declare the mask's frame: a mask in scanner space (sform
+/// code 1, no qform) on a rotated, flipped, anisotropic lattice gives fields
+/// whose sform and qform (read by the `nifti` crate, an independent reader)
+/// are both the solver grid's affine, with codes 1 and 1 (they were 2 and 0).
+#[test]
+fn saved_fields_carry_the_masks_frame_in_sform_and_qform() {
+    use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
+    use organflow::geodesic::{GeodesicConfig, GeodesicSolver};
+    use organflow::volume::{clean_mask, write_volume_coded, MaskConfig, SpaceCodes};
+    let dir = tempfile::tempdir().unwrap();
+    // Rotation by 0.7 rad about an oblique axis, x flipped (det < 0: qfac -1).
+    let rot = Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(1.0, 2.0, 3.0)), 0.7);
+    let lin = rot.matrix() * Matrix3::from_diagonal(&Vector3::new(-0.9, 1.1, 1.3));
+    let dims = [31usize, 27, 23];
+    let centre = Vec3::new(-40.0, 25.0, 60.0);
+    let half = Vector3::new(15.0, 13.0, 11.0);
+    let mut affine = nalgebra::Matrix4::identity();
+    affine.fixed_view_mut::<3, 3>(0, 0).copy_from(&lin);
+    affine
+        .fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&(centre - lin * half));
+    let grid = Grid { dims, affine };
+    let ball = organflow::simulate::shapes::rasterize(&grid, |p| (p - centre).norm() <= 11.0);
+    let mask = dir.path().join("scanner.nii.gz");
+    let scanner = SpaceCodes { sform: 1, qform: 0 };
+    write_volume_coded(&mask, &ball, scanner).unwrap();
+    let fields = dir.path().join("fields");
+    let csv = dir.path().join("f.csv");
+    let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--save-fields", s(&fields)]);
+    assert!(ok, "{stderr}");
+    // The solver grid, from the library on the same file.
+    let cleaned = clean_mask(&read_image(&mask).unwrap(), &MaskConfig::default()).unwrap();
+    let solved = GeodesicSolver::new(GeodesicConfig::default())
+        .solve(&cleaned)
+        .unwrap()
+        .grid;
+    // Largest distance (mm) between where an affine's rows `a` and the solver
+    // grid put the grid's corners.
+    let corner_gap = |a: [[f64; 4]; 3]| -> f64 {
+        let mut worst = 0.0f64;
+        for c in 0..8 {
+            let ijk = [0, 1, 2].map(|b| ((c >> b) & 1) as f64 * (solved.dims[b] - 1) as f64);
+            let want = solved.to_world(Vec3::new(ijk[0], ijk[1], ijk[2]));
+            for r in 0..3 {
+                let got = a[r][3] + (0..3).map(|k| a[r][k] * ijk[k]).sum::<f64>();
+                worst = worst.max((got - want[r]).abs());
+            }
+        }
+        worst
+    };
+    for name in ["h", "L0", "L1", "G"] {
+        let h = nifti::NiftiHeader::from_file(fields.join(format!("{name}.nii.gz"))).unwrap();
+        assert_eq!((h.sform_code, h.qform_code), (1, 1), "{name}");
+        assert_eq!(h.pixdim[0], -1.0, "{name}: qfac");
+        // 1e-4 mm: the header holds f32s (about 1e-5 mm at these 60 mm offsets).
+        for (form, m) in [
+            ("sform", h.sform_affine::<f64>()),
+            ("qform", h.qform_affine::<f64>()),
+        ] {
+            let gap = corner_gap(rows(&m));
+            assert!(
+                gap < 1e-4,
+                "{name} {form}: corners {gap} mm off the solver grid"
+            );
+        }
+    }
+}
+
+/// The top three rows of a 4x4 matrix (the `nifti` crate's nalgebra is not ours).
+fn rows(m: &impl std::ops::Index<(usize, usize), Output = f64>) -> [[f64; 4]; 3] {
+    [0, 1, 2].map(|r| [0, 1, 2, 3].map(|c| m[(r, c)]))
+}

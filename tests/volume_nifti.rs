@@ -131,6 +131,43 @@ fn qform_used_when_no_sform_then_pixdim() {
     assert!((a - want).abs().max() < 1e-6, "{a}");
 }
 
+/// Written codes: what `SpaceCodes::derived` gives for a grid derived from an
+/// input, read back as written; a qform exactly when the axes are orthogonal.
+#[test]
+fn space_codes_and_qform_are_written_as_documented() {
+    use organflow::volume::nifti_io::encode_volume_coded;
+    use organflow::volume::SpaceCodes;
+    let c = |sform, qform| SpaceCodes { sform, qform };
+    // (input, fields): the input's codes where it had them, else the other
+    // form's code, "aligned" (2) when it had none.
+    for (input, want) in [
+        (c(0, 0), c(2, 2)),
+        (c(1, 0), c(1, 1)),
+        (c(0, 1), c(1, 1)),
+        (c(1, 2), c(1, 2)),
+        (c(4, 0), c(4, 4)),
+    ] {
+        assert_eq!(input.derived(), want, "{input:?}");
+    }
+    let header = |b: &[u8]| nifti::NiftiHeader::from_reader(&b[..348]).unwrap();
+    let v = volume_of(|i, j, k| ((i + j + k) % 3) as u8);
+    let b = encode_volume_coded(&v, c(1, 3));
+    assert_eq!(read("c.nii", &b).unwrap().space_codes, c(1, 3));
+    let h = header(&b);
+    assert_eq!((h.sform_code, h.qform_code), (1, 3));
+    // The oblique grid's qform (by the `nifti` crate) is its sform, to the
+    // f32 rounding of the header (1e-5 mm at a 40 mm offset).
+    let gap = (h.qform_affine::<f64>() - h.sform_affine::<f64>())
+        .abs()
+        .max();
+    assert!(gap < 1e-5, "qform differs from sform by {gap}");
+    // With shear there is no qform to write: code 0, the sform keeps its own.
+    let mut sheared = v.clone();
+    sheared.grid.affine[(0, 1)] += 0.3;
+    let h = header(&encode_volume_coded(&sheared, c(1, 1)));
+    assert_eq!((h.sform_code, h.qform_code), (1, 0));
+}
+
 #[test]
 fn four_d_gives_first_volume() {
     let mut b = small_u8();

@@ -3,7 +3,7 @@
 
 use super::points_csv::{read_points_csv, Header};
 use crate::geodesic::{GeodesicConfig, GeodesicField, GeodesicSolver};
-use crate::volume::{clean_mask, read_image, write_volume, MaskConfig, Volume};
+use crate::volume::{clean_mask, read_image, write_volume_coded, MaskConfig, SpaceCodes, Volume};
 use crate::Vec3;
 use anyhow::{bail, Context};
 use std::io::Write;
@@ -99,7 +99,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let t = Instant::now();
     write_csv(&args.out, &points, &samples)?;
     if let Some(dir) = &args.save_fields {
-        save_fields(dir, &field)?;
+        save_fields(dir, &field, image.space_codes.derived())?;
     }
     let write_ms = ms(t);
 
@@ -180,8 +180,9 @@ fn write_csv(
     Ok(())
 }
 
-/// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the mask).
-fn save_fields(dir: &Path, field: &GeodesicField) -> anyhow::Result<()> {
+/// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the
+/// mask), sform and qform declaring the mask's frame (`codes`).
+fn save_fields(dir: &Path, field: &GeodesicField, codes: SpaceCodes) -> anyhow::Result<()> {
     super::ensure_output_dir(dir)?;
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let g = &field.l0 + &field.l1;
@@ -195,7 +196,7 @@ fn save_fields(dir: &Path, field: &GeodesicField) -> anyhow::Result<()> {
             grid: field.grid.clone(),
             data: data.mapv(|x| x as f32),
         };
-        write_volume(&dir.join(format!("{name}.nii.gz")), &v)?;
+        write_volume_coded(&dir.join(format!("{name}.nii.gz")), &v, codes)?;
     }
     Ok(())
 }

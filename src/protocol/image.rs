@@ -191,6 +191,7 @@ pub fn image_from_mrd(img: &MrdImage) -> Result<Image, String> {
         volume: Volume { grid, data },
         voxel_type: voxel_type(dt),
         volumes_in_file: 1,
+        space_codes: Default::default(),
     })
 }
 

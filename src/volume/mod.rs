@@ -12,7 +12,9 @@ use ndarray::Array3;
 
 pub use displacement::{boundary_displacement_mm, resample_nearest};
 pub use mask::{clean_binary_mask, clean_mask, crop_to_content, erode, read_mask, MaskConfig};
-pub use nifti_io::{read_image, write_volume, Image, NiftiError, VoxelType};
+pub use nifti_io::{
+    read_image, write_volume, write_volume_coded, Image, NiftiError, SpaceCodes, VoxelType,
+};
 pub use pca::{median_centre, pca_poles, Poles};
 
 /// Errors of the volume stage (reading and cleaning a mask).

@@ -6,7 +6,7 @@
 use super::{Grid, Volume};
 use crate::Vec3;
 use flate2::read::MultiGzDecoder;
-use nalgebra::{Matrix4, Quaternion, UnitQuaternion};
+use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
@@ -99,6 +99,36 @@ impl VoxelType {
     }
 }
 
+/// The NIfTI `sform_code` and `qform_code` of an image: which world frame its
+/// affines are in (0 none, 1 scanner, 2 aligned to another image, 3 Talairach,
+/// 4 MNI 152).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SpaceCodes {
+    /// sform_code (0: no sform).
+    pub sform: i16,
+    /// qform_code (0: no qform).
+    pub qform: i16,
+}
+
+impl SpaceCodes {
+    /// Both codes "aligned" (2): what [`write_volume`] declares.
+    pub const ALIGNED: SpaceCodes = SpaceCodes { sform: 2, qform: 2 };
+
+    /// The codes of an image on a grid derived from this one's (the same world
+    /// frame, e.g. the solver grid of a mask): the input's sform code (else its
+    /// qform code, which then gave the affine) for the sform, its qform code
+    /// (else the sform's) for the qform, so that a reader preferring either
+    /// takes the image in the input's frame; "aligned" (2) when it had neither.
+    pub fn derived(self) -> SpaceCodes {
+        let sform = [self.sform, self.qform]
+            .into_iter()
+            .find(|&c| c > 0)
+            .unwrap_or(2);
+        let qform = if self.qform > 0 { self.qform } else { sform };
+        SpaceCodes { sform, qform }
+    }
+}
+
 /// A scalar image as read from disk, with scl_slope/scl_inter applied.
 #[derive(Debug, Clone)]
 pub struct Image {
@@ -108,6 +138,8 @@ pub struct Image {
     pub voxel_type: VoxelType,
     /// Number of volumes in the file (dim[4]); only the first is read.
     pub volumes_in_file: usize,
+    /// The header's sform/qform codes (all 0 for images not read from NIfTI).
+    pub space_codes: SpaceCodes,
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
@@ -397,6 +429,10 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
         },
         voxel_type: layout.voxel_type,
         volumes_in_file: layout.volumes as usize,
+        space_codes: SpaceCodes {
+            sform: h.sform_code,
+            qform: h.qform_code,
+        },
     })
 }
 
@@ -479,9 +515,19 @@ nifti_scalar!(f32, VoxelType::F32);
 nifti_scalar!(f64, VoxelType::F64);
 
 /// Writes a volume as a single-file NIfTI-1 (`.nii`, or gzip-compressed when the
-/// name ends in `.gz`), with the grid affine as both sform and pixdim.
+/// name ends in `.gz`), its grid affine as sform and qform, both "aligned"
+/// (see [`write_volume_coded`]).
 pub fn write_volume<T: NiftiScalar>(path: &Path, volume: &Volume<T>) -> Result<(), NiftiError> {
-    let bytes = encode_volume(volume);
+    write_volume_coded(path, volume, SpaceCodes::ALIGNED)
+}
+
+/// As [`write_volume`], declaring the frame with `codes`: see [`encode_volume_coded`].
+pub fn write_volume_coded<T: NiftiScalar>(
+    path: &Path,
+    volume: &Volume<T>,
+    codes: SpaceCodes,
+) -> Result<(), NiftiError> {
+    let bytes = encode_volume_coded(volume, codes);
     let file = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
     let mut w = std::io::BufWriter::new(file);
     if is_gz(path) {
@@ -498,8 +544,36 @@ pub fn write_volume<T: NiftiScalar>(path: &Path, volume: &Volume<T>) -> Result<(
     Ok(())
 }
 
-/// The bytes of an uncompressed single-file NIfTI-1 image of `volume`.
+/// The bytes of an uncompressed single-file NIfTI-1 image of `volume`, its
+/// sform and qform "aligned" ([`SpaceCodes::ALIGNED`]).
 pub fn encode_volume<T: NiftiScalar>(volume: &Volume<T>) -> Vec<u8> {
+    encode_volume_coded(volume, SpaceCodes::ALIGNED)
+}
+
+/// Largest |cosine| between two grid axes for which a qform is written: a
+/// qform cannot hold shear, and below this it is only f32 rounding.
+pub const MAX_QFORM_SHEAR: f64 = 1e-6;
+
+/// The qform of an affine without shear (its axes' lengths `spacing`):
+/// quaternion (b, c, d), qfac and the offset.
+fn qform_of(affine: &Matrix4<f64>, spacing: [f64; 3]) -> ([f64; 3], f64, [f64; 3]) {
+    let lin: Matrix3<f64> = affine.fixed_view::<3, 3>(0, 0).into_owned();
+    let mut rot = lin * Matrix3::from_diagonal(&Vector3::from(spacing.map(|s| 1.0 / s)));
+    // NIfTI: R diag(pixdim1, pixdim2, qfac pixdim3) with R a proper rotation.
+    let qfac = if rot.determinant() < 0.0 { -1.0 } else { 1.0 };
+    rot.column_mut(2).scale_mut(qfac);
+    let q = UnitQuaternion::from_matrix(&rot);
+    // The header stores b, c, d; a = sqrt(1 - b² - c² - d²) must be >= 0.
+    let sign = if q.w < 0.0 { -1.0 } else { 1.0 };
+    let quat = [q.i * sign, q.j * sign, q.k * sign];
+    (quat, qfac, [affine[(0, 3)], affine[(1, 3)], affine[(2, 3)]])
+}
+
+/// The bytes of an uncompressed single-file NIfTI-1 image of `volume`: the
+/// grid affine as sform with `codes.sform`, and as qform with `codes.qform`
+/// when its axes are orthogonal (|cos| <= [`MAX_QFORM_SHEAR`]; otherwise
+/// qform_code 0, as a qform cannot hold shear).
+pub fn encode_volume_coded<T: NiftiScalar>(volume: &Volume<T>, codes: SpaceCodes) -> Vec<u8> {
     let g = &volume.grid;
     let sp = g.spacing();
     let mut h = vec![0u8; 352];
@@ -517,14 +591,22 @@ pub fn encode_volume<T: NiftiScalar>(volume: &Volume<T>) -> Vec<u8> {
     }
     put_i16(&mut h, 70, T::TYPE.code());
     put_i16(&mut h, 72, (T::TYPE.size() * 8) as i16);
-    put_f32(&mut h, 76, 1.0); // pixdim[0] = qfac
+    let qform = (g.shear() <= MAX_QFORM_SHEAR).then(|| qform_of(&g.affine, sp));
+    put_f32(&mut h, 76, qform.map_or(1.0, |q| q.1) as f32); // pixdim[0] = qfac
     for a in 0..3 {
         put_f32(&mut h, 80 + 4 * a, sp[a] as f32);
     }
     put_f32(&mut h, 108, 352.0); // vox_offset
     put_f32(&mut h, 112, 1.0); // scl_slope
     h[123] = 2; // xyzt_units: mm
-    put_i16(&mut h, 254, 2); // sform_code: aligned
+    put_i16(&mut h, 254, codes.sform);
+    if let Some((quat, _, offset)) = qform {
+        put_i16(&mut h, 252, codes.qform);
+        for a in 0..3 {
+            put_f32(&mut h, 256 + 4 * a, quat[a] as f32);
+            put_f32(&mut h, 268 + 4 * a, offset[a] as f32);
+        }
+    }
     for r in 0..3 {
         for c in 0..4 {
             put_f32(&mut h, 280 + 16 * r + 4 * c, g.affine[(r, c)] as f32);
