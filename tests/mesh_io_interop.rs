@@ -464,6 +464,41 @@ fn space_lps_files_read_back_in_ras() {
     assert!(e.contains("both SPACE=RAS and SPACE=LPS"), "{e}");
 }
 
+/// The tag is read in any letter case: `space=lps` and `Space=LPS` (by hand,
+/// by scripts) are LPS, not untagged RAS, in VTK (ASCII and binary), OBJ and PLY.
+#[test]
+fn space_tags_are_read_in_any_case() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let (p, q) = cube();
+    let stored = lps(&p);
+    for tag in ["space=lps", "Space=LPS", "SPACE=lps"] {
+        for bin in [false, true] {
+            let mut v = Vtk::new(false, bin, &format!("exported {tag}"));
+            v.mesh(&stored, &q);
+            let m = read_bytes(d, "lps.vtk", &v.out).expect("vtk");
+            assert_eq!(m.positions, p, "VTK binary={bin} {tag}");
+        }
+        let obj = obj_text(&stored, &q, tag);
+        let m = read_bytes(d, "lps.obj", obj.as_bytes()).expect("obj");
+        assert_eq!(m.positions, p, "OBJ {tag}");
+        let ply = ply_text(&stored, &q, tag);
+        let m = read_bytes(d, "lps.ply", ply.as_bytes()).expect("ply");
+        assert_eq!(m.positions, p, "PLY {tag}");
+    }
+    // A lowercase RAS tag is RAS, and it contradicts an LPS one in another case.
+    let obj = obj_text(&p, &q, "space=ras");
+    assert_eq!(
+        read_bytes(d, "ras.obj", obj.as_bytes())
+            .expect("obj")
+            .positions,
+        p
+    );
+    let ply = ply_text(&p, &q, "space=ras").replace("comment", "comment Space=LPS\ncomment");
+    let e = read_bytes(d, "both.ply", ply.as_bytes()).expect_err("both");
+    assert!(e.contains("both SPACE=RAS and SPACE=LPS"), "{e}");
+}
+
 #[test]
 fn written_files_declare_space_ras_and_round_trip_unchanged() {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -3,8 +3,8 @@
 //!
 //! Coordinates are RAS+ world millimetres (NIfTI's frame). Writers say so
 //! with 3D Slicer's tag `SPACE=RAS` (VTK title line, OBJ comment, PLY
-//! comment); readers convert files tagged `SPACE=LPS` and take untagged ones
-//! as RAS. The VTK reader takes what vtkPolyDataWriter (VTK 9, ParaView,
+//! comment); readers convert files tagged `SPACE=LPS` (any letter case) and
+//! take untagged ones as RAS. The VTK reader takes what vtkPolyDataWriter (VTK 9, ParaView,
 //! Slicer) writes in file versions up to 5.1: dataset-level FIELD data, every
 //! point/cell attribute section, all array types (strings, bits, variants and
 //! vtkIdType included) and METADATA blocks; it keeps points, polygons
@@ -164,10 +164,10 @@ pub fn write_mesh<M: Polygons + ?Sized>(
 }
 
 /// Reads a `.vtk`, `.obj` or `.ply` polygon mesh (by extension), in RAS+
-/// world millimetres: a file declaring `SPACE=LPS` (3D Slicer's tag, in the
-/// VTK title line, an OBJ `#` comment or a PLY `comment`) has x and y negated;
-/// `SPACE=RAS` or no tag is read as is (RAS is our convention and the
-/// default). A file declaring both is refused.
+/// world millimetres: a file declaring `SPACE=LPS` (3D Slicer's tag, in any
+/// letter case, in the VTK title line, an OBJ `#` comment or a PLY `comment`)
+/// has x and y negated; `SPACE=RAS` or no tag is read as is (RAS is our
+/// convention and the default). A file declaring both is refused.
 pub fn read_mesh(path: &Path) -> Result<PolyMesh, MeshError> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e.to_string()))?;
     let (mut mesh, space) = match extension(path).as_deref() {
@@ -660,16 +660,18 @@ fn read_nums(c: &mut Cursor, n: usize, t: Num, enc: Encoding, what: &str) -> R<V
 }
 
 /// The coordinate system a file declares, 3D Slicer's convention (>= 4.11):
-/// the text `SPACE=RAS` or `SPACE=LPS` in the VTK title line, an OBJ `#`
-/// comment or a PLY `comment` line. Untagged files are RAS, our convention.
+/// the text `SPACE=RAS` or `SPACE=LPS` (any case) in the VTK title line, an
+/// OBJ `#` comment or a PLY `comment` line. Untagged files are RAS, our convention.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Space {
     Ras,
     Lps,
 }
 
-/// The tag in `text`, if any; an error when both are present.
+/// The tag in `text`, in any letter case (`space=lps` and `Space=LPS` are
+/// written by hand and by scripts), if any; an error when both are present.
 fn space_tag(text: &str) -> R<Option<Space>> {
+    let text = text.to_ascii_uppercase();
     match (text.contains("SPACE=RAS"), text.contains("SPACE=LPS")) {
         (true, true) => Err("declares both SPACE=RAS and SPACE=LPS".into()),
         (true, false) => Ok(Some(Space::Ras)),
