@@ -9,6 +9,8 @@ use proptest::prelude::*;
 use std::io::Write;
 use std::path::Path;
 
+mod log_capture;
+
 fn oblique_grid(dims: [usize; 3]) -> Grid {
     // 30 degrees about z, anisotropic spacing, non-zero origin.
     let (s, c) = (30f64.to_radians().sin(), 30f64.to_radians().cos());
@@ -216,6 +218,43 @@ fn gzip_problems_are_reported() {
         err.contains("plain.nii.gz") && err.contains("not gzip"),
         "{err}"
     );
+}
+
+/// Bytes after the gzip stream: zero padding (as some transfer tools append;
+/// `gzip -d` accepts it) reads with a warning, other bytes are refused with
+/// a message naming the file; a second gzip member is read on (as gzip does).
+#[test]
+fn bytes_after_the_gzip_stream() {
+    let plain = small_u8();
+    let want = read("t.nii", &plain).unwrap().volume.data;
+    let z = gz(&plain);
+    for pad in [1, 4, 512] {
+        let mut padded = z.clone();
+        padded.resize(z.len() + pad, 0);
+        let (img, log) = log_capture::logged(|| read("pad.nii.gz", &padded));
+        let img = img.unwrap_or_else(|e| panic!("{pad} zero bytes: {e}"));
+        assert_eq!(img.volume.data, want);
+        assert!(
+            log.contains("pad.nii.gz") && log.contains(&format!("{pad} zero byte(s) of padding")),
+            "{log}"
+        );
+    }
+    for junk in [&b"\x00\x00garbage"[..], b"\n", &[0, 0, 0, 1]] {
+        let err = read("junk.nii.gz", &[&z[..], junk].concat()).unwrap_err();
+        assert!(
+            err.contains("junk.nii.gz")
+                && err.contains(&format!(
+                    "{} trailing byte(s) after the gzip stream",
+                    junk.len()
+                )),
+            "{err}"
+        );
+    }
+    // Two members (header, then the voxels), padded: read as one stream.
+    let two = [gz(&plain[..352]), gz(&plain[352..]), vec![0; 3]].concat();
+    assert_eq!(read("two.nii.gz", &two).unwrap().volume.data, want);
+    let (_, log) = log_capture::logged(|| read("clean.nii.gz", &z));
+    assert!(!log.contains("padding"), "{log}");
 }
 
 #[test]

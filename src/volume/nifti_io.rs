@@ -5,7 +5,6 @@
 
 use super::{Grid, Volume};
 use crate::Vec3;
-use flate2::read::MultiGzDecoder;
 use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -166,7 +165,9 @@ fn is_gz(path: &Path) -> bool {
 /// Every size is validated before allocation: dims of 0, more than 2^31 declared
 /// voxels, data shorter than the header declares (all volumes), unsupported
 /// datatypes, corrupt/truncated gzip and `.gz` files that are not gzip are errors
-/// naming the file. A 4D file gives its first volume and a warning.
+/// naming the file. A 4D file gives its first volume and a warning. Zero
+/// bytes after the gzip stream are ignored with a warning; other trailing
+/// bytes are an error.
 pub fn read_image(path: &Path) -> Result<Image, NiftiError> {
     let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
     read_image_bytes(path, &bytes)
@@ -179,7 +180,7 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
         return Err(invalid(path, "named .gz but not gzip-compressed"));
     }
     if gz {
-        let mut dec = MultiGzDecoder::new(bytes);
+        let mut dec = GzMembers::new(bytes);
         let mut head = vec![0u8; 352];
         dec.read_exact(&mut head)
             .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
@@ -194,6 +195,7 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
             .map_err(gz_err)?;
         // Draining to the end also verifies the gzip CRC.
         let rest = std::io::copy(&mut dec, &mut std::io::sink()).map_err(gz_err)?;
+        check_trailing(path, dec.trailing())?;
         let total = head.len() as u64 + rest;
         check_size(path, &layout, total)?;
         decode(path, &head, layout)
@@ -201,6 +203,66 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
         let layout = parse_header(path, bytes)?;
         check_size(path, &layout, bytes.len() as u64)?;
         decode(path, bytes, layout)
+    }
+}
+
+/// The members of a gzip file one after the other, as `gzip -d` reads them,
+/// up to the end of the last one; what follows it is [`GzMembers::trailing`]
+/// (flate2's `MultiGzDecoder` takes any bytes after a member for another
+/// member and fails on them with "unexpected end of file").
+struct GzMembers<'a> {
+    member: flate2::bufread::GzDecoder<&'a [u8]>,
+}
+
+impl<'a> GzMembers<'a> {
+    fn new(bytes: &'a [u8]) -> Self {
+        GzMembers {
+            member: flate2::bufread::GzDecoder::new(bytes),
+        }
+    }
+
+    /// The bytes after the members (once read to the end).
+    fn trailing(&self) -> &'a [u8] {
+        self.member.get_ref()
+    }
+}
+
+impl Read for GzMembers<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            let n = self.member.read(buf)?;
+            let rest = self.trailing();
+            // The member ended and another one starts (the gzip magic): go on into it.
+            if n == 0 && !buf.is_empty() && rest.starts_with(&[0x1f, 0x8b]) {
+                self.member = flate2::bufread::GzDecoder::new(rest);
+                continue;
+            }
+            return Ok(n);
+        }
+    }
+}
+
+/// Bytes after the gzip stream: zero padding (some transfer tools append
+/// it; `gzip -d` ignores it too) is accepted with a warning, anything else
+/// refused, as the file is then damaged or not what its name says.
+fn check_trailing(path: &Path, trailing: &[u8]) -> Result<(), NiftiError> {
+    if trailing.is_empty() {
+        Ok(())
+    } else if trailing.iter().all(|&b| b == 0) {
+        tracing::warn!(
+            "{}: {} zero byte(s) of padding after the gzip stream ignored",
+            path.display(),
+            trailing.len()
+        );
+        Ok(())
+    } else {
+        Err(invalid(
+            path,
+            format!(
+                "{} trailing byte(s) after the gzip stream that are neither zero padding                  nor another gzip member: the file is damaged (or two files were joined)",
+                trailing.len()
+            ),
+        ))
     }
 }
 
