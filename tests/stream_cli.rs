@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod log_capture;
+
 const BIN: &str = env!("CARGO_BIN_EXE_organflow");
 
 /// Light stages so that each run takes seconds: the CLI behaviour is under test.
@@ -206,20 +208,26 @@ fn replay_empty_directory_is_a_clear_error() {
     assert!(err.contains("no NIfTI frames"), "{err}");
 }
 
-#[test]
-fn replay_reads_a_4d_nifti_volume_by_volume() {
-    let tmp = tempfile::tempdir().unwrap();
-    let vols: Vec<Mask> = (0..4).map(|i| mask(i as f64 / 8.0, 2.0)).collect();
-    // A 4D file: the 3D header with dim[0] = 4, dim[4] = 4, then the volumes in turn.
+/// A 4D file of `vols` (u8, one grid): the 3D header with dim[0] = 4 and
+/// dim[4] = the count, then the volumes in turn.
+fn four_d(vols: &[Mask]) -> Vec<u8> {
     let first = encode_volume(&vols[0]);
     let n3 = vols[0].data.len();
     let mut bytes = first[..first.len() - n3].to_vec();
     bytes[40..42].copy_from_slice(&4i16.to_le_bytes());
-    bytes[48..50].copy_from_slice(&4i16.to_le_bytes());
-    for v in &vols {
+    bytes[48..50].copy_from_slice(&(vols.len() as i16).to_le_bytes());
+    for v in vols {
         let e = encode_volume(v);
         bytes.extend_from_slice(&e[e.len() - n3..]);
     }
+    bytes
+}
+
+#[test]
+fn replay_reads_a_4d_nifti_volume_by_volume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let vols: Vec<Mask> = (0..4).map(|i| mask(i as f64 / 8.0, 2.0)).collect();
+    let mut bytes = four_d(&vols);
     let file = tmp.path().join("seq.nii");
     std::fs::write(&file, &bytes).unwrap();
     let out = tmp.path().join("out");
@@ -578,6 +586,41 @@ fn watch_retries_a_file_whose_writer_paused() {
     assert_eq!(recs.len(), 2, "{recs:?}");
     assert_eq!(recs[0].status, Status::Ok, "{:?}", recs[0].error);
     assert_eq!(recs[1].status, Status::Error);
+}
+
+/// A 4D file dropped into the watched folder (the watch source, in process):
+/// its warning is logged once and its error record goes at once. It was read
+/// twice, as if it might be partial, and the warning said twice.
+#[test]
+fn watch_says_a_4d_files_warning_once() {
+    use organflow::stream::source::{watch, WatchEnd, WatchOptions};
+    use organflow::stream::FramePayload;
+    let tmp = tempfile::tempdir().unwrap();
+    let v = mask(0.0, 2.5);
+    std::fs::write(tmp.path().join("frame_0000.nii"), four_d(&[v.clone(), v])).unwrap();
+    std::fs::write(tmp.path().join("END"), "").unwrap();
+    let opts = WatchOptions {
+        settle: Duration::from_millis(20),
+        retry: Duration::from_millis(300),
+        poll: Duration::from_millis(5),
+        ..WatchOptions::default()
+    };
+    let (tx, rx) = crossbeam_channel::unbounded();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let (end, log) = log_capture::logged(|| watch(tmp.path(), &opts, &tx, &stop, |_| ()));
+    assert_eq!(end.unwrap(), WatchEnd::EndFile);
+    let frames: Vec<_> = rx.try_iter().collect();
+    assert_eq!(frames.len(), 1);
+    match &frames[0].payload {
+        FramePayload::Failed(e) => assert!(e.contains("4D file inside a sequence"), "{e}"),
+        _ => panic!("a 4D frame file must fail"),
+    }
+    assert_eq!(
+        log.matches("frame_0000.nii: 4D image with 2 volumes")
+            .count(),
+        1,
+        "{log}"
+    );
 }
 
 /// An empty placeholder file (a frame that never comes) holds the frames

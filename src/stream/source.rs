@@ -2,7 +2,7 @@
 //! and a watched directory that the reconstruction host writes into.
 
 use super::{Frame, FramePayload, StreamError};
-use crate::volume::{nifti_io::read_image_bytes, read_image};
+use crate::volume::{nifti_io::read_image_bytes, read_image, Image, NiftiError};
 use crossbeam_channel::Sender;
 use flate2::read::MultiGzDecoder;
 use std::io::Read;
@@ -166,7 +166,13 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
 
 /// Reads one frame file; an unreadable file becomes a `Failed` payload.
 pub fn read_frame(path: &Path) -> FramePayload {
-    match read_image(path) {
+    frame_payload(path, read_image(path))
+}
+
+/// The payload of frame file `path` read as `read`: a 4D file inside a
+/// sequence of frames is refused.
+fn frame_payload(path: &Path, read: Result<Image, NiftiError>) -> FramePayload {
+    match read {
         Ok(img) if img.volumes_in_file > 1 => FramePayload::Failed(format!(
             "{}: 4D file inside a sequence of frames",
             path.display()
@@ -493,12 +499,16 @@ pub fn watch(
             if first.is_some() && !expired {
                 break;
             }
-            let payload = read_frame(&path);
-            if matches!(payload, FramePayload::Failed(_)) && !expired {
-                // Perhaps a partial file whose writer paused mid-file.
+            let read = read_image(&path);
+            // A file that does not read may be partial (its writer paused
+            // mid-file). One that reads whole, such as a 4D file, is
+            // complete: its record goes at once (a re-read would only log
+            // its warnings a second time).
+            if read.is_err() && !expired {
                 failed.insert(path, (size, now));
                 break;
             }
+            let payload = frame_payload(&path, read);
             failed.remove(&path);
             let index = if n == usize::MAX {
                 let i = last_index.map_or(next_auto, |l| l + 1);
