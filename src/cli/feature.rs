@@ -37,7 +37,8 @@ pub struct Args {
     /// Relative residual tolerance of the Laplace solve (default 5e-5).
     #[arg(long)]
     pub tol: Option<f64>,
-    /// Write h, L0, L1 and G as NIfTI (f32) on the solver grid into this directory.
+    /// Write h, L0, L1 and G as NIfTI (f32) on the solver grid into this
+    /// directory; sform and qform both give the grid, with the mask's codes.
     #[arg(long)]
     pub save_fields: Option<PathBuf>,
     /// Print a one-line JSON summary on stdout.
