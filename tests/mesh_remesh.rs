@@ -197,6 +197,23 @@ fn bad_inputs_are_refused_with_messages() {
     });
     let e = err(&disc, 350);
     assert!(e.contains("covers only") && e.contains("too thin"), "{e}");
+    assert!(!e.contains("anisotropic"), "isotropic voxels: {e}");
+    // An ellipsoid in 4 slices of 10 mm under 0.5 mm in-plane voxels (an
+    // outside check: 3 % covered; the same organ at 1 x 1 x 10 mm meshes):
+    // the message also names the voxels' 20:1 ratio.
+    let thick = shape_mask(
+        &Shape::Ellipsoid {
+            semi_axes: [30.0, 25.0, 20.0],
+        },
+        Vec3::zeros(),
+        [0.5, 0.5, 10.0],
+    );
+    let e = err(&thick, 350);
+    assert!(
+        e.contains("covers only")
+            && e.contains("too anisotropic (0.500 x 0.500 x 10.000 mm, 20:1)"),
+        "{e}"
+    );
     // A ball in 1e5 mm voxels (a wrong spacing): refused, not written as a
     // mesh the readers refuse.
     let mut huge = shape_mask(&Shape::Ball { radius: 10.0 }, Vec3::zeros(), [1.0; 3]);

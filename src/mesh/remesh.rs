@@ -295,9 +295,28 @@ pub fn quad_remesh_surface(
     // disc: a 1 mm patch of a 50 mm disc), which no distance check sees.
     let coverage = mesh.triangulate().area() / dense.area();
     if coverage < MIN_COVERAGE {
+        // Fine in-plane voxels under thick slices (0.5 x 0.5 x 10 mm: 3 %)
+        // fail the same way on an organ that 1 x 1 x 10 mm meshes well.
+        let s = mask.grid.spacing();
+        let (lo, hi) = s
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        let voxels = if hi > ANISOTROPY_HINT * lo {
+            format!(
+                "; or its voxels are too anisotropic ({:.3} x {:.3} x {:.3} mm, {:.0}:1): \
+                 resampling the mask in-plane to at least {:.2} mm may help",
+                s[0],
+                s[1],
+                s[2],
+                hi / lo,
+                hi / ANISOTROPY_HINT
+            )
+        } else {
+            String::new()
+        };
         return Err(MeshError::Surface(format!(
             "the quad mesh covers only {:.0} % of the surface's area: the organ is too thin, \
-             elongated or bent for one box chart at N = {n} (see the mesh README)",
+             elongated or bent for one box chart at N = {n} (see the mesh README){voxels}",
             100.0 * coverage
         )));
     }
@@ -336,6 +355,11 @@ const MAX_SMOOTH_SHIFT: f64 = 0.3;
 /// (inscribed quads lose ~1-2 % on the test shapes; a cigar with semi-axes
 /// 40, 7, 7 mm got 63 %, a 7-voxel-thick disc 3 %).
 const MIN_COVERAGE: f64 = 0.8;
+
+/// Spacing ratio above which a failed coverage suggests resampling: an
+/// outside check meshed a 4-slice ellipsoid at 0.7-2 x 10 mm and failed at
+/// 0.5-0.6 x 10 mm (ratios 17-20).
+const ANISOTROPY_HINT: f64 = 12.0;
 
 /// Vertex count of the coarsest grid of the coarse-to-fine relaxation.
 const COARSEST: usize = 120;
