@@ -378,7 +378,9 @@ fn geodesic_series(recs: &[organflow::stream::FrameRecord]) -> String {
 /// 4 fps, period 2 s (8 frames per cycle), `cycles` cycles, ends at rest.
 fn periodic(cfg: PipelineConfig, cycles: usize) -> (Vec<organflow::stream::FrameRecord>, Summary) {
     let dir = tempfile::tempdir().unwrap();
-    let n = cycles * 8 + 1;
+    // One frame past the last rest: the error ratio needs c to turn down
+    // after a maximum (the last frame of a rising c is not one).
+    let n = cycles * 8 + 2;
     let frames = (0..n).map(|i| {
         let m = breathing_mask(i as f64 / 8.0, 0.2, 2.0);
         Frame::new(i, i as f64 / 4.0, FramePayload::Mask(m))

@@ -331,9 +331,11 @@ impl MotionAnalysis {
         self.per_channel(|ch| ch.min_c.map(|m| 1.0 - m))
     }
 
-    /// Error ratio 1 - c(t_max), t_max the last maximum of c after the
-    /// reference: the last confirmed peak, or a maximum still pending at the
-    /// end of the data (a sequence that ends at rest). `None` before any revisit.
+    /// Error ratio 1 - c(t_max), t_max the last detected maximum of c after
+    /// the reference: the last confirmed peak, or a maximum still pending at
+    /// the end of the data (c rose to it and has turned down since: a
+    /// sequence that ends at rest). `None` before any revisit, so also when
+    /// the data end while c is still rising (1 - c there is not a revisit).
     pub fn error_ratio(&self) -> PerDescriptor<Option<f64>> {
         self.per_channel(|ch| {
             let pending = ch

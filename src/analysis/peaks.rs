@@ -237,11 +237,17 @@ impl PeakDetector {
     }
 
     /// At the end of a stream: the pending maximum, if the signal has risen
-    /// from a trough by the prominence to it but has not fallen again (a
-    /// sequence that ends at rest). Not a confirmed peak: its time may be cut by
-    /// the end of the data.
+    /// from a trough by the prominence to it and has turned down after it,
+    /// but by less than the prominence (a sequence that ends at rest). Not a
+    /// confirmed peak: its time may be cut by the end of the data. The last
+    /// sample of a still-rising signal is not a maximum: the data end
+    /// mid-exhale, before any revisit of the rest.
     pub fn pending(&self) -> Option<Peak> {
-        let m = self.cycle[self.candidate?];
+        let k = self.candidate?;
+        if k + 1 >= self.cycle.len() {
+            return None;
+        }
+        let m = self.cycle[k];
         let trough = self.last_trough?;
         (self.trough.is_none() && m.y > trough + self.prominence()).then_some(Peak {
             time_s: m.t,
@@ -338,6 +344,10 @@ mod tests {
         for (t, y) in [(0.0, 1.0), (1.0, 0.5), (2.0, 0.0), (3.0, 0.5), (4.0, 0.98)] {
             d.push(t, y);
         }
+        // Still rising at the last sample: no maximum yet.
+        assert!(d.pending().is_none());
+        // Turned down, by less than the prominence: pending.
+        d.push(5.0, 0.97);
         let p = d.pending().unwrap();
         assert_eq!((p.time_s, p.value), (4.0, 0.98));
         // Still falling: nothing pending.

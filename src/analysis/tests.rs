@@ -135,6 +135,41 @@ fn a_reference_after_failed_frames_is_not_a_rest_peak() {
 }
 
 #[test]
+fn error_ratio_needs_a_revisited_rest() {
+    // One 4 s breath at 8 fps on a slow drift: a(i) = 0.75 sin^2(pi i / 32)
+    // + 0.2 i / 32, so c = 1 / sqrt(1 + a^2) exactly (orthogonal pair). The
+    // revisit is frame 32 (a = 0.2, the lowest a after the trough).
+    let mut rng = Rng(5);
+    let (r, p) = orthogonal_pair(300, &mut rng);
+    let a = |i: usize| {
+        let t = i as f64 / 32.0;
+        0.75 * (std::f64::consts::PI * t).sin().powi(2) + 0.2 * t
+    };
+    let run = |frames: usize| {
+        let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+        for i in 0..frames {
+            let f: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + a(i) * y).collect();
+            push_same(&mut ma, i as f64 / 8.0, &f);
+        }
+        ma
+    };
+    // 25 frames end mid-exhale (c still rising at the last frame): no revisit.
+    // (1 - c at the last frame, 0.04, was reported.)
+    let ma = run(25);
+    assert_eq!(ma.error_ratio(), PerDescriptor::default());
+    assert!(ma.depth().geodesic.is_some());
+    // Two frames past the rest: c has turned down there (by less than the
+    // prominence, so the maximum is pending, not confirmed).
+    let ma = run(35);
+    let truth = 1.0 - 1.0 / (1.0f64 + 0.2 * 0.2).sqrt();
+    for d in Descriptor::ALL {
+        let er = ma.error_ratio().get(d).expect("a revisit");
+        // Exact by construction; rounding only.
+        assert!((er - truth).abs() < 1e-12, "{d:?}: {er} vs {truth}");
+    }
+}
+
+#[test]
 fn jittered_noisy_rhythm_within_two_percent() {
     // 5 % period jitter, per-vertex noise of 10 % of the pattern amplitude at
     // every frame (segmentation noise on the maps); 12 cycles at 8 fps.
