@@ -607,6 +607,42 @@ fn watch_retries_a_file_whose_writer_paused() {
     assert_eq!(recs[1].status, Status::Error);
 }
 
+/// The watched folder removed after one frame: the stream ends like at END
+/// (frame 0 finished, summary, reference and pattern meshes and plots
+/// written, a note), and the exit status is non-zero (the run did not end as
+/// asked). Before, the listing error ended the process with no outputs.
+#[test]
+fn a_vanished_watched_folder_ends_the_stream_with_its_outputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    write_volume(&dir.join("frame_0000.nii"), &mask(0.0, 2.5)).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(1), "{status:?}");
+    let s = summary(&out);
+    assert_eq!((s.frames, s.ok), (1, 1));
+    assert!(!s.interrupted);
+    let notes = s.notes.join("\n");
+    assert!(
+        notes.contains(&format!(
+            "the watched folder {} disappeared after frame 0",
+            dir.display()
+        )),
+        "{notes}"
+    );
+    for f in [
+        "reference.vtk",
+        "motion_pattern.vtk",
+        "plots/correlation.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+}
+
 /// An empty placeholder file (a frame that never comes) holds the frames
 /// after it up for at most a second, not for ever.
 #[test]

@@ -43,5 +43,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pipeline.mark_interrupted();
     }
     drop(tx);
-    finish(pipeline, printer, &args.pipeline.out)
+    finish(pipeline, printer, &args.pipeline.out)?;
+    // The outputs are written, but the stream did not end as asked (END,
+    // idle timeout, SIGINT): a script must hear it.
+    anyhow::ensure!(
+        end != WatchEnd::FolderLost,
+        "{}: the watched folder disappeared or became unreadable mid-run; the frames \
+         received were finished and written to {} (see the note in summary.json)",
+        args.dir.display(),
+        args.pipeline.out.display()
+    );
+    Ok(())
 }

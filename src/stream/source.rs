@@ -403,12 +403,17 @@ pub enum WatchEnd {
     Stopped,
     /// The pipeline refused frames.
     Closed,
+    /// The watched directory disappeared or could no longer be listed; the
+    /// frames received are finished like at END (a note says which).
+    FolderLost,
 }
 
 /// Sends the NIfTI files appearing in `dir` to `tx` in frame-number order.
 /// A file is taken once complete: its size is non-zero and unchanged for
 /// `settle` (a rename into place is complete at once and passes the same
-/// check). Ends on a file named `END`, the idle timeout, or `stop`.
+/// check). Ends on a file named `END`, the idle timeout, `stop`, or when
+/// `dir` can no longer be listed (removed mid-run: noted, and ended like END,
+/// so the frames received still get their summary).
 /// Files present before the start are part of the sequence.
 pub fn watch(
     dir: &Path,
@@ -439,10 +444,24 @@ pub fn watch(
             return Ok(WatchEnd::Stopped);
         }
         let end = dir.join("END").exists();
-        let entries = std::fs::read_dir(dir).map_err(|source| StreamError::Io {
-            path: dir.to_path_buf(),
-            error: source,
-        })?;
+        let entries = match std::fs::read_dir(dir) {
+            Ok(entries) => entries,
+            Err(e) => {
+                let why = if dir.exists() {
+                    format!("could no longer be listed ({e})")
+                } else {
+                    "disappeared".to_string()
+                };
+                let after =
+                    last_index.map_or("before any frame".into(), |l| format!("after frame {l}"));
+                note(format!(
+                    "the watched folder {} {why} {after}: the stream ended there, with the \
+                     frames received",
+                    dir.display()
+                ));
+                return Ok(WatchEnd::FolderLost);
+            }
+        };
         let now = Instant::now();
         let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
         // Lowest frame number still being written: later files wait for it.
