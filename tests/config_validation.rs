@@ -178,6 +178,15 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
         // Labels are positive (0 is the background of a label image).
         ("[mask]\nlabel = 0", "mask.label = 0"),
         ("[mask]\nlabel = -1", "mask.label = -1"),
+        // 0 would refuse any organ touching the border; above 1 means nothing.
+        (
+            "[mask]\nmax_border_fraction = 0.0",
+            "mask.max_border_fraction = 0.0",
+        ),
+        (
+            "[mask]\nmax_border_fraction = 1.5",
+            "mask.max_border_fraction = 1.5",
+        ),
     ];
     for (text, want) in cases {
         let e = load(dir.path(), text).unwrap_or_else(|| panic!("{text:?} was accepted"));
@@ -194,7 +203,7 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
 fn defaults_and_range_ends_are_accepted() {
     assert_eq!(PipelineConfig::default().validate(), Ok(()));
     let dir = tempfile::tempdir().unwrap();
-    let text = "[mask]\nlabel = 1\n\
+    let text = "[mask]\nlabel = 1\nmax_border_fraction = 1.0\n\
         [geodesic]\nerosion_steps = 50\nmax_cycles = 1000\nmargin_voxels = 0\n\
         radius_factor = 2.0\nradius_mm = 40.0\ncentre_mm = [1.0, -2.0, 3.0]\n\
         warm_start_max_shift_mm = 0.0\ntolerance = 1e-14\n\

@@ -139,8 +139,9 @@ fn one_record_per_frame_in_order_despite_bad_frames() {
     }
 }
 
-/// A frame whose geodesic feature fails (an 80 mm cube filling its image:
-/// R = 0.8 x 80 mm does not reach its corners) must not become the reference
+/// A frame whose geodesic feature fails (an 80 mm cube in its image, one
+/// voxel from each face: R = 0.8 x 80 mm does not reach its corners; a cube
+/// filling the image is refused by the cleanup) must not become the reference
 /// or the tracking source: frame 0 is such a frame (its remeshing succeeds),
 /// so frame 1 becomes the reference and the others are ok; frame 5 is one
 /// too (its tracking fails as well). Before, the cube stayed the reference
@@ -148,9 +149,9 @@ fn one_record_per_frame_in_order_despite_bad_frames() {
 #[test]
 fn a_frame_failing_after_tracking_is_not_tracked_from() {
     let dir = tempfile::tempdir().unwrap();
-    let full = organflow::volume::Volume::filled(
-        organflow::volume::Grid::axis_aligned([40; 3], [2.0; 3], Vec3::repeat(-39.0)),
-        1u8,
+    let full = rasterize(
+        &organflow::volume::Grid::axis_aligned([42; 3], [2.0; 3], Vec3::repeat(-41.0)),
+        |p| p.abs().max() < 40.0,
     );
     let frames = (0..9).map(|i| {
         let mask = match i {
@@ -331,6 +332,31 @@ fn in_memory_masks_are_cleaned_like_files() {
         recs.iter().map(|r| &r.error).collect::<Vec<_>>()
     );
     assert_eq!(s.reference_frame, Some(0));
+}
+
+/// Inverted frames (organ = 0, background = 1) are error records, not the
+/// field of view tracked as an organ (16 of 16 ok at 415.6 mL before); the
+/// good frames after them are ok, the first becoming the reference.
+#[test]
+fn inverted_masks_are_error_records() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..4).map(|i| {
+        let mut m = breathing_mask(i as f64 / 16.0, 0.2, 2.0);
+        if i < 2 {
+            m.data.mapv_inplace(|v| 1 - v);
+        }
+        Frame::new(i, i as f64 / 8.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(8.0), dir.path(), frames);
+    for r in &recs[..2] {
+        assert_eq!(r.status, Status::Error);
+        let e = r.error.as_deref().unwrap_or_default();
+        assert!(
+            e.contains("covers 100 % of the image border") && e.contains("looks inverted"),
+            "{e}"
+        );
+    }
+    assert_eq!((s.ok, s.reference_frame), (2, Some(2)));
 }
 
 #[test]

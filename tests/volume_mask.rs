@@ -19,6 +19,8 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
     }
 }
 
+/// Voxel rows along one axis of a 3-voxel image are all border voxels:
+/// the inverted-mask check (`max_border_fraction`) is off here.
 #[test]
 fn thresholds_float_int_and_label() {
     let data = ndarray::Array3::from_shape_fn((3, 1, 1), |(i, _, _)| [0.4, 0.6, 2.0][i]);
@@ -26,6 +28,7 @@ fn thresholds_float_int_and_label() {
         &image(data.clone(), VoxelType::F32),
         &MaskConfig {
             keep_largest: false,
+            max_border_fraction: 1.0,
             ..Default::default()
         },
     )
@@ -35,6 +38,7 @@ fn thresholds_float_int_and_label() {
         &image(data.mapv(|v| v.floor()), VoxelType::I16),
         &MaskConfig {
             keep_largest: false,
+            max_border_fraction: 1.0,
             ..Default::default()
         },
     )
@@ -47,6 +51,7 @@ fn thresholds_float_int_and_label() {
         ),
         &MaskConfig {
             label: Some(1),
+            max_border_fraction: 1.0,
             ..Default::default()
         },
     )
@@ -171,6 +176,63 @@ fn mask_touching_the_border_is_fine() {
     assert!(m.count() > c.count());
 }
 
+/// An inverted mask (organ = 0, background = 1) and an image of ones are
+/// refused with a message naming the file (the inverted one became the
+/// field of view, 415.6 mL, meshed as a box); an ellipsoid cropped at its
+/// extent, and one cut to 90, 87 and 83 % of its semi-axes, pass.
+#[test]
+fn a_mask_covering_the_image_border_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let shape = Shape::Ellipsoid {
+        semi_axes: [20.0, 15.0, 12.0],
+    };
+    let grid = |half: [f64; 3]| {
+        let dims = half.map(|h| 2 * h as usize + 1);
+        Grid::axis_aligned(dims, [1.0; 3], Vec3::new(-half[0], -half[1], -half[2]))
+    };
+    let with_margin = rasterize(&grid([24.0, 19.0, 16.0]), |p| shape.contains(p));
+    let files = [
+        ("inverted.nii.gz", with_margin.data.mapv(|v| 1 - v)),
+        ("full.nii.gz", with_margin.data.mapv(|_| 1)),
+    ];
+    for (name, data) in files {
+        let p = dir.path().join(name);
+        let v = Volume {
+            grid: with_margin.grid.clone(),
+            data,
+        };
+        write_volume(&p, &v).unwrap();
+        let e = read_mask(&p, &MaskConfig::default()).unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, VolumeError::FillsBorder { .. }), "{msg}");
+        // Inverted: its background is kept and the organ filled as a hole.
+        assert!(
+            msg.contains(&format!(
+                "{}: the mask covers 100 % of the image border",
+                p.display()
+            )) && msg.contains("looks inverted (organ = 0"),
+            "{msg}"
+        );
+        // 1 disables the check.
+        let off = MaskConfig {
+            max_border_fraction: 1.0,
+            ..MaskConfig::default()
+        };
+        assert!(read_mask(&p, &off).is_ok());
+    }
+    // Cropped at the extent (the poles touch the faces: 0.1 % of the border
+    // voxels) and cut to 18, 13, 10 mm (discs on every face: 26 %).
+    for (half, most) in [([20.0, 15.0, 12.0], 0.01), ([18.0, 13.0, 10.0], 0.3)] {
+        let m = rasterize(&grid(half), |p| shape.contains(p));
+        let (set, total) = m.border_counts();
+        let frac = set as f64 / total as f64;
+        assert!(frac > 0.0 && frac < most, "{half:?}: {frac}");
+        let img = image(m.data.mapv(f64::from), VoxelType::U8);
+        let c = clean_mask(&img, &MaskConfig::default()).unwrap();
+        assert_eq!(c.count(), m.count());
+    }
+}
+
 #[test]
 fn binary_mask_cleanup_keeps_the_organ_and_fills_its_cavity() {
     use organflow::simulate::shapes::{shape_mask, Shape};
@@ -288,7 +350,12 @@ fn cleanup_matches_a_plain_voxel_search_on_random_masks() {
         }
         let data = ndarray::Array3::from_shape_vec(dims, m.iter().map(|&v| f64::from(v)).collect())
             .unwrap();
-        let got = clean_mask(&image(data, VoxelType::U8), &MaskConfig::default()).unwrap();
+        // (Dense random masks cover most of the border: the check is off.)
+        let cfg = MaskConfig {
+            max_border_fraction: 1.0,
+            ..MaskConfig::default()
+        };
+        let got = clean_mask(&image(data, VoxelType::U8), &cfg).unwrap();
         let got: Vec<u8> = got.data.iter().copied().collect();
         assert_eq!(
             got,

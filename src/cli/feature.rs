@@ -92,7 +92,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let samples = field.sample(&points).map_err(|e| match &args.points {
         Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
-        None => anyhow::anyhow!("{e}"),
+        // The default points are the mask's own surface.
+        None => anyhow::anyhow!("{}: {e}", args.mask.display()),
     })?;
     let sampling_ms = ms(t);
 

@@ -17,6 +17,12 @@ pub struct MaskConfig {
     pub keep_largest: bool,
     /// Fill background cavities not connected to the image border (default true).
     pub fill_holes: bool,
+    /// Largest fraction of the image's border voxels the cleaned mask may
+    /// cover (default 0.5; 1 disables the check). An organ cropped tightly
+    /// touches the border in patches; an inverted mask (organ = 0) or an
+    /// image of ones covers all of it, and would be meshed as the field of
+    /// view's box.
+    pub max_border_fraction: f64,
 }
 
 /// Largest `mask.label`: voxel values are compared as f64, which holds every
@@ -24,7 +30,7 @@ pub struct MaskConfig {
 pub const MAX_LABEL: i64 = 1 << 53;
 
 impl MaskConfig {
-    /// Checks the label (keys without the `mask.` prefix).
+    /// Checks the label and the border fraction (keys without the `mask.` prefix).
     pub fn validate(&self) -> Result<(), crate::bounds::BadValue> {
         match self.label {
             // Label 0 is the background of a label image: selecting it would
@@ -35,7 +41,16 @@ impl MaskConfig {
                 format!("in 1..={MAX_LABEL} (a positive organ label; 0 is the background)"),
             )),
             _ => Ok(()),
-        }
+        }?;
+        // 0 would refuse every organ that touches the border at all (a
+        // cut field of view is only noted).
+        crate::bounds::number(
+            "max_border_fraction",
+            self.max_border_fraction,
+            std::ops::Bound::Excluded(0.0),
+            std::ops::Bound::Included(1.0),
+            "fraction of the image border's voxels; 1 disables the check",
+        )
     }
 }
 
@@ -45,6 +60,7 @@ impl Default for MaskConfig {
             label: None,
             keep_largest: true,
             fill_holes: true,
+            max_border_fraction: 0.5,
         }
     }
 }
@@ -57,8 +73,9 @@ pub fn read_mask(path: &Path, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
 }
 
 /// Thresholds an image into a 0/1 mask, keeps its largest 6-connected
-/// component and fills enclosed holes. Errors on NaN/infinite voxels and on an
-/// empty result.
+/// component and fills enclosed holes. Errors on NaN/infinite voxels, on an
+/// empty result and on one covering over `cfg.max_border_fraction` of the
+/// image border (inverted, or not a segmentation).
 pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
     clean_named(image, cfg, "mask")
 }
@@ -152,7 +169,22 @@ fn clean_flat(
             }
         }
     }
-    Ok(from_flat(grid, m))
+    let mask = from_flat(grid, m);
+    // An organ cropped tightly touches the border in patches (an ellipsoid
+    // cut at 80 % of each semi-axis covers 44 % of its box's faces, one
+    // cropped at its extent ~1 %); an inverted mask covers all of it (its
+    // background is kept and the organ filled as a hole), as does an image
+    // of ones. Marching cubes would mesh the field of view as a box.
+    let (set, total) = mask.border_counts();
+    if set as f64 > cfg.max_border_fraction * total as f64 {
+        return Err(VolumeError::FillsBorder {
+            source_name: name.to_string(),
+            set,
+            total,
+            percent: 100.0 * set as f64 / total as f64,
+        });
+    }
+    Ok(mask)
 }
 
 /// Half-open box [lo, hi) holding every set voxel, grown by one voxel and

@@ -32,6 +32,24 @@ pub enum VolumeError {
         /// Erosion steps requested.
         steps: usize,
     },
+    /// The kept component covers most of the image border: an inverted mask
+    /// (organ = 0) or not a segmentation (a tightly cropped organ touches the
+    /// border only in small patches).
+    #[error(
+        "{source_name}: the mask covers {percent:.0} % of the image border ({set} of {total} \
+         border voxels): it looks inverted (organ = 0, background = 1) or is not a \
+         segmentation"
+    )]
+    FillsBorder {
+        /// Name of the mask (file or frame).
+        source_name: String,
+        /// Border voxels set after the cleanup.
+        set: usize,
+        /// Border voxels of the image.
+        total: usize,
+        /// 100 set / total.
+        percent: f64,
+    },
     /// Some voxels are NaN or infinite.
     #[error("{source_name}: {count} voxel(s) are NaN or infinite, e.g. voxel {first:?}")]
     NonFinite {
@@ -191,14 +209,43 @@ impl Mask {
     /// True when a voxel on a face of the image is set: the organ may be cut
     /// by the field of view.
     pub fn touches_border(&self) -> bool {
-        (0..3).any(|a| {
-            let last = self.grid.dims[a].saturating_sub(1);
-            [0, last].into_iter().any(|i| {
-                self.data
-                    .index_axis(ndarray::Axis(a), i)
-                    .iter()
-                    .any(|&v| v != 0)
-            })
-        })
+        self.border_counts().0 > 0
+    }
+
+    /// (set, total) voxels on the faces of the image, each voxel counted
+    /// once (edges and corners belong to one face only).
+    pub fn border_counts(&self) -> (usize, usize) {
+        use ndarray::s;
+        let [nx, ny, nz] = self.grid.dims;
+        if nx * ny * nz == 0 {
+            return (0, 0);
+        }
+        let set = |v: ndarray::ArrayView<u8, _>| v.iter().filter(|&&x| x != 0).count();
+        // Interior index ranges (empty for a dimension of 1 or 2).
+        let (ix, iy) = (
+            1..nx.saturating_sub(1).max(1),
+            1..ny.saturating_sub(1).max(1),
+        );
+        let mut n = 0;
+        for i in dedup_ends(nx) {
+            n += set(self.data.slice(s![i, .., ..]));
+        }
+        for j in dedup_ends(ny) {
+            n += set(self.data.slice(s![ix.clone(), j, ..]));
+        }
+        for k in dedup_ends(nz) {
+            n += set(self.data.slice(s![ix.clone(), iy.clone(), k]));
+        }
+        let interior = nx.saturating_sub(2) * ny.saturating_sub(2) * nz.saturating_sub(2);
+        (n, nx * ny * nz - interior)
+    }
+}
+
+/// The first and last index of a dimension of `n` >= 1 voxels (one when n = 1).
+fn dedup_ends(n: usize) -> Vec<usize> {
+    if n > 1 {
+        vec![0, n - 1]
+    } else {
+        vec![0]
     }
 }
