@@ -104,11 +104,22 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
     for e in entries.flatten() {
         let path = e.path();
         let name: Vec<char> = e.file_name().to_string_lossy().chars().collect();
-        if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) || !path.is_file() {
+        if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) {
             continue;
         }
         // Hidden files (editor and copy leftovers, as `watch` ignores them).
         if name.first() == Some(&'.') {
+            continue;
+        }
+        if !path.is_file() {
+            // Named like a frame: say why it is not one (its number would
+            // otherwise show only as a numbering gap). Other folders are not
+            // frames (e.g. an output folder inside the input).
+            if is_nifti(&path) {
+                let note = format!("skipped {}: {}", path.display(), not_a_file(&path));
+                tracing::warn!("{note}");
+                listing.notes.push(note);
+            }
             continue;
         }
         if !is_nifti(&path) {
@@ -162,6 +173,19 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .collect();
     }
     Ok(listing)
+}
+
+/// Why an entry that is not a regular file cannot be read as a frame
+/// (a FIFO is never opened: reading it would wait for a writer).
+fn not_a_file(path: &Path) -> &'static str {
+    match (std::fs::symlink_metadata(path), std::fs::metadata(path)) {
+        (Ok(l), Err(_)) if l.file_type().is_symlink() => {
+            "a symbolic link to nothing (its target does not exist)"
+        }
+        (_, Ok(m)) if m.is_dir() => "a directory, not a frame file",
+        (_, Ok(_)) => "not a regular file (a FIFO, socket or device)",
+        (_, Err(_)) => "cannot be examined",
+    }
 }
 
 /// Reads one frame file; an unreadable file becomes a `Failed` payload.
@@ -598,6 +622,39 @@ mod tests {
             let e = time_step_s(p, 10).unwrap_err();
             assert!(e.contains("not a dynamic sequence's"), "{e}");
         }
+    }
+
+    /// Entries named like frames that are not regular files are skipped
+    /// with a note naming each and why (they showed as a numbering gap only).
+    #[cfg(unix)]
+    #[test]
+    fn entries_that_are_not_files_are_noted() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        for i in [0, 4] {
+            std::fs::write(d.join(format!("frame_{i:04}.nii")), b"x").unwrap();
+        }
+        std::fs::create_dir(d.join("frame_0001.nii")).unwrap();
+        std::os::unix::fs::symlink(d.join("gone.nii"), d.join("frame_0002.nii")).unwrap();
+        let fifo = d.join("frame_0003.nii");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+        std::fs::create_dir(d.join("out")).unwrap();
+        let l = list_frames(d).unwrap();
+        let idx: Vec<usize> = l.frames.iter().map(|f| f.index).collect();
+        assert_eq!(idx, vec![0, 4]);
+        let notes = l.notes.join("\n");
+        for (i, why) in [
+            (1, "a directory, not a frame file"),
+            (2, "a symbolic link to nothing"),
+            (3, "not a regular file (a FIFO"),
+        ] {
+            let name = d.join(format!("frame_{i:04}.nii"));
+            let want = format!("skipped {}: {why}", name.display());
+            assert!(notes.contains(&want), "{want}\n{notes}");
+        }
+        // The non-frame folder is not a skipped frame.
+        assert!(!notes.contains("out:"), "{notes}");
     }
 
     #[test]
