@@ -643,6 +643,37 @@ fn a_vanished_watched_folder_ends_the_stream_with_its_outputs() {
     }
 }
 
+/// A file recorded as an error (a writer paused past the 1 s retry) that is
+/// completed later is not processed again (its frame has its record), and
+/// the summary says so; before, nothing did.
+#[test]
+fn a_file_completed_after_its_error_record_is_noted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    let bytes = encode_volume(&mask(0.0, 2.5));
+    let path = dir.join("frame_0000.nii");
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::write(&path, &bytes).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 1, "{recs:?}");
+    assert_eq!(recs[0].status, Status::Error);
+    let notes = summary(&out).notes.join("\n");
+    assert!(
+        notes.contains(&format!(
+            "{}: changed after frame 0 was recorded as an error",
+            path.display()
+        )) && notes.contains("not processed again"),
+        "{notes}"
+    );
+}
+
 /// An empty placeholder file (a frame that never comes) holds the frames
 /// after it up for at most a second, not for ever.
 #[test]

@@ -459,6 +459,9 @@ pub fn watch(
     let mut skipped_note: HashSet<PathBuf> = HashSet::new();
     // Files whose read failed: (size then, time of the first failure at it).
     let mut failed: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
+    // Files sent as error records: (size then, frame index), to note a later
+    // change (a writer that resumed after the retry time).
+    let mut errored: HashMap<PathBuf, (u64, usize)> = HashMap::new();
     let mut last_new = Instant::now();
     let mut last_index: Option<usize> = None;
     let mut next_auto = 0usize;
@@ -492,6 +495,20 @@ pub fn watch(
         let mut writing = usize::MAX;
         for e in entries.flatten() {
             let path = e.path();
+            if let Some(&(size, index)) = errored.get(&path) {
+                if e.metadata().is_ok_and(|m| m.len() != size) {
+                    // Not re-read: records leave in frame order, and frame
+                    // `index` has its record (later frames may have gone).
+                    note(format!(
+                        "{}: changed after frame {index} was recorded as an error (it stood \
+                         unreadable and unchanged for {} s); not processed again: frames \
+                         leave in order",
+                        path.display(),
+                        opts.retry.as_secs_f64()
+                    ));
+                    errored.remove(&path);
+                }
+            }
             if done.contains(&path) || !path.is_file() {
                 continue;
             }
@@ -570,6 +587,9 @@ pub fn watch(
                 }
                 n
             };
+            if matches!(payload, FramePayload::Failed(_)) {
+                errored.insert(path.clone(), (size, index));
+            }
             last_index = Some(index);
             next_auto = index + 1;
             done.insert(path.clone());
