@@ -674,6 +674,33 @@ fn a_file_completed_after_its_error_record_is_noted() {
     );
 }
 
+/// No ok frame, no latency: a watch that receives no frame and a replay whose
+/// only frame fails report null percentiles (not p50 0.0 ms).
+#[test]
+fn runs_without_an_ok_frame_report_no_latency() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let input = tmp.path().join("bad");
+    std::fs::create_dir(&input).unwrap();
+    std::fs::write(input.join("f0.nii"), b"not a NIfTI file").unwrap();
+    let replayed = tmp.path().join("replayed");
+    let o = replay(&input, &replayed, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (dir, frames) in [(&out, 0), (&replayed, 1)] {
+        let text = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(
+            (v["frames"].as_u64(), v["ok"].as_u64()),
+            (Some(frames), Some(0))
+        );
+        for key in ["latency_ms", "stage_latency_ms", "stage_cpu_ms"] {
+            assert!(v[key].is_null(), "{key}: {}", v[key]);
+        }
+    }
+}
+
 /// An empty placeholder file (a frame that never comes) holds the frames
 /// after it up for at most a second, not for ever.
 #[test]

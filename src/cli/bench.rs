@@ -146,22 +146,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let vertices = cfg.mesh.vertices;
     let (s, wall, true_hz) = stream_simulated(cfg, &sim, out, false)?;
     let steady = steady_latency(&dir.join("frames.ndjson"), WARMUP_S)?;
-    let st = &s.stage_latency_ms;
+    // No ok frame: no stage times (null below) and no bounding stage.
+    let st = s.stage_latency_ms;
     // The pipeline's rate is bounded by its slowest thread: join = describe + analysis.
-    let threads = [
-        ("prepare", st.prepare.p50),
-        ("geodesic", st.geodesic.p50),
-        ("track", st.track.p50),
-        ("describe+analysis", st.describe.p50 + st.analysis.p50),
-    ];
-    let (bound, bound_ms) =
-        threads
-            .iter()
-            .copied()
-            .fold(("none", 0.0), |a, b| if b.1 > a.1 { b } else { a });
-    let c = &s.stage_cpu_ms;
+    let threads = st.map(|st| {
+        [
+            ("prepare", st.prepare.p50),
+            ("geodesic", st.geodesic.p50),
+            ("track", st.track.p50),
+            ("describe+analysis", st.describe.p50 + st.analysis.p50),
+        ]
+    });
+    let (bound, bound_ms) = threads
+        .iter()
+        .flatten()
+        .copied()
+        .fold(("none", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let c = s.stage_cpu_ms;
     let cpu_per_frame =
-        c.prepare.p50 + c.geodesic.p50 + c.track.p50 + c.describe.p50 + c.analysis.p50;
+        c.map(|c| c.prepare.p50 + c.geodesic.p50 + c.track.p50 + c.describe.p50 + c.analysis.p50);
     let json = serde_json::json!({
         "frames": s.frames,
         "interrupted": s.interrupted,
@@ -173,22 +176,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "wall_s": wall,
         "latency_ms": {
             "end_to_end": s.latency_ms,
-            "queue": st.queue,
-            "prepare": st.prepare,
-            "geodesic": st.geodesic,
-            "track": st.track,
-            "describe": st.describe,
-            "analysis": st.analysis,
+            "queue": st.map(|st| st.queue),
+            "prepare": st.map(|st| st.prepare),
+            "geodesic": st.map(|st| st.geodesic),
+            "track": st.map(|st| st.track),
+            "describe": st.map(|st| st.describe),
+            "analysis": st.map(|st| st.analysis),
         },
         // CPU time of each stage's thread (p50, ms): the cost of the stages
         // whatever else runs on the machine; their sum is the CPU one frame
         // needs (2 cores at 8 fps: 250 ms).
         "cpu_ms": {
-            "prepare": s.stage_cpu_ms.prepare,
-            "geodesic": s.stage_cpu_ms.geodesic,
-            "track": s.stage_cpu_ms.track,
-            "describe": s.stage_cpu_ms.describe,
-            "analysis": s.stage_cpu_ms.analysis,
+            "prepare": c.map(|c| c.prepare),
+            "geodesic": c.map(|c| c.geodesic),
+            "track": c.map(|c| c.track),
+            "describe": c.map(|c| c.describe),
+            "analysis": c.map(|c| c.analysis),
         },
         "cpu_per_frame_ms_p50": cpu_per_frame,
         // The same after the start-up (the reference frame's remesh and first,
@@ -224,7 +227,7 @@ fn steady_latency(path: &std::path::Path, warmup_s: f64) -> anyhow::Result<Optio
         }
     }
     // No frame after the warm-up (a short run): null, not a 0 ms latency.
-    Ok((h.count() > 0).then(|| h.percentiles()))
+    Ok(h.percentiles())
 }
 
 /// A temporary directory removed on drop.

@@ -199,13 +199,10 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
             d(v.distortion)
         );
     }
-    let latency = if s.frames == 0 {
-        "no frame received".to_string()
-    } else {
-        format!(
-            "latency p50 {:.0} ms, p99 {:.0} ms",
-            s.latency_ms.p50, s.latency_ms.p99
-        )
+    let latency = match s.latency_ms {
+        _ if s.frames == 0 => "no frame received".to_string(),
+        None => "no frame processed (no latency)".to_string(),
+        Some(l) => format!("latency p50 {:.0} ms, p99 {:.0} ms", l.p50, l.p99),
     };
     println!(
         "{latency}; tracking distance last {} mm; \

@@ -142,14 +142,15 @@ pub struct Summary {
     pub error_ratio: PerDescriptor<Option<f64>>,
     /// Tracking distance statistics, mm.
     pub track_mean_dist_mm: TrackDistance,
-    /// End-to-end latency, ms.
-    pub latency_ms: Percentiles,
-    /// Per-stage latency, ms.
-    pub stage_latency_ms: StagePercentiles,
+    /// End-to-end latency of the ok frames, ms (`None`: no frame is ok).
+    pub latency_ms: Option<Percentiles>,
+    /// Per-stage latency of the ok frames, ms (`None`: no frame is ok).
+    pub stage_latency_ms: Option<StagePercentiles>,
     /// Per-stage CPU time of the stage's thread, ms (queue: 0): what each
-    /// stage costs, whatever else the machine is running.
+    /// stage costs, whatever else the machine is running (`None`: no frame
+    /// is ok).
     #[serde(default)]
-    pub stage_cpu_ms: StagePercentiles,
+    pub stage_cpu_ms: Option<StagePercentiles>,
     /// Peak resident memory of the process (VmHWM), MB.
     pub peak_rss_mb: Option<f64>,
     /// Frame whose mesh and maps are the reference (the first ok frame).
@@ -236,14 +237,15 @@ impl LatencyHistogram {
         self.max
     }
 
-    /// p50, p95, p99 and max.
-    pub fn percentiles(&self) -> Percentiles {
-        Percentiles {
+    /// p50, p95, p99 and max; `None` before any duration (no frame is a
+    /// 0 ms latency).
+    pub fn percentiles(&self) -> Option<Percentiles> {
+        (self.count > 0).then(|| Percentiles {
             p50: self.quantile(0.50),
             p95: self.quantile(0.95),
             p99: self.quantile(0.99),
             max: self.max,
-        }
+        })
     }
 }
 
@@ -315,16 +317,13 @@ mod tests {
         for i in 1..=1000 {
             h.record(i as f64);
         }
-        let p = h.percentiles();
+        let p = h.percentiles().unwrap();
         for (got, want) in [(p.p50, 500.0), (p.p95, 950.0), (p.p99, 990.0)] {
             assert!((got - want).abs() / want < 0.01, "{got} vs {want}");
         }
         assert_eq!(p.max, 1000.0);
         assert_eq!(h.count(), 1000);
-        assert_eq!(
-            LatencyHistogram::default().percentiles(),
-            Percentiles::default()
-        );
+        assert_eq!(LatencyHistogram::default().percentiles(), None);
     }
 
     #[test]

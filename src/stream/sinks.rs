@@ -202,13 +202,15 @@ pub(crate) fn finish(
         }
     }
     let s = &fin.stages;
-    let stage_percentiles = |s: &[LatencyHistogram; 6]| StagePercentiles {
-        queue: s[0].percentiles(),
-        prepare: s[1].percentiles(),
-        geodesic: s[2].percentiles(),
-        track: s[3].percentiles(),
-        describe: s[4].percentiles(),
-        analysis: s[5].percentiles(),
+    let stage_percentiles = |s: &[LatencyHistogram; 6]| {
+        Some(StagePercentiles {
+            queue: s[0].percentiles()?,
+            prepare: s[1].percentiles()?,
+            geodesic: s[2].percentiles()?,
+            track: s[3].percentiles()?,
+            describe: s[4].percentiles()?,
+            analysis: s[5].percentiles()?,
+        })
     };
     let summary = Summary {
         frames: fin.frames,
