@@ -650,6 +650,100 @@ fn watch_says_a_4d_files_warning_once() {
     );
 }
 
+/// The watched folder removed after one frame: the stream ends like at END
+/// (frame 0 finished, summary, reference and pattern meshes and plots
+/// written, a note), and the exit status is non-zero (the run did not end as
+/// asked). Before, the listing error ended the process with no outputs.
+#[test]
+fn a_vanished_watched_folder_ends_the_stream_with_its_outputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    write_volume(&dir.join("frame_0000.nii"), &mask(0.0, 2.5)).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(1), "{status:?}");
+    let s = summary(&out);
+    assert_eq!((s.frames, s.ok), (1, 1));
+    assert!(!s.interrupted);
+    let notes = s.notes.join("\n");
+    assert!(
+        notes.contains(&format!(
+            "the watched folder {} disappeared after frame 0",
+            dir.display()
+        )),
+        "{notes}"
+    );
+    for f in [
+        "reference.vtk",
+        "motion_pattern.vtk",
+        "plots/correlation.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+}
+
+/// A file recorded as an error (a writer paused past the 1 s retry) that is
+/// completed later is not processed again (its frame has its record), and
+/// the summary says so; before, nothing did.
+#[test]
+fn a_file_completed_after_its_error_record_is_noted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    let bytes = encode_volume(&mask(0.0, 2.5));
+    let path = dir.join("frame_0000.nii");
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::write(&path, &bytes).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 1, "{recs:?}");
+    assert_eq!(recs[0].status, Status::Error);
+    let notes = summary(&out).notes.join("\n");
+    assert!(
+        notes.contains(&format!(
+            "{}: changed after frame 0 was recorded as an error",
+            path.display()
+        )) && notes.contains("not processed again"),
+        "{notes}"
+    );
+}
+
+/// No ok frame, no latency: a watch that receives no frame and a replay whose
+/// only frame fails report null percentiles (not p50 0.0 ms).
+#[test]
+fn runs_without_an_ok_frame_report_no_latency() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    let input = tmp.path().join("bad");
+    std::fs::create_dir(&input).unwrap();
+    std::fs::write(input.join("f0.nii"), b"not a NIfTI file").unwrap();
+    let replayed = tmp.path().join("replayed");
+    let o = replay(&input, &replayed, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (dir, frames) in [(&out, 0), (&replayed, 1)] {
+        let text = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(
+            (v["frames"].as_u64(), v["ok"].as_u64()),
+            (Some(frames), Some(0))
+        );
+        for key in ["latency_ms", "stage_latency_ms", "stage_cpu_ms"] {
+            assert!(v[key].is_null(), "{key}: {}", v[key]);
+        }
+    }
+}
+
 /// An empty placeholder file (a frame that never comes) holds the frames
 /// after it up for at most a second, not for ever.
 #[test]

@@ -104,11 +104,22 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
     for e in entries.flatten() {
         let path = e.path();
         let name: Vec<char> = e.file_name().to_string_lossy().chars().collect();
-        if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) || !path.is_file() {
+        if pattern.as_ref().is_some_and(|p| !wildcard(p, &name)) {
             continue;
         }
         // Hidden files (editor and copy leftovers, as `watch` ignores them).
         if name.first() == Some(&'.') {
+            continue;
+        }
+        if !path.is_file() {
+            // Named like a frame: say why it is not one (its number would
+            // otherwise show only as a numbering gap). Other folders are not
+            // frames (e.g. an output folder inside the input).
+            if is_nifti(&path) {
+                let note = format!("skipped {}: {}", path.display(), not_a_file(&path));
+                tracing::warn!("{note}");
+                listing.notes.push(note);
+            }
             continue;
         }
         if !is_nifti(&path) {
@@ -162,6 +173,19 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .collect();
     }
     Ok(listing)
+}
+
+/// Why an entry that is not a regular file cannot be read as a frame
+/// (a FIFO is never opened: reading it would wait for a writer).
+fn not_a_file(path: &Path) -> &'static str {
+    match (std::fs::symlink_metadata(path), std::fs::metadata(path)) {
+        (Ok(l), Err(_)) if l.file_type().is_symlink() => {
+            "a symbolic link to nothing (its target does not exist)"
+        }
+        (_, Ok(m)) if m.is_dir() => "a directory, not a frame file",
+        (_, Ok(_)) => "not a regular file (a FIFO, socket or device)",
+        (_, Err(_)) => "cannot be examined",
+    }
 }
 
 /// Reads one frame file; an unreadable file becomes a `Failed` payload.
@@ -409,12 +433,17 @@ pub enum WatchEnd {
     Stopped,
     /// The pipeline refused frames.
     Closed,
+    /// The watched directory disappeared or could no longer be listed; the
+    /// frames received are finished like at END (a note says which).
+    FolderLost,
 }
 
 /// Sends the NIfTI files appearing in `dir` to `tx` in frame-number order.
 /// A file is taken once complete: its size is non-zero and unchanged for
 /// `settle` (a rename into place is complete at once and passes the same
-/// check). Ends on a file named `END`, the idle timeout, or `stop`.
+/// check). Ends on a file named `END`, the idle timeout, `stop`, or when
+/// `dir` can no longer be listed (removed mid-run: noted, and ended like END,
+/// so the frames received still get their summary).
 /// Files present before the start are part of the sequence.
 pub fn watch(
     dir: &Path,
@@ -436,6 +465,9 @@ pub fn watch(
     let mut skipped_note: HashSet<PathBuf> = HashSet::new();
     // Files whose read failed: (size then, time of the first failure at it).
     let mut failed: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
+    // Files sent as error records: (size then, frame index), to note a later
+    // change (a writer that resumed after the retry time).
+    let mut errored: HashMap<PathBuf, (u64, usize)> = HashMap::new();
     let mut last_new = Instant::now();
     let mut last_index: Option<usize> = None;
     let mut next_auto = 0usize;
@@ -445,16 +477,44 @@ pub fn watch(
             return Ok(WatchEnd::Stopped);
         }
         let end = dir.join("END").exists();
-        let entries = std::fs::read_dir(dir).map_err(|source| StreamError::Io {
-            path: dir.to_path_buf(),
-            error: source,
-        })?;
+        let entries = match std::fs::read_dir(dir) {
+            Ok(entries) => entries,
+            Err(e) => {
+                let why = if dir.exists() {
+                    format!("could no longer be listed ({e})")
+                } else {
+                    "disappeared".to_string()
+                };
+                let after =
+                    last_index.map_or("before any frame".into(), |l| format!("after frame {l}"));
+                note(format!(
+                    "the watched folder {} {why} {after}: the stream ended there, with the \
+                     frames received",
+                    dir.display()
+                ));
+                return Ok(WatchEnd::FolderLost);
+            }
+        };
         let now = Instant::now();
         let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
         // Lowest frame number still being written: later files wait for it.
         let mut writing = usize::MAX;
         for e in entries.flatten() {
             let path = e.path();
+            if let Some(&(size, index)) = errored.get(&path) {
+                if e.metadata().is_ok_and(|m| m.len() != size) {
+                    // Not re-read: records leave in frame order, and frame
+                    // `index` has its record (later frames may have gone).
+                    note(format!(
+                        "{}: changed after frame {index} was recorded as an error (it stood \
+                         unreadable and unchanged for {} s); not processed again: frames \
+                         leave in order",
+                        path.display(),
+                        opts.retry.as_secs_f64()
+                    ));
+                    errored.remove(&path);
+                }
+            }
             if done.contains(&path) || !path.is_file() {
                 continue;
             }
@@ -537,6 +597,9 @@ pub fn watch(
                 }
                 n
             };
+            if matches!(payload, FramePayload::Failed(_)) {
+                errored.insert(path.clone(), (size, index));
+            }
             last_index = Some(index);
             next_auto = index + 1;
             done.insert(path.clone());
@@ -589,6 +652,39 @@ mod tests {
             let e = time_step_s(p, 10).unwrap_err();
             assert!(e.contains("not a dynamic sequence's"), "{e}");
         }
+    }
+
+    /// Entries named like frames that are not regular files are skipped
+    /// with a note naming each and why (they showed as a numbering gap only).
+    #[cfg(unix)]
+    #[test]
+    fn entries_that_are_not_files_are_noted() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        for i in [0, 4] {
+            std::fs::write(d.join(format!("frame_{i:04}.nii")), b"x").unwrap();
+        }
+        std::fs::create_dir(d.join("frame_0001.nii")).unwrap();
+        std::os::unix::fs::symlink(d.join("gone.nii"), d.join("frame_0002.nii")).unwrap();
+        let fifo = d.join("frame_0003.nii");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+        std::fs::create_dir(d.join("out")).unwrap();
+        let l = list_frames(d).unwrap();
+        let idx: Vec<usize> = l.frames.iter().map(|f| f.index).collect();
+        assert_eq!(idx, vec![0, 4]);
+        let notes = l.notes.join("\n");
+        for (i, why) in [
+            (1, "a directory, not a frame file"),
+            (2, "a symbolic link to nothing"),
+            (3, "not a regular file (a FIFO"),
+        ] {
+            let name = d.join(format!("frame_{i:04}.nii"));
+            let want = format!("skipped {}: {why}", name.display());
+            assert!(notes.contains(&want), "{want}\n{notes}");
+        }
+        // The non-frame folder is not a skipped frame.
+        assert!(!notes.contains("out:"), "{notes}");
     }
 
     #[test]
