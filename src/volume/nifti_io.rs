@@ -644,7 +644,11 @@ fn qform_of(affine: &Matrix4<f64>, spacing: [f64; 3]) -> ([f64; 3], f64, [f64; 3
     // NIfTI: R diag(pixdim1, pixdim2, qfac pixdim3) with R a proper rotation.
     let qfac = if rot.determinant() < 0.0 { -1.0 } else { 1.0 };
     rot.column_mut(2).scale_mut(qfac);
-    let q = UnitQuaternion::from_matrix(&rot);
+    // Shepperd's closed form (branches on the largest diagonal term):
+    // nalgebra's iterative `from_matrix` starts at the identity and, for a
+    // half turn such as LAS's diag(-1, 1, -1), stalled at it (a qform with
+    // x and z flipped, 209 mm off at the far corner).
+    let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(rot));
     // The header stores b, c, d; a = sqrt(1 - b² - c² - d²) must be >= 0.
     let sign = if q.w < 0.0 { -1.0 } else { 1.0 };
     let quat = [q.i * sign, q.j * sign, q.k * sign];
