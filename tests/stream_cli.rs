@@ -539,6 +539,46 @@ fn bench_honours_its_config_and_refuses_a_too_slow_rate() {
     }
 }
 
+/// Frame counts are bounded before anything is allocated or printed (demo
+/// grew without bound at 10^14 frames, bench aborted on memory); bench also
+/// refuses a sequence whose pre-rendered frames exceed its 1 GB budget.
+#[test]
+fn demo_and_bench_refuse_unbounded_frame_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    for (cmd, frames, want) in [
+        (
+            "demo",
+            "99999999999999",
+            "invalid frames: must be at most 100000, got 99999999999999",
+        ),
+        (
+            "bench",
+            "99999999999999",
+            "invalid frames: must be at most 100000, got 99999999999999",
+        ),
+        // 1 mm voxels at 46 kB a frame: 100000 frames would be 4.6 GB.
+        (
+            "bench",
+            "100000",
+            "--frames 100000: the rendered frames would take",
+        ),
+    ] {
+        let out = dir.path().join(cmd);
+        let o = Command::new(BIN)
+            .args([cmd, "--frames", frames, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{cmd} {frames}: {err}");
+        assert!(
+            o.stdout.is_empty() && err.contains(want),
+            "{cmd} {frames}: {err}"
+        );
+        assert!(!out.exists(), "{cmd} {frames} wrote {}", out.display());
+    }
+}
+
 /// Timeouts beyond what a duration holds are refused with a message, not a
 /// panic (serve's read timeout, watch's idle timeout).
 #[test]

@@ -84,10 +84,25 @@ struct Rendered {
     frames: Vec<Vec<u64>>,
 }
 
+/// Most memory the rendered frames may take (bytes): 1 GB is about 23 000
+/// default frames, 48 minutes at 8 frames/s, longer than any benchmark needs.
+const MAX_RENDERED_BYTES: usize = 1_000_000_000;
+
 impl Rendered {
-    /// Renders every frame, or those before `stop` is set.
+    /// Renders every frame, or those before `stop` is set; refuses a sequence
+    /// whose bits would take more than [`MAX_RENDERED_BYTES`].
     fn new(sim: &Simulator, stop: &AtomicBool) -> anyhow::Result<Rendered> {
         let n = sim.n_frames();
+        let frame_bytes = 8 * sim.grid().len().div_ceil(64);
+        let most = MAX_RENDERED_BYTES / frame_bytes;
+        anyhow::ensure!(
+            n <= most,
+            "--frames {n}: the rendered frames would take {:.1} GB ({} kB each), more than \
+             bench keeps in memory ({:.1} GB): use at most {most} frames",
+            (n * frame_bytes) as f64 / 1e9,
+            frame_bytes / 1000,
+            MAX_RENDERED_BYTES as f64 / 1e9
+        );
         tracing::info!(frames = n, "rendering the simulated frames");
         let frames = (0..n)
             .take_while(|_| !stop.load(Ordering::SeqCst))

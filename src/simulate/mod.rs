@@ -41,6 +41,21 @@ pub const MARGIN_MM: f64 = 5.0;
 /// Largest grid the simulator accepts (voxels), against absurd spacings.
 pub const MAX_VOXELS: usize = 1 << 27;
 
+/// Most frames of a sequence: 3.5 hours at the target host's 8 frames/s, or
+/// 100 s at the largest rate (truth.json holds five numbers per frame, the
+/// folder one file per frame). Checked before anything is laid out.
+pub const MAX_FRAMES: usize = 100_000;
+
+/// Slowest breathing frequency, Hz: a 100 s cycle is longer than any breath
+/// hold in the scanner (free breathing is 0.1-0.5 Hz); it bounds the frames of
+/// one cycle by 100 s x the frame rate (<= [`crate::stream::MAX_FPS`]).
+pub const MIN_BREATH_HZ: f64 = 0.01;
+
+/// Fewest voxels of the rest mask: below this (a ball about 5 voxels in
+/// radius) marching cubes gives fewer faces than the tracked quad mesh has
+/// vertices, and at absurd spacings the mask is empty.
+pub const MIN_REST_VOXELS: usize = 500;
+
 /// A simulated abnormal motion.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -277,12 +292,32 @@ fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
     let shape =
         Shape::by_name(&cfg.shape).ok_or_else(|| SimError::UnknownShape(cfg.shape.clone()))?;
     if !positive(cfg.fps) {
-        return Err(bad("fps", format!("must be positive, got {}", cfg.fps)));
+        return Err(bad("fps", format!("must be positive, got {:?}", cfg.fps)));
+    }
+    if cfg.fps > crate::stream::MAX_FPS {
+        return Err(bad(
+            "fps",
+            format!(
+                "must be at most {} frames/s, got {:?}",
+                crate::stream::MAX_FPS,
+                cfg.fps
+            ),
+        ));
     }
     if !positive(cfg.breath_hz) {
         return Err(bad(
             "breath-hz",
-            format!("must be a positive frequency, got {}", cfg.breath_hz),
+            format!("must be a positive frequency, got {:?}", cfg.breath_hz),
+        ));
+    }
+    if cfg.breath_hz < MIN_BREATH_HZ {
+        return Err(bad(
+            "breath-hz",
+            format!(
+                "must be at least {MIN_BREATH_HZ} Hz (a {} s breath), got {:?}",
+                1.0 / MIN_BREATH_HZ,
+                cfg.breath_hz
+            ),
         ));
     }
     if cfg.breath_hz > cfg.fps / 4.0 {
@@ -294,34 +329,57 @@ fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
     if !(0.0..=4.0).contains(&cfg.depth) {
         return Err(bad(
             "depth",
-            format!("must be in [0, 4], got {}", cfg.depth),
+            format!("must be in [0, 4], got {:?}", cfg.depth),
         ));
     }
     if !(0.0..=0.5).contains(&cfg.jitter) {
         return Err(bad(
             "jitter",
-            format!("must be in [0, 0.5], got {}", cfg.jitter),
+            format!("must be in [0, 0.5], got {:?}", cfg.jitter),
         ));
     }
     if !(0.0..=1.0).contains(&cfg.noise) {
         return Err(bad(
             "noise",
-            format!("is a probability in [0, 1], got {}", cfg.noise),
+            format!("is a probability in [0, 1], got {:?}", cfg.noise),
         ));
     }
     if let Some(s) = cfg.spacing.iter().find(|s| !positive(**s)) {
         return Err(bad(
             "spacing",
             format!(
-                "every voxel size must be positive, got {s} in {:?}",
+                "every voxel size must be positive, got {s:?} in {:?}",
                 cfg.spacing
             ),
         ));
     }
     match cfg.frames {
         Some(0) => return Err(bad("frames", "must be at least 1".into())),
+        Some(n) if n > MAX_FRAMES => {
+            return Err(bad(
+                "frames",
+                format!("must be at most {MAX_FRAMES}, got {n}"),
+            ))
+        }
         None if cfg.cycles == 0 => return Err(bad("cycles", "must be at least 1".into())),
-        _ => {}
+        None => {
+            // The longest cycle schedule::cycles can draw, so the bound holds
+            // before the timeline is laid out.
+            let base = schedule::base_frames_per_cycle(cfg.fps, cfg.breath_hz) as f64;
+            let longest = (base * (1.0 + cfg.jitter)).round().max(4.0);
+            let most = cfg.cycles as f64 * longest + 1.0;
+            if most > MAX_FRAMES as f64 {
+                return Err(bad(
+                    "cycles",
+                    format!(
+                        "{} cycles of up to {longest} frames ({:?} frames/s, {:?} Hz) \
+                         could exceed the {MAX_FRAMES}-frame limit: use fewer cycles",
+                        cfg.cycles, cfg.fps, cfg.breath_hz
+                    ),
+                ));
+            }
+        }
+        Some(_) => {}
     }
     Ok(shape)
 }
@@ -587,7 +645,19 @@ impl Simulator {
             .iter()
             .map(|&a| sim.volume_scale(a))
             .collect();
-        sim.truth.rest_volume_ml = sim.mask_at(0.0).volume_ml();
+        let rest = sim.mask_at(0.0);
+        let rest_voxels = rest.count();
+        if rest_voxels < MIN_REST_VOXELS {
+            return Err(bad(
+                "spacing",
+                format!(
+                    "at {:?} mm the rest {} covers {rest_voxels} voxels, fewer than \
+                     {MIN_REST_VOXELS}: use a finer spacing",
+                    sim.cfg.spacing, sim.cfg.shape
+                ),
+            ));
+        }
+        sim.truth.rest_volume_ml = rest.volume_ml();
         Ok(sim)
     }
 
