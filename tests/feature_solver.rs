@@ -162,6 +162,20 @@ fn bad_inputs_are_errors_with_messages() {
     };
     let e = compute_feature(&m, &small).unwrap_err().to_string();
     assert!(e.contains("beyond the sphere radius R = 8.00 mm"), "{e}");
+    // R = 200 mm at 1 mm voxels: a 409^3 grid (~4.5 GB) aborted on memory;
+    // it is refused before anything is allocated, with what to do.
+    let huge = GeodesicConfig {
+        radius_mm: Some(200.0),
+        ..Default::default()
+    };
+    let e = compute_feature(&m, &huge).unwrap_err().to_string();
+    assert!(
+        e.contains(
+            "the solver grid [409, 409, 409] for R = 200.0 mm has 68417929 nodes, about 4.5 GB"
+        ) && e.contains("at most 67108864 nodes")
+            && e.contains("use a smaller radius (--radius or geodesic.radius_factor)"),
+        "{e}"
+    );
     // 0, and a tolerance under the residual's rounding floor (which ran
     // all 100 cycles, 15 s at 1e-300), are refused before solving.
     for tolerance in [0.0, 1e-300, f64::NAN] {

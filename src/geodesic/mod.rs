@@ -192,6 +192,23 @@ pub enum GeodesicError {
         /// Requested tolerance.
         tolerance: f64,
     },
+    /// The solver grid would need more memory than [`MAX_SOLVER_NODES`] nodes
+    /// take (a 409^3 grid for R = 200 mm at 1 mm aborted on a 4 GB allocation).
+    #[error(
+        "the solver grid {dims:?} for R = {radius_mm:.1} mm has {nodes} nodes, about {:.1} GB \
+         ({BYTES_PER_NODE} bytes a node; at most {MAX_SOLVER_NODES} nodes, {:.1} GB): use a \
+         smaller radius (--radius or geodesic.radius_factor) or a coarser mask",
+        *nodes as f64 * BYTES_PER_NODE as f64 / 1e9,
+        MAX_SOLVER_NODES as f64 * BYTES_PER_NODE as f64 / 1e9
+    )]
+    GridTooLarge {
+        /// Nodes along each axis.
+        dims: [usize; 3],
+        /// Their product.
+        nodes: u64,
+        /// R (mm).
+        radius_mm: f64,
+    },
     /// A sample point has no domain voxel to interpolate from.
     #[error("point {index} ({x:.3}, {y:.3}, {z:.3}) mm is outside the feature domain: {reason}")]
     PointOutside {
@@ -706,6 +723,18 @@ fn farthest(mask: &Mask, centre: Vec3) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Memory of one solve per solver-grid node, bytes: the f64 h, search
+/// direction, L0 and L1 and the f32 multigrid u and r of every node (48), the
+/// node classes and their copy (2), the coarse levels (~1), and for each
+/// domain node its f32 right-hand side, f64 residual and A-direction, its
+/// upwind record and index (~45, the domain being about a third of the grid).
+/// Measured: 615 MB peak RSS for `feature --radius 100` (209^3 nodes), 66 B a node.
+pub const BYTES_PER_NODE: u64 = 66;
+
+/// Most solver-grid nodes (2^26, about 4.4 GB at [`BYTES_PER_NODE`]): the
+/// default R = 0.8 x the pole-to-pole length needs ~10^6 for a bladder at 1 mm.
+pub const MAX_SOLVER_NODES: u64 = 1 << 26;
+
 /// The solver grid: the mask's orientation and spacing, its voxel lattice
 /// (so mask voxels map to grid nodes exactly), covering the sphere's bounding
 /// box plus `margin` voxels, with every dim - 1 a multiple of 2^MAX_LEVELS
@@ -741,11 +770,15 @@ fn solver_grid(
         lo[a] = l - (extra / 2) as i64;
         dims[a] = padded + 1;
     }
-    if dims.iter().map(|&d| d as u64).product::<u64>() > 1 << 28 || dims.iter().any(|&d| d > 65535)
-    {
-        return Err(GeodesicError::Config(format!(
-            "the solver grid {dims:?} for R = {radius:.1} mm is too large"
-        )));
+    // Saturating: a radius of 1e6 mm at 1e-3 mm voxels overflows the product.
+    let nodes = dims.iter().fold(1u64, |p, &d| p.saturating_mul(d as u64));
+    // The multigrid stores run positions as u16 per axis.
+    if nodes > MAX_SOLVER_NODES || dims.iter().any(|&d| d > u16::MAX as usize) {
+        return Err(GeodesicError::GridTooLarge {
+            dims,
+            nodes,
+            radius_mm: radius,
+        });
     }
     let mut affine = mask.affine;
     let o = mask.to_world(Vec3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64));
