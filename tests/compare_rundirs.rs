@@ -487,3 +487,21 @@ fn a_later_comparison_leaves_no_stale_matrix() {
         assert!(!out.join(f).exists(), "{f} left from the first comparison");
     }
 }
+
+/// An --out that is one of the run directories is refused (the comparison
+/// would be mixed into that run's outputs); nothing is written.
+#[test]
+fn an_output_that_is_a_run_directory_is_refused() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let before = std::fs::read_dir(&dirs[1]).unwrap().count();
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[1].as_os_str(),
+        "--out".as_ref(),
+        dirs[1].as_os_str(),
+    ]);
+    let want = format!("--out {0} is the input {0}", dirs[1].display());
+    assert!(stderr.contains(&want), "{stderr}");
+    assert_eq!(std::fs::read_dir(&dirs[1]).unwrap().count(), before);
+}

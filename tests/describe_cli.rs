@@ -230,3 +230,38 @@ fn surfaces_that_are_not_closed_oriented_manifolds_are_refused() {
         assert!((h * 30.0 - 1.0).abs() < 0.03, "H {h}");
     }
 }
+
+/// An --out that is the mesh being described (or its reference) is refused
+/// before anything is written; the mesh is unchanged.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.vtk");
+    let b = dir.path().join("b.vtk");
+    for m in [&a, &b] {
+        write_mesh(m, &cube_sphere(5, 30.0, Vec3::zeros()), &[], false).unwrap();
+    }
+    let before = std::fs::read(&a).unwrap();
+    for args in [
+        vec![a.as_path(), p("--out"), a.as_path()],
+        vec![
+            b.as_path(),
+            p("--reference"),
+            a.as_path(),
+            p("--out"),
+            a.as_path(),
+        ],
+    ] {
+        let o = organflow(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success()
+                && err.contains(&format!(
+                    "--out {0} is the input {0}: it would be overwritten",
+                    a.display()
+                )),
+            "{err}"
+        );
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), before, "the mesh was changed");
+}

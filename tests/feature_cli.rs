@@ -284,3 +284,33 @@ fn four_d_uses_the_first_volume_with_a_warning_and_border_masks_work() {
     let (ok, _, stderr) = run(&[s(&p), "--out", s(&dir.path().join("c.csv"))]);
     assert!(ok, "{stderr}");
 }
+
+/// An --out that is the input mask (by any spelling) or the points file is
+/// refused before anything is written (`feature m.nii.gz --out m.nii.gz`
+/// exited 0 and replaced the mask by CSV); the input is unchanged.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = ball_file(dir.path());
+    let before = std::fs::read(&ball).unwrap();
+    let points = dir.path().join("pts.csv");
+    std::fs::write(&points, "x,y,z\n1,2,15\n").unwrap();
+    let respelt = dir.path().join(".").join("ball.nii.gz");
+    for (out, input) in [(&ball, &ball), (&respelt, &ball), (&points, &points)] {
+        let (ok, _, err) = run(&[s(&ball), "--points", s(&points), "--out", s(out)]);
+        assert!(
+            !ok && err.contains(&format!(
+                "--out {} is the input {}: it would be overwritten",
+                out.display(),
+                input.display()
+            )),
+            "{err}"
+        );
+    }
+    assert_eq!(
+        std::fs::read(&ball).unwrap(),
+        before,
+        "the mask was changed"
+    );
+    assert_eq!(std::fs::read_to_string(&points).unwrap(), "x,y,z\n1,2,15\n");
+}

@@ -539,6 +539,51 @@ fn bench_honours_its_config_and_refuses_a_too_slow_rate() {
     }
 }
 
+/// replay and watch refuse an --out that is the frames' directory (also a
+/// glob's directory) or the --config file: nothing is written there.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("seq");
+    write_frames(&seq, 2);
+    let cfg = config_file(tmp.path());
+    let glob = seq.join("f*.nii");
+    for (cmd, input, out, named) in [
+        ("replay", &seq, &seq, &seq),
+        ("replay", &glob, &seq, &seq),
+        ("watch", &seq, &seq, &seq),
+        ("replay", &seq, &cfg, &cfg),
+    ] {
+        let o = Command::new(BIN)
+            .arg(cmd)
+            .arg(input)
+            .arg("--out")
+            .arg(out)
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        let want = format!("--out {} is the input {}", out.display(), named.display());
+        // An existing file as --out is refused as not a directory first.
+        let want_file = format!(
+            "{}: the output directory is an existing file",
+            out.display()
+        );
+        assert!(
+            !o.status.success()
+                && (err.contains(&want) || (out == &cfg && err.contains(&want_file))),
+            "{cmd} {}: {err}",
+            input.display()
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(&seq).unwrap().count(),
+        2,
+        "files were written among the frames"
+    );
+}
+
 /// Frame counts are bounded before anything is allocated or printed (demo
 /// grew without bound at 10^14 frames, bench aborted on memory); bench also
 /// refuses a sequence whose pre-rendered frames exceed its 1 GB budget.

@@ -203,3 +203,63 @@ fn target_points_without_areas_get_areas_from_the_density() {
         moved.positions.iter().map(|p| p.norm()).sum::<f64>() / moved.positions.len() as f64;
     assert!((mean_r - 16.0).abs() < 0.3, "mean radius {mean_r}");
 }
+
+/// Outputs are checked before tracking: an --out or --report that is an
+/// input is refused (the input unchanged), and a --report in a missing
+/// directory fails before the mesh is written (it exited 1 after writing it).
+#[test]
+fn unusable_outputs_are_refused_before_tracking() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = dir.path().join("ball.nii.gz");
+    write_volume(
+        &mask,
+        &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+    let src = dir.path().join("src.vtk");
+    write_mesh(&src, &cube_sphere(4, 14.0, Vec3::zeros()), &[], true).unwrap();
+    let (src_bytes, mask_bytes) = (std::fs::read(&src).unwrap(), std::fs::read(&mask).unwrap());
+    let out = dir.path().join("out.vtk");
+    let missing = dir.path().join("nodir").join("r.json");
+    for (extra, want) in [
+        (
+            vec!["--out", src.to_str().unwrap()],
+            format!(
+                "--out {0} is the input {0}: it would be overwritten",
+                src.display()
+            ),
+        ),
+        (
+            vec![
+                "--out",
+                out.to_str().unwrap(),
+                "--report",
+                mask.to_str().unwrap(),
+            ],
+            format!("--report {0} is the input {0}", mask.display()),
+        ),
+        (
+            vec![
+                "--out",
+                out.to_str().unwrap(),
+                "--report",
+                missing.to_str().unwrap(),
+            ],
+            format!("cannot write {}", missing.display()),
+        ),
+    ] {
+        let st = organflow()
+            .args(["track", src.to_str().unwrap(), mask.to_str().unwrap()])
+            .args(&extra)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(
+            !st.status.success() && err.contains(&want),
+            "{extra:?}: {err}"
+        );
+        assert!(!out.exists(), "{extra:?}: a mesh was written");
+    }
+    assert_eq!(std::fs::read(&src).unwrap(), src_bytes);
+    assert_eq!(std::fs::read(&mask).unwrap(), mask_bytes);
+}

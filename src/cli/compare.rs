@@ -57,6 +57,8 @@ pub struct Args {
 /// Runs `organflow compare`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     super::ensure_output_dir(&args.out)?;
+    let runs: Vec<&std::path::Path> = args.runs.iter().map(|p| p.as_path()).collect();
+    super::ensure_not_an_input("--out", &args.out, &runs)?;
     let cfg = CompareConfig {
         k: args.k,
         descriptors: args.descriptor.descriptors(),

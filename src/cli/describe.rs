@@ -47,6 +47,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             bail!("--radius must be a positive number of mm, got {r}");
         }
     }
+    let inputs: Vec<&Path> = std::iter::once(args.mesh.as_path())
+        .chain(args.reference.as_deref())
+        .chain(args.mask.as_deref())
+        .collect();
+    super::check_output_file("--out", &args.out, &inputs)?;
     let mesh = read_quad_mesh(&args.mesh)?;
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
     let reference = match &args.reference {

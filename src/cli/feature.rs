@@ -48,6 +48,13 @@ pub struct Args {
 /// Runs `organflow feature`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let t_all = Instant::now();
+    let inputs: Vec<&Path> = std::iter::once(args.mask.as_path())
+        .chain(args.points.as_deref())
+        .collect();
+    super::check_output_file("--out", &args.out, &inputs)?;
+    if let Some(dir) = &args.save_fields {
+        super::ensure_not_an_input("--save-fields", dir, &inputs)?;
+    }
     let mut cfg = GeodesicConfig {
         radius_mm: args.radius,
         ..GeodesicConfig::default()

@@ -5,7 +5,7 @@ use crate::mesh::{
 };
 use crate::volume::{read_mask, MaskConfig};
 use anyhow::{bail, Context};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// Arguments of `organflow mesh`.
@@ -45,9 +45,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.out.display()
         ),
     }
-    check_writable(&args.out)?;
+    super::check_output_file("--out", &args.out, &[&args.mask])?;
     if let Some(r) = &args.report {
-        check_writable(r)?;
+        super::check_output_file("--report", r, &[&args.mask])?;
     }
     let mask = read_mask(&args.mask, &MaskConfig::default())?;
     let cfg = RemeshConfig {
@@ -76,23 +76,5 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         report.ms,
         args.out.display()
     );
-    Ok(())
-}
-
-/// Errors clearly when `path` cannot be created (missing directory, a
-/// directory itself, no permission); leaves an existing file untouched.
-fn check_writable(path: &Path) -> anyhow::Result<()> {
-    if path.is_dir() {
-        bail!("{} is a directory, not a file", path.display());
-    }
-    let existed = path.exists();
-    std::fs::OpenOptions::new()
-        .append(true)
-        .create(true)
-        .open(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    if !existed {
-        std::fs::remove_file(path).ok();
-    }
     Ok(())
 }

@@ -14,6 +14,7 @@ pub mod simulate;
 pub mod track;
 pub mod watch;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
@@ -106,6 +107,70 @@ pub(crate) fn ensure_output_dir(dir: &std::path::Path) -> anyhow::Result<()> {
         "{}: the output directory is an existing file",
         dir.display()
     );
+    Ok(())
+}
+
+/// Whether `a` and `b` name one existing file or directory (through any
+/// spelling, symbolic or hard link): same device and inode on Unix, the same
+/// canonical path elsewhere.
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        match (std::fs::metadata(a), std::fs::metadata(b)) {
+            (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+            _ => false,
+        }
+    }
+    #[cfg(not(unix))]
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Refuses an output (`option`, a file or a directory) that is one of the
+/// `inputs` (`feature m.nii.gz --out m.nii.gz` replaced the mask by CSV). An
+/// output that does not exist yet cannot be an input.
+pub(crate) fn ensure_not_an_input(
+    option: &str,
+    output: &std::path::Path,
+    inputs: &[&std::path::Path],
+) -> anyhow::Result<()> {
+    if let Some(input) = inputs.iter().find(|i| same_file(output, i)) {
+        anyhow::bail!(
+            "{option} {} is the input {}: it would be overwritten; write the output elsewhere",
+            output.display(),
+            input.display()
+        );
+    }
+    Ok(())
+}
+
+/// Checks an output file before any work: not a directory, not one of the
+/// `inputs`, and creatable (its directory exists and is writable; the OS
+/// would otherwise say so only once the results are ready).
+pub(crate) fn check_output_file(
+    option: &str,
+    path: &std::path::Path,
+    inputs: &[&std::path::Path],
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !path.is_dir(),
+        "{option} {} is a directory, not a file",
+        path.display()
+    );
+    ensure_not_an_input(option, path, inputs)?;
+    let existed = path.exists();
+    // Append mode leaves an existing file as it is.
+    std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    if !existed {
+        std::fs::remove_file(path).ok();
+    }
     Ok(())
 }
 

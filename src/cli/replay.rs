@@ -56,6 +56,20 @@ impl PipelineArgs {
         load_config(self.config.as_deref(), self.fps, self.vertices)
     }
 
+    /// Refuses an --out that is the input (the frames' directory) or the
+    /// --config file: the results would be mixed into the recording.
+    pub(crate) fn ensure_not_an_input(
+        &self,
+        input: &Path,
+        also: Option<&Path>,
+    ) -> anyhow::Result<()> {
+        let inputs: Vec<&Path> = [Some(input), also, self.config.as_deref()]
+            .into_iter()
+            .flatten()
+            .collect();
+        super::ensure_not_an_input("--out", &self.out, &inputs)
+    }
+
     /// Where and what the pipeline writes.
     pub(crate) fn output(&self) -> OutputOptions {
         OutputOptions {
@@ -245,6 +259,10 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
 /// Runs `organflow replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = args.pipeline.config()?;
+    // A glob's directory holds the frames as the input directory would.
+    let glob_dir = args.input.parent().filter(|_| !args.input.exists());
+    args.pipeline
+        .ensure_not_an_input(args.input.as_path(), glob_dir)?;
     if !args.realtime {
         // Not live: as fast as the pipeline goes, nothing skipped.
         cfg.runtime.policy = LivePolicy::Block;

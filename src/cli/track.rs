@@ -100,6 +100,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..Default::default()
     };
     cfg.validate().context("tracker options")?;
+    // The outputs are checked before the work (a --report in a missing
+    // directory failed after the mesh was written).
+    let inputs: Vec<&std::path::Path> = std::iter::once(args.source.as_path())
+        .chain(args.target.as_deref())
+        .chain(args.target_points.as_deref())
+        .collect();
+    super::check_output_file("--out", &args.out, &inputs)?;
+    if let Some(r) = &args.report {
+        super::check_output_file("--report", r, &inputs)?;
+    }
     let source = read_mesh(&args.source)
         .and_then(|m| m.to_quad_mesh())
         .with_context(|| format!("source mesh {}", args.source.display()))?;

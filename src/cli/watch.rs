@@ -23,6 +23,7 @@ pub struct Args {
 /// Runs `organflow watch`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.pipeline.config()?;
+    args.pipeline.ensure_not_an_input(&args.dir, None)?;
     let idle_timeout = match args.idle_timeout {
         Some(t) => Some(super::seconds("--idle-timeout", t)?),
         None => None,
