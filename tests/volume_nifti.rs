@@ -278,3 +278,43 @@ proptest! {
         }
     }
 }
+
+/// An sform with 1e-4 mm voxels is refused for what it is, spacing too
+/// small, with the value (it was called "singular"); a zero axis or parallel
+/// axes are singular; NaN entries are "not finite".
+#[test]
+fn tiny_zero_and_nan_voxel_axes_are_named() {
+    let sform = |diag: [f32; 3], first_row_y: f32| {
+        let mut b = small_u8();
+        for r in 0..3 {
+            for c in 0..4 {
+                put_f32(
+                    &mut b,
+                    280 + 16 * r + 4 * c,
+                    if r == c { diag[r] } else { 0.0 },
+                );
+            }
+        }
+        put_f32(&mut b, 280 + 4, first_row_y);
+        b
+    };
+    let e = read("t.nii", &sform([1e-4; 3], 0.0)).unwrap_err();
+    assert!(
+        e.contains("t.nii")
+            && e.contains("the voxel spacing 1.000e-4 x 1.000e-4 x 1.000e-4 mm is too small")
+            && e.contains("at least 1e-12 mm^3"),
+        "{e}"
+    );
+    // 1e-3 mm voxels (1e-9 mm^3) are still read.
+    assert!(read("ok.nii", &sform([1e-3; 3], 0.0)).is_ok());
+    let e = read("z.nii", &sform([1.0, 0.0, 1.0], 0.0)).unwrap_err();
+    assert!(e.contains("singular") && e.contains("0.000e0"), "{e}");
+    // Axis y along x: parallel axes.
+    let e = read("p.nii", &sform([1.0, 0.0, 1.0], 1.0)).unwrap_err();
+    assert!(
+        e.contains("singular") && e.contains("zero or parallel"),
+        "{e}"
+    );
+    let e = read("n.nii", &sform([f32::NAN, 1.0, 1.0], 0.0)).unwrap_err();
+    assert!(e.contains("not finite"), "{e}");
+}

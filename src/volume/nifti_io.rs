@@ -462,13 +462,41 @@ fn header_affine(path: &Path, h: &nifti::NiftiHeader) -> Result<Matrix4<f64>, Ni
         }
         m
     };
-    if m.iter().any(|v| !v.is_finite()) || m.fixed_view::<3, 3>(0, 0).determinant().abs() < 1e-12 {
-        return Err(invalid(
-            path,
-            "the voxel-to-world affine is singular or not finite",
+    check_affine(&m).map_err(|why| invalid(path, why))?;
+    Ok(m)
+}
+
+/// Smallest voxel volume accepted, mm^3 (a 1e-4 mm cube): below it the
+/// world <-> index maps lose their precision; MRI voxels are >= 1e-3 mm^3.
+pub const MIN_VOXEL_MM3: f64 = 1e-12;
+
+/// Why a header's voxel-to-world affine is unusable: not finite, singular
+/// (a zero or repeated axis), or voxels too small (often a unit slip).
+fn check_affine(m: &Matrix4<f64>) -> Result<(), String> {
+    if m.iter().any(|v| !v.is_finite()) {
+        return Err("the voxel-to-world affine is not finite (NaN or infinite entries)".into());
+    }
+    let lin = m.fixed_view::<3, 3>(0, 0);
+    let sizes: Vec<f64> = (0..3).map(|a| lin.column(a).norm()).collect();
+    let volume = lin.determinant().abs();
+    if volume >= MIN_VOXEL_MM3 {
+        return Ok(());
+    }
+    // |det| / the product of the column lengths is |sin| of the axes' spread:
+    // 0 for parallel or zero axes, 1 for orthogonal ones.
+    let spread = volume / sizes.iter().product::<f64>();
+    if !(spread > 1e-6) {
+        return Err(format!(
+            "the voxel-to-world affine is singular (voxel axes of lengths {:.3e}, {:.3e}, \
+             {:.3e} mm are zero or parallel)",
+            sizes[0], sizes[1], sizes[2]
         ));
     }
-    Ok(m)
+    Err(format!(
+        "the voxel spacing {:.3e} x {:.3e} x {:.3e} mm is too small (a voxel must hold at \
+         least {MIN_VOXEL_MM3:e} mm^3): check the units of the header's spacing",
+        sizes[0], sizes[1], sizes[2]
+    ))
 }
 
 /// Scalars that can be written as NIfTI voxels.
