@@ -106,8 +106,19 @@ pub fn non_negative(key: &str, v: f64, what: &str) -> Result<(), BadValue> {
     number(key, v, Bound::Included(0.0), Bound::Unbounded, what)
 }
 
-/// A bound as a reader writes it: `1e-14`, not `0.00000000000001`.
-fn show(x: f64) -> String {
+/// `x` with `decimals` decimals, or in exponent form (`1.000e308`) when it is
+/// huge: a points file with 1e308 printed 309 digits.
+pub fn decimals(x: f64, decimals: usize) -> String {
+    if x.abs() < 1e6 || !x.is_finite() {
+        format!("{x:.decimals$}")
+    } else {
+        format!("{x:.decimals$e}")
+    }
+}
+
+/// A number as a reader writes it: `1e-14`, not `0.00000000000001`; `1e308`,
+/// not 309 digits.
+pub fn show(x: f64) -> String {
     if x == 0.0 || (1e-3..1e6).contains(&x.abs()) {
         format!("{x}")
     } else {

@@ -505,3 +505,22 @@ fn an_output_that_is_a_run_directory_is_refused() {
     assert!(stderr.contains(&want), "{stderr}");
     assert_eq!(std::fs::read_dir(&dirs[1]).unwrap().count(), before);
 }
+
+/// A mesh file that does not parse is named once (the reader's error names
+/// it already; it read ".../reference.vtk: .../reference.vtk: cells ...").
+#[test]
+fn a_broken_mesh_is_named_once() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let broken = dirs[1].join("reference.vtk");
+    let text = std::fs::read(&broken).unwrap();
+    std::fs::write(&broken, &text[..text.len() / 2]).unwrap();
+    let msg = compare_runs(&dirs, None, &CompareConfig::default())
+        .unwrap_err()
+        .to_string();
+    let name = broken.display().to_string();
+    assert!(
+        msg.starts_with(&format!("{name}: ")) && msg.matches(&name).count() == 1,
+        "{msg}"
+    );
+}

@@ -175,6 +175,27 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
             "analysis.peaks.min_prominence = 2.0",
         ),
         ("[runtime]\nfps = 1e300", "runtime.fps = 1e300"),
+        // Kernel widths in [0.1, 1000] mm (1e-300 was reported as
+        // 18446744073709551615 control points, 1e308 with 309 digits); a
+        // control margin of at most 5 kernel widths (1e12 was blamed on the
+        // kernel width); a prune radius that keeps a control point near every
+        // vertex (1e-300 kept none and left the mesh unmoved, frames "ok").
+        (
+            "[track]\nkernel_width = 1e-300",
+            "track.kernel_width = 1e-300: must be in [0.1, 1000]",
+        ),
+        (
+            "[track]\nattachment_width = 1e308",
+            "track.attachment_width = 1e308: must be in [0.1, 1000]",
+        ),
+        (
+            "[track]\ncontrol_margin = 1e12",
+            "track.control_margin = 1000000000000.0: must be in [0, 40] (mm, at most 5 kernel widths)",
+        ),
+        (
+            "[track]\nprune_factor = 1e-300",
+            "track.prune_factor = 1e-300: must be a finite number >= 0.8660254037844386",
+        ),
         // Labels are positive (0 is the background of a label image).
         ("[mask]\nlabel = 0", "mask.label = 0"),
         ("[mask]\nlabel = -1", "mask.label = -1"),

@@ -314,3 +314,19 @@ fn an_output_that_is_an_input_is_refused() {
     );
     assert_eq!(std::fs::read_to_string(&points).unwrap(), "x,y,z\n1,2,15\n");
 }
+
+/// A points file with a coordinate of 1e308 is named with the point in
+/// exponent form (it printed 309 digits).
+#[test]
+fn a_huge_point_is_printed_in_exponent_form() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = ball_file(dir.path());
+    let points = dir.path().join("huge.csv");
+    std::fs::write(&points, "x,y,z\n1e308,2,3\n").unwrap();
+    let out = dir.path().join("f.csv");
+    let (ok, _, err) = run(&[s(&ball), "--points", s(&points), "--out", s(&out)]);
+    assert!(
+        !ok && err.contains("huge.csv: point 0 (1.000e308, 2.000, 3.000) mm is outside"),
+        "{err}"
+    );
+}

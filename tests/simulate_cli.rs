@@ -161,6 +161,11 @@ fn impossible_arguments_fail_with_a_clear_message() {
             vec!["--cycles", "100000"],
             "invalid cycles: 100000 cycles of up to 34 frames",
         ),
+        // A grid too fine for usize is counted in floats (it said 18446744073709551615).
+        (
+            vec!["--spacing", "1e-300"],
+            "the grid would have inf voxels (more than 134217728)",
+        ),
         // 100 mm voxels left the bladder's rest mask empty (259 empty masks written).
         (
             vec!["--spacing", "100"],

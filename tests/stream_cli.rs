@@ -630,7 +630,7 @@ fn demo_and_bench_refuse_unbounded_frame_counts() {
 fn out_of_range_timeouts_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
-    let cases: [&[&str]; 3] = [
+    let cases: [&[&str]; 4] = [
         &[
             "serve",
             "--listen",
@@ -646,6 +646,7 @@ fn out_of_range_timeouts_are_refused() {
             "nan",
         ],
         &["watch", ".", "--idle-timeout", "1e30"],
+        &["watch", ".", "--idle-timeout", "1e308"],
     ];
     for args in cases {
         let o = Command::new(env!("CARGO_BIN_EXE_organflow"))
@@ -659,8 +660,13 @@ fn out_of_range_timeouts_are_refused() {
             !o.status.success() && !err.contains("panicked"),
             "{args:?}: {err}"
         );
+        // At most a day, the value printed as given (1e308 had 309 digits).
+        let (flag, value) = (args[args.len() - 2], args[args.len() - 1]);
+        let value = if value == "nan" { "NaN" } else { value };
         assert!(
-            err.contains("out of range") || err.contains("must be positive"),
+            err.contains(&format!(
+                "{flag} {value}: must be in (0, 86400] (s, at most a day)"
+            )),
             "{args:?}: {err}"
         );
     }

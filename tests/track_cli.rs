@@ -143,8 +143,15 @@ fn early_refusals_write_the_report_too() {
     let dir = tempfile::tempdir().unwrap();
     let (st, out, report) = track_ball(dir.path(), 15.0, Vec3::new(40.0, 0.0, 0.0), 4, 14.0, "30");
     let err = String::from_utf8_lossy(&st.stderr);
+    // The message names both files (the tracker's own error names none).
+    let files = format!(
+        "tracking {} onto {}: ",
+        dir.path().join("src.vtk").display(),
+        dir.path().join("ball.nii.gz").display()
+    );
     assert!(
-        !st.status.success() && err.contains("too far apart"),
+        !st.status.success()
+            && err.contains(&format!("{files}source and target are too far apart")),
         "{err}"
     );
     assert!(!out.exists());

@@ -321,6 +321,8 @@ fn bad_options_and_empty_points_are_refused_up_front() {
     let missing = dir.path().join("missing.vtk");
     for (opt, val) in [
         ("--kernel-width", "0"),
+        ("--kernel-width", "1e-300"),
+        ("--attachment-width", "1e308"),
         ("--attachment-width", "nan"),
         ("--noise", "-1"),
         ("--max-dist", "0"),
@@ -340,6 +342,14 @@ fn bad_options_and_empty_points_are_refused_up_front() {
             err.contains(opt) && !err.contains("missing.vtk") && !err.contains("panicked"),
             "{opt} {val}: {err}"
         );
+        // Values are printed as given, never with hundreds of digits.
+        assert!(!err.contains("0000000000"), "{opt} {val}: {err}");
+        if opt.ends_with("-width") && val.starts_with('1') {
+            assert!(
+                err.contains(&format!("{opt} {val}: must be in [0.1, 1000] (mm)")),
+                "{err}"
+            );
+        }
     }
     let src = cube_sphere(4, 15.0, Vec3::zeros());
     let path = dir.path().join("empty.csv");

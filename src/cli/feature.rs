@@ -70,7 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(r) = args.radius {
         if !(r.is_finite() && r > 0.0) {
-            bail!("--radius must be a positive number of mm, got {r}");
+            bail!("--radius must be a positive number of mm, got {r:?}");
         }
     }
     // Read the points first: a bad points file should fail before the solve.

@@ -91,12 +91,21 @@ pub fn main() -> ExitCode {
     }
 }
 
-/// A positive number of seconds given as `option` (bounded by what a
-/// `Duration` holds, about 5.8e11 years).
+/// Longest timeout, s: a day; no scan session waits longer for a frame.
+pub const MAX_TIMEOUT_S: f64 = 86_400.0;
+
+/// A timeout given as `option`: a positive number of seconds, at most
+/// [`MAX_TIMEOUT_S`] (1e308 was reported with 309 digits).
 pub(crate) fn seconds(option: &str, s: f64) -> anyhow::Result<std::time::Duration> {
-    anyhow::ensure!(s > 0.0, "{option} must be positive, got {s}");
-    std::time::Duration::try_from_secs_f64(s)
-        .map_err(|_| anyhow::anyhow!("{option} {s} is out of range"))
+    use std::ops::Bound::{Excluded, Included};
+    crate::bounds::number(
+        option,
+        s,
+        Excluded(0.0),
+        Included(MAX_TIMEOUT_S),
+        "s, at most a day",
+    )?;
+    Ok(std::time::Duration::from_secs_f64(s))
 }
 
 /// Refuses an output directory path that is an existing file (before any

@@ -1,9 +1,10 @@
 //! `organflow track` (issue #4): one frame pair, quad mesh -> next mask.
 
 use super::points_csv::{read_points_csv, Header, PointsCsv, AREA_COLUMN};
+use crate::bounds::show;
 use crate::mesh::{marching_cubes, read_mesh, write_mesh, SurfaceDistance};
 use crate::stream::peak_rss_mb;
-use crate::track::{point_areas, Attachment, Target, TrackConfig, Tracker};
+use crate::track::{check_width, point_areas, Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
 use crate::Vec3;
 use anyhow::{bail, Context};
@@ -68,14 +69,11 @@ pub struct Args {
 /// Refuses option values the tracker cannot use before any file is read,
 /// naming the option (the library's check speaks of config fields).
 fn check_options(args: &Args) -> anyhow::Result<()> {
-    for (name, v) in [
-        ("--kernel-width", args.kernel_width),
-        ("--attachment-width", args.attachment_width),
-        ("--noise", args.noise),
-        ("--max-dist", args.max_dist),
-    ] {
+    check_width("--kernel-width", args.kernel_width, "mm")?;
+    check_width("--attachment-width", args.attachment_width, "mm")?;
+    for (name, v) in [("--noise", args.noise), ("--max-dist", args.max_dist)] {
         if !(v.is_finite() && v > 0.0) {
-            bail!("{name} must be a positive number, got {v}");
+            bail!("{name} must be a positive number, got {v:?}");
         }
     }
     if args.timepoints < 2 {
@@ -155,12 +153,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let r = match tracker.track(&source, &target) {
         Ok(r) => r,
         Err(e) => {
+            // The tracker's errors ("too far apart", "3x the source's area",
+            // "source mesh is empty") know no file names.
+            let target_file = args.target.as_ref().or(args.target_points.as_ref());
+            let e = anyhow::Error::new(e).context(format!(
+                "tracking {} onto {}",
+                args.source.display(),
+                target_file.map_or(String::new(), |p| p.display().to_string())
+            ));
             if let Some(path) = &args.report {
-                let report = serde_json::json!({ "ok": false, "failure": e.to_string() });
+                let report = serde_json::json!({ "ok": false, "failure": format!("{e:#}") });
                 std::fs::write(path, serde_json::to_string_pretty(&report)?)
                     .with_context(|| format!("writing {}", path.display()))?;
             }
-            return Err(e.into());
+            return Err(e);
         }
     };
     // Mask targets: moved vertices to the dense surface. Point targets: each
@@ -201,8 +207,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             } else {
                 "target"
             },
-            args.max_dist,
-            args.kernel_width
+            show(args.max_dist),
+            show(args.kernel_width)
         ));
     }
     // A folded mesh is no correspondence, however close it lies to the target.

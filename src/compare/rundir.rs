@@ -5,7 +5,7 @@
 //! descriptor, named as in [`ARRAY_NAMES`]).
 
 use crate::analysis::{Descriptor, PerDescriptor};
-use crate::mesh::read_mesh;
+use crate::mesh::{read_mesh, MeshError};
 use std::path::{Path, PathBuf};
 
 use super::matrices::{compare_subjects, CompareConfig, Comparison, Subject};
@@ -80,7 +80,12 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
         }
     });
 
-    let poly = read_mesh(&dir.join(REFERENCE)).map_err(|e| file_err(REFERENCE, e.to_string()))?;
+    // The mesh readers' errors name the file already: keep only their reason.
+    let mesh_err = |file: &str, e: MeshError| match e {
+        MeshError::File { reason, .. } => file_err(file, reason),
+        other => file_err(file, other.to_string()),
+    };
+    let poly = read_mesh(&dir.join(REFERENCE)).map_err(|e| mesh_err(REFERENCE, e))?;
     // Quads split along their shorter diagonal, as everywhere else in organflow.
     let reference = if poly.faces.iter().all(|f| f.len() == 4) {
         poly.to_quad_mesh()
@@ -89,8 +94,8 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
     } else {
         poly.to_tri_mesh()
     };
-    let pattern_mesh = read_mesh(&dir.join(MOTION_PATTERN))
-        .map_err(|e| file_err(MOTION_PATTERN, e.to_string()))?;
+    let pattern_mesh =
+        read_mesh(&dir.join(MOTION_PATTERN)).map_err(|e| mesh_err(MOTION_PATTERN, e))?;
     if pattern_mesh.positions.len() != reference.positions.len() {
         return Err(file_err(
             MOTION_PATTERN,

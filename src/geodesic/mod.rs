@@ -210,7 +210,10 @@ pub enum GeodesicError {
         radius_mm: f64,
     },
     /// A sample point has no domain voxel to interpolate from.
-    #[error("point {index} ({x:.3}, {y:.3}, {z:.3}) mm is outside the feature domain: {reason}")]
+    #[error(
+        "point {index} ({}, {}, {}) mm is outside the feature domain: {reason}",
+        bounds::decimals(*x, 3), bounds::decimals(*y, 3), bounds::decimals(*z, 3)
+    )]
     PointOutside {
         /// Position of the point in the input list (0-based).
         index: usize,

@@ -154,10 +154,13 @@ pub enum SimError {
         breath_hz: f64,
     },
     /// The grid would be too large to allocate.
-    #[error("the grid would have {voxels} voxels (more than {MAX_VOXELS}): spacing too fine")]
+    #[error(
+        "the grid would have {} voxels (more than {MAX_VOXELS}): spacing too fine",
+        crate::bounds::show(*voxels)
+    )]
     GridTooLarge {
-        /// Requested voxel count.
-        voxels: usize,
+        /// Requested voxel count (a float: an absurd spacing gives more than usize holds).
+        voxels: f64,
     },
     /// A frame index past the end of the sequence.
     #[error("frame {index} is out of range: the sequence has {n_frames} frames")]
@@ -500,18 +503,16 @@ fn sequence_grid(
     }
     let mut dims = [0usize; 3];
     let mut origin = Vec3::zeros();
-    let mut voxels = 1usize;
+    // Counted in f64 before any dimension is converted (no overflow).
+    let mut voxels = 1.0;
     for a in 0..3 {
         let (l, u) = (lo[a] - MARGIN_MM, hi[a] + MARGIN_MM);
         let n = ((u - l) / spacing[a]).ceil() + 1.0;
-        if n > MAX_VOXELS as f64 {
-            return Err(SimError::GridTooLarge { voxels: usize::MAX });
-        }
+        voxels *= n;
         dims[a] = n as usize;
-        voxels = voxels.saturating_mul(dims[a]);
         origin[a] = 0.5 * (l + u) - 0.5 * (n - 1.0) * spacing[a];
     }
-    if voxels > MAX_VOXELS {
+    if !(voxels <= MAX_VOXELS as f64) {
         return Err(SimError::GridTooLarge { voxels });
     }
     Ok(Grid::axis_aligned(dims, spacing, origin))

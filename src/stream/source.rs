@@ -82,6 +82,15 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."))
             .to_path_buf();
+        let dir_text = dir.to_string_lossy();
+        if dir_text.contains('*') || dir_text.contains('?') {
+            return Err(StreamError::Input(format!(
+                "{}: wildcards (* and ?) are allowed only in the file-name part, not in the \
+                 directory {}",
+                input.display(),
+                dir.display()
+            )));
+        }
         let pat: Vec<char> = input
             .file_name()
             .map(|n| n.to_string_lossy().chars().collect())
@@ -596,5 +605,19 @@ mod tests {
         assert!(!w("frame_*.nii.gz", "frame_0001.nii"));
         assert!(w("f?.nii", "f1.nii"));
         assert!(!w("f?.nii", "f12.nii"));
+    }
+
+    /// A wildcard in the directory part is refused as such (it said
+    /// "seq/*: No such file or directory").
+    #[test]
+    fn wildcards_in_the_directory_part_are_refused() {
+        for input in ["seq/*/f.nii", "s?q/f*.nii"] {
+            let e = list_frames(Path::new(input)).unwrap_err().to_string();
+            assert!(
+                e.starts_with(input)
+                    && e.contains("wildcards (* and ?) are allowed only in the file-name part"),
+                "{e}"
+            );
+        }
     }
 }

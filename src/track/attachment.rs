@@ -342,9 +342,13 @@ fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64),
         let e = hi_c - lo_c;
         return Err(TrackError::BadTarget(format!(
             "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
-             holds at width {w} mm ({MAX_NODES:.0} nodes of {h} mm): not an organ in world \
+             holds at width {} mm ({MAX_NODES:.0} nodes of {} mm): not an organ in world \
              millimetres (check the voxel spacing)",
-            e.x, e.y, e.z
+            e.x,
+            e.y,
+            e.z,
+            crate::bounds::show(w),
+            crate::bounds::show(h)
         )));
     }
     Ok((lo_c, hi_c, h))

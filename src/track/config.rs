@@ -101,6 +101,25 @@ impl Default for TrackConfig {
     }
 }
 
+/// Narrowest kernel width, mm: below a tenth of a millimetre (far below any
+/// MRI voxel) a kernel resolves nothing of the mask.
+pub const MIN_WIDTH_MM: f64 = 0.1;
+
+/// Widest kernel width, mm: a metre is far beyond any organ (the bladder spans
+/// ~70 mm); wider, the attachment grid cannot hold the surface.
+pub const MAX_WIDTH_MM: f64 = 1000.0;
+
+/// The range of a kernel width (`kernel_width`, `attachment_width`, and
+/// the `--kernel-width` / `--attachment-width` flags).
+pub fn check_width(key: &str, w: f64, what: &str) -> Result<(), BadValue> {
+    use std::ops::Bound::Included;
+    bounds::number(key, w, Included(MIN_WIDTH_MM), Included(MAX_WIDTH_MM), what)
+}
+
+/// Widest control margin in kernel widths: a control point 5 widths from the
+/// mesh moves it by exp(-25) of its momentum, i.e. not at all.
+pub const MAX_MARGIN_WIDTHS: f64 = 5.0;
+
 impl TrackConfig {
     /// The live preset: the defaults with 5 time points instead of 15. Between
     /// neighbouring frames the geodesics are nearly straight, so RK2 over 4
@@ -116,12 +135,12 @@ impl TrackConfig {
     /// Checks every parameter (keys without the `track.` prefix).
     pub fn validate(&self) -> Result<(), BadValue> {
         use std::ops::Bound::{Excluded, Included};
-        bounds::positive(
+        check_width(
             "kernel_width",
             self.kernel_width,
             "deformation kernel width, mm",
         )?;
-        bounds::positive(
+        check_width(
             "attachment_width",
             self.attachment_width,
             "attachment kernel width, mm",
@@ -142,9 +161,25 @@ impl TrackConfig {
         if let Some(s) = self.control_spacing {
             bounds::positive("control_spacing", s, "control-point spacing, mm")?;
         }
-        bounds::non_negative("control_margin", self.control_margin, "mm")?;
+        bounds::number(
+            "control_margin",
+            self.control_margin,
+            Included(0.0),
+            Included(MAX_MARGIN_WIDTHS * self.kernel_width),
+            "mm, at most 5 kernel widths",
+        )?;
         if let Some(f) = self.prune_factor {
-            bounds::positive("prune_factor", f, "kernel widths")?;
+            // Every point lies within sqrt(3)/2 control spacings of a grid
+            // node: a prune radius at least that keeps a control point near
+            // every vertex (1e-300 kept none and "tracked" an unmoved mesh).
+            let least = 0.5 * 3f64.sqrt() * self.spacing() / self.kernel_width;
+            bounds::number(
+                "prune_factor",
+                f,
+                Included(least),
+                std::ops::Bound::Unbounded,
+                "kernel widths; below sqrt(3)/2 control spacings no control point may be left",
+            )?;
         }
         bounds::number(
             "tolerance",

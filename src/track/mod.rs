@@ -73,9 +73,10 @@ mod shooting;
 mod solver;
 
 pub use attachment::{point_areas, Target};
-pub use config::{Attachment, TrackConfig};
+pub use config::{check_width, Attachment, TrackConfig, MAX_WIDTH_MM, MIN_WIDTH_MM};
 pub use solver::{control_grid, TrackResult, Tracker, WarmStart};
 
+use crate::bounds::{decimals, show};
 use crate::mesh::MeshError;
 use solver::MAX_CONTROL_POINTS;
 
@@ -115,14 +116,16 @@ pub enum TrackError {
     },
     /// The source needs more control points than the tracker holds.
     #[error(
-        "the source mesh spans {:.0} x {:.0} x {:.0} mm: {count} control points at {spacing_mm} mm \
-         spacing (at most {MAX_CONTROL_POINTS}): not an organ in world millimetres, or a kernel \
-         width far too small for it",
-        extent_mm[0], extent_mm[1], extent_mm[2]
+        "the source mesh spans {} x {} x {} mm: {} control points at {} mm spacing (at most \
+         {MAX_CONTROL_POINTS}): not an organ in world millimetres, or a control spacing \
+         (track.control_spacing, by default the kernel width) far too small for it",
+        decimals(extent_mm[0], 0), decimals(extent_mm[1], 0), decimals(extent_mm[2], 0),
+        show(*count), show(*spacing_mm)
     )]
     TooManyControlPoints {
-        /// Control points the grid would have (before pruning when that is already too many).
-        count: usize,
+        /// Control points the grid would have (before pruning when that is
+        /// already too many; a float: an absurd spacing gives more than usize holds).
+        count: f64,
         /// Control-point spacing, mm.
         spacing_mm: f64,
         /// Extent of the source's bounding box, mm.

@@ -333,7 +333,7 @@ impl Tracker {
         let (lo, hi) = bounds(x);
         let m = Vec3::repeat(self.cfg.control_margin);
         let s = self.cfg.spacing();
-        let too_many = |count: usize| TrackError::TooManyControlPoints {
+        let too_many = |count: f64| TrackError::TooManyControlPoints {
             count,
             spacing_mm: s,
             extent_mm: (hi - lo).into(),
@@ -343,7 +343,7 @@ impl Tracker {
             .map(|a| ((hi[a] - lo[a] + 2.0 * m[a]).max(0.0) / s).floor() + 1.0)
             .product();
         if !(grid <= 100.0 * MAX_CONTROL_POINTS as f64) {
-            return Err(too_many(grid.min(usize::MAX as f64) as usize));
+            return Err(too_many(grid));
         }
         let mut q = control_grid(lo - m, hi + m, s);
         if let Some(f) = self.cfg.prune_factor {
@@ -352,7 +352,7 @@ impl Tracker {
         }
         let n = q.len();
         if n > MAX_CONTROL_POINTS {
-            return Err(too_many(n));
+            return Err(too_many(n as f64));
         }
         Ok(Carry {
             q,
