@@ -270,3 +270,53 @@ fn unusable_outputs_are_refused_before_tracking() {
     assert_eq!(std::fs::read(&src).unwrap(), src_bytes);
     assert_eq!(std::fs::read(&mask).unwrap(), mask_bytes);
 }
+
+/// A source mesh with a hole (one quad removed) is refused as describe
+/// refuses it (track accepted it); a prune_factor leaving no control point is
+/// refused when the tracker is built, naming the key.
+#[test]
+fn an_open_source_mesh_and_an_empty_control_grid_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = dir.path().join("ball.nii.gz");
+    write_volume(
+        &mask,
+        &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+    let sphere = cube_sphere(4, 14.0, Vec3::zeros());
+    let mut obj = String::new();
+    for p in &sphere.positions {
+        obj += &format!("v {} {} {}\n", p.x, p.y, p.z);
+    }
+    let quads = sphere.topology().quads();
+    for q in &quads[..quads.len() - 1] {
+        obj += &format!("f {} {} {} {}\n", q[0] + 1, q[1] + 1, q[2] + 1, q[3] + 1);
+    }
+    let src = dir.path().join("holed.obj");
+    std::fs::write(&src, obj).unwrap();
+    let out = dir.path().join("out.vtk");
+    let st = organflow()
+        .args(["track", src.to_str().unwrap(), mask.to_str().unwrap()])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        !st.status.success()
+            && err.contains(&format!(
+                "source mesh: {}: not a closed, consistently oriented quad surface",
+                src.display()
+            )),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let cfg = organflow::track::TrackConfig {
+        prune_factor: Some(1e-300),
+        ..Default::default()
+    };
+    let e = organflow::track::Tracker::new(cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("prune_factor = 1e-300: must be a finite number >= 0.866"),
+        "{e}"
+    );
+}

@@ -4,8 +4,8 @@
 
 use crate::describe::{DescribeConfig, DescriptorSolver, Descriptors};
 use crate::geodesic::{compute_feature, GeodesicConfig};
-use crate::mesh::io::{read_mesh, write_vtk};
-use crate::mesh::{polygon_check_closed_manifold, QuadMesh};
+use crate::mesh::io::write_vtk;
+use crate::mesh::QuadMesh;
 use crate::volume::{read_mask, MaskConfig};
 use anyhow::{bail, Context};
 use std::io::Write;
@@ -52,11 +52,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .chain(args.mask.as_deref())
         .collect();
     super::check_output_file("--out", &args.out, &inputs)?;
-    let mesh = read_quad_mesh(&args.mesh)?;
+    let mesh = super::read_closed_quad_mesh(&args.mesh)?;
     let mut solver = DescriptorSolver::new(DescribeConfig::default());
     let reference = match &args.reference {
         Some(path) => {
-            let r = read_quad_mesh(path)?;
+            let r = super::read_closed_quad_mesh(path)?;
             let d = solver
                 .compute(&r, None, None)
                 .with_context(|| format!("reference {}", path.display()))?;
@@ -114,35 +114,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
-}
-
-/// Reads a pure quad mesh: a closed, consistently oriented 2-manifold (the
-/// dihedral angles and the curvature are meaningless across a boundary, a
-/// flipped face or a pinched vertex). Faces turned inwards are accepted
-/// (the curvature's sign does not depend on it) with a note.
-fn read_quad_mesh(path: &Path) -> anyhow::Result<QuadMesh> {
-    let poly = read_mesh(path)?;
-    let mesh = poly
-        .to_quad_mesh()
-        .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
-    let topo = mesh.topology();
-    polygon_check_closed_manifold(topo.n_vertices(), topo.quads().iter().map(|q| &q[..]))
-        .with_context(|| {
-            format!(
-                "{}: not a closed, consistently oriented quad surface",
-                path.display()
-            )
-        })?;
-    if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
-        bail!("{}: vertex {v} belongs to no face", path.display());
-    }
-    if mesh.triangulate().signed_volume() < 0.0 {
-        tracing::warn!(
-            "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
-            path.display()
-        );
-    }
-    Ok(mesh)
 }
 
 /// One row per vertex: x,y,z then the descriptor columns (shortest

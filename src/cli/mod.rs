@@ -183,6 +183,41 @@ pub(crate) fn check_output_file(
     Ok(())
 }
 
+/// Reads a pure quad mesh: a closed, consistently oriented 2-manifold (the
+/// dihedral angles and the curvature are meaningless across a boundary, a
+/// flipped face or a pinched vertex, and a tracked surface with a hole is no
+/// organ). Faces turned inwards are accepted (the curvature's sign does not
+/// depend on it) with a note. Used by `describe` and `track`.
+pub(crate) fn read_closed_quad_mesh(
+    path: &std::path::Path,
+) -> anyhow::Result<crate::mesh::QuadMesh> {
+    let poly = crate::mesh::read_mesh(path)?;
+    let mesh = poly
+        .to_quad_mesh()
+        .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
+    let topo = mesh.topology();
+    crate::mesh::polygon_check_closed_manifold(
+        topo.n_vertices(),
+        topo.quads().iter().map(|q| &q[..]),
+    )
+    .with_context(|| {
+        format!(
+            "{}: not a closed, consistently oriented quad surface",
+            path.display()
+        )
+    })?;
+    if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
+        anyhow::bail!("{}: vertex {v} belongs to no face", path.display());
+    }
+    if mesh.triangulate().signed_volume() < 0.0 {
+        tracing::warn!(
+            "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
+            path.display()
+        );
+    }
+    Ok(mesh)
+}
+
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's
 /// M_TOP_PAD; by default freed memory at the top of a heap goes back to the
 /// kernel): the stages free and re-allocate tens of MB per frame, and memory

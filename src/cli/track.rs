@@ -2,7 +2,7 @@
 
 use super::points_csv::{read_points_csv, Header, PointsCsv, AREA_COLUMN};
 use crate::bounds::show;
-use crate::mesh::{marching_cubes, read_mesh, write_mesh, SurfaceDistance};
+use crate::mesh::{marching_cubes, write_mesh, SurfaceDistance};
 use crate::stream::peak_rss_mb;
 use crate::track::{check_width, point_areas, Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
@@ -108,9 +108,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(r) = &args.report {
         super::check_output_file("--report", r, &inputs)?;
     }
-    let source = read_mesh(&args.source)
-        .and_then(|m| m.to_quad_mesh())
-        .with_context(|| format!("source mesh {}", args.source.display()))?;
+    // As describe reads it: a mesh with a hole or a flipped face is refused.
+    let source = super::read_closed_quad_mesh(&args.source).context("source mesh")?;
     // The target and what the report measures distances against.
     enum Truth {
         Surface(SurfaceDistance),
