@@ -147,8 +147,13 @@ pub(crate) fn ensure_not_an_input(
     inputs: &[&std::path::Path],
 ) -> anyhow::Result<()> {
     if let Some(input) = inputs.iter().find(|i| same_file(output, i)) {
+        let harm = if output.is_dir() {
+            "the outputs would be mixed with the inputs"
+        } else {
+            "it would be overwritten"
+        };
         anyhow::bail!(
-            "{option} {} is the input {}: it would be overwritten; write the output elsewhere",
+            "{option} {} is the input {}: {harm}; write the output elsewhere",
             output.display(),
             input.display()
         );
