@@ -487,3 +487,40 @@ fn a_later_comparison_leaves_no_stale_matrix() {
         assert!(!out.join(f).exists(), "{f} left from the first comparison");
     }
 }
+
+/// An --out that is one of the run directories is refused (the comparison
+/// would be mixed into that run's outputs); nothing is written.
+#[test]
+fn an_output_that_is_a_run_directory_is_refused() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let before = std::fs::read_dir(&dirs[1]).unwrap().count();
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[1].as_os_str(),
+        "--out".as_ref(),
+        dirs[1].as_os_str(),
+    ]);
+    let want = format!("--out {0} is the input {0}", dirs[1].display());
+    assert!(stderr.contains(&want), "{stderr}");
+    assert_eq!(std::fs::read_dir(&dirs[1]).unwrap().count(), before);
+}
+
+/// A mesh file that does not parse is named once (the reader's error names
+/// it already; it read ".../reference.vtk: .../reference.vtk: cells ...").
+#[test]
+fn a_broken_mesh_is_named_once() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let broken = dirs[1].join("reference.vtk");
+    let text = std::fs::read(&broken).unwrap();
+    std::fs::write(&broken, &text[..text.len() / 2]).unwrap();
+    let msg = compare_runs(&dirs, None, &CompareConfig::default())
+        .unwrap_err()
+        .to_string();
+    let name = broken.display().to_string();
+    assert!(
+        msg.starts_with(&format!("{name}: ")) && msg.matches(&name).count() == 1,
+        "{msg}"
+    );
+}

@@ -357,3 +357,49 @@ fn saved_fields_carry_the_masks_frame_in_sform_and_qform() {
 fn rows(m: &impl std::ops::Index<(usize, usize), Output = f64>) -> [[f64; 4]; 3] {
     [0, 1, 2].map(|r| [0, 1, 2, 3].map(|c| m[(r, c)]))
 }
+
+/// An --out that is the input mask (by any spelling) or the points file is
+/// refused before anything is written (`feature m.nii.gz --out m.nii.gz`
+/// exited 0 and replaced the mask by CSV); the input is unchanged.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = ball_file(dir.path());
+    let before = std::fs::read(&ball).unwrap();
+    let points = dir.path().join("pts.csv");
+    std::fs::write(&points, "x,y,z\n1,2,15\n").unwrap();
+    let respelt = dir.path().join(".").join("ball.nii.gz");
+    for (out, input) in [(&ball, &ball), (&respelt, &ball), (&points, &points)] {
+        let (ok, _, err) = run(&[s(&ball), "--points", s(&points), "--out", s(out)]);
+        assert!(
+            !ok && err.contains(&format!(
+                "--out {} is the input {}: it would be overwritten",
+                out.display(),
+                input.display()
+            )),
+            "{err}"
+        );
+    }
+    assert_eq!(
+        std::fs::read(&ball).unwrap(),
+        before,
+        "the mask was changed"
+    );
+    assert_eq!(std::fs::read_to_string(&points).unwrap(), "x,y,z\n1,2,15\n");
+}
+
+/// A points file with a coordinate of 1e308 is named with the point in
+/// exponent form (it printed 309 digits).
+#[test]
+fn a_huge_point_is_printed_in_exponent_form() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = ball_file(dir.path());
+    let points = dir.path().join("huge.csv");
+    std::fs::write(&points, "x,y,z\n1e308,2,3\n").unwrap();
+    let out = dir.path().join("f.csv");
+    let (ok, _, err) = run(&[s(&ball), "--points", s(&points), "--out", s(&out)]);
+    assert!(
+        !ok && err.contains("huge.csv: point 0 (1.000e308, 2.000, 3.000) mm is outside"),
+        "{err}"
+    );
+}

@@ -547,13 +547,98 @@ fn bench_honours_its_config_and_refuses_a_too_slow_rate() {
     }
 }
 
+/// replay and watch refuse an --out that is the frames' directory (also a
+/// glob's directory) or the --config file: nothing is written there.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("seq");
+    write_frames(&seq, 2);
+    let cfg = config_file(tmp.path());
+    let glob = seq.join("f*.nii");
+    for (cmd, input, out, named) in [
+        ("replay", &seq, &seq, &seq),
+        ("replay", &glob, &seq, &seq),
+        ("watch", &seq, &seq, &seq),
+        ("replay", &seq, &cfg, &cfg),
+    ] {
+        let o = Command::new(BIN)
+            .arg(cmd)
+            .arg(input)
+            .arg("--out")
+            .arg(out)
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        let want = format!("--out {} is the input {}", out.display(), named.display());
+        // An existing file as --out is refused as not a directory first.
+        let want_file = format!(
+            "{}: the output directory is an existing file",
+            out.display()
+        );
+        assert!(
+            !o.status.success()
+                && (err.contains(&want) || (out == &cfg && err.contains(&want_file))),
+            "{cmd} {}: {err}",
+            input.display()
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(&seq).unwrap().count(),
+        2,
+        "files were written among the frames"
+    );
+}
+
+/// Frame counts are bounded before anything is allocated or printed (demo
+/// grew without bound at 10^14 frames, bench aborted on memory); bench also
+/// refuses a sequence whose pre-rendered frames exceed its 1 GB budget.
+#[test]
+fn demo_and_bench_refuse_unbounded_frame_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    for (cmd, frames, want) in [
+        (
+            "demo",
+            "99999999999999",
+            "invalid frames: must be at most 100000, got 99999999999999",
+        ),
+        (
+            "bench",
+            "99999999999999",
+            "invalid frames: must be at most 100000, got 99999999999999",
+        ),
+        // 1 mm voxels at 46 kB a frame: 100000 frames would be 4.6 GB.
+        (
+            "bench",
+            "100000",
+            "--frames 100000: the rendered frames would take",
+        ),
+    ] {
+        let out = dir.path().join(cmd);
+        let o = Command::new(BIN)
+            .args([cmd, "--frames", frames, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{cmd} {frames}: {err}");
+        assert!(
+            o.stdout.is_empty() && err.contains(want),
+            "{cmd} {frames}: {err}"
+        );
+        assert!(!out.exists(), "{cmd} {frames} wrote {}", out.display());
+    }
+}
+
 /// Timeouts beyond what a duration holds are refused with a message, not a
 /// panic (serve's read timeout, watch's idle timeout).
 #[test]
 fn out_of_range_timeouts_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
-    let cases: [&[&str]; 3] = [
+    let cases: [&[&str]; 4] = [
         &[
             "serve",
             "--listen",
@@ -569,6 +654,7 @@ fn out_of_range_timeouts_are_refused() {
             "nan",
         ],
         &["watch", ".", "--idle-timeout", "1e30"],
+        &["watch", ".", "--idle-timeout", "1e308"],
     ];
     for args in cases {
         let o = Command::new(env!("CARGO_BIN_EXE_organflow"))
@@ -582,8 +668,13 @@ fn out_of_range_timeouts_are_refused() {
             !o.status.success() && !err.contains("panicked"),
             "{args:?}: {err}"
         );
+        // At most a day, the value printed as given (1e308 had 309 digits).
+        let (flag, value) = (args[args.len() - 2], args[args.len() - 1]);
+        let value = if value == "nan" { "NaN" } else { value };
         assert!(
-            err.contains("out of range") || err.contains("must be positive"),
+            err.contains(&format!(
+                "{flag} {value}: must be in (0, 86400] (s, at most a day)"
+            )),
             "{args:?}: {err}"
         );
     }

@@ -143,8 +143,15 @@ fn early_refusals_write_the_report_too() {
     let dir = tempfile::tempdir().unwrap();
     let (st, out, report) = track_ball(dir.path(), 15.0, Vec3::new(40.0, 0.0, 0.0), 4, 14.0, "30");
     let err = String::from_utf8_lossy(&st.stderr);
+    // The message names both files (the tracker's own error names none).
+    let files = format!(
+        "tracking {} onto {}: ",
+        dir.path().join("src.vtk").display(),
+        dir.path().join("ball.nii.gz").display()
+    );
     assert!(
-        !st.status.success() && err.contains("too far apart"),
+        !st.status.success()
+            && err.contains(&format!("{files}source and target are too far apart")),
         "{err}"
     );
     assert!(!out.exists());
@@ -202,4 +209,114 @@ fn target_points_without_areas_get_areas_from_the_density() {
     let mean_r =
         moved.positions.iter().map(|p| p.norm()).sum::<f64>() / moved.positions.len() as f64;
     assert!((mean_r - 16.0).abs() < 0.3, "mean radius {mean_r}");
+}
+
+/// Outputs are checked before tracking: an --out or --report that is an
+/// input is refused (the input unchanged), and a --report in a missing
+/// directory fails before the mesh is written (it exited 1 after writing it).
+#[test]
+fn unusable_outputs_are_refused_before_tracking() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = dir.path().join("ball.nii.gz");
+    write_volume(
+        &mask,
+        &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+    let src = dir.path().join("src.vtk");
+    write_mesh(&src, &cube_sphere(4, 14.0, Vec3::zeros()), &[], true).unwrap();
+    let (src_bytes, mask_bytes) = (std::fs::read(&src).unwrap(), std::fs::read(&mask).unwrap());
+    let out = dir.path().join("out.vtk");
+    let missing = dir.path().join("nodir").join("r.json");
+    for (extra, want) in [
+        (
+            vec!["--out", src.to_str().unwrap()],
+            format!(
+                "--out {0} is the input {0}: it would be overwritten",
+                src.display()
+            ),
+        ),
+        (
+            vec![
+                "--out",
+                out.to_str().unwrap(),
+                "--report",
+                mask.to_str().unwrap(),
+            ],
+            format!("--report {0} is the input {0}", mask.display()),
+        ),
+        (
+            vec![
+                "--out",
+                out.to_str().unwrap(),
+                "--report",
+                missing.to_str().unwrap(),
+            ],
+            format!("cannot write {}", missing.display()),
+        ),
+    ] {
+        let st = organflow()
+            .args(["track", src.to_str().unwrap(), mask.to_str().unwrap()])
+            .args(&extra)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(
+            !st.status.success() && err.contains(&want),
+            "{extra:?}: {err}"
+        );
+        assert!(!out.exists(), "{extra:?}: a mesh was written");
+    }
+    assert_eq!(std::fs::read(&src).unwrap(), src_bytes);
+    assert_eq!(std::fs::read(&mask).unwrap(), mask_bytes);
+}
+
+/// A source mesh with a hole (one quad removed) is refused as describe
+/// refuses it (track accepted it); a prune_factor leaving no control point is
+/// refused when the tracker is built, naming the key.
+#[test]
+fn an_open_source_mesh_and_an_empty_control_grid_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mask = dir.path().join("ball.nii.gz");
+    write_volume(
+        &mask,
+        &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+    let sphere = cube_sphere(4, 14.0, Vec3::zeros());
+    let mut obj = String::new();
+    for p in &sphere.positions {
+        obj += &format!("v {} {} {}\n", p.x, p.y, p.z);
+    }
+    let quads = sphere.topology().quads();
+    for q in &quads[..quads.len() - 1] {
+        obj += &format!("f {} {} {} {}\n", q[0] + 1, q[1] + 1, q[2] + 1, q[3] + 1);
+    }
+    let src = dir.path().join("holed.obj");
+    std::fs::write(&src, obj).unwrap();
+    let out = dir.path().join("out.vtk");
+    let st = organflow()
+        .args(["track", src.to_str().unwrap(), mask.to_str().unwrap()])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        !st.status.success()
+            && err.contains(&format!(
+                "source mesh: {}: not a closed, consistently oriented quad surface",
+                src.display()
+            )),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let cfg = organflow::track::TrackConfig {
+        prune_factor: Some(1e-300),
+        ..Default::default()
+    };
+    let e = organflow::track::Tracker::new(cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("prune_factor = 1e-300: must be a finite number >= 0.866"),
+        "{e}"
+    );
 }

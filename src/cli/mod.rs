@@ -14,6 +14,7 @@ pub mod simulate;
 pub mod track;
 pub mod watch;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
@@ -90,12 +91,21 @@ pub fn main() -> ExitCode {
     }
 }
 
-/// A positive number of seconds given as `option` (bounded by what a
-/// `Duration` holds, about 5.8e11 years).
+/// Longest timeout, s: a day; no scan session waits longer for a frame.
+pub const MAX_TIMEOUT_S: f64 = 86_400.0;
+
+/// A timeout given as `option`: a positive number of seconds, at most
+/// [`MAX_TIMEOUT_S`] (1e308 was reported with 309 digits).
 pub(crate) fn seconds(option: &str, s: f64) -> anyhow::Result<std::time::Duration> {
-    anyhow::ensure!(s > 0.0, "{option} must be positive, got {s}");
-    std::time::Duration::try_from_secs_f64(s)
-        .map_err(|_| anyhow::anyhow!("{option} {s} is out of range"))
+    use std::ops::Bound::{Excluded, Included};
+    crate::bounds::number(
+        option,
+        s,
+        Excluded(0.0),
+        Included(MAX_TIMEOUT_S),
+        "s, at most a day",
+    )?;
+    Ok(std::time::Duration::from_secs_f64(s))
 }
 
 /// Refuses an output directory path that is an existing file (before any
@@ -107,6 +117,110 @@ pub(crate) fn ensure_output_dir(dir: &std::path::Path) -> anyhow::Result<()> {
         dir.display()
     );
     Ok(())
+}
+
+/// Whether `a` and `b` name one existing file or directory (through any
+/// spelling, symbolic or hard link): same device and inode on Unix, the same
+/// canonical path elsewhere.
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        match (std::fs::metadata(a), std::fs::metadata(b)) {
+            (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+            _ => false,
+        }
+    }
+    #[cfg(not(unix))]
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Refuses an output (`option`, a file or a directory) that is one of the
+/// `inputs` (`feature m.nii.gz --out m.nii.gz` replaced the mask by CSV). An
+/// output that does not exist yet cannot be an input.
+pub(crate) fn ensure_not_an_input(
+    option: &str,
+    output: &std::path::Path,
+    inputs: &[&std::path::Path],
+) -> anyhow::Result<()> {
+    if let Some(input) = inputs.iter().find(|i| same_file(output, i)) {
+        let harm = if output.is_dir() {
+            "the outputs would be mixed with the inputs"
+        } else {
+            "it would be overwritten"
+        };
+        anyhow::bail!(
+            "{option} {} is the input {}: {harm}; write the output elsewhere",
+            output.display(),
+            input.display()
+        );
+    }
+    Ok(())
+}
+
+/// Checks an output file before any work: not a directory, not one of the
+/// `inputs`, and creatable (its directory exists and is writable; the OS
+/// would otherwise say so only once the results are ready).
+pub(crate) fn check_output_file(
+    option: &str,
+    path: &std::path::Path,
+    inputs: &[&std::path::Path],
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !path.is_dir(),
+        "{option} {} is a directory, not a file",
+        path.display()
+    );
+    ensure_not_an_input(option, path, inputs)?;
+    let existed = path.exists();
+    // Append mode leaves an existing file as it is.
+    std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    if !existed {
+        std::fs::remove_file(path).ok();
+    }
+    Ok(())
+}
+
+/// Reads a pure quad mesh: a closed, consistently oriented 2-manifold (the
+/// dihedral angles and the curvature are meaningless across a boundary, a
+/// flipped face or a pinched vertex, and a tracked surface with a hole is no
+/// organ). Faces turned inwards are accepted (the curvature's sign does not
+/// depend on it) with a note. Used by `describe` and `track`.
+pub(crate) fn read_closed_quad_mesh(
+    path: &std::path::Path,
+) -> anyhow::Result<crate::mesh::QuadMesh> {
+    let poly = crate::mesh::read_mesh(path)?;
+    let mesh = poly
+        .to_quad_mesh()
+        .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
+    let topo = mesh.topology();
+    crate::mesh::polygon_check_closed_manifold(
+        topo.n_vertices(),
+        topo.quads().iter().map(|q| &q[..]),
+    )
+    .with_context(|| {
+        format!(
+            "{}: not a closed, consistently oriented quad surface",
+            path.display()
+        )
+    })?;
+    if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
+        anyhow::bail!("{}: vertex {v} belongs to no face", path.display());
+    }
+    if mesh.triangulate().signed_volume() < 0.0 {
+        tracing::warn!(
+            "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
+            path.display()
+        );
+    }
+    Ok(mesh)
 }
 
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's
