@@ -163,6 +163,26 @@ fn space_codes_and_qform_are_written_as_documented() {
         .abs()
         .max();
     assert!(gap < 1e-5, "qform differs from sform by {gap}");
+    // Half turns (trace -1 rotations: LAS / MNI-style diag(-1, 1, -1) got a
+    // qform with x and z flipped, 209 mm off) and reflections (qfac -1).
+    for d in [
+        [-1.2, 1.0, -2.0],
+        [-1.0, -1.0, 1.0],
+        [1.0, -1.0, -1.0],
+        [-2.0, 2.0, 2.0],
+        [-1.0, -1.0, -1.0],
+    ] {
+        let mut w = v.clone();
+        w.grid = Grid::axis_aligned([5, 4, 3], [1.0; 3], Vec3::new(-12.5, 3.25, 40.0));
+        for (a, x) in d.iter().enumerate() {
+            w.grid.affine[(a, a)] = *x;
+        }
+        let h = header(&encode_volume_coded(&w, c(1, 1)));
+        let gap = (h.qform_affine::<f64>() - h.sform_affine::<f64>())
+            .abs()
+            .max();
+        assert!(gap < 1e-5, "diag {d:?}: qform differs from sform by {gap}");
+    }
     // With shear there is no qform to write: code 0, the sform keeps its own.
     let mut sheared = v.clone();
     sheared.grid.affine[(0, 1)] += 0.3;
