@@ -632,7 +632,9 @@ fn faces_the_tracking_turns_over_are_counted() {
     if let Some(e) = &recs[2].error {
         let n = recs[2].flipped_faces;
         assert!(
-            e.ends_with(&format!("turned {n} faces over: a fold)")),
+            e.ends_with(&format!(
+                "({n} faces of the tracked mesh turned over against the reference mesh: a fold)"
+            )),
             "{e}"
         );
     }

@@ -325,6 +325,12 @@ impl Pipeline {
     }
 }
 
+/// "N face(s) of the tracked mesh turned over against the reference mesh".
+fn turned_over(n: usize) -> String {
+    let faces = if n == 1 { "face" } else { "faces" };
+    format!("{n} {faces} of the tracked mesh turned over against the reference mesh")
+}
+
 fn push_note(notes: &Mutex<Vec<String>>, note: String) {
     tracing::info!("{note}");
     if let Ok(mut n) = notes.lock() {
@@ -580,7 +586,7 @@ fn join_loop(
             rec.status = Status::Error;
             rec.error = Some(match rec.flipped_faces {
                 0 => e,
-                n => format!("{e} (this frame's tracking turned {n} faces over: a fold)"),
+                n => format!("{e} ({}: a fold)", turned_over(n)),
             });
         }
         // A frame that failed here is not the tracker's next source.
@@ -666,8 +672,8 @@ fn analyse(
         fin.flipped_frames += 1;
         tracing::warn!(
             frame = rec.frame,
-            "tracking turned {} faces over (a fold: the descriptors there are not a correspondence)",
-            tracked.flipped_faces
+            "{} (a fold: the descriptors there are not a correspondence)",
+            turned_over(tracked.flipped_faces)
         );
     }
     if fin.reference.is_none() {

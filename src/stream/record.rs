@@ -65,8 +65,8 @@ pub struct FrameRecord {
     /// shape, `runtime.reanchor_mm`) instead of the previous frame's mesh.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub reanchored: bool,
-    /// Faces this frame's tracking turned over (area vector reversed against
-    /// the mesh it moved: a fold, where the descriptors are not a
+    /// Faces of the tracked mesh whose area vector is reversed against the
+    /// reference mesh M_0's (a fold, where the descriptors are not a
     /// correspondence); written only when not 0.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub flipped_faces: usize,
@@ -159,7 +159,7 @@ pub struct Summary {
     /// rest shape) instead of the previous frame's mesh.
     #[serde(default)]
     pub reanchored: usize,
-    /// Ok frames whose tracking turned faces over (`flipped_faces` in their records).
+    /// Ok frames with faces turned over (`flipped_faces` in their records).
     #[serde(default)]
     pub flipped_frames: usize,
     /// The run was stopped early (SIGINT/SIGTERM or the caller).

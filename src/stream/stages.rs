@@ -147,7 +147,8 @@ pub(crate) struct Tracked {
     pub mean_dist_mm: f64,
     /// Tracked from the reference mesh (a revisited rest shape), not chained.
     pub reanchored: bool,
-    /// Faces the tracking turned over (0 for the reference frame's remesh).
+    /// Faces turned over against the reference mesh M_0 (0 for the
+    /// reference frame itself).
     pub flipped_faces: usize,
 }
 
@@ -324,7 +325,7 @@ impl TrackStage {
         let mut reanchored = false;
         // The switch this frame makes (0: into a run of re-anchored frames, 1: out of one).
         let mut switch = None;
-        let (mesh, flipped_faces) = match (&self.last_good, &mut self.reference) {
+        let mesh = match (&self.last_good, &mut self.reference) {
             (Some(prev), Some(reference)) => {
                 // Disabled (0): no displacement to compute (~4 ms per frame).
                 let area_mm2 = reference.area_mm2;
@@ -365,7 +366,7 @@ impl TrackStage {
                             flipped = r.flipped_faces,
                             "tracked"
                         );
-                        (r.mesh, r.flipped_faces)
+                        r.mesh
                     }
                     Err(e) => {
                         self.tracker.reset();
@@ -373,12 +374,16 @@ impl TrackStage {
                     }
                 }
             }
-            _ => (
-                crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
-                    .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
-                0,
-            ),
+            _ => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
         };
+        // Against M_0, not this frame's source: a fold made over several
+        // frames, or kept from an earlier one, counts on every frame it is
+        // in (an outside check: 10 folded frames, 6 counted per step).
+        let flipped_faces = self
+            .reference
+            .as_ref()
+            .map_or(0, |r| crate::track::faces_turned_over(&r.mesh, &mesh));
         let mean_dist_mm = mesh
             .positions
             .iter()

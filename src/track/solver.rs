@@ -149,6 +149,20 @@ fn bounds(p: &[Vec3]) -> (Vec3, Vec3) {
     )
 }
 
+/// Faces of `mesh` whose area vector is reversed against `before`'s (the
+/// same connectivity): turned over, a fold.
+pub fn faces_turned_over(before: &QuadMesh, mesh: &QuadMesh) -> usize {
+    turned_over(&area_vectors(before), mesh)
+}
+
+fn turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
+    area_vectors(mesh)
+        .iter()
+        .zip(before)
+        .filter(|(a, b)| a.dot(b) <= 0.0)
+        .count()
+}
+
 fn area_vectors(mesh: &QuadMesh) -> Vec<Vec3> {
     let p = &mesh.positions;
     mesh.topology()
@@ -470,11 +484,7 @@ impl Tracker {
         }
         let cost_reg = hamiltonian(&q0, &carry.mu, inv);
         let mesh = source.with_positions(x1)?;
-        let flipped_faces = area_vectors(&mesh)
-            .iter()
-            .zip(&n0)
-            .filter(|(a, b)| a.dot(b) <= 0.0)
-            .count();
+        let flipped_faces = turned_over(&n0, &mesh);
         if terms.overlap() < 0.5 {
             self.carry = None;
             return Err(TrackError::NotConverged {
