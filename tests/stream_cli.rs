@@ -318,6 +318,27 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     let o = replay(&file, &tmp.path().join("neg"), &cfg, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("dim[4] is -1"), "{err}");
+    // Five declared, four present: the last one alone is missing.
+    bytes[40..42].copy_from_slice(&4i16.to_le_bytes());
+    bytes[48..50].copy_from_slice(&5i16.to_le_bytes());
+    std::fs::write(&file, &bytes).unwrap();
+    let out = tmp.path().join("five");
+    assert!(replay(&file, &out, &cfg, &[]).status.success());
+    let e = records(&out)[4].error.clone().unwrap_or_default();
+    assert!(
+        e.ends_with("declares 5 volumes; this last one is missing)"),
+        "{e}"
+    );
+    // A vox_offset past the file's end: said as such (it was "truncated
+    // header: failed to fill whole buffer").
+    bytes[108..112].copy_from_slice(&1e7f32.to_le_bytes());
+    std::fs::write(&file, &bytes).unwrap();
+    let o = replay(&file, &tmp.path().join("vo"), &cfg, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("ends before its data offset (vox_offset 10000000)"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -307,10 +307,19 @@ impl Nifti4d {
         } else {
             352
         };
-        let mut rest = vec![0u8; offset - 348];
-        reader
-            .read_exact(&mut rest)
-            .map_err(|e| bad(format!("truncated header: {e}")))?;
+        // Grows with the data present (vox_offset is the file's word).
+        let mut rest = Vec::new();
+        let want = (offset - 348) as u64;
+        match (&mut reader).take(want).read_to_end(&mut rest) {
+            Ok(n) if n as u64 == want => {}
+            Ok(_) => {
+                return Err(bad(format!(
+                    "the file ends before its data offset (vox_offset {offset}): data size \
+                     does not match the header"
+                )))
+            }
+            Err(e) => return Err(bad(format!("cannot read up to vox_offset {offset}: {e}"))),
+        }
         header.extend(rest);
         // This volume's header: dim[0] = 3, dim[4] = 1 in the file's byte order.
         let little = i32::from_le_bytes([header[0], header[1], header[2], header[3]]) == 348;
@@ -371,10 +380,12 @@ impl Iterator for Nifti4d {
             let why = match read {
                 Ok(_) => format!(
                     "the file ends before this volume's {} bytes (truncated: the header \
-                     declares {} volumes; this one and the {after} after it are missing)",
-                    self.volume_bytes, self.volumes
+                     declares {} volumes; {})",
+                    self.volume_bytes,
+                    self.volumes,
+                    missing(after, "missing")
                 ),
-                Err(e) => format!("{e} (this volume and the {after} after it are not read)"),
+                Err(e) => format!("{e} ({})", missing(after, "not read")),
             };
             return Some(FramePayload::Failed(format!(
                 "{} volume {index}: {why}",
@@ -386,6 +397,14 @@ impl Iterator for Nifti4d {
             Ok(img) => FramePayload::Image(img),
             Err(e) => FramePayload::Failed(format!("volume {index}: {e}")),
         })
+    }
+}
+
+/// "this one and the N after it are WHAT", or "this last one is WHAT".
+fn missing(after: usize, what: &str) -> String {
+    match after {
+        0 => format!("this last one is {what}"),
+        n => format!("this one and the {n} after it are {what}"),
     }
 }
 

@@ -259,7 +259,8 @@ fn check_trailing(path: &Path, trailing: &[u8]) -> Result<(), NiftiError> {
         Err(invalid(
             path,
             format!(
-                "{} trailing byte(s) after the gzip stream that are neither zero padding                  nor another gzip member: the file is damaged (or two files were joined)",
+                "{} trailing byte(s) after the gzip stream that are neither zero padding \
+                 nor another gzip member: the file is damaged (or two files were joined)",
                 trailing.len()
             ),
         ))
