@@ -918,3 +918,25 @@ fn an_unusable_output_path_is_reported_once() {
         "{err}"
     );
 }
+
+/// Bytes after the volumes a 4D file's header declares (a longer file, or
+/// garbage after the gzip stream) are warned about, as the 3D reader does;
+/// the declared volumes are all used. Before, nothing was said.
+#[test]
+fn bytes_after_a_4d_files_volumes_are_warned_about() {
+    let tmp = tempfile::tempdir().unwrap();
+    let v = mask(0.0, 2.5);
+    let mut bytes = four_d(&[v.clone(), v]);
+    bytes.extend_from_slice(b"garbage!");
+    let file = tmp.path().join("seq.nii");
+    std::fs::write(&file, &bytes).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&file, &out, &config_file(tmp.path()), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(records(&out).len(), 2);
+    assert!(
+        err.contains("8 byte(s) after the 2 volumes the header declares are ignored"),
+        "{err}"
+    );
+}

@@ -274,7 +274,23 @@ fn bytes_after_the_gzip_stream() {
     let two = [gz(&plain[..352]), gz(&plain[352..]), vec![0; 3]].concat();
     assert_eq!(read("two.nii.gz", &two).unwrap().volume.data, want);
     let (_, log) = log_capture::logged(|| read("clean.nii.gz", &z));
-    assert!(!log.contains("padding"), "{log}");
+    assert!(
+        !log.contains("padding") && !log.contains("ignored"),
+        "{log}"
+    );
+    // Two whole files joined (`cat a.nii.gz b.nii.gz`): both members are
+    // valid gzip, so the first image is read and the second one's bytes
+    // are warned about (they were dropped silently).
+    let joined = [z.clone(), z.clone()].concat();
+    let (img, log) = log_capture::logged(|| read("joined.nii.gz", &joined));
+    assert_eq!(img.unwrap().volume.data, want);
+    let extra = plain.len();
+    assert!(
+        log.contains(&format!(
+            "joined.nii.gz: {extra} byte(s) after the data the header declares"
+        )),
+        "{log}"
+    );
 }
 
 #[test]

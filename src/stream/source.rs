@@ -345,6 +345,26 @@ impl Nifti4d {
         }))
     }
 
+    /// Warns about anything after the last declared volume (as the 3D
+    /// reader does: a file longer than its header, trailing bytes after the
+    /// gzip stream, two files joined); the volumes read stay good.
+    fn check_end(&mut self) {
+        match std::io::copy(&mut self.reader, &mut std::io::sink()) {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!(
+                "{}: {n} byte(s) after the {} volumes the header declares are ignored",
+                self.path.display(),
+                self.volumes
+            ),
+            Err(e) => tracing::warn!(
+                "{}: after the {} volumes the header declares: {e} (trailing bytes after \
+                 the gzip stream, ignored)",
+                self.path.display(),
+                self.volumes
+            ),
+        }
+    }
+
     /// Number of volumes.
     pub fn volumes(&self) -> usize {
         self.volumes
@@ -391,6 +411,9 @@ impl Iterator for Nifti4d {
                 "{} volume {index}: {why}",
                 self.path.display()
             )));
+        }
+        if self.next == self.volumes {
+            self.check_end();
         }
         let name = self.path.with_extension("nii");
         Some(match read_image_bytes(&name, &bytes) {

@@ -267,8 +267,16 @@ fn check_trailing(path: &Path, trailing: &[u8]) -> Result<(), NiftiError> {
     }
 }
 
-/// The data must hold every voxel the header declares (all volumes).
+/// The data must hold every voxel the header declares (all volumes); more
+/// is warned about (two files joined read as one, the second one lost).
 fn check_size(path: &Path, layout: &Layout, total: u64) -> Result<(), NiftiError> {
+    if total > layout.file_end() {
+        tracing::warn!(
+            "{}: {} byte(s) after the data the header declares are ignored (two files joined?)",
+            path.display(),
+            total - layout.file_end()
+        );
+    }
     if total < layout.file_end() {
         return Err(invalid(
             path,
