@@ -24,7 +24,17 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
 /// the inverted-mask check (`max_border_fraction`) is off here.
 #[test]
 fn thresholds_float_int_and_label() {
-    let data = ndarray::Array3::from_shape_fn((3, 1, 1), |(i, _, _)| [0.4, 0.6, 2.0][i]);
+    // 3 x 2 x 2 voxels whose value depends on i only (a 2D image is refused).
+    let along_i = |m: &organflow::volume::Mask| -> Vec<u8> {
+        (0..3)
+            .map(|i| {
+                let row = m.data.index_axis(ndarray::Axis(0), i);
+                assert!(row.iter().all(|&v| v == row[[0, 0]]));
+                row[[0, 0]]
+            })
+            .collect()
+    };
+    let data = ndarray::Array3::from_shape_fn((3, 2, 2), |(i, _, _)| [0.4, 0.6, 2.0][i]);
     let f = clean_mask(
         &image(data.clone(), VoxelType::F32),
         &MaskConfig {
@@ -34,7 +44,7 @@ fn thresholds_float_int_and_label() {
         },
     )
     .unwrap();
-    assert_eq!(f.data.iter().copied().collect::<Vec<_>>(), vec![0, 1, 1]);
+    assert_eq!(along_i(&f), vec![0, 1, 1]);
     let i = clean_mask(
         &image(data.mapv(|v| v.floor()), VoxelType::I16),
         &MaskConfig {
@@ -44,10 +54,10 @@ fn thresholds_float_int_and_label() {
         },
     )
     .unwrap();
-    assert_eq!(i.data.iter().copied().collect::<Vec<_>>(), vec![0, 0, 1]);
+    assert_eq!(along_i(&i), vec![0, 0, 1]);
     let l = clean_mask(
         &image(
-            ndarray::Array3::from_shape_fn((3, 1, 1), |(i, _, _)| i as f64),
+            ndarray::Array3::from_shape_fn((3, 2, 2), |(i, _, _)| i as f64),
             VoxelType::U8,
         ),
         &MaskConfig {
@@ -57,7 +67,7 @@ fn thresholds_float_int_and_label() {
         },
     )
     .unwrap();
-    assert_eq!(l.data.iter().copied().collect::<Vec<_>>(), vec![0, 1, 0]);
+    assert_eq!(along_i(&l), vec![0, 1, 0]);
 }
 
 #[test]
@@ -124,6 +134,24 @@ fn read_mask_names_the_file_when_empty() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("empty.nii.gz") && e.contains("empty"), "{e}");
+}
+
+#[test]
+fn a_single_slice_is_named_as_2d() {
+    // A disc in one slice (nz = 1) said only "erodes to nothing" in feature
+    // and "covers 0 %" in mesh; serve names 2D images, and so does the cleanup.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("slice.nii.gz");
+    let g = Grid::axis_aligned([40, 40, 1], [1.0; 3], Vec3::zeros());
+    let disc = rasterize(&g, |q| (q - Vec3::new(20.0, 20.0, 0.0)).norm() < 12.0);
+    write_volume(&p, &disc).unwrap();
+    let e = read_mask(&p, &MaskConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("slice.nii.gz: a 2D image (40x40x1 voxels): a 3D mask is needed"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -82,6 +82,13 @@ pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> 
 
 fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
     let vol = &image.volume;
+    let dims = vol.grid.dims;
+    if dims.contains(&1) {
+        return Err(VolumeError::TwoDimensional {
+            source_name: name.to_string(),
+            dims,
+        });
+    }
     // Count in memory order (fast); locate the first bad voxel only if any.
     let bad = match vol.data.as_slice_memory_order() {
         Some(sl) => sl.iter().filter(|v| !v.is_finite()).count(),

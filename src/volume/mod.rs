@@ -52,6 +52,21 @@ pub enum VolumeError {
         /// 100 set / total.
         percent: f64,
     },
+    /// One voxel thick along an axis: a slice, not a volume (it could only
+    /// erode to nothing).
+    #[error(
+        "{source_name}: a 2D image ({}x{}x{} voxels): a 3D mask is needed; stack the slices \
+         into one volume",
+        dims[0],
+        dims[1],
+        dims[2]
+    )]
+    TwoDimensional {
+        /// Name of the mask (file or frame).
+        source_name: String,
+        /// The image's dimensions.
+        dims: [usize; 3],
+    },
     /// Some voxels are NaN or infinite.
     #[error("{source_name}: {count} voxel(s) are NaN or infinite, e.g. voxel {first:?}")]
     NonFinite {
