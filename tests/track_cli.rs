@@ -211,11 +211,8 @@ fn target_points_without_areas_get_areas_from_the_density() {
     assert!((mean_r - 16.0).abs() < 0.3, "mean radius {mean_r}");
 }
 
-/// Outputs are checked before tracking: an --out or --report that is an
-/// input is refused (the input unchanged), and a --report in a missing
-/// directory fails before the mesh is written (it exited 1 after writing it).
-#[test]
-fn unusable_outputs_are_refused_before_tracking() {
+/// A temporary directory holding ball.nii.gz, a 15 mm ball at 1 mm.
+fn ball_mask() -> (tempfile::TempDir, std::path::PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let mask = dir.path().join("ball.nii.gz");
     write_volume(
@@ -223,6 +220,15 @@ fn unusable_outputs_are_refused_before_tracking() {
         &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
     )
     .unwrap();
+    (dir, mask)
+}
+
+/// Outputs are checked before tracking: an --out or --report that is an
+/// input is refused (the input unchanged), and a --report in a missing
+/// directory fails before the mesh is written (it exited 1 after writing it).
+#[test]
+fn unusable_outputs_are_refused_before_tracking() {
+    let (dir, mask) = ball_mask();
     let src = dir.path().join("src.vtk");
     write_mesh(&src, &cube_sphere(4, 14.0, Vec3::zeros()), &[], true).unwrap();
     let (src_bytes, mask_bytes) = (std::fs::read(&src).unwrap(), std::fs::read(&mask).unwrap());
@@ -276,13 +282,7 @@ fn unusable_outputs_are_refused_before_tracking() {
 /// refused when the tracker is built, naming the key.
 #[test]
 fn an_open_source_mesh_and_an_empty_control_grid_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
-    let mask = dir.path().join("ball.nii.gz");
-    write_volume(
-        &mask,
-        &shape_mask(&Shape::Ball { radius: 15.0 }, Vec3::zeros(), [1.0; 3]),
-    )
-    .unwrap();
+    let (dir, mask) = ball_mask();
     let sphere = cube_sphere(4, 14.0, Vec3::zeros());
     let mut obj = String::new();
     for p in &sphere.positions {
