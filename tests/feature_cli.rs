@@ -386,6 +386,32 @@ fn an_output_that_is_an_input_is_refused() {
         "the mask was changed"
     );
     assert_eq!(std::fs::read_to_string(&points).unwrap(), "x,y,z\n1,2,15\n");
+    // --save-fields: a mask named like a field file inside DIR (it was
+    // overwritten by the h field), DIR equal to --out, and a DIR that is a
+    // file are all refused before the solve (no CSV written).
+    let fields = dir.path().join("fields");
+    std::fs::create_dir(&fields).unwrap();
+    let h = fields.join("h.nii.gz");
+    std::fs::copy(&ball, &h).unwrap();
+    let csv = dir.path().join("f.csv");
+    let (ok, _, err) = run(&[s(&h), "--out", s(&csv), "--save-fields", s(&fields)]);
+    assert!(
+        !ok && err.contains("is the input") && err.contains("h.nii.gz"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&h).unwrap(),
+        before,
+        "the mask in DIR was changed"
+    );
+    let (ok, _, err) = run(&[s(&ball), "--out", s(&csv), "--save-fields", s(&csv)]);
+    assert!(
+        !ok && err.contains("--out and --save-fields are the same path"),
+        "{err}"
+    );
+    let (ok, _, err) = run(&[s(&ball), "--out", s(&csv), "--save-fields", s(&points)]);
+    assert!(!ok && err.contains("is an existing file"), "{err}");
+    assert!(!csv.exists(), "the CSV was written before the refusal");
 }
 
 /// A points file with a coordinate of 1e308 is named with the point in

@@ -123,5 +123,11 @@ fn mesh_command_fails_clearly() {
     assert!(!ok && err.contains("at least 24"), "{err}");
     let (ok, err) = organflow(&["mesh", "/nonexistent.nii.gz", "--out", o]);
     assert!(!ok && err.contains("/nonexistent.nii.gz"), "{err}");
+    // The same file as mesh and report left only the report.
+    let (ok, err) = organflow(&["mesh", ball.to_str().unwrap(), "--out", o, "--report", o]);
+    assert!(
+        !ok && err.contains("--out and --report are the same path"),
+        "{err}"
+    );
     assert!(!out.exists(), "no output left behind on failure");
 }

@@ -260,6 +260,19 @@ fn unusable_outputs_are_refused_before_tracking() {
             ],
             format!("cannot write {}", missing.display()),
         ),
+        // The same file for both: only the report was left.
+        (
+            vec![
+                "--out",
+                out.to_str().unwrap(),
+                "--report",
+                out.to_str().unwrap(),
+            ],
+            format!(
+                "--out and --report are the same path {}: one would overwrite the other",
+                out.display()
+            ),
+        ),
     ] {
         let st = organflow()
             .args(["track", src.to_str().unwrap(), mask.to_str().unwrap()])

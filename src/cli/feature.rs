@@ -53,8 +53,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .chain(args.points.as_deref())
         .collect();
     super::check_output_file("--out", &args.out, &inputs)?;
+    // All outputs before any work: a field file that is an input (a mask
+    // named h.nii.gz in DIR was overwritten), DIR the --out path, or a DIR
+    // that cannot be made (it failed after the solve and the CSV).
     if let Some(dir) = &args.save_fields {
+        super::ensure_output_dir(dir)?;
         super::ensure_not_an_input("--save-fields", dir, &inputs)?;
+        super::ensure_distinct_outputs(&[("--out", &args.out), ("--save-fields", dir)])?;
+        for f in field_files(dir) {
+            super::ensure_not_an_input("--save-fields", &f, &inputs)?;
+            super::ensure_distinct_outputs(&[("--out", &args.out), ("--save-fields", &f)])?;
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("--save-fields {}", dir.display()))?;
     }
     let mut cfg = GeodesicConfig {
         radius_mm: args.radius,
@@ -191,21 +201,22 @@ fn write_csv(
 
 /// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the
 /// mask), sform and qform declaring the mask's frame (`codes`).
+/// The files `--save-fields DIR` writes: h, L0, L1 and G (in this order).
+fn field_files(dir: &Path) -> [std::path::PathBuf; 4] {
+    ["h", "L0", "L1", "G"].map(|name| dir.join(format!("{name}.nii.gz")))
+}
+
 fn save_fields(dir: &Path, field: &GeodesicField, codes: SpaceCodes) -> anyhow::Result<()> {
-    super::ensure_output_dir(dir)?;
-    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let g = &field.l0 + &field.l1;
-    for (name, data) in [
-        ("h", &field.h),
-        ("L0", &field.l0),
-        ("L1", &field.l1),
-        ("G", &g),
-    ] {
+    for (path, data) in field_files(dir)
+        .iter()
+        .zip([&field.h, &field.l0, &field.l1, &g])
+    {
         let v = Volume {
             grid: field.grid.clone(),
             data: data.mapv(|x| x as f32),
         };
-        write_volume_coded(&dir.join(format!("{name}.nii.gz")), &v, codes)?;
+        write_volume_coded(path, &v, codes)?;
     }
     Ok(())
 }

@@ -48,6 +48,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     super::check_output_file("--out", &args.out, &[&args.mask])?;
     if let Some(r) = &args.report {
         super::check_output_file("--report", r, &[&args.mask])?;
+        super::ensure_distinct_outputs(&[("--out", &args.out), ("--report", r)])?;
     }
     let mask = read_mask(&args.mask, &MaskConfig::default())?;
     let cfg = RemeshConfig {

@@ -138,6 +138,25 @@ fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
     }
 }
 
+/// Refuses two outputs that name one file (`--out X --report X` left only
+/// the report): the same existing file, or the same absolute path.
+pub(crate) fn ensure_distinct_outputs(outputs: &[(&str, &std::path::Path)]) -> anyhow::Result<()> {
+    for (i, (a, pa)) in outputs.iter().enumerate() {
+        for (b, pb) in &outputs[i + 1..] {
+            let lexical = matches!(
+                (std::path::absolute(pa), std::path::absolute(pb)),
+                (Ok(x), Ok(y)) if x == y
+            );
+            anyhow::ensure!(
+                !(lexical || same_file(pa, pb)),
+                "{a} and {b} are the same path {}: one would overwrite the other",
+                pa.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Refuses an output (`option`, a file or a directory) that is one of the
 /// `inputs` (`feature m.nii.gz --out m.nii.gz` replaced the mask by CSV). An
 /// output that does not exist yet cannot be an input.

@@ -107,6 +107,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     super::check_output_file("--out", &args.out, &inputs)?;
     if let Some(r) = &args.report {
         super::check_output_file("--report", r, &inputs)?;
+        super::ensure_distinct_outputs(&[("--out", &args.out), ("--report", r)])?;
     }
     // As describe reads it: a mesh with a hole or a flipped face is refused.
     let source = super::read_closed_quad_mesh(&args.source).context("source mesh")?;
