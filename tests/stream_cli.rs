@@ -129,16 +129,9 @@ fn replay_survives_bad_files_gaps_and_grid_changes() {
         recs[3].error
     );
     assert_eq!(recs[4].status, Status::Error);
-    assert!(
-        recs[4]
-            .error
-            .as_deref()
-            .unwrap()
-            .to_lowercase()
-            .contains("empty"),
-        "{:?}",
-        recs[4].error
-    );
+    // The cleanup's error names the file, not "mask".
+    let e = recs[4].error.as_deref().unwrap();
+    assert!(e.contains("frame_0004.nii: the mask is empty"), "{e}");
     // The grid change is followed in world coordinates.
     assert_eq!(recs[5].status, Status::Ok, "{:?}", recs[5].error);
     assert_eq!(recs[6].status, Status::Ok, "{:?}", recs[6].error);

@@ -149,7 +149,7 @@ fn a_single_slice_is_named_as_2d() {
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("slice.nii.gz: a 2D image (40x40x1 voxels): a 3D mask is needed"),
+        e.contains("slice.nii.gz: a 2D image (40x40x1 voxels, fewer than 3 along an axis): a 3D mask is needed"),
         "{e}"
     );
 }

@@ -362,7 +362,7 @@ fn prepare_loop(
         let cleaned = if skipped {
             None
         } else {
-            Some(stages::clean(f.payload, &cfg.mask).map(Arc::new))
+            Some(stages::clean(f.payload, f.source.as_deref(), &cfg.mask).map(Arc::new))
         };
         // The geodesic stage needs only the cleaned mask: it starts now,
         // while this thread extracts the surface for the tracker.

@@ -6,7 +6,7 @@ use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{
-    boundary_displacement_mm, clean_binary_mask, clean_mask, resample_nearest, Mask,
+    boundary_displacement_mm, clean_binary_mask, clean_mask_named, resample_nearest, Mask,
 };
 use crossbeam_channel::Receiver;
 use std::collections::VecDeque;
@@ -33,9 +33,16 @@ pub(crate) struct Prepared {
 }
 
 /// Mask cleanup of one frame (the geodesic stage needs nothing more).
-pub(crate) fn clean(payload: FramePayload, cfg: &MaskConfig) -> Result<Mask, String> {
+/// Errors name the frame's `source` (its file) when it has one.
+pub(crate) fn clean(
+    payload: FramePayload,
+    source: Option<&str>,
+    cfg: &MaskConfig,
+) -> Result<Mask, String> {
     Ok(match payload {
-        FramePayload::Image(img) => clean_mask(&img, cfg).map_err(|e| e.to_string())?,
+        FramePayload::Image(img) => {
+            clean_mask_named(&img, cfg, source.unwrap_or("mask")).map_err(|e| e.to_string())?
+        }
         FramePayload::Mask(m) => {
             if m.count() == 0 {
                 return Err("empty mask (no voxel set)".into());

@@ -69,7 +69,7 @@ impl Default for MaskConfig {
 /// errors name the file.
 pub fn read_mask(path: &Path, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
     let image = read_image(path)?;
-    clean_named(&image, cfg, &path.display().to_string())
+    clean_mask_named(&image, cfg, &path.display().to_string())
 }
 
 /// Thresholds an image into a 0/1 mask, keeps its largest 6-connected
@@ -77,13 +77,14 @@ pub fn read_mask(path: &Path, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
 /// empty result and on one covering over `cfg.max_border_fraction` of the
 /// image border (inverted, or not a segmentation).
 pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> {
-    clean_named(image, cfg, "mask")
+    clean_mask_named(image, cfg, "mask")
 }
 
-fn clean_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
+/// [`clean_mask`] with errors naming the image `name` (its file).
+pub fn clean_mask_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
     let vol = &image.volume;
     let dims = vol.grid.dims;
-    if dims.contains(&1) {
+    if dims.iter().any(|&d| d < 3) {
         return Err(VolumeError::TwoDimensional {
             source_name: name.to_string(),
             dims,

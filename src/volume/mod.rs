@@ -11,7 +11,9 @@ use nalgebra::Matrix4;
 use ndarray::Array3;
 
 pub use displacement::{boundary_displacement_mm, resample_nearest};
-pub use mask::{clean_binary_mask, clean_mask, crop_to_content, erode, read_mask, MaskConfig};
+pub use mask::{
+    clean_binary_mask, clean_mask, clean_mask_named, crop_to_content, erode, read_mask, MaskConfig,
+};
 pub use nifti_io::{
     read_image, write_volume, write_volume_coded, Image, NiftiError, SpaceCodes, VoxelType,
 };
@@ -52,11 +54,11 @@ pub enum VolumeError {
         /// 100 set / total.
         percent: f64,
     },
-    /// One voxel thick along an axis: a slice, not a volume (it could only
-    /// erode to nothing).
+    /// Fewer than 3 voxels along an axis: a slice or a slab, not a volume
+    /// (it could only erode to nothing, and every voxel is on the border).
     #[error(
-        "{source_name}: a 2D image ({}x{}x{} voxels): a 3D mask is needed; stack the slices \
-         into one volume",
+        "{source_name}: a 2D image ({}x{}x{} voxels, fewer than 3 along an axis): a 3D mask \
+         is needed; stack the slices into one volume",
         dims[0],
         dims[1],
         dims[2]
