@@ -24,7 +24,7 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
 /// the inverted-mask check (`max_border_fraction`) is off here.
 #[test]
 fn thresholds_float_int_and_label() {
-    // 3 x 2 x 2 voxels whose value depends on i only (a 2D image is refused).
+    // 3 x 3 x 3 voxels whose value depends on i only (a 2D image is refused).
     let along_i = |m: &organflow::volume::Mask| -> Vec<u8> {
         (0..3)
             .map(|i| {
@@ -34,7 +34,7 @@ fn thresholds_float_int_and_label() {
             })
             .collect()
     };
-    let data = ndarray::Array3::from_shape_fn((3, 2, 2), |(i, _, _)| [0.4, 0.6, 2.0][i]);
+    let data = ndarray::Array3::from_shape_fn((3, 3, 3), |(i, _, _)| [0.4, 0.6, 2.0][i]);
     let f = clean_mask(
         &image(data.clone(), VoxelType::F32),
         &MaskConfig {
@@ -57,7 +57,7 @@ fn thresholds_float_int_and_label() {
     assert_eq!(along_i(&i), vec![0, 0, 1]);
     let l = clean_mask(
         &image(
-            ndarray::Array3::from_shape_fn((3, 2, 2), |(i, _, _)| i as f64),
+            ndarray::Array3::from_shape_fn((3, 3, 3), |(i, _, _)| i as f64),
             VoxelType::U8,
         ),
         &MaskConfig {
@@ -370,7 +370,7 @@ fn cleanup_matches_a_plain_voxel_search_on_random_masks() {
         (state >> 11) as f64 / (1u64 << 53) as f64
     };
     for case in 0..400 {
-        let dims = [3 + case % 7, 2 + case % 9, 4 + case % 8];
+        let dims = [3 + case % 7, 3 + case % 9, 4 + case % 8];
         let density = 0.25 + 0.6 * rand();
         let n = dims[0] * dims[1] * dims[2];
         let m: Vec<u8> = (0..n).map(|_| u8::from(rand() < density)).collect();
