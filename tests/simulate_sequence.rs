@@ -320,6 +320,14 @@ fn impossible_parameters_are_clear_errors() {
             },
             "3 Hz is above fps/4 = 2 Hz",
         ),
+        // A tiny rate in exponent form (it printed 300 digits).
+        (
+            SimConfig {
+                fps: 1e-300,
+                ..d()
+            },
+            "frame rate 1e-300 frames/s: the breath-hz 0.25 Hz is above fps/4 = 2.5e-301 Hz",
+        ),
         (
             SimConfig {
                 spacing: [1.0, 0.0, 1.0],

@@ -142,10 +142,12 @@ pub enum SimError {
     /// The frame rate samples a breath with fewer than 4 frames (the error
     /// names the rate, whichever option or config key set it).
     #[error(
-        "frame rate {fps} frames/s: the breath-hz {breath_hz} Hz is above fps/4 = {} Hz: a \
+        "frame rate {} frames/s: the breath-hz {} Hz is above fps/4 = {} Hz: a \
          breathing cycle needs at least 4 frames, so at least {} frames/s",
-        fps / 4.0,
-        4.0 * breath_hz
+        crate::bounds::show(*fps),
+        crate::bounds::show(*breath_hz),
+        crate::bounds::show(fps / 4.0),
+        crate::bounds::show(4.0 * breath_hz)
     )]
     TooFewFramesPerBreath {
         /// Frame rate, frames/s.
