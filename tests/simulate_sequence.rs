@@ -322,10 +322,7 @@ fn impossible_parameters_are_clear_errors() {
         ),
         // A tiny rate in exponent form (it printed 300 digits).
         (
-            SimConfig {
-                fps: 1e-300,
-                ..d()
-            },
+            SimConfig { fps: 1e-300, ..d() },
             "frame rate 1e-300 frames/s: the breath-hz 0.25 Hz is above fps/4 = 2.5e-301 Hz",
         ),
         (

@@ -188,6 +188,10 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
 /// (a FIFO is never opened: reading it would wait for a writer).
 fn not_a_file(path: &Path) -> &'static str {
     match (std::fs::symlink_metadata(path), std::fs::metadata(path)) {
+        // ELOOP (40 on Linux): links pointing at each other.
+        (Ok(l), Err(e)) if l.file_type().is_symlink() && e.raw_os_error() == Some(40) => {
+            "a loop of symbolic links"
+        }
         (Ok(l), Err(_)) if l.file_type().is_symlink() => {
             "a symbolic link to nothing (its target does not exist)"
         }
@@ -712,9 +716,12 @@ mod tests {
     fn entries_that_are_not_files_are_noted() {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
-        for i in [0, 4] {
+        for i in [0, 7] {
             std::fs::write(d.join(format!("frame_{i:04}.nii")), b"x").unwrap();
         }
+        // Two links pointing at each other.
+        std::os::unix::fs::symlink(d.join("frame_0005.nii"), d.join("frame_0004.nii")).unwrap();
+        std::os::unix::fs::symlink(d.join("frame_0004.nii"), d.join("frame_0005.nii")).unwrap();
         std::fs::create_dir(d.join("frame_0001.nii")).unwrap();
         std::os::unix::fs::symlink(d.join("gone.nii"), d.join("frame_0002.nii")).unwrap();
         let fifo = d.join("frame_0003.nii");
@@ -723,12 +730,14 @@ mod tests {
         std::fs::create_dir(d.join("out")).unwrap();
         let l = list_frames(d).unwrap();
         let idx: Vec<usize> = l.frames.iter().map(|f| f.index).collect();
-        assert_eq!(idx, vec![0, 4]);
+        assert_eq!(idx, vec![0, 7]);
         let notes = l.notes.join("\n");
         for (i, why) in [
             (1, "a directory, not a frame file"),
             (2, "a symbolic link to nothing"),
             (3, "not a regular file (a FIFO"),
+            (4, "a loop of symbolic links"),
+            (5, "a loop of symbolic links"),
         ] {
             let name = d.join(format!("frame_{i:04}.nii"));
             let want = format!("skipped {}: {why}", name.display());
