@@ -248,6 +248,14 @@ fn fewer_than_two_runs_is_refused() {
         "{stderr}"
     );
     assert!(!out.exists(), "nothing written on error");
+    // An --out that cannot be made fails before the comparison.
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[1].as_os_str(),
+        "--out".as_ref(),
+        "/proc/organflow-x".as_ref(),
+    ]);
+    assert!(stderr.contains("--out /proc/organflow-x"), "{stderr}");
 }
 
 #[test]

@@ -59,11 +59,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     super::ensure_output_dir(&args.out)?;
     let runs: Vec<&std::path::Path> = args.runs.iter().map(|p| p.as_path()).collect();
     super::ensure_not_an_input("--out", &args.out, &runs)?;
+    // Made before the comparison (`--out /proc/x` failed only after it), and
+    // removed again if the comparison fails: nothing is left on an error.
+    let existed = args.out.exists();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     let cfg = CompareConfig {
         k: args.k,
         descriptors: args.descriptor.descriptors(),
     };
-    let comparison = compare_runs(&args.runs, args.labels.as_deref(), &cfg)?;
+    let comparison = compare_runs(&args.runs, args.labels.as_deref(), &cfg).inspect_err(|_| {
+        if !existed {
+            std::fs::remove_dir(&args.out).ok();
+        }
+    })?;
     let written = write_outputs(&args.out, &comparison)
         .with_context(|| format!("writing the comparison to {}", args.out.display()))?;
     for (kind, matrices) in [("depth", &comparison.depth), ("sphere", &comparison.sphere)] {
