@@ -162,6 +162,8 @@ pub(crate) struct Tracked {
 /// The reference frame's mesh and cleaned mask, for re-anchoring.
 struct Reference {
     mesh: QuadMesh,
+    /// Area vectors of the mesh's faces (for counting faces turned over).
+    faces: Vec<crate::Vec3>,
     mask: Arc<Mask>,
     area_mm2: f64,
     /// The mask resampled onto the grid of the latest frame on another grid
@@ -390,7 +392,7 @@ impl TrackStage {
         let flipped_faces = self
             .reference
             .as_ref()
-            .map_or(0, |r| crate::track::faces_turned_over(&r.mesh, &mesh));
+            .map_or(0, |r| crate::track::faces_turned_over(&r.faces, &mesh));
         let mean_dist_mm = mesh
             .positions
             .iter()
@@ -416,6 +418,7 @@ impl TrackStage {
         let new_reference = self.reference.is_none();
         let reference = new_reference.then(|| Reference {
             mesh: mesh.clone(),
+            faces: crate::track::area_vectors(&mesh),
             mask: p.mask.clone(),
             area_mm2: p.target.area_mm2(),
             on_other_grid: None,

@@ -149,13 +149,9 @@ fn bounds(p: &[Vec3]) -> (Vec3, Vec3) {
     )
 }
 
-/// Faces of `mesh` whose area vector is reversed against `before`'s (the
-/// same connectivity): turned over, a fold.
-pub fn faces_turned_over(before: &QuadMesh, mesh: &QuadMesh) -> usize {
-    turned_over(&area_vectors(before), mesh)
-}
-
-fn turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
+/// Faces of `mesh` whose area vector is reversed against `before` (the
+/// [`area_vectors`] of a mesh with the same connectivity): turned over, a fold.
+pub fn faces_turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
     area_vectors(mesh)
         .iter()
         .zip(before)
@@ -163,7 +159,8 @@ fn turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
         .count()
 }
 
-fn area_vectors(mesh: &QuadMesh) -> Vec<Vec3> {
+/// Area vector of each quad, 0.5 (c - a) x (d - b): its normal times its area.
+pub fn area_vectors(mesh: &QuadMesh) -> Vec<Vec3> {
     let p = &mesh.positions;
     mesh.topology()
         .quads()
@@ -484,7 +481,7 @@ impl Tracker {
         }
         let cost_reg = hamiltonian(&q0, &carry.mu, inv);
         let mesh = source.with_positions(x1)?;
-        let flipped_faces = turned_over(&n0, &mesh);
+        let flipped_faces = faces_turned_over(&n0, &mesh);
         if terms.overlap() < 0.5 {
             self.carry = None;
             return Err(TrackError::NotConverged {
