@@ -59,11 +59,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.save_fields {
         super::ensure_output_dir(dir)?;
         super::ensure_not_an_input("--save-fields", dir, &inputs)?;
-        super::ensure_distinct_outputs(&[("--out", &args.out), ("--save-fields", dir)])?;
-        for f in field_files(dir) {
-            super::ensure_not_an_input("--save-fields", &f, &inputs)?;
-            super::ensure_distinct_outputs(&[("--out", &args.out), ("--save-fields", &f)])?;
+        let files = field_files(dir);
+        let mut outputs = vec![
+            ("--out", args.out.as_path()),
+            ("--save-fields", dir.as_path()),
+        ];
+        for f in &files {
+            super::ensure_not_an_input("--save-fields", f, &inputs)?;
+            outputs.push(("--save-fields", f.as_path()));
         }
+        super::ensure_distinct_outputs(&outputs)?;
         std::fs::create_dir_all(dir).with_context(|| format!("--save-fields {}", dir.display()))?;
     }
     let mut cfg = GeodesicConfig {
