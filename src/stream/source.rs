@@ -311,12 +311,9 @@ impl Nifti4d {
         } else {
             352
         };
-        // Grows with the data present (vox_offset is the file's word).
-        let mut rest = Vec::new();
-        let want = (offset - 348) as u64;
-        match (&mut reader).take(want).read_to_end(&mut rest) {
-            Ok(n) if n as u64 == want => {}
-            Ok(_) => {
+        match append_up_to(&mut reader, (offset - 348) as u64, &mut header) {
+            Ok(true) => {}
+            Ok(false) => {
                 return Err(bad(format!(
                     "the file ends before its data offset (vox_offset {offset}): data size \
                      does not match the header"
@@ -324,7 +321,6 @@ impl Nifti4d {
             }
             Err(e) => return Err(bad(format!("cannot read up to vox_offset {offset}: {e}"))),
         }
-        header.extend(rest);
         // This volume's header: dim[0] = 3, dim[4] = 1 in the file's byte order.
         let little = i32::from_le_bytes([header[0], header[1], header[2], header[3]]) == 348;
         let put = |v: i16| {
@@ -391,11 +387,8 @@ impl Iterator for Nifti4d {
         let index = self.next;
         self.next += 1;
         let mut bytes = self.header.clone();
-        // Grows with the data actually present (a lying header cannot make
-        // this allocate its volume size).
-        let want = self.volume_bytes as u64;
-        let read = (&mut self.reader).take(want).read_to_end(&mut bytes);
-        if !matches!(read, Ok(n) if n as u64 == want) {
+        let read = append_up_to(&mut self.reader, self.volume_bytes as u64, &mut bytes);
+        if !matches!(read, Ok(true)) {
             // The rest of the file is unreadable: one record for all the
             // volumes it lacks (a header declaring 2^30 volumes gave one
             // record each, gigabytes of them), and the sequence ends.
@@ -425,6 +418,13 @@ impl Iterator for Nifti4d {
             Err(e) => FramePayload::Failed(format!("volume {index}: {e}")),
         })
     }
+}
+
+/// Appends the next `want` bytes of `r` to `buf`; false when the data end
+/// first. `buf` grows with the data actually present: a lying header (its
+/// vox_offset, its volume size) cannot make this allocate what it claims.
+fn append_up_to(r: &mut impl Read, want: u64, buf: &mut Vec<u8>) -> std::io::Result<bool> {
+    Ok(r.take(want).read_to_end(buf)? as u64 == want)
 }
 
 /// "this one and the N after it are WHAT", or "this last one is WHAT".
