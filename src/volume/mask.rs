@@ -83,13 +83,6 @@ pub fn clean_mask(image: &Image, cfg: &MaskConfig) -> Result<Mask, VolumeError> 
 /// [`clean_mask`] with errors naming the image `name` (its file).
 pub fn clean_mask_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<Mask, VolumeError> {
     let vol = &image.volume;
-    let dims = vol.grid.dims;
-    if dims.iter().any(|&d| d < 3) {
-        return Err(VolumeError::TwoDimensional {
-            source_name: name.to_string(),
-            dims,
-        });
-    }
     // Count in memory order (fast); locate the first bad voxel only if any.
     let bad = match vol.data.as_slice_memory_order() {
         Some(sl) => sl.iter().filter(|v| !v.is_finite()).count(),
@@ -144,6 +137,13 @@ fn clean_flat(
     name: &str,
 ) -> Result<Mask, VolumeError> {
     let dims = grid.dims;
+    // In-memory masks too (the simulator's, demo's): one check for both paths.
+    if dims.iter().any(|&d| d < 3) {
+        return Err(VolumeError::TwoDimensional {
+            source_name: name.to_string(),
+            dims,
+        });
+    }
     if !m.contains(&1) {
         return Err(VolumeError::EmptyMask(name.to_string()));
     }
