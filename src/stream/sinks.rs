@@ -156,7 +156,7 @@ pub(crate) fn finish(
     {
         let path = dir.join("reference.vtk");
         let d: Vec<(&str, &[f64])> = data.iter().map(|(n, v)| (*n, &v[..])).collect();
-        stages::write_mesh(&path, mesh, &d).map_err(|e| StreamError::Input(e))?;
+        stages::write_mesh(&path, mesh, &d).map_err(StreamError::Input)?;
         // Elongation's pattern: mean |d - d0| / (2 d0) = mean |E(t)| (E(0) = 0);
         // distortion's: mean |theta - theta0| = mean D(t).
         let elong: Vec<f64> = pattern
@@ -172,7 +172,7 @@ pub(crate) fn finish(
             ("distortion_deg", pattern.distortion),
         ];
         let path = dir.join("motion_pattern.vtk");
-        stages::write_mesh(&path, mesh, &d).map_err(|e| StreamError::Input(e))?;
+        stages::write_mesh(&path, mesh, &d).map_err(StreamError::Input)?;
     }
     let ndjson = dir.join("frames.ndjson");
     if out.plots {
