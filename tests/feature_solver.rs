@@ -203,6 +203,12 @@ fn bad_inputs_are_errors_with_messages() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("point 1") && e.contains("inside S_e"), "{e}");
+    // In the grid's corner, beyond the sphere: the message says so, with R
+    // (it had said "inside S_e or outside the sphere" for both).
+    let corner = f.centre + Vec3::new(0.9, 0.9, 0.0) * f.radius_mm;
+    let e = f.sample(&[corner]).unwrap_err().to_string();
+    let r = format!("outside the sphere of radius R = {:.3} mm", f.radius_mm);
+    assert!(e.contains("point 0") && e.contains(&r), "{e}");
     let e = f
         .sample(&[Vec3::new(f64::NAN, 0.0, 0.0)])
         .unwrap_err()

@@ -15,6 +15,7 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
             data,
         },
         voxel_type,
+        scaled: false,
         volumes_in_file: 1,
         space_codes: Default::default(),
     }
@@ -420,4 +421,47 @@ fn median_centre_is_stable_under_boundary_flips() {
     let g = Grid::axis_aligned([9, 3, 3], [2.5, 1.0, 1.0], Vec3::zeros());
     let slab = rasterize(&g, |p| (2.5..=17.5).contains(&p.x));
     assert!((median_centre(&slab).unwrap().x - 10.0).abs() < 1e-9);
+}
+
+#[test]
+fn scaled_integer_probability_map_is_thresholded_at_one_half() {
+    // A ball of probabilities p = clamp(1 - (r - 5) / 4) stored the usual way:
+    // u8 0-255 with scl_slope 1/255. p > 0.5 is r < 7 mm; the integer rule
+    // (!= 0) had taken r < 9 mm (every voxel with p >= 1/255).
+    use organflow::volume::nifti_io::{encode_volume, read_image_bytes};
+    let n = 24;
+    let r = |i: usize, j: usize, k: usize| {
+        let d = |a: usize| a as f64 - 11.7;
+        (d(i).powi(2) + d(j).powi(2) + d(k).powi(2)).sqrt()
+    };
+    let p = |i, j, k| (1.0 - (r(i, j, k) - 5.0) / 4.0).clamp(0.0, 1.0);
+    let stored = Volume {
+        grid: Grid::axis_aligned([n; 3], [1.0; 3], Vec3::zeros()),
+        data: ndarray::Array3::from_shape_fn((n, n, n), |(i, j, k)| {
+            (255.0 * p(i, j, k)).round() as u8
+        }),
+    };
+    let mut bytes = encode_volume(&stored);
+    bytes[112..116].copy_from_slice(&(1.0f32 / 255.0).to_le_bytes());
+    let img = read_image_bytes(std::path::Path::new("p.nii"), &bytes).unwrap();
+    assert!(img.scaled);
+    let m = clean_mask(&img, &MaskConfig::default()).unwrap();
+    let want = stored
+        .data
+        .iter()
+        .filter(|&&v| f64::from(v) / 255.0 > 0.5)
+        .count();
+    let nonzero = stored.data.iter().filter(|&&v| v != 0).count();
+    assert_eq!(m.count(), want);
+    assert!(
+        nonzero > 2 * want,
+        "{nonzero} vs {want}: the case must tell the rules apart"
+    );
+    // Without the slope the same bytes are a labelled (integer) image: != 0.
+    let plain = read_image_bytes(std::path::Path::new("l.nii"), &encode_volume(&stored)).unwrap();
+    assert!(!plain.scaled);
+    assert_eq!(
+        clean_mask(&plain, &MaskConfig::default()).unwrap().count(),
+        nonzero
+    );
 }

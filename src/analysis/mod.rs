@@ -190,7 +190,6 @@ struct Channel {
     pearson: Option<OnlinePearson>,
     detector: PeakDetector,
     min_c: Option<f64>,
-    last_peak_c: Option<f64>,
     /// Running mean of |F(t) - F(0)| per vertex.
     pattern: Vec<f64>,
 }
@@ -207,6 +206,11 @@ pub struct MotionAnalysis {
     /// The reference's c = 1 maximum is a rest peak of the frequency (the
     /// sequence starts at rest); not when earlier frames failed.
     reference_at_rest: bool,
+    /// Every descriptor's c at the frequency descriptor's current maximum
+    /// candidate (its time first): the rest revisit it may confirm.
+    rest_candidate: Option<(f64, PerDescriptor<Option<f64>>)>,
+    /// Every descriptor's c at the last confirmed rest revisit after the reference.
+    last_rest: Option<PerDescriptor<Option<f64>>>,
 }
 
 impl MotionAnalysis {
@@ -220,6 +224,8 @@ impl MotionAnalysis {
             frames: 0,
             reference_time: 0.0,
             reference_at_rest: true,
+            rest_candidate: None,
+            last_rest: None,
         }
     }
 
@@ -277,11 +283,11 @@ impl MotionAnalysis {
                 pearson: OnlinePearson::new(m),
                 detector: PeakDetector::new(self.cfg.peaks.clone()),
                 min_c: None,
-                last_peak_c: None,
                 pattern: vec![0.0; m.len()],
             })
         });
         let mut peak = None;
+        let mut rest_confirmed = None;
         let mut corr = PerDescriptor::default();
         for d in Descriptor::ALL {
             let ch = channels.get_mut(d);
@@ -295,19 +301,31 @@ impl MotionAnalysis {
                 if self.frames == 1 {
                     ch.detector.push_reference(time_s, c);
                 } else if let Some(pk) = ch.detector.push(time_s, c) {
-                    if pk.sample_time_s > self.reference_time {
-                        ch.last_peak_c = Some(pk.value);
-                    }
                     let at_reference = pk.sample_time_s <= self.reference_time;
-                    if d == self.cfg.frequency_descriptor
-                        && (self.reference_at_rest || !at_reference)
-                    {
-                        self.frequency.push(pk.time_s);
-                        peak = Some(pk);
+                    if d == self.cfg.frequency_descriptor {
+                        if !at_reference {
+                            rest_confirmed = Some(pk.sample_time_s);
+                        }
+                        if self.reference_at_rest || !at_reference {
+                            self.frequency.push(pk.time_s);
+                            peak = Some(pk);
+                        }
                     }
                 }
             }
             *corr.get_mut(d) = c;
+        }
+        // The rests are the frequency descriptor's maxima for every
+        // descriptor: curvature's and distortion's own maxima can sit
+        // mid-breath (2 mm voxels: 9 frames before each rest).
+        if let Some(t) = rest_confirmed {
+            if let Some((_, c)) = self.rest_candidate.as_ref().filter(|(tc, _)| *tc == t) {
+                self.last_rest = Some(*c);
+            }
+        }
+        let freq = channels.get(self.cfg.frequency_descriptor);
+        if freq.detector.candidate_time() == Some(time_s) {
+            self.rest_candidate = Some((time_s, corr));
         }
         Ok(AnalysisStep {
             corr,
@@ -331,19 +349,21 @@ impl MotionAnalysis {
         self.per_channel(|ch| ch.min_c.map(|m| 1.0 - m))
     }
 
-    /// Error ratio 1 - c(t_max), t_max the last detected maximum of c after
-    /// the reference: the last confirmed peak, or a maximum still pending at
-    /// the end of the data (c rose to it and has turned down since: a
-    /// sequence that ends at rest). `None` before any revisit, so also when
-    /// the data end while c is still rising (1 - c there is not a revisit).
+    /// Error ratio 1 - c(t_max) per descriptor, t_max the last revisit of the
+    /// rest after the reference: the last detected maximum of the frequency
+    /// descriptor's c (a confirmed peak, or a maximum still pending at the end
+    /// of the data: c rose to it and has turned down since, a sequence that
+    /// ends at rest), the same frame for all four. `None` before any revisit,
+    /// so also when the data end while c is still rising (1 - c there is not
+    /// a revisit).
     pub fn error_ratio(&self) -> PerDescriptor<Option<f64>> {
-        self.per_channel(|ch| {
-            let pending = ch
-                .detector
-                .pending()
-                .filter(|p| p.sample_time_s > self.reference_time);
-            pending.map(|p| p.value).or(ch.last_peak_c).map(|c| 1.0 - c)
-        })
+        let pending = self.channels.as_ref().and_then(|ch| {
+            let p = ch.get(self.cfg.frequency_descriptor).detector.pending()?;
+            let (t, c) = self.rest_candidate.as_ref()?;
+            (p.sample_time_s > self.reference_time && *t == p.sample_time_s).then_some(c)
+        });
+        let rest = pending.or(self.last_rest.as_ref());
+        PerDescriptor::from_fn(|d| rest.and_then(|c| *c.get(d)).map(|c| 1.0 - c))
     }
 
     /// Reference maps F(0) (`None` before the first frame).

@@ -236,6 +236,12 @@ impl PeakDetector {
         Some(0.5 * (up + down))
     }
 
+    /// Time of the highest sample since the last trough while a maximum is
+    /// sought (the candidate a confirmed peak or [`Self::pending`] reports).
+    pub fn candidate_time(&self) -> Option<f64> {
+        self.candidate.map(|k| self.cycle[k].t)
+    }
+
     /// At the end of a stream: the pending maximum, if the signal has risen
     /// from a trough by the prominence to it and has turned down after it,
     /// but by less than the prominence (a sequence that ends at rest). Not a

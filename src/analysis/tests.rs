@@ -170,6 +170,54 @@ fn error_ratio_needs_a_revisited_rest() {
 }
 
 #[test]
+fn every_error_ratio_is_taken_at_the_rests_of_the_frequency_descriptor() {
+    // Breaths of 32 frames at 8 fps, rests at frames 0, 32, 64, 96. Geodesic
+    // (the frequency descriptor) a(i) = 0.75 sin^2(pi i / 32): c = 1 at each
+    // rest. Curvature b(i) = 0.3 - 0.2 sin^2(pi i / 32) after the reference
+    // (b(0) = 0): its own c peaks mid-breath (b = 0.1) and is lowest at the
+    // rests (b = 0.3), as curvature's c on 2 mm voxels was. Its maxima are
+    // not revisits of the rest: the error ratio is 1 - c at the rest frame.
+    let mut rng = Rng(11);
+    let (r, p) = orthogonal_pair(300, &mut rng);
+    let s2 = |i: usize| (std::f64::consts::PI * i as f64 / 32.0).sin().powi(2);
+    let run = |frames: usize| {
+        let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+        for i in 0..frames {
+            let b = if i == 0 { 0.0 } else { 0.3 - 0.2 * s2(i) };
+            let g: Vec<f64> = r
+                .iter()
+                .zip(&p)
+                .map(|(x, y)| x + 0.75 * s2(i) * y)
+                .collect();
+            let c: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + b * y).collect();
+            let maps = PerDescriptor {
+                geodesic: &g[..],
+                curvature: &c[..],
+                elongation: &g[..],
+                distortion: &c[..],
+            };
+            ma.push(i as f64 / 8.0, maps).unwrap();
+        }
+        ma
+    };
+    let at_rest = 1.0 - 1.0 / (1.0f64 + 0.3 * 0.3).sqrt();
+    // 110 frames: the rest at frame 96 confirmed; 98: still pending there.
+    for frames in [110, 98] {
+        let er = run(frames).error_ratio();
+        // Exact by construction; rounding only. (Each descriptor's own last
+        // maximum gave curvature 1 - 1/sqrt(1.01) = 0.005, mid-breath.)
+        assert!(er.geodesic.unwrap().abs() < 1e-12, "{frames}: {er:?}");
+        assert!(er.elongation.unwrap().abs() < 1e-12, "{frames}: {er:?}");
+        for c in [er.curvature.unwrap(), er.distortion.unwrap()] {
+            assert!((c - at_rest).abs() < 1e-12, "{frames}: {c} vs {at_rest}");
+        }
+    }
+    // Before the first revisit (mid-exhale): none, curvature's own
+    // mid-breath maximum included.
+    assert_eq!(run(25).error_ratio(), PerDescriptor::default());
+}
+
+#[test]
 fn jittered_noisy_rhythm_within_two_percent() {
     // 5 % period jitter, per-vertex noise of 10 % of the pattern amplitude at
     // every frame (segmentation noise on the maps); 12 cycles at 8 fps.

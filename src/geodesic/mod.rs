@@ -224,7 +224,7 @@ pub enum GeodesicError {
         /// World z (mm).
         z: f64,
         /// Why.
-        reason: &'static str,
+        reason: String,
     },
 }
 
@@ -849,14 +849,32 @@ impl GeodesicField {
         (ws > 1e-9).then(|| s / ws)
     }
 
-    fn outside(index: usize, p: Vec3, reason: &'static str) -> GeodesicError {
+    fn outside(index: usize, p: Vec3, reason: impl Into<String>) -> GeodesicError {
         GeodesicError::PointOutside {
             index,
             x: p.x,
             y: p.y,
             z: p.z,
-            reason,
+            reason: reason.into(),
         }
+    }
+
+    /// Why a point inside the grid has no domain node around it: which
+    /// boundary it lies beyond (a sphere that cuts the organ's surface is a
+    /// radius too small, not a bad point).
+    fn no_domain_node(&self, index: usize, p: Vec3) -> GeodesicError {
+        let d = (p - self.centre).norm();
+        let reason = if d >= self.radius_mm {
+            format!(
+                "no domain voxel around it: it is {} mm from the centre, outside the sphere of \
+                 radius R = {} mm (a radius too small for the organ?)",
+                bounds::decimals(d, 3),
+                bounds::decimals(self.radius_mm, 3)
+            )
+        } else {
+            "no domain voxel around it: inside S_e (the eroded mask)".to_string()
+        };
+        Self::outside(index, p, reason)
     }
 
     /// h, L0, L1, G and the feature R / G at world points (trilinear; L0 and L1
@@ -873,13 +891,12 @@ impl GeodesicField {
             .map(|(i, &p)| {
                 let (idx, w) = self.stencil(p).map_err(|r| Self::outside(i, p, r))?;
                 let hv: f64 = (0..8).map(|c| w[c] * h[idx[c]]).sum();
-                let none = "no domain voxel around it (inside S_e or outside the sphere)";
                 let a = self
                     .domain_interp(&idx, &w, |q| l0[q])
-                    .ok_or_else(|| Self::outside(i, p, none))?;
+                    .ok_or_else(|| self.no_domain_node(i, p))?;
                 let b = self
                     .domain_interp(&idx, &w, |q| l1[q])
-                    .ok_or_else(|| Self::outside(i, p, none))?;
+                    .ok_or_else(|| self.no_domain_node(i, p))?;
                 let g = a + b;
                 Ok(FeatureSample {
                     h: hv,
@@ -945,7 +962,6 @@ impl GeodesicField {
                 * 0.5
         };
         let voxel_mm = sp.iter().copied().fold(0.0, f64::max);
-        let none = "no domain voxel around it (inside S_e or outside the sphere)";
         points
             .iter()
             .enumerate()
@@ -956,7 +972,7 @@ impl GeodesicField {
                 for (a, na) in n.iter_mut().enumerate() {
                     *na = self
                         .domain_interp(&idx, &w, |q| grad(q)[a])
-                        .ok_or_else(|| Self::outside(i, p, none))?;
+                        .ok_or_else(|| self.no_domain_node(i, p))?;
                 }
                 let m = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
                 if m.is_nan() || m <= 0.0 {

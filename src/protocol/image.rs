@@ -190,6 +190,7 @@ pub fn image_from_mrd(img: &MrdImage) -> Result<Image, String> {
     Ok(Image {
         volume: Volume { grid, data },
         voxel_type: voxel_type(dt),
+        scaled: false,
         volumes_in_file: 1,
         space_codes: Default::default(),
     })

@@ -317,6 +317,22 @@ impl TrackStage {
         ))
     }
 
+    /// M_0: the quad remesh of the reference frame, tracked onto that
+    /// frame's own surface, so that it samples the surface as every tracked
+    /// M_t does. The remesh is smoothed (up to 0.3 voxel off the voxel
+    /// terraces the tracker then pulls every M_t onto): against it, at 2 mm,
+    /// curvature's c was 0.93 and distortion's 0.85 at every revisited rest
+    /// of a noise-free sequence, and the step set their depth and error ratio.
+    fn reference_mesh(&mut self, p: &Prepared) -> Result<QuadMesh, String> {
+        let remeshed = crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+            .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?;
+        let r = self.tracker.track(&remeshed, &p.target);
+        // Frame 1 starts from zero momenta, as before this step existed.
+        self.tracker.reset();
+        r.map(|r| r.mesh)
+            .map_err(|e| format!("tracking the reference mesh onto its own frame: {e}"))
+    }
+
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
         if let Some((mesh, reference)) = self.pending.take() {
             // No verdict (Err): the join stage is gone, the stream is ending.
@@ -383,8 +399,7 @@ impl TrackStage {
                     }
                 }
             }
-            _ => crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
-                .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?,
+            _ => self.reference_mesh(p)?,
         };
         // Against M_0, not this frame's source: a fold made over several
         // frames, or kept from an earlier one, counts on every frame it is

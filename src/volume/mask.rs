@@ -11,7 +11,8 @@ use std::path::Path;
 #[serde(default, deny_unknown_fields)]
 pub struct MaskConfig {
     /// Keep only voxels equal to this label (after scl_slope/inter); `None`:
-    /// threshold at > 0.5 for float images, != 0 for integer images.
+    /// threshold at > 0.5 for float images and scaled integer images (a
+    /// slope other than 0 or 1, or an intercept), != 0 for integer images.
     pub label: Option<i64>,
     /// Keep only the largest 6-connected component (default true).
     pub keep_largest: bool,
@@ -101,7 +102,10 @@ pub fn clean_mask_named(image: &Image, cfg: &MaskConfig, name: &str) -> Result<M
             first,
         });
     }
-    let float = image.voxel_type.is_float();
+    // Scaled integers are real values, as a float image's are (nibabel's
+    // get_fdata): a 0-255 probability map with slope 1/255 is thresholded at
+    // 0.5, not at != 0 (every voxel above 1/255 had been the organ).
+    let float = image.voxel_type.is_float() || image.scaled;
     let on = |v: f64| -> u8 {
         let on = match cfg.label {
             Some(l) => v.round() == l as f64 && (v - v.round()).abs() < 1e-6,

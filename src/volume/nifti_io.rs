@@ -135,6 +135,11 @@ pub struct Image {
     pub volume: Volume<f64>,
     /// On-disk voxel type.
     pub voxel_type: VoxelType,
+    /// scl_slope / scl_inter changed the stored values (a slope other than 0
+    /// or 1, or an intercept other than 0): the samples are real numbers
+    /// whatever the voxel type (a probability map stored as 0-255 with
+    /// slope 1/255).
+    pub scaled: bool,
     /// Number of volumes in the file (dim[4]); only the first is read.
     pub volumes_in_file: usize,
     /// The header's sform/qform codes (all 0 for images not read from NIfTI).
@@ -519,6 +524,7 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
             data,
         },
         voxel_type: layout.voxel_type,
+        scaled: slope != 1.0 || inter != 0.0,
         volumes_in_file: layout.volumes as usize,
         space_codes: SpaceCodes {
             sform: h.sform_code,
