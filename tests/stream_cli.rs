@@ -721,38 +721,77 @@ fn watch_retries_a_file_whose_writer_paused() {
 }
 
 /// A 4D file dropped into the watched folder (the watch source, in process):
-/// its warning is logged once and its error record goes at once. It was read
-/// twice, as if it might be partial, and the warning said twice.
+/// its error record goes at once (it is complete, not retried as if
+/// partial) and says what is done with it: refused, and why. Nothing else
+/// is logged of it; a warning said "using the first" while the frame was
+/// refused.
 #[test]
-fn watch_says_a_4d_files_warning_once() {
+fn watch_refuses_a_4d_file_at_once_saying_so() {
     use organflow::stream::source::{watch, WatchEnd, WatchOptions};
     use organflow::stream::FramePayload;
     let tmp = tempfile::tempdir().unwrap();
     let v = mask(0.0, 2.5);
-    std::fs::write(tmp.path().join("frame_0000.nii"), four_d(&[v.clone(), v])).unwrap();
+    let file = tmp.path().join("frame_0000.nii");
+    std::fs::write(&file, four_d(&[v.clone(), v])).unwrap();
     std::fs::write(tmp.path().join("END"), "").unwrap();
     let opts = WatchOptions {
         settle: Duration::from_millis(20),
-        retry: Duration::from_millis(300),
+        retry: Duration::from_secs(3),
         poll: Duration::from_millis(5),
         ..WatchOptions::default()
     };
     let (tx, rx) = crossbeam_channel::unbounded();
     let stop = std::sync::atomic::AtomicBool::new(false);
+    let start = Instant::now();
     let (end, log) = log_capture::logged(|| watch(tmp.path(), &opts, &tx, &stop, |_| ()));
+    // Retried as a partial file, it would have waited the 3 s retry time.
+    assert!(
+        start.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        start.elapsed()
+    );
     assert_eq!(end.unwrap(), WatchEnd::EndFile);
     let frames: Vec<_> = rx.try_iter().collect();
     assert_eq!(frames.len(), 1);
+    let want = format!(
+        "{}: a 4D image with 2 volumes inside a sequence of 3D frames: refused (each frame \
+         is one volume; replay the 4D file on its own to stream its volumes)",
+        file.display()
+    );
     match &frames[0].payload {
-        FramePayload::Failed(e) => assert!(e.contains("4D file inside a sequence"), "{e}"),
+        FramePayload::Failed(e) => assert_eq!(e, &want),
         _ => panic!("a 4D frame file must fail"),
     }
+    assert!(!log.contains("4D image"), "{log}");
+}
+
+/// A 4D file among the 3D frames of a replay: its frame is refused, and
+/// stderr says so once, in the record's words ("frame error: ... refused
+/// ..."); it also said "4D image with 2 volumes; using the first", which
+/// was not what happened.
+#[test]
+fn replay_says_once_that_a_4d_frame_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    write_frames(&input, 3);
+    let v = mask(0.0, 2.5);
+    std::fs::write(input.join("f1.nii"), four_d(&[v.clone(), v])).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&input, &out, &config_file(tmp.path()), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let recs = records(&out);
     assert_eq!(
-        log.matches("frame_0000.nii: 4D image with 2 volumes")
-            .count(),
-        1,
-        "{log}"
+        recs.iter().map(|r| r.status).collect::<Vec<_>>(),
+        vec![Status::Ok, Status::Error, Status::Ok]
     );
+    let why = recs[1].error.clone().unwrap_or_default();
+    assert!(
+        why.ends_with("f1.nii: a 4D image with 2 volumes inside a sequence of 3D frames: refused (each frame is one volume; replay the 4D file on its own to stream its volumes)"),
+        "{why}"
+    );
+    assert_eq!(err.matches("4D image").count(), 1, "{err}");
+    assert!(!err.contains("using the first"), "{err}");
 }
 
 /// The watched folder removed after one frame: the stream ends like at END

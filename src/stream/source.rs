@@ -2,7 +2,8 @@
 //! and a watched directory that the reconstruction host writes into.
 
 use super::{Frame, FramePayload, StreamError};
-use crate::volume::{nifti_io::read_image_bytes, read_image, Image, NiftiError};
+use crate::volume::nifti_io::{read_image_bytes, read_nifti};
+use crate::volume::{Image, NiftiError};
 use crossbeam_channel::Sender;
 use flate2::read::MultiGzDecoder;
 use std::io::Read;
@@ -203,16 +204,19 @@ fn not_a_file(path: &Path) -> &'static str {
 
 /// Reads one frame file; an unreadable file becomes a `Failed` payload.
 pub fn read_frame(path: &Path) -> FramePayload {
-    frame_payload(path, read_image(path))
+    frame_payload(path, read_nifti(path))
 }
 
 /// The payload of frame file `path` read as `read`: a 4D file inside a
-/// sequence of frames is refused.
+/// sequence of frames is refused, and its error record is all that is said
+/// of it (the 3D reader's "using the first" would contradict it).
 fn frame_payload(path: &Path, read: Result<Image, NiftiError>) -> FramePayload {
     match read {
         Ok(img) if img.volumes_in_file > 1 => FramePayload::Failed(format!(
-            "{}: 4D file inside a sequence of frames",
-            path.display()
+            "{}: a 4D image with {} volumes inside a sequence of 3D frames: refused (each \
+             frame is one volume; replay the 4D file on its own to stream its volumes)",
+            path.display(),
+            img.volumes_in_file
         )),
         Ok(img) => FramePayload::Image(img),
         Err(e) => FramePayload::Failed(e.to_string()),
@@ -622,7 +626,7 @@ pub fn watch(
             if first.is_some() && !expired {
                 break;
             }
-            let read = read_image(&path);
+            let read = read_nifti(&path);
             // A file that does not read may be partial (its writer paused
             // mid-file). One that reads whole, such as a 4D file, is
             // complete: its record goes at once (a re-read would only log

@@ -169,11 +169,27 @@ fn is_gz(path: &Path) -> bool {
 /// bytes after the gzip stream are ignored with a warning; other trailing
 /// bytes are an error.
 pub fn read_image(path: &Path) -> Result<Image, NiftiError> {
+    let image = read_nifti(path)?;
+    if image.volumes_in_file > 1 {
+        // Documented choice: a 4D file yields its first volume, with a warning.
+        tracing::warn!(
+            "{}: 4D image with {} volumes; using the first",
+            path.display(),
+            image.volumes_in_file
+        );
+    }
+    Ok(image)
+}
+
+/// As [`read_image`], but a 4D file is not warned about: what to do with it
+/// is the caller's choice (`volumes_in_file` tells; a sequence of frames
+/// refuses it, so "using the first" would be untrue).
+pub fn read_nifti(path: &Path) -> Result<Image, NiftiError> {
     let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
     read_image_bytes(path, &bytes)
 }
 
-/// As [`read_image`], from the file's bytes; `path` only names the source in errors.
+/// As [`read_nifti`], from the file's bytes; `path` only names the source in errors.
 pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> {
     let gz = bytes.len() >= 2 && bytes[0] == 0x1f && bytes[1] == 0x8b;
     if is_gz(path) && !gz {
@@ -461,14 +477,6 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
 fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError> {
     if (bytes.len() as u64) < layout.data_end() {
         return Err(invalid(path, "data size does not match the header"));
-    }
-    if layout.volumes > 1 {
-        // Documented choice: a 4D file yields its first volume, with a warning.
-        tracing::warn!(
-            "{}: 4D image with {} volumes; using the first",
-            path.display(),
-            layout.volumes
-        );
     }
     let h = &layout.header;
     let little = h.endianness == nifti::Endianness::Little;
