@@ -967,8 +967,112 @@ fn bytes_after_a_4d_files_volumes_are_warned_about() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert_eq!(records(&out).len(), 2);
-    assert!(
-        err.contains("8 byte(s) after the 2 volumes the header declares are ignored"),
-        "{err}"
+    let want = format!(
+        "{}: 8 byte(s) after the 2 volumes the header declares are ignored",
+        file.display()
     );
+    assert!(err.contains(&want), "{err}");
+    // In the summary too (it was in the log only).
+    let notes = summary(&out).notes;
+    assert_eq!(notes.iter().filter(|n| **n == want).count(), 1, "{notes:?}");
+    // Volumes that cannot be decoded (a singular sform: srow_x, srow_y and
+    // srow_z start with 0, so the first voxel axis is zero): the warning
+    // ends the last one's error instead.
+    let v = mask(0.0, 2.5);
+    let mut bytes = four_d(&[v.clone(), v]);
+    for at in [280, 296, 312] {
+        bytes[at..at + 4].copy_from_slice(&0f32.to_le_bytes());
+    }
+    bytes.extend_from_slice(b"garbage!");
+    std::fs::write(&file, &bytes).unwrap();
+    let o = replay(&file, &out, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    assert!(recs.iter().all(|r| r.status == Status::Error), "{recs:?}");
+    let last = recs[1].error.clone().unwrap_or_default();
+    assert!(
+        last.contains("affine is singular") && last.ends_with(&format!("; also {want}")),
+        "{last}"
+    );
+}
+
+/// `frame` as `.nii.gz` bytes.
+fn gz(frame: &[u8]) -> Vec<u8> {
+    use std::io::Write;
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    e.write_all(frame).unwrap();
+    e.finish().unwrap()
+}
+
+/// The reader's warnings about bytes it ignores (zero padding after the gzip
+/// stream, two .nii.gz files joined, a .nii longer than its header says)
+/// go into summary.json's notes as well as the log, once each, and the
+/// frames are used: a user who reads only the outputs learns of them.
+/// Before, they were in the log only.
+#[test]
+fn replay_notes_ignored_bytes_in_the_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    let frame = |i: usize| encode_volume(&mask(i as f64 / 8.0, 2.5));
+    let mut padded = gz(&frame(0));
+    padded.extend_from_slice(&[0; 16]);
+    std::fs::write(input.join("f0.nii.gz"), padded).unwrap();
+    let joined = [gz(&frame(1)), gz(&frame(2))].concat();
+    std::fs::write(input.join("f1.nii.gz"), joined).unwrap();
+    let mut longer = frame(2);
+    longer.extend_from_slice(b"extra");
+    std::fs::write(input.join("f2.nii"), longer).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&input, &out, &config_file(tmp.path()), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(records(&out).iter().all(|r| r.status == Status::Ok));
+    let notes = summary(&out).notes;
+    for want in [
+        format!(
+            "{}: 16 zero byte(s) of padding after the gzip stream ignored",
+            input.join("f0.nii.gz").display()
+        ),
+        format!(
+            "{}: {} byte(s) after the data the header declares are ignored (two files joined?)",
+            input.join("f1.nii.gz").display(),
+            frame(2).len()
+        ),
+        format!(
+            "{}: 5 byte(s) after the data the header declares are ignored (two files joined?)",
+            input.join("f2.nii").display()
+        ),
+    ] {
+        assert_eq!(
+            notes.iter().filter(|n| **n == want).count(),
+            1,
+            "{want}\n{notes:?}"
+        );
+        assert!(err.contains(&want), "{err}");
+    }
+}
+
+/// `watch` notes the reader's warning about a frame in the summary too.
+#[test]
+fn watch_notes_ignored_bytes_in_the_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    let mut padded = gz(&encode_volume(&mask(0.0, 2.5)));
+    padded.extend_from_slice(&[0; 3]);
+    let path = dir.join("frame_0000.nii.gz");
+    std::fs::write(&path, padded).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    assert_eq!(records(&out)[0].status, Status::Ok);
+    let notes = summary(&out).notes;
+    let want = format!(
+        "{}: 3 zero byte(s) of padding after the gzip stream ignored",
+        path.display()
+    );
+    assert!(notes.contains(&want), "{want}\n{notes:?}");
 }

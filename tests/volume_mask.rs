@@ -17,6 +17,7 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
         voxel_type,
         volumes_in_file: 1,
         space_codes: Default::default(),
+        warnings: Vec::new(),
     }
 }
 

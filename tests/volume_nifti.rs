@@ -254,10 +254,11 @@ fn bytes_after_the_gzip_stream() {
         let (img, log) = log_capture::logged(|| read("pad.nii.gz", &padded));
         let img = img.unwrap_or_else(|e| panic!("{pad} zero bytes: {e}"));
         assert_eq!(img.volume.data, want);
-        assert!(
-            log.contains("pad.nii.gz") && log.contains(&format!("{pad} zero byte(s) of padding")),
-            "{log}"
-        );
+        // Logged, and kept with the image in the same words (for a stream's notes).
+        let warning =
+            format!("pad.nii.gz: {pad} zero byte(s) of padding after the gzip stream ignored");
+        assert!(log.contains(&warning), "{log}");
+        assert_eq!(img.warnings, vec![warning]);
     }
     for junk in [&b"\x00\x00garbage"[..], b"\n", &[0, 0, 0, 1]] {
         let err = read("junk.nii.gz", &[&z[..], junk].concat()).unwrap_err();
@@ -273,24 +274,26 @@ fn bytes_after_the_gzip_stream() {
     // Two members (header, then the voxels), padded: read as one stream.
     let two = [gz(&plain[..352]), gz(&plain[352..]), vec![0; 3]].concat();
     assert_eq!(read("two.nii.gz", &two).unwrap().volume.data, want);
-    let (_, log) = log_capture::logged(|| read("clean.nii.gz", &z));
+    let (img, log) = log_capture::logged(|| read("clean.nii.gz", &z));
     assert!(
         !log.contains("padding") && !log.contains("ignored"),
         "{log}"
     );
+    assert!(img.unwrap().warnings.is_empty());
     // Two whole files joined (`cat a.nii.gz b.nii.gz`): both members are
     // valid gzip, so the first image is read and the second one's bytes
     // are warned about (they were dropped silently).
     let joined = [z.clone(), z.clone()].concat();
     let (img, log) = log_capture::logged(|| read("joined.nii.gz", &joined));
-    assert_eq!(img.unwrap().volume.data, want);
-    let extra = plain.len();
-    assert!(
-        log.contains(&format!(
-            "joined.nii.gz: {extra} byte(s) after the data the header declares"
-        )),
-        "{log}"
+    let img = img.unwrap();
+    assert_eq!(img.volume.data, want);
+    let warning = format!(
+        "joined.nii.gz: {} byte(s) after the data the header declares are ignored (two files \
+         joined?)",
+        plain.len()
     );
+    assert!(log.contains(&warning), "{log}");
+    assert_eq!(img.warnings, vec![warning]);
 }
 
 #[test]

@@ -192,6 +192,7 @@ pub fn image_from_mrd(img: &MrdImage) -> Result<Image, String> {
         voxel_type: voxel_type(dt),
         volumes_in_file: 1,
         space_codes: Default::default(),
+        warnings: Vec::new(),
     })
 }
 

@@ -4,8 +4,8 @@ use super::record::{thread_cpu_ms, LatencyHistogram, RunningStats};
 use super::sinks::{self, Outputs};
 use super::stages::{self, DescribeStage, GeodesicStage, Maps, Prepared, TrackStage, Tracked};
 use super::{
-    Frame, FrameRecord, LivePolicy, OutputOptions, PipelineConfig, StageMs, Status, StreamError,
-    Summary,
+    Frame, FramePayload, FrameRecord, LivePolicy, OutputOptions, PipelineConfig, StageMs, Status,
+    StreamError, Summary,
 };
 use crate::analysis::{MotionAnalysis, PerDescriptor};
 use crate::mesh::QuadMesh;
@@ -333,6 +333,12 @@ fn turned_over(n: usize) -> String {
 
 fn push_note(notes: &Mutex<Vec<String>>, note: String) {
     tracing::info!("{note}");
+    keep_note(notes, note);
+}
+
+/// Adds `note` to the summary's notes without logging it (for what the
+/// reader has logged as a warning already).
+fn keep_note(notes: &Mutex<Vec<String>>, note: String) {
     if let Ok(mut n) = notes.lock() {
         if n.len() < MAX_NOTES {
             n.push(note);
@@ -359,6 +365,13 @@ fn prepare_loop(
         let mut cpu = StageMs::default();
         let sw = Stopwatch::start();
         let _s = tracing::debug_span!("prepare", frame = f.index).entered();
+        // The reader's warnings about the input (extra bytes after its data)
+        // reach a user who reads only the outputs, skipped frame or not.
+        if let FramePayload::Image(img) = &f.payload {
+            for w in &img.warnings {
+                keep_note(notes, w.clone());
+            }
+        }
         let cleaned = if skipped {
             None
         } else {

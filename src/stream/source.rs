@@ -2,7 +2,7 @@
 //! and a watched directory that the reconstruction host writes into.
 
 use super::{Frame, FramePayload, StreamError};
-use crate::volume::nifti_io::{read_image_bytes, read_nifti};
+use crate::volume::nifti_io::{read_image_bytes, read_nifti, warned};
 use crate::volume::{Image, NiftiError};
 use crossbeam_channel::Sender;
 use flate2::read::MultiGzDecoder;
@@ -351,22 +351,24 @@ impl Nifti4d {
 
     /// Warns about anything after the last declared volume (as the 3D
     /// reader does: a file longer than its header, trailing bytes after the
-    /// gzip stream, two files joined); the volumes read stay good.
-    fn check_end(&mut self) {
-        match std::io::copy(&mut self.reader, &mut std::io::sink()) {
-            Ok(0) => {}
-            Ok(n) => tracing::warn!(
+    /// gzip stream, two files joined) and returns the warning; the volumes
+    /// read stay good.
+    fn check_end(&mut self) -> Option<String> {
+        let warning = match std::io::copy(&mut self.reader, &mut std::io::sink()) {
+            Ok(0) => return None,
+            Ok(n) => format!(
                 "{}: {n} byte(s) after the {} volumes the header declares are ignored",
                 self.path.display(),
                 self.volumes
             ),
-            Err(e) => tracing::warn!(
+            Err(e) => format!(
                 "{}: after the {} volumes the header declares: {e} (trailing bytes after \
                  the gzip stream, ignored)",
                 self.path.display(),
                 self.volumes
             ),
-        }
+        };
+        Some(warned(warning))
     }
 
     /// Number of volumes.
@@ -413,13 +415,21 @@ impl Iterator for Nifti4d {
                 self.path.display()
             )));
         }
-        if self.next == self.volumes {
-            self.check_end();
-        }
+        // The warning about the file's end goes with its last volume (into
+        // the run's notes; in its error if that volume cannot be decoded).
+        let end = if self.next == self.volumes {
+            self.check_end()
+        } else {
+            None
+        };
         let name = self.path.with_extension("nii");
-        Some(match read_image_bytes(&name, &bytes) {
-            Ok(img) => FramePayload::Image(img),
-            Err(e) => FramePayload::Failed(format!("volume {index}: {e}")),
+        Some(match (read_image_bytes(&name, &bytes), end) {
+            (Ok(mut img), end) => {
+                img.warnings.extend(end);
+                FramePayload::Image(img)
+            }
+            (Err(e), None) => FramePayload::Failed(format!("volume {index}: {e}")),
+            (Err(e), Some(w)) => FramePayload::Failed(format!("volume {index}: {e}; also {w}")),
         })
     }
 }

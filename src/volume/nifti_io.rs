@@ -139,6 +139,10 @@ pub struct Image {
     pub volumes_in_file: usize,
     /// The header's sform/qform codes (all 0 for images not read from NIfTI).
     pub space_codes: SpaceCodes,
+    /// What the reader warned about, in the words it logged (data beyond what
+    /// the header declares, zero padding after the gzip stream), each naming
+    /// the file: the streaming commands copy them into the run's notes.
+    pub warnings: Vec<String>,
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
@@ -211,15 +215,26 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
             .map_err(gz_err)?;
         // Draining to the end also verifies the gzip CRC.
         let rest = std::io::copy(&mut dec, &mut std::io::sink()).map_err(gz_err)?;
-        check_trailing(path, dec.trailing())?;
+        let padding = check_trailing(path, dec.trailing())?;
         let total = head.len() as u64 + rest;
-        check_size(path, &layout, total)?;
-        decode(path, &head, layout)
+        let beyond = check_size(path, &layout, total)?;
+        decode(
+            path,
+            &head,
+            layout,
+            padding.into_iter().chain(beyond).collect(),
+        )
     } else {
         let layout = parse_header(path, bytes)?;
-        check_size(path, &layout, bytes.len() as u64)?;
-        decode(path, bytes, layout)
+        let beyond = check_size(path, &layout, bytes.len() as u64)?;
+        decode(path, bytes, layout, beyond.into_iter().collect())
     }
+}
+
+/// Logs `warning` and gives it back for [`Image::warnings`].
+pub(crate) fn warned(warning: String) -> String {
+    tracing::warn!("{warning}");
+    warning
 }
 
 /// The members of a gzip file one after the other, as `gzip -d` reads them,
@@ -259,18 +274,17 @@ impl Read for GzMembers<'_> {
 }
 
 /// Bytes after the gzip stream: zero padding (some transfer tools append
-/// it; `gzip -d` ignores it too) is accepted with a warning, anything else
-/// refused, as the file is then damaged or not what its name says.
-fn check_trailing(path: &Path, trailing: &[u8]) -> Result<(), NiftiError> {
+/// it; `gzip -d` ignores it too) is accepted with a warning (returned),
+/// anything else refused, as the file is then damaged or not what its name says.
+fn check_trailing(path: &Path, trailing: &[u8]) -> Result<Option<String>, NiftiError> {
     if trailing.is_empty() {
-        Ok(())
+        Ok(None)
     } else if trailing.iter().all(|&b| b == 0) {
-        tracing::warn!(
+        Ok(Some(warned(format!(
             "{}: {} zero byte(s) of padding after the gzip stream ignored",
             path.display(),
             trailing.len()
-        );
-        Ok(())
+        ))))
     } else {
         Err(invalid(
             path,
@@ -284,14 +298,15 @@ fn check_trailing(path: &Path, trailing: &[u8]) -> Result<(), NiftiError> {
 }
 
 /// The data must hold every voxel the header declares (all volumes); more
-/// is warned about (two files joined read as one, the second one lost).
-fn check_size(path: &Path, layout: &Layout, total: u64) -> Result<(), NiftiError> {
+/// is warned about (two files joined read as one, the second one lost): the
+/// warning is returned.
+fn check_size(path: &Path, layout: &Layout, total: u64) -> Result<Option<String>, NiftiError> {
     if total > layout.file_end() {
-        tracing::warn!(
+        return Ok(Some(warned(format!(
             "{}: {} byte(s) after the data the header declares are ignored (two files joined?)",
             path.display(),
             total - layout.file_end()
-        );
+        ))));
     }
     if total < layout.file_end() {
         return Err(invalid(
@@ -309,7 +324,7 @@ fn check_size(path: &Path, layout: &Layout, total: u64) -> Result<(), NiftiError
             ),
         ));
     }
-    Ok(())
+    Ok(None)
 }
 
 /// Human name of a NIfTI datatype code (for error messages).
@@ -474,7 +489,12 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     })
 }
 
-fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError> {
+fn decode(
+    path: &Path,
+    bytes: &[u8],
+    layout: Layout,
+    warnings: Vec<String>,
+) -> Result<Image, NiftiError> {
     if (bytes.len() as u64) < layout.data_end() {
         return Err(invalid(path, "data size does not match the header"));
     }
@@ -532,6 +552,7 @@ fn decode(path: &Path, bytes: &[u8], layout: Layout) -> Result<Image, NiftiError
             sform: h.sform_code,
             qform: h.qform_code,
         },
+        warnings,
     })
 }
 
