@@ -765,6 +765,71 @@ fn watch_refuses_a_4d_file_at_once_saying_so() {
     assert!(!log.contains("4D image"), "{log}");
 }
 
+/// Entries named like frames that are not regular files (a directory, a
+/// dangling symbolic link, a FIFO, a loop of links) are treated by `watch`
+/// as by `replay`'s listing: not frames (no record; the frames sent keep
+/// their numbers, the gap is noted as one), each noted once by name and
+/// cause, in the same words. Before, `watch` passed over them silently:
+/// they showed only as a numbering gap.
+#[cfg(unix)]
+#[test]
+fn watch_notes_entries_that_are_not_files_as_replay_does() {
+    use organflow::stream::source::{list_frames, watch, WatchEnd, WatchOptions};
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    for i in [0, 6] {
+        write_volume(&d.join(format!("frame_{i:04}.nii")), &mask(0.0, 2.5)).unwrap();
+    }
+    std::fs::create_dir(d.join("frame_0001.nii")).unwrap();
+    std::os::unix::fs::symlink(d.join("gone.nii"), d.join("frame_0002.nii")).unwrap();
+    let made = Command::new("mkfifo")
+        .arg(d.join("frame_0003.nii"))
+        .status();
+    assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+    std::os::unix::fs::symlink(d.join("frame_0005.nii"), d.join("frame_0004.nii")).unwrap();
+    std::os::unix::fs::symlink(d.join("frame_0004.nii"), d.join("frame_0005.nii")).unwrap();
+    let listing = list_frames(d).unwrap();
+    std::fs::write(d.join("END"), "").unwrap();
+    let opts = WatchOptions {
+        settle: Duration::from_millis(20),
+        retry: Duration::from_millis(300),
+        poll: Duration::from_millis(5),
+        ..WatchOptions::default()
+    };
+    let (tx, rx) = crossbeam_channel::unbounded();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let mut notes = Vec::new();
+    let end = watch(d, &opts, &tx, &stop, |n| notes.push(n)).unwrap();
+    assert_eq!(end, WatchEnd::EndFile);
+    let sent: Vec<usize> = rx.try_iter().map(|f| f.index).collect();
+    assert_eq!(sent, vec![0, 6]);
+    let listed: Vec<usize> = listing.frames.iter().map(|f| f.index).collect();
+    assert_eq!(sent, listed);
+    let skipped = |notes: &[String]| {
+        let mut s: Vec<String> = notes
+            .iter()
+            .filter(|n| n.starts_with("skipped "))
+            .cloned()
+            .collect();
+        s.sort();
+        s
+    };
+    let watched = skipped(&notes);
+    // Each once, though the folder was listed many times.
+    assert_eq!(watched.len(), 5, "{notes:?}");
+    assert_eq!(watched, skipped(&listing.notes));
+    assert!(
+        watched[0].ends_with("frame_0001.nii: a directory, not a frame file"),
+        "{watched:?}"
+    );
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.starts_with("numbering gap: frames 1..5 missing")),
+        "{notes:?}"
+    );
+}
+
 /// A 4D file among the 3D frames of a replay: its frame is refused, and
 /// stderr says so once, in the record's words ("frame error: ... refused
 /// ..."); it also said "4D image with 2 volumes; using the first", which

@@ -513,7 +513,9 @@ pub enum WatchEnd {
 /// check). Ends on a file named `END`, the idle timeout, `stop`, or when
 /// `dir` can no longer be listed (removed mid-run: noted, and ended like END,
 /// so the frames received still get their summary).
-/// Files present before the start are part of the sequence.
+/// Files present before the start are part of the sequence. An entry named
+/// like a frame that is not a regular file is skipped with a note, as
+/// [`list_frames`] does: not a frame, so its number is a numbering gap.
 pub fn watch(
     dir: &Path,
     opts: &WatchOptions,
@@ -584,11 +586,21 @@ pub fn watch(
                     errored.remove(&path);
                 }
             }
-            if done.contains(&path) || !path.is_file() {
+            if done.contains(&path) {
                 continue;
             }
             let name = e.file_name().to_string_lossy().to_string();
             if name == "END" || name.starts_with('.') {
+                continue;
+            }
+            if !path.is_file() {
+                // As in replay: an entry named like a frame that is not a
+                // file is not a frame (no record, no index), and is noted by
+                // name and cause, once; it showed only as a numbering gap.
+                if is_nifti(&path) {
+                    note(format!("skipped {}: {}", path.display(), not_a_file(&path)));
+                    done.insert(path);
+                }
                 continue;
             }
             if !is_nifti(&path) {
