@@ -35,6 +35,16 @@ impl BadValue {
         self.key = format!("{section}.{}", self.key);
         self
     }
+
+    /// The key replaced by the command-line option that set it, when it is
+    /// one of `options` (pairs of key and option): a value given as
+    /// `--radius` is reported as `--radius`, not as the field `radius_mm`.
+    pub fn for_option(mut self, options: &[(&str, &str)]) -> Self {
+        if let Some((_, option)) = options.iter().find(|(key, _)| *key == self.key) {
+            self.key = option.to_string();
+        }
+        self
+    }
 }
 
 /// A whole number in `range`; `what` says what it counts (appended in brackets).
@@ -160,5 +170,24 @@ mod tests {
             .to_string()
             .contains("NaN"));
         assert!(non_negative("m", 0.0, "mm").is_ok() && count("n", 1024, 1..=1024, "").is_ok());
+    }
+
+    /// A key set by an option is named as the option, in the option's form
+    /// (`--radius 0.0`, no `=`); other keys stay as they are.
+    #[test]
+    fn keys_set_by_options_are_named_as_the_options() {
+        let options = [("radius_mm", "--radius"), ("tolerance", "--tol")];
+        let e = positive("radius_mm", 0.0, "mm").unwrap_err();
+        assert_eq!(
+            e.for_option(&options).to_string(),
+            "--radius 0.0: must be a finite number > 0 (mm)"
+        );
+        let e = positive("margin", 0.0, "mm")
+            .unwrap_err()
+            .for_option(&options);
+        assert_eq!(
+            e.to_string(),
+            "margin = 0.0: must be a finite number > 0 (mm)"
+        );
     }
 }

@@ -351,3 +351,81 @@ fn serve_and_replay_refuse_bad_settings_at_startup() {
         "nothing written before the settings are checked"
     );
 }
+
+/// A value given as a command-line option is refused in the option's name
+/// (`--radius 2000000.0: ...`), one given in a config file in its key's
+/// (`geodesic.radius_mm = ...`), before any input is read (the inputs here
+/// do not exist). `describe --radius` was reported as `radius_mm`, after
+/// the mesh and mask were read; `feature --tol` as `tolerance`, `track
+/// --max-iter` as `max_iter`, `simulate --fps` and `demo --frames` as
+/// `fps` and `frames`.
+#[test]
+fn options_are_named_as_given_and_config_keys_as_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let (mesh, mask, csv, out) = (d("m.vtk"), d("m.nii"), d("f.csv"), d("out"));
+    let cases: Vec<(Vec<&str>, &str, &str)> = vec![
+        (
+            vec![
+                "describe", &mesh, "--mask", &mask, "--radius", "2e6", "--out", &csv,
+            ],
+            "--radius 2000000.0: must be in (0, 1e6] (mm)",
+            "radius_mm",
+        ),
+        (
+            vec!["feature", &mask, "--out", &csv, "--radius", "0"],
+            "--radius 0.0: must be in (0, 1e6] (mm)",
+            "radius_mm",
+        ),
+        (
+            vec!["feature", &mask, "--out", &csv, "--tol", "0"],
+            "--tol 0.0: must be in [1e-14, 1)",
+            "tolerance",
+        ),
+        (
+            vec!["feature", &mask, "--out", &csv, "--center", "1e7,0,0"],
+            "--center [10000000.0, 0.0, 0.0]: must be three finite world coordinates",
+            "centre_mm",
+        ),
+        (
+            vec!["track", &mesh, &mask, "--out", &out, "--max-iter", "0"],
+            "--max-iter 0: must be in 1..=1000",
+            "max_iter",
+        ),
+        (
+            vec!["track", &mesh, &mask, "--out", &out, "--timepoints", "1000"],
+            "--timepoints 1000: must be in 2..=100",
+            "timepoints =",
+        ),
+        (
+            vec!["track", &mesh, &mask, "--out", &out, "--noise", "0"],
+            "--noise 0.0: must be a finite number > 0",
+            "noise_std",
+        ),
+        (
+            vec!["simulate", "--out", &out, "--fps", "0"],
+            "invalid --fps: must be positive",
+            "invalid fps",
+        ),
+        (
+            vec!["demo", "--out", &out, "--frames", "99999999999999"],
+            "invalid --frames: must be at most 100000",
+            "invalid frames",
+        ),
+    ];
+    for (args, want, not) in cases {
+        let (ok, text) = organflow(&args);
+        assert!(!ok && text.contains(want), "{args:?}: {text}");
+        assert!(!text.contains(not), "{args:?}: {text}");
+        assert!(!text.contains("No such file"), "{args:?}: {text}");
+    }
+    // The same value from a config file: its key, with the section.
+    let cfg = d("r.toml");
+    std::fs::write(&cfg, "[geodesic]\nradius_mm = 2e6\n").unwrap();
+    let (ok, text) = organflow(&["replay", &mask, "--out", &out, "--config", &cfg]);
+    assert!(
+        !ok && text.contains("geodesic.radius_mm = 2000000.0: must be in (0, 1e6] (mm)"),
+        "{text}"
+    );
+    assert!(!dir.path().join("out").exists());
+}

@@ -132,18 +132,18 @@ fn impossible_arguments_fail_with_a_clear_message() {
     for (args, want) in [
         (
             vec!["--breath-hz", "-0.25"],
-            "invalid breath-hz: must be a positive frequency",
+            "invalid --breath-hz: must be a positive frequency",
         ),
-        (vec!["--fps", "0"], "invalid fps: must be positive"),
+        (vec!["--fps", "0"], "invalid --fps: must be positive"),
         (vec!["--breath-hz", "5"], "above fps/4"),
-        (vec!["--spacing", "1,0,1"], "invalid spacing"),
+        (vec!["--spacing", "1,0,1"], "invalid --spacing"),
         (vec!["--spacing", "1,1"], "expected 1 or 3 numbers"),
-        (vec!["--frames", "0"], "invalid frames"),
+        (vec!["--frames", "0"], "invalid --frames"),
         // Unbounded frame counts (a panic at 1e308 frames/s, 259 GB at 1e9,
         // many GB at 1e-7 Hz or 10^11 frames) are refused up front.
         (
             vec!["--fps", "1e308"],
-            "invalid fps: must be at most 1000 frames/s, got 1e308",
+            "invalid --fps: must be at most 1000 frames/s, got 1e308",
         ),
         (
             vec!["--fps", "1e9"],
@@ -151,15 +151,15 @@ fn impossible_arguments_fail_with_a_clear_message() {
         ),
         (
             vec!["--breath-hz", "1e-7"],
-            "invalid breath-hz: must be at least 0.01 Hz (a 100 s breath), got 1e-7",
+            "invalid --breath-hz: must be at least 0.01 Hz (a 100 s breath), got 1e-7",
         ),
         (
             vec!["--frames", "99999999999"],
-            "invalid frames: must be at most 100000, got 99999999999",
+            "invalid --frames: must be at most 100000, got 99999999999",
         ),
         (
             vec!["--cycles", "100000"],
-            "invalid cycles: 100000 cycles of up to 34 frames",
+            "invalid --cycles: 100000 cycles of up to 34 frames",
         ),
         // A grid too fine for usize is counted in floats (it said 18446744073709551615).
         (

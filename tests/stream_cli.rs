@@ -616,12 +616,12 @@ fn demo_and_bench_refuse_unbounded_frame_counts() {
         (
             "demo",
             "99999999999999",
-            "invalid frames: must be at most 100000, got 99999999999999",
+            "invalid --frames: must be at most 100000, got 99999999999999",
         ),
         (
             "bench",
             "99999999999999",
-            "invalid frames: must be at most 100000, got 99999999999999",
+            "invalid --frames: must be at most 100000, got 99999999999999",
         ),
         // 1 mm voxels at 46 kB a frame: 100000 frames would be 4.6 GB.
         (

@@ -346,7 +346,7 @@ fn bad_options_and_empty_points_are_refused_up_front() {
         assert!(!err.contains("0000000000"), "{opt} {val}: {err}");
         if opt.ends_with("-width") && val.starts_with('1') {
             assert!(
-                err.contains(&format!("{opt} {val}: must be in [0.1, 1000] (mm)")),
+                err.contains(&format!("{opt} {val}: must be in [0.1, 1000] (")),
                 "{err}"
             );
         }

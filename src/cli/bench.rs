@@ -153,7 +153,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.runtime.policy = LivePolicy::Skip;
     let fps = cfg.runtime.fps;
     // Built before the pipeline: a rate too slow for the breath is the only output.
-    let sim = Simulator::new(SimConfig {
+    let sim = super::simulator(SimConfig {
         frames: Some(args.frames),
         fps,
         ..SimConfig::default()

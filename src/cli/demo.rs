@@ -2,7 +2,7 @@
 //! memory and stream it through the full pipeline at the acquisition rate.
 
 use super::bench::stream_simulated;
-use crate::simulate::{SimConfig, Simulator};
+use crate::simulate::SimConfig;
 use crate::stream::{LivePolicy, OutputOptions, PipelineConfig, SaveMeshes};
 use std::path::PathBuf;
 
@@ -57,7 +57,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.runtime.fps = args.fps;
     cfg.runtime.policy = LivePolicy::Skip;
     // Built before anything is printed: a rate too slow for the breath is the only output.
-    let sim = Simulator::new(SimConfig {
+    let sim = super::simulator(SimConfig {
         frames: Some(args.frames),
         fps: args.fps,
         spacing: [spacing; 3],

@@ -42,11 +42,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(e) if e.eq_ignore_ascii_case("vtk") => true,
         _ => bail!("--out {}: use a .csv or .vtk file name", args.out.display()),
     };
-    if let Some(r) = args.radius {
-        if !(r.is_finite() && r > 0.0) {
-            bail!("--radius must be a positive number of mm, got {r:?}");
-        }
-    }
+    // Checked now, as `--radius` (the solver's check, after the mesh and
+    // mask were read, named the field `radius_mm`).
+    let geodesic = GeodesicConfig {
+        radius_mm: args.radius,
+        ..GeodesicConfig::default()
+    };
+    geodesic
+        .validate()
+        .map_err(|e| e.for_option(&[("radius_mm", "--radius")]))?;
     let inputs: Vec<&Path> = std::iter::once(args.mesh.as_path())
         .chain(args.reference.as_deref())
         .chain(args.mask.as_deref())
@@ -68,11 +72,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(path) => {
             // Its errors name the file.
             let mask = read_mask(path, &MaskConfig::default())?;
-            let cfg = GeodesicConfig {
-                radius_mm: args.radius,
-                ..GeodesicConfig::default()
-            };
-            let field = compute_feature(&mask, &cfg)
+            let field = compute_feature(&mask, &geodesic)
                 .with_context(|| format!("geodesic feature of {}", path.display()))?;
             Some(field)
         }

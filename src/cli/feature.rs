@@ -84,11 +84,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(t) = args.tol {
         cfg.tolerance = t;
     }
-    if let Some(r) = args.radius {
-        if !(r.is_finite() && r > 0.0) {
-            bail!("--radius must be a positive number of mm, got {r:?}");
-        }
-    }
+    // Before any work, in the options' names (the solver's own check came
+    // after the read and named `radius_mm`, `centre_mm`, `tolerance`).
+    cfg.validate().map_err(|e| {
+        e.for_option(&[
+            ("radius_mm", "--radius"),
+            ("centre_mm", "--center"),
+            ("tolerance", "--tol"),
+        ])
+    })?;
     // Read the points first: a bad points file should fail before the solve.
     let points = match &args.points {
         Some(p) => Some(read_points(p)?),

@@ -91,6 +91,18 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// The simulator of `cfg`; a refused parameter is named as the option that
+/// gives it (`invalid --frames: ...`: the library names the field, `frames`).
+pub(crate) fn simulator(
+    cfg: crate::simulate::SimConfig,
+) -> anyhow::Result<crate::simulate::Simulator> {
+    use crate::simulate::{SimError, Simulator};
+    Simulator::new(cfg).map_err(|e| match e {
+        SimError::Parameter { name, reason } => anyhow::anyhow!("invalid --{name}: {reason}"),
+        e => e.into(),
+    })
+}
+
 /// Longest timeout, s: a day; no scan session waits longer for a frame.
 pub const MAX_TIMEOUT_S: f64 = 86_400.0;
 

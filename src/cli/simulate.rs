@@ -1,7 +1,7 @@
 //! `organflow simulate` (issue #7): writes a simulated breathing sequence
 //! (`frame_NNNN.nii.gz` ...) and its ground truth (`truth.json`).
 
-use crate::simulate::{Pathology, SimConfig, Simulator};
+use crate::simulate::{Pathology, SimConfig};
 use crate::volume::write_volume;
 use anyhow::Context;
 use std::io::IsTerminal;
@@ -165,7 +165,7 @@ fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
 
 /// Runs `organflow simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sim = Simulator::new(args.config())?;
+    let sim = super::simulator(args.config())?;
     super::ensure_output_dir(&args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output directory {}", args.out.display()))?;

@@ -4,7 +4,7 @@ use super::points_csv::{read_points_csv, Header, PointsCsv, AREA_COLUMN};
 use crate::bounds::show;
 use crate::mesh::{marching_cubes, write_mesh, SurfaceDistance};
 use crate::stream::peak_rss_mb;
-use crate::track::{check_width, point_areas, Attachment, Target, TrackConfig, Tracker};
+use crate::track::{point_areas, Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
 use crate::Vec3;
 use anyhow::{bail, Context};
@@ -66,25 +66,10 @@ pub struct Args {
     pub max_dist: f64,
 }
 
-/// Refuses option values the tracker cannot use before any file is read,
-/// naming the option (the library's check speaks of config fields).
-fn check_options(args: &Args) -> anyhow::Result<()> {
-    check_width("--kernel-width", args.kernel_width, "mm")?;
-    check_width("--attachment-width", args.attachment_width, "mm")?;
-    for (name, v) in [("--noise", args.noise), ("--max-dist", args.max_dist)] {
-        if !(v.is_finite() && v > 0.0) {
-            bail!("{name} must be a positive number, got {v:?}");
-        }
-    }
-    if args.timepoints < 2 {
-        bail!("--timepoints must be at least 2, got {}", args.timepoints);
-    }
-    Ok(())
-}
-
-/// Runs `organflow track`.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    check_options(&args)?;
+/// The tracker configuration of the options, checked before any file is
+/// read; a refused value is named as its option (`--max-iter 0`: the
+/// library's check names the config field `max_iter`).
+fn tracker_config(args: &Args) -> anyhow::Result<TrackConfig> {
     let cfg = TrackConfig {
         kernel_width: args.kernel_width,
         attachment_width: args.attachment_width,
@@ -97,7 +82,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
-    cfg.validate().context("tracker options")?;
+    cfg.validate().map_err(|e| {
+        e.for_option(&[
+            ("kernel_width", "--kernel-width"),
+            ("attachment_width", "--attachment-width"),
+            ("noise_std", "--noise"),
+            ("timepoints", "--timepoints"),
+            ("max_iter", "--max-iter"),
+        ])
+    })?;
+    crate::bounds::positive(
+        "--max-dist",
+        args.max_dist,
+        "mean tracked-vertex distance to the target, mm",
+    )?;
+    Ok(cfg)
+}
+
+/// Runs `organflow track`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = tracker_config(&args)?;
     // The outputs are checked before the work (a --report in a missing
     // directory failed after the mesh was written).
     let inputs: Vec<&std::path::Path> = std::iter::once(args.source.as_path())
