@@ -616,12 +616,12 @@ fn demo_and_bench_refuse_unbounded_frame_counts() {
         (
             "demo",
             "99999999999999",
-            "invalid frames: must be at most 100000, got 99999999999999",
+            "invalid --frames: must be at most 100000, got 99999999999999",
         ),
         (
             "bench",
             "99999999999999",
-            "invalid frames: must be at most 100000, got 99999999999999",
+            "invalid --frames: must be at most 100000, got 99999999999999",
         ),
         // 1 mm voxels at 46 kB a frame: 100000 frames would be 4.6 GB.
         (
@@ -721,16 +721,75 @@ fn watch_retries_a_file_whose_writer_paused() {
 }
 
 /// A 4D file dropped into the watched folder (the watch source, in process):
-/// its warning is logged once and its error record goes at once. It was read
-/// twice, as if it might be partial, and the warning said twice.
+/// its error record goes at once (it is complete, not retried as if
+/// partial) and says what is done with it: refused, and why. Nothing else
+/// is logged of it; a warning said "using the first" while the frame was
+/// refused.
 #[test]
-fn watch_says_a_4d_files_warning_once() {
+fn watch_refuses_a_4d_file_at_once_saying_so() {
     use organflow::stream::source::{watch, WatchEnd, WatchOptions};
     use organflow::stream::FramePayload;
     let tmp = tempfile::tempdir().unwrap();
     let v = mask(0.0, 2.5);
-    std::fs::write(tmp.path().join("frame_0000.nii"), four_d(&[v.clone(), v])).unwrap();
+    let file = tmp.path().join("frame_0000.nii");
+    std::fs::write(&file, four_d(&[v.clone(), v])).unwrap();
     std::fs::write(tmp.path().join("END"), "").unwrap();
+    let opts = WatchOptions {
+        settle: Duration::from_millis(20),
+        retry: Duration::from_secs(3),
+        poll: Duration::from_millis(5),
+        ..WatchOptions::default()
+    };
+    let (tx, rx) = crossbeam_channel::unbounded();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let start = Instant::now();
+    let (end, log) = log_capture::logged(|| watch(tmp.path(), &opts, &tx, &stop, |_| ()));
+    // Retried as a partial file, it would have waited the 3 s retry time.
+    assert!(
+        start.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        start.elapsed()
+    );
+    assert_eq!(end.unwrap(), WatchEnd::EndFile);
+    let frames: Vec<_> = rx.try_iter().collect();
+    assert_eq!(frames.len(), 1);
+    let want = format!(
+        "{}: a 4D image with 2 volumes inside a sequence of 3D frames: refused (each frame \
+         is one volume; replay the 4D file on its own to stream its volumes)",
+        file.display()
+    );
+    match &frames[0].payload {
+        FramePayload::Failed(e) => assert_eq!(e, &want),
+        _ => panic!("a 4D frame file must fail"),
+    }
+    assert!(!log.contains("4D image"), "{log}");
+}
+
+/// Entries named like frames that are not regular files (a directory, a
+/// dangling symbolic link, a FIFO, a loop of links) are treated by `watch`
+/// as by `replay`'s listing: not frames (no record; the frames sent keep
+/// their numbers, the gap is noted as one), each noted once by name and
+/// cause, in the same words. Before, `watch` passed over them silently:
+/// they showed only as a numbering gap.
+#[cfg(unix)]
+#[test]
+fn watch_notes_entries_that_are_not_files_as_replay_does() {
+    use organflow::stream::source::{list_frames, watch, WatchEnd, WatchOptions};
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    for i in [0, 6] {
+        write_volume(&d.join(format!("frame_{i:04}.nii")), &mask(0.0, 2.5)).unwrap();
+    }
+    std::fs::create_dir(d.join("frame_0001.nii")).unwrap();
+    std::os::unix::fs::symlink(d.join("gone.nii"), d.join("frame_0002.nii")).unwrap();
+    let made = Command::new("mkfifo")
+        .arg(d.join("frame_0003.nii"))
+        .status();
+    assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+    std::os::unix::fs::symlink(d.join("frame_0005.nii"), d.join("frame_0004.nii")).unwrap();
+    std::os::unix::fs::symlink(d.join("frame_0004.nii"), d.join("frame_0005.nii")).unwrap();
+    let listing = list_frames(d).unwrap();
+    std::fs::write(d.join("END"), "").unwrap();
     let opts = WatchOptions {
         settle: Duration::from_millis(20),
         retry: Duration::from_millis(300),
@@ -739,20 +798,65 @@ fn watch_says_a_4d_files_warning_once() {
     };
     let (tx, rx) = crossbeam_channel::unbounded();
     let stop = std::sync::atomic::AtomicBool::new(false);
-    let (end, log) = log_capture::logged(|| watch(tmp.path(), &opts, &tx, &stop, |_| ()));
-    assert_eq!(end.unwrap(), WatchEnd::EndFile);
-    let frames: Vec<_> = rx.try_iter().collect();
-    assert_eq!(frames.len(), 1);
-    match &frames[0].payload {
-        FramePayload::Failed(e) => assert!(e.contains("4D file inside a sequence"), "{e}"),
-        _ => panic!("a 4D frame file must fail"),
-    }
-    assert_eq!(
-        log.matches("frame_0000.nii: 4D image with 2 volumes")
-            .count(),
-        1,
-        "{log}"
+    let mut notes = Vec::new();
+    let end = watch(d, &opts, &tx, &stop, |n| notes.push(n)).unwrap();
+    assert_eq!(end, WatchEnd::EndFile);
+    let sent: Vec<usize> = rx.try_iter().map(|f| f.index).collect();
+    assert_eq!(sent, vec![0, 6]);
+    let listed: Vec<usize> = listing.frames.iter().map(|f| f.index).collect();
+    assert_eq!(sent, listed);
+    let skipped = |notes: &[String]| {
+        let mut s: Vec<String> = notes
+            .iter()
+            .filter(|n| n.starts_with("skipped "))
+            .cloned()
+            .collect();
+        s.sort();
+        s
+    };
+    let watched = skipped(&notes);
+    // Each once, though the folder was listed many times.
+    assert_eq!(watched.len(), 5, "{notes:?}");
+    assert_eq!(watched, skipped(&listing.notes));
+    assert!(
+        watched[0].ends_with("frame_0001.nii: a directory, not a frame file"),
+        "{watched:?}"
     );
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.starts_with("numbering gap: frames 1..5 missing")),
+        "{notes:?}"
+    );
+}
+
+/// A 4D file among the 3D frames of a replay: its frame is refused, and
+/// stderr says so once, in the record's words ("frame error: ... refused
+/// ..."); it also said "4D image with 2 volumes; using the first", which
+/// was not what happened.
+#[test]
+fn replay_says_once_that_a_4d_frame_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    write_frames(&input, 3);
+    let v = mask(0.0, 2.5);
+    std::fs::write(input.join("f1.nii"), four_d(&[v.clone(), v])).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&input, &out, &config_file(tmp.path()), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let recs = records(&out);
+    assert_eq!(
+        recs.iter().map(|r| r.status).collect::<Vec<_>>(),
+        vec![Status::Ok, Status::Error, Status::Ok]
+    );
+    let why = recs[1].error.clone().unwrap_or_default();
+    assert!(
+        why.ends_with("f1.nii: a 4D image with 2 volumes inside a sequence of 3D frames: refused (each frame is one volume; replay the 4D file on its own to stream its volumes)"),
+        "{why}"
+    );
+    assert_eq!(err.matches("4D image").count(), 1, "{err}");
+    assert!(!err.contains("using the first"), "{err}");
 }
 
 /// The watched folder removed after one frame: the stream ends like at END
@@ -928,8 +1032,112 @@ fn bytes_after_a_4d_files_volumes_are_warned_about() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert_eq!(records(&out).len(), 2);
-    assert!(
-        err.contains("8 byte(s) after the 2 volumes the header declares are ignored"),
-        "{err}"
+    let want = format!(
+        "{}: 8 byte(s) after the 2 volumes the header declares are ignored",
+        file.display()
     );
+    assert!(err.contains(&want), "{err}");
+    // In the summary too (it was in the log only).
+    let notes = summary(&out).notes;
+    assert_eq!(notes.iter().filter(|n| **n == want).count(), 1, "{notes:?}");
+    // Volumes that cannot be decoded (a singular sform: srow_x, srow_y and
+    // srow_z start with 0, so the first voxel axis is zero): the warning
+    // ends the last one's error instead.
+    let v = mask(0.0, 2.5);
+    let mut bytes = four_d(&[v.clone(), v]);
+    for at in [280, 296, 312] {
+        bytes[at..at + 4].copy_from_slice(&0f32.to_le_bytes());
+    }
+    bytes.extend_from_slice(b"garbage!");
+    std::fs::write(&file, &bytes).unwrap();
+    let o = replay(&file, &out, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = records(&out);
+    assert!(recs.iter().all(|r| r.status == Status::Error), "{recs:?}");
+    let last = recs[1].error.clone().unwrap_or_default();
+    assert!(
+        last.contains("affine is singular") && last.ends_with(&format!("; also {want}")),
+        "{last}"
+    );
+}
+
+/// `frame` as `.nii.gz` bytes.
+fn gz(frame: &[u8]) -> Vec<u8> {
+    use std::io::Write;
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    e.write_all(frame).unwrap();
+    e.finish().unwrap()
+}
+
+/// The reader's warnings about bytes it ignores (zero padding after the gzip
+/// stream, two .nii.gz files joined, a .nii longer than its header says)
+/// go into summary.json's notes as well as the log, once each, and the
+/// frames are used: a user who reads only the outputs learns of them.
+/// Before, they were in the log only.
+#[test]
+fn replay_notes_ignored_bytes_in_the_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    let frame = |i: usize| encode_volume(&mask(i as f64 / 8.0, 2.5));
+    let mut padded = gz(&frame(0));
+    padded.extend_from_slice(&[0; 16]);
+    std::fs::write(input.join("f0.nii.gz"), padded).unwrap();
+    let joined = [gz(&frame(1)), gz(&frame(2))].concat();
+    std::fs::write(input.join("f1.nii.gz"), joined).unwrap();
+    let mut longer = frame(2);
+    longer.extend_from_slice(b"extra");
+    std::fs::write(input.join("f2.nii"), longer).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&input, &out, &config_file(tmp.path()), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(records(&out).iter().all(|r| r.status == Status::Ok));
+    let notes = summary(&out).notes;
+    for want in [
+        format!(
+            "{}: 16 zero byte(s) of padding after the gzip stream ignored",
+            input.join("f0.nii.gz").display()
+        ),
+        format!(
+            "{}: {} byte(s) after the data the header declares are ignored (two files joined?)",
+            input.join("f1.nii.gz").display(),
+            frame(2).len()
+        ),
+        format!(
+            "{}: 5 byte(s) after the data the header declares are ignored (two files joined?)",
+            input.join("f2.nii").display()
+        ),
+    ] {
+        assert_eq!(
+            notes.iter().filter(|n| **n == want).count(),
+            1,
+            "{want}\n{notes:?}"
+        );
+        assert!(err.contains(&want), "{err}");
+    }
+}
+
+/// `watch` notes the reader's warning about a frame in the summary too.
+#[test]
+fn watch_notes_ignored_bytes_in_the_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    let mut padded = gz(&encode_volume(&mask(0.0, 2.5)));
+    padded.extend_from_slice(&[0; 3]);
+    let path = dir.join("frame_0000.nii.gz");
+    std::fs::write(&path, padded).unwrap();
+    let start = Instant::now();
+    while records_written(&out) < 1 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    assert_eq!(records(&out)[0].status, Status::Ok);
+    let notes = summary(&out).notes;
+    let want = format!(
+        "{}: 3 zero byte(s) of padding after the gzip stream ignored",
+        path.display()
+    );
+    assert!(notes.contains(&want), "{want}\n{notes:?}");
 }

@@ -2,7 +2,8 @@
 //! and a watched directory that the reconstruction host writes into.
 
 use super::{Frame, FramePayload, StreamError};
-use crate::volume::{nifti_io::read_image_bytes, read_image, Image, NiftiError};
+use crate::volume::nifti_io::{read_image_bytes, read_nifti, warned};
+use crate::volume::{Image, NiftiError};
 use crossbeam_channel::Sender;
 use flate2::read::MultiGzDecoder;
 use std::io::Read;
@@ -203,16 +204,19 @@ fn not_a_file(path: &Path) -> &'static str {
 
 /// Reads one frame file; an unreadable file becomes a `Failed` payload.
 pub fn read_frame(path: &Path) -> FramePayload {
-    frame_payload(path, read_image(path))
+    frame_payload(path, read_nifti(path))
 }
 
 /// The payload of frame file `path` read as `read`: a 4D file inside a
-/// sequence of frames is refused.
+/// sequence of frames is refused, and its error record is all that is said
+/// of it (the 3D reader's "using the first" would contradict it).
 fn frame_payload(path: &Path, read: Result<Image, NiftiError>) -> FramePayload {
     match read {
         Ok(img) if img.volumes_in_file > 1 => FramePayload::Failed(format!(
-            "{}: 4D file inside a sequence of frames",
-            path.display()
+            "{}: a 4D image with {} volumes inside a sequence of 3D frames: refused (each \
+             frame is one volume; replay the 4D file on its own to stream its volumes)",
+            path.display(),
+            img.volumes_in_file
         )),
         Ok(img) => FramePayload::Image(img),
         Err(e) => FramePayload::Failed(e.to_string()),
@@ -347,22 +351,24 @@ impl Nifti4d {
 
     /// Warns about anything after the last declared volume (as the 3D
     /// reader does: a file longer than its header, trailing bytes after the
-    /// gzip stream, two files joined); the volumes read stay good.
-    fn check_end(&mut self) {
-        match std::io::copy(&mut self.reader, &mut std::io::sink()) {
-            Ok(0) => {}
-            Ok(n) => tracing::warn!(
+    /// gzip stream, two files joined) and returns the warning; the volumes
+    /// read stay good.
+    fn check_end(&mut self) -> Option<String> {
+        let warning = match std::io::copy(&mut self.reader, &mut std::io::sink()) {
+            Ok(0) => return None,
+            Ok(n) => format!(
                 "{}: {n} byte(s) after the {} volumes the header declares are ignored",
                 self.path.display(),
                 self.volumes
             ),
-            Err(e) => tracing::warn!(
+            Err(e) => format!(
                 "{}: after the {} volumes the header declares: {e} (trailing bytes after \
                  the gzip stream, ignored)",
                 self.path.display(),
                 self.volumes
             ),
-        }
+        };
+        Some(warned(warning))
     }
 
     /// Number of volumes.
@@ -409,13 +415,21 @@ impl Iterator for Nifti4d {
                 self.path.display()
             )));
         }
-        if self.next == self.volumes {
-            self.check_end();
-        }
+        // The warning about the file's end goes with its last volume (into
+        // the run's notes; in its error if that volume cannot be decoded).
+        let end = if self.next == self.volumes {
+            self.check_end()
+        } else {
+            None
+        };
         let name = self.path.with_extension("nii");
-        Some(match read_image_bytes(&name, &bytes) {
-            Ok(img) => FramePayload::Image(img),
-            Err(e) => FramePayload::Failed(format!("volume {index}: {e}")),
+        Some(match (read_image_bytes(&name, &bytes), end) {
+            (Ok(mut img), end) => {
+                img.warnings.extend(end);
+                FramePayload::Image(img)
+            }
+            (Err(e), None) => FramePayload::Failed(format!("volume {index}: {e}")),
+            (Err(e), Some(w)) => FramePayload::Failed(format!("volume {index}: {e}; also {w}")),
         })
     }
 }
@@ -499,7 +513,9 @@ pub enum WatchEnd {
 /// check). Ends on a file named `END`, the idle timeout, `stop`, or when
 /// `dir` can no longer be listed (removed mid-run: noted, and ended like END,
 /// so the frames received still get their summary).
-/// Files present before the start are part of the sequence.
+/// Files present before the start are part of the sequence. An entry named
+/// like a frame that is not a regular file is skipped with a note, as
+/// [`list_frames`] does: not a frame, so its number is a numbering gap.
 pub fn watch(
     dir: &Path,
     opts: &WatchOptions,
@@ -570,11 +586,21 @@ pub fn watch(
                     errored.remove(&path);
                 }
             }
-            if done.contains(&path) || !path.is_file() {
+            if done.contains(&path) {
                 continue;
             }
             let name = e.file_name().to_string_lossy().to_string();
             if name == "END" || name.starts_with('.') {
+                continue;
+            }
+            if !path.is_file() {
+                // As in replay: an entry named like a frame that is not a
+                // file is not a frame (no record, no index), and is noted by
+                // name and cause, once; it showed only as a numbering gap.
+                if is_nifti(&path) {
+                    note(format!("skipped {}: {}", path.display(), not_a_file(&path)));
+                    done.insert(path);
+                }
                 continue;
             }
             if !is_nifti(&path) {
@@ -622,7 +648,7 @@ pub fn watch(
             if first.is_some() && !expired {
                 break;
             }
-            let read = read_image(&path);
+            let read = read_nifti(&path);
             // A file that does not read may be partial (its writer paused
             // mid-file). One that reads whole, such as a 4D file, is
             // complete: its record goes at once (a re-read would only log
