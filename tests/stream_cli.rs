@@ -271,7 +271,8 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     assert!(
         notes
             .iter()
-            .any(|n| n.contains("--fps 4 used, but the header gives 0.5 s")),
+            .any(|n| n
+                .contains("--fps 4 used, but the header's 0.5 s per volume gives 2.0000 frames/s")),
         "{notes:?}"
     );
     // Cut inside the last volume: three good records, then one saying so.
@@ -1140,4 +1141,64 @@ fn watch_notes_ignored_bytes_in_the_summary() {
         path.display()
     );
     assert!(notes.contains(&want), "{want}\n{notes:?}");
+}
+
+/// A folder `organflow simulate` wrote states its frame rate in truth.json:
+/// replay uses it unless --fps is given (a 4 fps sequence replayed at the
+/// default 8 reported 0.500 Hz for 0.250), and notes either way.
+#[test]
+fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("seq");
+    let o = Command::new(BIN)
+        .args([
+            "simulate",
+            "--frames",
+            "3",
+            "--fps",
+            "4",
+            "--spacing",
+            "2.5",
+            "--out",
+        ])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg = config_file(tmp.path());
+    let notes = |out: &Path| summary(out).notes;
+    let out = tmp.path().join("stated");
+    let o = replay_command(&seq, &out, &cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t: Vec<f64> = records(&out).iter().map(|r| r.time_s).collect();
+    assert_eq!(t, [0.0, 0.25, 0.5]);
+    let n = notes(&out);
+    assert!(
+        n.iter()
+            .any(|n| n.contains("4.0000 frames/s from")
+                && n.contains("truth.json (organflow simulate)")),
+        "{n:?}"
+    );
+    // --fps wins, with a note; a truth.json that is not simulate's is ignored.
+    let out = tmp.path().join("forced");
+    let o = replay_command(&seq, &out, &cfg, &["--fps", "8", "--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert_eq!(records(&out)[1].time_s, 0.125);
+    let n = notes(&out);
+    assert!(
+        n.iter()
+            .any(|n| n.contains("--fps 8 used, but") && n.contains("gives 4.0000 frames/s")),
+        "{n:?}"
+    );
+    std::fs::write(seq.join("truth.json"), r#"{"fps": 4}"#).unwrap();
+    let out = tmp.path().join("other");
+    let o = replay_command(&seq, &out, &cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert_eq!(records(&out)[1].time_s, 0.125);
 }

@@ -253,6 +253,20 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
     }
 }
 
+/// The frame rate in the truth.json that `organflow simulate` writes beside
+/// its frames (`None` without one, or for any other truth.json).
+fn simulated_fps(dir: &Path) -> Option<(String, f64)> {
+    let path = dir.join("truth.json");
+    let text = std::fs::read_to_string(&path).ok()?;
+    let truth: crate::simulate::Truth = serde_json::from_str(&text).ok()?;
+    (truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS).then(|| {
+        (
+            format!("{} (organflow simulate)", path.display()),
+            truth.fps,
+        )
+    })
+}
+
 /// Runs `organflow replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = args.pipeline.config()?;
@@ -270,35 +284,43 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         None
     };
-    // A 4D file states its rate: it sets the frame times unless --fps does
+    // A 4D file states its rate, and so does the truth.json beside frames
+    // `organflow simulate` wrote: it sets the frame times unless --fps does
     // (forgetting --fps for a 5 fps file read its breathing 1.6x too fast).
     let mut rate_note = None;
-    let step = four_d.as_ref().map_or(Ok(None), |v| v.time_step_s());
-    if let Err(why) = &step {
-        rate_note = Some(format!(
-            "{}: {why}; not used (times at {} frames/s)",
-            args.input.display(),
-            cfg.runtime.fps
-        ));
-    }
-    if let Ok(Some(dt)) = step {
-        let header_fps = 1.0 / dt;
-        match args.pipeline.fps {
-            None => {
-                cfg.runtime.fps = header_fps;
-                rate_note = Some(format!(
-                    "{}: {header_fps:.4} frames/s from the header's {dt} s per volume",
-                    args.input.display()
-                ));
-            }
-            Some(f) if (f / header_fps - 1.0).abs() > 0.01 => {
-                rate_note = Some(format!(
-                    "{}: --fps {f} used, but the header gives {dt} s per volume ({header_fps:.4} frames/s)",
-                    args.input.display()
-                ));
-            }
-            Some(_) => {}
+    let stated = match &four_d {
+        Some(v) => v
+            .time_step_s()
+            .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), 1.0 / dt))),
+        None => Ok(args
+            .input
+            .is_dir()
+            .then_some(args.input.as_path())
+            .or(glob_dir)
+            .and_then(simulated_fps)),
+    };
+    match (stated, args.pipeline.fps) {
+        (Err(why), _) => {
+            rate_note = Some(format!(
+                "{}: {why}; not used (times at {} frames/s)",
+                args.input.display(),
+                cfg.runtime.fps
+            ))
         }
+        (Ok(Some((what, stated_fps))), None) => {
+            cfg.runtime.fps = stated_fps;
+            rate_note = Some(format!(
+                "{}: {stated_fps:.4} frames/s from {what}",
+                args.input.display()
+            ));
+        }
+        (Ok(Some((what, stated_fps))), Some(f)) if (f / stated_fps - 1.0).abs() > 0.01 => {
+            rate_note = Some(format!(
+                "{}: --fps {f} used, but {what} gives {stated_fps:.4} frames/s",
+                args.input.display()
+            ));
+        }
+        _ => {}
     }
     let fps = cfg.runtime.fps;
     // (index, payload, the input it came from: named in its record)
