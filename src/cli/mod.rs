@@ -98,7 +98,10 @@ pub(crate) fn simulator(
 ) -> anyhow::Result<crate::simulate::Simulator> {
     use crate::simulate::{SimError, Simulator};
     Simulator::new(cfg).map_err(|e| match e {
-        SimError::Parameter { name, reason } => anyhow::anyhow!("invalid --{name}: {reason}"),
+        // Every field is an option of the same name but `regions`.
+        SimError::Parameter { name, reason } if name != "regions" => {
+            anyhow::anyhow!("invalid --{name}: {reason}")
+        }
         e => e.into(),
     })
 }
