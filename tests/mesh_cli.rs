@@ -120,7 +120,25 @@ fn mesh_command_fails_clearly() {
         "--out",
         o,
     ]);
-    assert!(!ok && err.contains("at least 24"), "{err}");
+    assert!(
+        !ok && err.contains("--vertices 3: must be in 24..=200000"),
+        "{err}"
+    );
+    // Before any input is read, named as the option (a missing mask had
+    // been reported first).
+    let (ok, err) = organflow(&[
+        "mesh",
+        "/nonexistent.nii.gz",
+        "--vertices",
+        "10",
+        "--out",
+        o,
+    ]);
+    assert!(
+        !ok && err.contains("--vertices 10: must be in 24..=200000")
+            && !err.contains("nonexistent"),
+        "{err}"
+    );
     let (ok, err) = organflow(&["mesh", "/nonexistent.nii.gz", "--out", o]);
     assert!(!ok && err.contains("/nonexistent.nii.gz"), "{err}");
     // The same file as mesh and report left only the report.

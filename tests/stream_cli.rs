@@ -1194,7 +1194,25 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
             .any(|n| n.contains("--fps 8 used, but") && n.contains("gives 4.0000 frames/s")),
         "{n:?}"
     );
-    std::fs::write(seq.join("truth.json"), r#"{"fps": 4}"#).unwrap();
+    // simulate's truth.json with a rate that cannot be one: not used, noted.
+    let truth = seq.join("truth.json");
+    let mut t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
+    t["fps"] = serde_json::json!(0.0);
+    std::fs::write(&truth, t.to_string()).unwrap();
+    let out = tmp.path().join("bad_rate");
+    let o = replay_command(&seq, &out, &cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert_eq!(records(&out)[1].time_s, 0.125);
+    let n = notes(&out);
+    assert!(
+        n.iter()
+            .any(|n| n.contains("fps 0 is not a frame rate") && n.contains("not used")),
+        "{n:?}"
+    );
+    std::fs::write(&truth, r#"{"fps": 4}"#).unwrap();
     let out = tmp.path().join("other");
     let o = replay_command(&seq, &out, &cfg, &["--save-meshes", "none"])
         .output()

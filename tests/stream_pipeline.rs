@@ -530,14 +530,16 @@ fn noise_free_periodic_sequence_revisits_rest() {
         let c = r.corr.geodesic.unwrap();
         assert!(c >= 0.99, "frame {}: geodesic c = {c}", r.frame);
     }
-    // M_0 is tracked onto its own frame as every M_t is, so at the rests
-    // (re-anchored onto identical masks) every descriptor's c is near 1.
-    // Against the smoothed remesh, on a 2 mm sequence, curvature's c was
-    // 0.93 and distortion's 0.85 at every rest.
+    // M_0 is tracked onto its own frame (until a pass settles) as every M_t
+    // is, so at the rests (re-anchored onto identical masks) every
+    // descriptor's c is near 1: 0.9996 at the least here (0.999: a rest
+    // tracked from M_0 moves its vertices by about 0.01 mm). Against the
+    // smoothed remesh, on a 2 mm sequence, curvature's c was 0.93 and
+    // distortion's 0.85 at every rest; 0.97 here.
     for r in recs.iter().filter(|r| r.frame % 8 == 0 && r.frame > 0) {
         for d in organflow::analysis::Descriptor::ALL {
             let c = r.corr.get(d).unwrap();
-            assert!(c >= 0.99, "frame {}: {d:?} c = {c}", r.frame);
+            assert!(c >= 0.999, "frame {}: {d:?} c = {c}", r.frame);
         }
     }
     // The rests (identical masks) closed the loop; the breaths were chained.

@@ -32,6 +32,8 @@ pub struct Args {
 /// Runs `organflow mesh`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     // Fail on unusable outputs before the work.
+    // Checked before any input is read, as every command's options are.
+    crate::mesh::check_vertices("--vertices", args.vertices)?;
     match args
         .out
         .extension()

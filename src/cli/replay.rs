@@ -220,7 +220,7 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
     };
     println!(
         "{latency}; tracking distance last {} mm; \
-         {} frames tracked from the reference at revisited rests",
+         {} frames tracked from the reference mesh (masks back within reanchor_mm of the rest)",
         d(s.track_mean_dist_mm.last),
         s.reanchored
     );
@@ -254,17 +254,29 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
 }
 
 /// The frame rate in the truth.json that `organflow simulate` writes beside
-/// its frames (`None` without one, or for any other truth.json).
-fn simulated_fps(dir: &Path) -> Option<(String, f64)> {
+/// its frames (`Ok(None)` without one, or for any other truth.json; an
+/// error when its rate cannot be one, as for a 4D header's step).
+fn simulated_fps(dir: &Path) -> Result<Option<(String, f64)>, String> {
     let path = dir.join("truth.json");
-    let text = std::fs::read_to_string(&path).ok()?;
-    let truth: crate::simulate::Truth = serde_json::from_str(&text).ok()?;
-    (truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS).then(|| {
-        (
+    let Some(truth) = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<crate::simulate::Truth>(&t).ok())
+    else {
+        return Ok(None);
+    };
+    if truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS {
+        Ok(Some((
             format!("{} (organflow simulate)", path.display()),
             truth.fps,
-        )
-    })
+        )))
+    } else {
+        Err(format!(
+            "{}: fps {} is not a frame rate (0 < fps <= {})",
+            path.display(),
+            crate::bounds::show(truth.fps),
+            crate::stream::MAX_FPS
+        ))
+    }
 }
 
 /// Runs `organflow replay`.
@@ -292,12 +304,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(v) => v
             .time_step_s()
             .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), 1.0 / dt))),
-        None => Ok(args
+        None => args
             .input
             .is_dir()
             .then_some(args.input.as_path())
             .or(glob_dir)
-            .and_then(simulated_fps)),
+            .map_or(Ok(None), simulated_fps),
     };
     match (stated, args.pipeline.fps) {
         (Err(why), _) => {

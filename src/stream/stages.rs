@@ -226,6 +226,13 @@ const RECENT_VOLUMES: usize = 5;
 /// volume is taken as the organ's (1 s at 8 frames/s; must be >= RECENT_VOLUMES).
 const ADOPT_AFTER: usize = 8;
 
+/// Most passes of the reference mesh's registration onto its own frame
+/// (1 mm: 3 passes settle, 2 mm: 2; each about 50 ms, once per stream).
+const SELF_REGISTRATION_PASSES: usize = 4;
+/// A pass that moves the vertices less than this (mean, in voxels of the
+/// smallest spacing) has settled.
+const SETTLED_VOXELS: f64 = 0.02;
+
 /// Reach of the averaging in the loop-closure test, voxels: a 5^3 box
 /// brings 5 % boundary-voxel flips at 2 mm down from 0.31 to 0.14 mm.
 const REANCHOR_BLUR_VOXELS: usize = 2;
@@ -318,19 +325,42 @@ impl TrackStage {
     }
 
     /// M_0: the quad remesh of the reference frame, tracked onto that
-    /// frame's own surface, so that it samples the surface as every tracked
-    /// M_t does. The remesh is smoothed (up to 0.3 voxel off the voxel
-    /// terraces the tracker then pulls every M_t onto): against it, at 2 mm,
+    /// frame's own surface until a pass settles, so that it samples the
+    /// surface as every tracked M_t does and a rest tracked from it barely
+    /// moves. The remesh is smoothed (up to 0.3 voxel off the voxel terraces
+    /// the tracker then pulls every M_t onto): against it, at 2 mm,
     /// curvature's c was 0.93 and distortion's 0.85 at every revisited rest
-    /// of a noise-free sequence, and the step set their depth and error ratio.
+    /// of a noise-free sequence. One pass is not a fixed point (at 1 mm the
+    /// next moved the vertices 0.063 mm on average; then 0.013, 0.006).
     fn reference_mesh(&mut self, p: &Prepared) -> Result<QuadMesh, String> {
-        let remeshed = crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
+        let mut mesh = crate::mesh::quad_remesh_surface(&p.mask, &p.surface, &self.remesh)
             .map_err(|e| format!("quad remeshing of the reference frame: {e}"))?;
-        let r = self.tracker.track(&remeshed, &p.target);
-        // Frame 1 starts from zero momenta, as before this step existed.
-        self.tracker.reset();
-        r.map(|r| r.mesh)
-            .map_err(|e| format!("tracking the reference mesh onto its own frame: {e}"))
+        let voxel_mm = p
+            .mask
+            .grid
+            .spacing()
+            .into_iter()
+            .fold(f64::INFINITY, f64::min);
+        for _ in 0..SELF_REGISTRATION_PASSES {
+            let r = self.tracker.track(&mesh, &p.target);
+            // Each pass, and frame 1 after them, starts from zero momenta.
+            self.tracker.reset();
+            let moved = r
+                .map_err(|e| format!("tracking the reference mesh onto its own frame: {e}"))?
+                .mesh;
+            let mean_move_mm = moved
+                .positions
+                .iter()
+                .zip(&mesh.positions)
+                .map(|(a, b)| (a - b).norm())
+                .sum::<f64>()
+                / mesh.positions.len().max(1) as f64;
+            mesh = moved;
+            if mean_move_mm < SETTLED_VOXELS * voxel_mm {
+                break;
+            }
+        }
+        Ok(mesh)
     }
 
     pub fn track(&mut self, p: &Prepared) -> Result<Tracked, String> {
