@@ -532,8 +532,8 @@ fn noise_free_periodic_sequence_revisits_rest() {
     }
     // M_0 is tracked onto its own frame (until a pass settles) as every M_t
     // is, so at the rests (re-anchored onto identical masks) every
-    // descriptor's c is near 1: 0.9996 at the least here (0.999: a rest
-    // tracked from M_0 moves its vertices by about 0.01 mm). Against the
+    // descriptor's c is near 1 (0.999: a rest tracked from M_0 moves its
+    // vertices by about 0.01 mm). Against the
     // smoothed remesh, on a 2 mm sequence, curvature's c was 0.93 and
     // distortion's 0.85 at every rest; 0.97 here.
     for r in recs.iter().filter(|r| r.frame % 8 == 0 && r.frame > 0) {

@@ -227,8 +227,9 @@ const RECENT_VOLUMES: usize = 5;
 const ADOPT_AFTER: usize = 8;
 
 /// Most passes of the reference mesh's registration onto its own frame
-/// (1 mm: 3 passes settle, 2 mm: 2; each about 50 ms, once per stream).
-const SELF_REGISTRATION_PASSES: usize = 4;
+/// (each about 50 ms of CPU, once per stream; at 1 mm a third pass moved
+/// the vertices 0.013 mm and raised c at the rests by 0.0002 only).
+const SELF_REGISTRATION_PASSES: usize = 2;
 /// A pass that moves the vertices less than this (mean, in voxels of the
 /// smallest spacing) has settled.
 const SETTLED_VOXELS: f64 = 0.02;
