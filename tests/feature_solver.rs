@@ -195,7 +195,9 @@ fn bad_inputs_are_errors_with_messages() {
     ];
     let e = f.sample(&pts).unwrap_err().to_string();
     assert!(
-        e.contains("point 1 (500.000, 0.000, 0.000)") && e.contains("outside the solver grid"),
+        e.contains("point 1 (500.000, 0.000, 0.000)")
+            && e.contains("outside the solver grid")
+            && e.contains("outside the sphere of radius R"),
         "{e}"
     );
     let e = f

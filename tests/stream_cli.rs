@@ -1041,6 +1041,25 @@ fn bytes_after_a_4d_files_volumes_are_warned_about() {
     // In the summary too (it was in the log only).
     let notes = summary(&out).notes;
     assert_eq!(notes.iter().filter(|n| **n == want).count(), 1, "{notes:?}");
+    // Compressed, with zero padding after the gzip stream as well: both
+    // said (the count was lost, only "invalid gzip header" said).
+    let mut packed = gz(&bytes);
+    packed.extend_from_slice(&[0u8; 300]);
+    let file_gz = tmp.path().join("seq.nii.gz");
+    std::fs::write(&file_gz, &packed).unwrap();
+    let out_gz = tmp.path().join("out_gz");
+    let o = replay(&file_gz, &out_gz, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(records(&out_gz).len(), 2);
+    let notes = summary(&out_gz).notes;
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("8 byte(s) after the 2 volumes")
+                && n.contains("after the gzip stream")
+                && n.contains("zero padding or other data")),
+        "{notes:?}"
+    );
     // Volumes that cannot be decoded (a singular sform: srow_x, srow_y and
     // srow_z start with 0, so the first voxel axis is zero): the warning
     // ends the last one's error instead.

@@ -859,20 +859,30 @@ impl GeodesicField {
         }
     }
 
-    /// Why a point inside the grid has no domain node around it: which
-    /// boundary it lies beyond (a sphere that cuts the organ's surface is a
-    /// radius too small, not a bad point).
-    fn no_domain_node(&self, index: usize, p: Vec3) -> GeodesicError {
+    /// Where `p` lies beyond the sphere, if it does: "it is D mm from the
+    /// centre, outside the sphere of radius R" (a sphere that cuts the
+    /// organ's surface is a radius too small, not a bad point).
+    fn beyond_sphere(&self, p: Vec3) -> Option<String> {
         let d = (p - self.centre).norm();
-        let reason = if d >= self.radius_mm {
+        (d >= self.radius_mm).then(|| {
             format!(
-                "no domain voxel around it: it is {} mm from the centre, outside the sphere of \
-                 radius R = {} mm (a radius too small for the organ?)",
+                "it is {} mm from the centre, outside the sphere of radius R = {} mm (a radius \
+                 too small for the organ?)",
                 bounds::decimals(d, 3),
                 bounds::decimals(self.radius_mm, 3)
             )
-        } else {
-            "no domain voxel around it: inside S_e (the eroded mask)".to_string()
+        })
+    }
+
+    /// The error for a point whose stencil failed (`reason`), or that has
+    /// no domain node around it (`reason` None), naming the boundary it lies beyond.
+    fn not_sampled(&self, index: usize, p: Vec3, reason: Option<&str>) -> GeodesicError {
+        let beyond = self.beyond_sphere(p);
+        let reason = match (reason, beyond) {
+            (Some(r), Some(b)) => format!("{r}: {b}"),
+            (Some(r), None) => r.to_string(),
+            (None, Some(b)) => format!("no domain voxel around it: {b}"),
+            (None, None) => "no domain voxel around it: inside S_e (the eroded mask)".to_string(),
         };
         Self::outside(index, p, reason)
     }
@@ -889,14 +899,16 @@ impl GeodesicField {
             .iter()
             .enumerate()
             .map(|(i, &p)| {
-                let (idx, w) = self.stencil(p).map_err(|r| Self::outside(i, p, r))?;
+                let (idx, w) = self
+                    .stencil(p)
+                    .map_err(|r| self.not_sampled(i, p, Some(r)))?;
                 let hv: f64 = (0..8).map(|c| w[c] * h[idx[c]]).sum();
                 let a = self
                     .domain_interp(&idx, &w, |q| l0[q])
-                    .ok_or_else(|| self.no_domain_node(i, p))?;
+                    .ok_or_else(|| self.not_sampled(i, p, None))?;
                 let b = self
                     .domain_interp(&idx, &w, |q| l1[q])
-                    .ok_or_else(|| self.no_domain_node(i, p))?;
+                    .ok_or_else(|| self.not_sampled(i, p, None))?;
                 let g = a + b;
                 Ok(FeatureSample {
                     h: hv,
@@ -972,7 +984,7 @@ impl GeodesicField {
                 for (a, na) in n.iter_mut().enumerate() {
                     *na = self
                         .domain_interp(&idx, &w, |q| grad(q)[a])
-                        .ok_or_else(|| self.no_domain_node(i, p))?;
+                        .ok_or_else(|| self.not_sampled(i, p, None))?;
                 }
                 let m = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
                 if m.is_nan() || m <= 0.0 {

@@ -354,21 +354,33 @@ impl Nifti4d {
     /// gzip stream, two files joined) and returns the warning; the volumes
     /// read stay good.
     fn check_end(&mut self) -> Option<String> {
-        let warning = match std::io::copy(&mut self.reader, &mut std::io::sink()) {
-            Ok(0) => return None,
-            Ok(n) => format!(
-                "{}: {n} byte(s) after the {} volumes the header declares are ignored",
-                self.path.display(),
-                self.volumes
-            ),
-            Err(e) => format!(
-                "{}: after the {} volumes the header declares: {e} (trailing bytes after \
-                 the gzip stream, ignored)",
-                self.path.display(),
-                self.volumes
-            ),
+        // Counted by hand: a gzip stream can hold extra data and then end
+        // in bytes that are not another member; io::copy lost the count.
+        let mut extra = 0u64;
+        let mut buf = vec![0u8; 64 * 1024];
+        let failed = loop {
+            match self.reader.read(&mut buf) {
+                Ok(0) => break None,
+                Ok(k) => extra += k as u64,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => break Some(e),
+            }
         };
-        Some(warned(warning))
+        let mut parts = Vec::new();
+        if extra > 0 {
+            parts.push(format!(
+                "{extra} byte(s) after the {} volumes the header declares are ignored",
+                self.volumes
+            ));
+        }
+        if let Some(e) = failed {
+            parts.push(format!(
+                "after the gzip stream: {e} (bytes that are not another gzip member: zero \
+                 padding or other data, ignored)"
+            ));
+        }
+        (!parts.is_empty())
+            .then(|| warned(format!("{}: {}", self.path.display(), parts.join("; "))))
     }
 
     /// Number of volumes.
