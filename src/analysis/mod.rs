@@ -105,7 +105,7 @@ impl<T> PerDescriptor<T> {
 pub struct AnalysisConfig {
     /// Descriptor whose c(t) maxima give the respiratory frequency (the paper: geodesic).
     pub frequency_descriptor: Descriptor,
-    /// Peak detector thresholds (applied to every descriptor's c(t)).
+    /// Peak detector thresholds (applied to the frequency descriptor's c(t)).
     pub peaks: PeakConfig,
     /// K: number of most recent peak times kept for the frequency.
     pub peak_history: usize,
@@ -188,7 +188,6 @@ pub struct AnalysisStep {
 struct Channel {
     reference: Vec<f64>,
     pearson: Option<OnlinePearson>,
-    detector: PeakDetector,
     min_c: Option<f64>,
     /// Running mean of |F(t) - F(0)| per vertex.
     pattern: Vec<f64>,
@@ -201,6 +200,9 @@ pub struct MotionAnalysis {
     cfg: AnalysisConfig,
     channels: Option<PerDescriptor<Channel>>,
     frequency: FrequencyEstimator,
+    /// Maxima of the frequency descriptor's c(t): the rests, for the
+    /// frequency and every descriptor's error ratio.
+    rests: PeakDetector,
     frames: usize,
     reference_time: f64,
     /// The reference's c = 1 maximum is a rest peak of the frequency (the
@@ -217,10 +219,12 @@ impl MotionAnalysis {
     /// An analysis waiting for its reference frame.
     pub fn new(cfg: AnalysisConfig) -> Self {
         let frequency = FrequencyEstimator::new(cfg.peak_history, cfg.min_cycles);
+        let rests = PeakDetector::new(cfg.peaks.clone());
         MotionAnalysis {
             cfg,
             channels: None,
             frequency,
+            rests,
             frames: 0,
             reference_time: 0.0,
             reference_at_rest: true,
@@ -281,7 +285,6 @@ impl MotionAnalysis {
             maps.map(|_, m| Channel {
                 reference: m.to_vec(),
                 pearson: OnlinePearson::new(m),
-                detector: PeakDetector::new(self.cfg.peaks.clone()),
                 min_c: None,
                 pattern: vec![0.0; m.len()],
             })
@@ -298,11 +301,11 @@ impl MotionAnalysis {
             let c = ch.pearson.as_ref().and_then(|p| p.correlate(m));
             if let Some(c) = c {
                 ch.min_c = Some(ch.min_c.map_or(c, |m: f64| m.min(c)));
-                if self.frames == 1 {
-                    ch.detector.push_reference(time_s, c);
-                } else if let Some(pk) = ch.detector.push(time_s, c) {
-                    let at_reference = pk.sample_time_s <= self.reference_time;
-                    if d == self.cfg.frequency_descriptor {
+                if d == self.cfg.frequency_descriptor {
+                    if self.frames == 1 {
+                        self.rests.push_reference(time_s, c);
+                    } else if let Some(pk) = self.rests.push(time_s, c) {
+                        let at_reference = pk.sample_time_s <= self.reference_time;
                         if !at_reference {
                             rest_confirmed = Some(pk.sample_time_s);
                         }
@@ -323,8 +326,7 @@ impl MotionAnalysis {
                 self.last_rest = Some(*c);
             }
         }
-        let freq = channels.get(self.cfg.frequency_descriptor);
-        if freq.detector.candidate_time() == Some(time_s) {
+        if self.rests.candidate_time() == Some(time_s) {
             self.rest_candidate = Some((time_s, corr));
         }
         Ok(AnalysisStep {
@@ -357,8 +359,7 @@ impl MotionAnalysis {
     /// so also when the data end while c is still rising (1 - c there is not
     /// a revisit).
     pub fn error_ratio(&self) -> PerDescriptor<Option<f64>> {
-        let pending = self.channels.as_ref().and_then(|ch| {
-            let p = ch.get(self.cfg.frequency_descriptor).detector.pending()?;
+        let pending = self.rests.pending().and_then(|p| {
             let (t, c) = self.rest_candidate.as_ref()?;
             (p.sample_time_s > self.reference_time && *t == p.sample_time_s).then_some(c)
         });
