@@ -31,9 +31,9 @@ pub struct Args {
 
 /// Runs `organflow mesh`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    // Fail on unusable outputs before the work.
     // Checked before any input is read, as every command's options are.
     crate::mesh::check_vertices("--vertices", args.vertices)?;
+    // Fail on unusable outputs before the work.
     match args
         .out
         .extension()
