@@ -145,11 +145,12 @@ fn given_points_radius_and_centre() {
         assert!((r[4] - 18.0).abs() < 0.5, "L0 {}", r[4]);
         assert!((r[7] - 30.0 / r[6]).abs() < 1e-9);
     }
-    // A point outside the domain is an error naming it and the file.
-    std::fs::write(&pts, "x,y,z\n13.0,2.0,3.0\n400,0,0\n").unwrap();
+    // A point outside the domain is an error naming it, the file and its
+    // line (a comment line in between: the line is not the index + 2).
+    std::fs::write(&pts, "x,y,z\n13.0,2.0,3.0\n# far\n400,0,0\n").unwrap();
     let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--points", s(&pts)]);
     assert!(
-        !ok && stderr.contains("p.csv") && stderr.contains("point 1 (400.000"),
+        !ok && stderr.contains("p.csv line 4: point 1 (400.000"),
         "{stderr}"
     );
     std::fs::write(&pts, "a,b\n1,2\n").unwrap();
@@ -425,7 +426,7 @@ fn a_huge_point_is_printed_in_exponent_form() {
     let out = dir.path().join("f.csv");
     let (ok, _, err) = run(&[s(&ball), "--points", s(&points), "--out", s(&out)]);
     assert!(
-        !ok && err.contains("huge.csv: point 0 (1.000e308, 2.000, 3.000) mm is outside"),
+        !ok && err.contains("huge.csv line 2: point 0 (1.000e308, 2.000, 3.000) mm is outside"),
         "{err}"
     );
 }

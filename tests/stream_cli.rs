@@ -1200,6 +1200,23 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
                 && n.contains("truth.json (organflow simulate)")),
         "{n:?}"
     );
+    // The rate it states also beats a config's runtime.fps, and says so.
+    let fps_cfg = tmp.path().join("fps6.toml");
+    std::fs::write(&fps_cfg, format!("{CONFIG}[runtime]\nfps = 6\n")).unwrap();
+    let out = tmp.path().join("config_rate");
+    let o = replay_command(&seq, &out, &fps_cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(records(&out)[1].time_s, 0.25);
+    let n = notes(&out);
+    assert!(
+        n.iter().any(|n| n.contains("4.0000 frames/s from")
+            && n.contains("(the config's runtime.fps 6 is not used)")),
+        "{n:?}"
+    );
+    // The light config sets no rate: nothing to say about it.
+    assert!(!notes(&tmp.path().join("stated")).iter().any(|n| n.contains("runtime.fps")));
     // --fps wins, with a note; a truth.json that is not simulate's is ignored.
     let out = tmp.path().join("forced");
     let o = replay_command(&seq, &out, &cfg, &["--fps", "8", "--save-meshes", "none"])
@@ -1229,6 +1246,19 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
     assert!(
         n.iter()
             .any(|n| n.contains("fps 0 is not a frame rate") && n.contains("not used")),
+        "{n:?}"
+    );
+    // A frame missing from the folder: its truth.json no longer counts it.
+    std::fs::remove_file(seq.join("frame_0002.nii.gz")).unwrap();
+    let out = tmp.path().join("partial");
+    let o = replay_command(&seq, &out, &cfg, &["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let n = notes(&out);
+    assert!(
+        n.iter()
+            .any(|n| n.contains("truth.json: n_frames 3 but 2 frames are listed")),
         "{n:?}"
     );
     std::fs::write(&truth, r#"{"fps": 4}"#).unwrap();

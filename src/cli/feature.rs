@@ -2,7 +2,7 @@
 //! sampled at surface points and written as CSV.
 
 use super::points_csv::{read_points_csv, Header};
-use crate::geodesic::{GeodesicConfig, GeodesicField, GeodesicSolver};
+use crate::geodesic::{GeodesicConfig, GeodesicError, GeodesicField, GeodesicSolver};
 use crate::volume::{clean_mask, read_image, write_volume_coded, MaskConfig, SpaceCodes, Volume};
 use crate::Vec3;
 use anyhow::{bail, Context};
@@ -95,7 +95,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     // Read the points first: a bad points file should fail before the solve.
     let points = match &args.points {
-        Some(p) => Some(read_points(p)?),
+        Some(p) => Some(read_points_csv(p, Header::Required)?),
         None => None,
     };
 
@@ -113,14 +113,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{}: {}", args.mask.display(), strip_name(&e.to_string())))?;
 
     let t = Instant::now();
-    let (points, default_points) = match points {
-        Some(p) => (p, false),
-        None => (crate::mesh::marching_cubes(&mask).positions, true),
+    let (points, lines) = match points {
+        Some(p) => (p.points, Some(p.lines)),
+        None => (crate::mesh::marching_cubes(&mask).positions, None),
     };
-    let samples = field.sample(&points).map_err(|e| match &args.points {
-        Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
-        // The default points are the mask's own surface.
-        None => anyhow::anyhow!("{}: {e}", args.mask.display()),
+    let default_points = lines.is_none();
+    let samples = field.sample(&points).map_err(|e| {
+        match (&args.points, &lines, &e) {
+            // The error counts points from 0; the file's line is what a user finds.
+            (Some(p), Some(lines), GeodesicError::PointOutside { index, .. }) => {
+                let line = lines.get(*index).copied().unwrap_or_default();
+                anyhow::anyhow!("{} line {line}: {e}", p.display())
+            }
+            (Some(p), ..) => anyhow::anyhow!("{}: {e}", p.display()),
+            // The default points are the mask's own surface.
+            (None, ..) => anyhow::anyhow!("{}: {e}", args.mask.display()),
+        }
     })?;
     let sampling_ms = ms(t);
 
@@ -179,12 +187,6 @@ fn ms(t: Instant) -> f64 {
 /// Library errors about an unnamed mask start with "mask: "; the CLI names the file instead.
 fn strip_name(msg: &str) -> &str {
     msg.strip_prefix("mask: ").unwrap_or(msg)
-}
-
-/// Reads a points CSV whose header names the columns x, y, z (any order,
-/// quoted or not, other columns ignored: [`super::points_csv`]).
-pub fn read_points(path: &Path) -> anyhow::Result<Vec<Vec3>> {
-    Ok(read_points_csv(path, Header::Required)?.points)
 }
 
 fn write_csv(

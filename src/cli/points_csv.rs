@@ -26,6 +26,8 @@ pub struct PointsCsv {
     pub points: Vec<Vec3>,
     /// Area each point represents, mm^2 (column `area_mm2`).
     pub areas: Option<Vec<f64>>,
+    /// The file's line number (1-based) of each point, for messages.
+    pub lines: Vec<usize>,
 }
 
 /// Splits a line at the file's delimiter, fields trimmed and unquoted.
@@ -119,7 +121,7 @@ pub fn read_points_csv(path: &Path, header: Header) -> anyhow::Result<PointsCsv>
         }
         ([x, y, z], area, names.len())
     };
-    let (mut points, mut areas) = (Vec::new(), Vec::new());
+    let (mut points, mut areas, mut numbers) = (Vec::new(), Vec::new(), Vec::new());
     for (n, line) in lines {
         let f = fields(line, delim);
         if f.len() != ncols {
@@ -149,6 +151,7 @@ pub fn read_points_csv(path: &Path, header: Header) -> anyhow::Result<PointsCsv>
         if let Some(c) = area_col {
             areas.push(num(c, AREA_COLUMN)?);
         }
+        numbers.push(n);
     }
     if points.is_empty() {
         bail!("{}: no points (only a header)", path.display());
@@ -156,6 +159,7 @@ pub fn read_points_csv(path: &Path, header: Header) -> anyhow::Result<PointsCsv>
     Ok(PointsCsv {
         points,
         areas: area_col.map(|_| areas),
+        lines: numbers,
     })
 }
 

@@ -253,22 +253,21 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
     }
 }
 
-/// The frame rate in the truth.json that `organflow simulate` writes beside
-/// its frames (`Ok(None)` without one, or for any other truth.json; an
-/// error when its rate cannot be one, as for a 4D header's step).
-fn simulated_fps(dir: &Path) -> Result<Option<(String, f64)>, String> {
+/// The truth.json that `organflow simulate` writes beside its frames (None
+/// without one, or for any other truth.json).
+fn simulated_truth(dir: &Path) -> Option<(PathBuf, crate::simulate::Truth)> {
     let path = dir.join("truth.json");
-    let Some(truth) = std::fs::read_to_string(&path)
+    let truth = std::fs::read_to_string(&path)
         .ok()
-        .and_then(|t| serde_json::from_str::<crate::simulate::Truth>(&t).ok())
-    else {
-        return Ok(None);
-    };
+        .and_then(|t| serde_json::from_str(&t).ok())?;
+    Some((path, truth))
+}
+
+/// The frame rate a simulate truth.json states, or why it cannot be one
+/// (as for a 4D header's step).
+fn simulated_fps(path: &Path, truth: &crate::simulate::Truth) -> Result<(String, f64), String> {
     if truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS {
-        Ok(Some((
-            format!("{} (organflow simulate)", path.display()),
-            truth.fps,
-        )))
+        Ok((format!("{} (organflow simulate)", path.display()), truth.fps))
     } else {
         Err(format!(
             "{}: fps {} is not a frame rate (0 < fps <= {})",
@@ -277,6 +276,15 @@ fn simulated_fps(dir: &Path) -> Result<Option<(String, f64)>, String> {
             crate::stream::MAX_FPS
         ))
     }
+}
+
+/// Whether the `--config` file sets `runtime.fps` itself (a stated rate
+/// overrides it, and the note then says so).
+fn config_sets_fps(config: Option<&Path>) -> bool {
+    config
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| t.parse::<toml::Table>().ok())
+        .is_some_and(|t| t.get("runtime").and_then(|r| r.get("fps")).is_some())
 }
 
 /// Runs `organflow replay`.
@@ -300,16 +308,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // `organflow simulate` wrote: it sets the frame times unless --fps does
     // (forgetting --fps for a 5 fps file read its breathing 1.6x too fast).
     let mut rate_note = None;
-    let stated = match &four_d {
-        Some(v) => v
-            .time_step_s()
-            .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), 1.0 / dt))),
+    let truth = match &four_d {
+        Some(_) => None,
         None => args
             .input
             .is_dir()
             .then_some(args.input.as_path())
             .or(glob_dir)
-            .map_or(Ok(None), simulated_fps),
+            .and_then(simulated_truth),
+    };
+    let stated = match (&four_d, &truth) {
+        (Some(v), _) => v
+            .time_step_s()
+            .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), 1.0 / dt))),
+        (None, Some((path, t))) => simulated_fps(path, t).map(Some),
+        (None, None) => Ok(None),
     };
     match (stated, args.pipeline.fps) {
         (Err(why), _) => {
@@ -320,9 +333,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ))
         }
         (Ok(Some((what, stated_fps))), None) => {
+            let unused = if config_sets_fps(args.pipeline.config.as_deref())
+                && (cfg.runtime.fps / stated_fps - 1.0).abs() > 0.01
+            {
+                format!(" (the config's runtime.fps {} is not used)", cfg.runtime.fps)
+            } else {
+                String::new()
+            };
             cfg.runtime.fps = stated_fps;
             rate_note = Some(format!(
-                "{}: {stated_fps:.4} frames/s from {what}",
+                "{}: {stated_fps:.4} frames/s from {what}{unused}",
                 args.input.display()
             ));
         }
@@ -351,7 +371,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Vec::new(),
         ),
         None => {
-            let l = list_frames(&args.input)?;
+            let mut l = list_frames(&args.input)?;
+            // A partly copied or mixed folder: its truth.json no longer describes it.
+            if let Some((path, t)) = &truth {
+                if t.n_frames != l.frames.len() {
+                    l.notes.push(format!(
+                        "{}: n_frames {} but {} frames are listed",
+                        path.display(),
+                        t.n_frames,
+                        l.frames.len()
+                    ));
+                }
+            }
             let it = l.frames.into_iter().map(|f| {
                 let p = source::read_frame(&f.path);
                 (f.index, p, f.path.display().to_string())

@@ -130,7 +130,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (target, Truth::Surface(SurfaceDistance::new(&surface)))
         }
         (None, Some(path)) => {
-            let PointsCsv { points, areas } = read_points_csv(path, Header::Optional)?;
+            let PointsCsv { points, areas, .. } = read_points_csv(path, Header::Optional)?;
             let areas = match areas {
                 Some(a) => a,
                 None => {
