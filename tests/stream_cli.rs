@@ -1200,6 +1200,36 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
                 && n.contains("truth.json (organflow simulate)")),
         "{n:?}"
     );
+    // Read for its rate, the truth.json is not noted as skipped.
+    assert!(!n.iter().any(|n| n.contains("skipped") && n.contains("truth.json")), "{n:?}");
+    // watch reads it too (a simulated sequence copied into the folder).
+    let watched = tmp.path().join("watched");
+    std::fs::create_dir(&watched).unwrap();
+    for e in std::fs::read_dir(&seq).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), watched.join(e.file_name())).unwrap();
+    }
+    std::fs::write(watched.join("END"), "").unwrap();
+    let out = tmp.path().join("watch_out");
+    let o = Command::new(BIN)
+        .arg("watch")
+        .arg(&watched)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t: Vec<f64> = records(&out).iter().map(|r| r.time_s).collect();
+    assert_eq!(t, [0.0, 0.25, 0.5]);
+    let n = notes(&out);
+    assert!(
+        n.iter().any(|n| n.contains("4.0000 frames/s from")),
+        "{n:?}"
+    );
+    assert!(!n.iter().any(|n| n.contains("skipped")), "{n:?}");
     // The rate it states also beats a config's runtime.fps, and says so.
     let fps_cfg = tmp.path().join("fps6.toml");
     std::fs::write(&fps_cfg, format!("{CONFIG}[runtime]\nfps = 6\n")).unwrap();
@@ -1268,4 +1298,40 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
         .unwrap();
     assert!(o.status.success());
     assert_eq!(records(&out)[1].time_s, 0.125);
+}
+
+/// Files numbered from 1 (as many converters write them) keep time = number
+/// / fps, so the first frame is at 1 / fps, not 0: replay and watch say so.
+#[test]
+fn a_sequence_numbered_from_one_is_noted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("in");
+    std::fs::create_dir(&input).unwrap();
+    for i in 1..=3usize {
+        write_volume(&input.join(format!("img_{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
+    }
+    let cfg = config_file(tmp.path());
+    let out = tmp.path().join("replayed");
+    assert!(replay(&input, &out, &cfg, &[]).status.success());
+    let want = format!(
+        "the first frame, {}, is numbered 1: times are number / fps, so they start at 1 / \
+         fps, not 0",
+        input.join("img_1.nii").display()
+    );
+    assert_eq!(records(&out)[0].time_s, 0.25);
+    assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
+    std::fs::write(input.join("END"), "").unwrap();
+    let out = tmp.path().join("watched");
+    let o = Command::new(BIN)
+        .arg("watch")
+        .arg(&input)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--fps", "4", "--save-meshes", "none"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
 }

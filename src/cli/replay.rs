@@ -34,8 +34,9 @@ pub struct PipelineArgs {
     /// Output directory.
     #[arg(long)]
     pub out: PathBuf,
-    /// Acquisition rate, frames/s (times = index / fps) [default: the
-    /// config's runtime.fps, 8; replay of a 4D file: its time step]
+    /// Acquisition rate, frames/s (times = frame number / fps) [default: the
+    /// rate the input states (a 4D file's time step, the truth.json of a
+    /// folder `organflow simulate` wrote), else the config's runtime.fps, 8]
     #[arg(long)]
     pub fps: Option<f64>,
     /// Vertex count of the quad mesh [default: the config's mesh.vertices, 350]
@@ -68,6 +69,45 @@ impl PipelineArgs {
             .flatten()
             .collect();
         super::ensure_not_an_input("--out", &self.out, &inputs)
+    }
+
+    /// Sets `cfg.runtime.fps` from the rate the input states (a 4D header's
+    /// time step, a simulate truth.json: `what` and frames/s, or why it
+    /// cannot be used) unless --fps is given; returns the note saying which
+    /// rate was used and what it overrode.
+    pub(crate) fn apply_stated_rate(
+        &self,
+        cfg: &mut PipelineConfig,
+        input: &Path,
+        stated: Result<Option<(String, f64)>, String>,
+    ) -> Option<String> {
+        let differs = |a: f64, b: f64| (a / b - 1.0).abs() > 0.01;
+        match (stated, self.fps) {
+            (Err(why), _) => Some(format!(
+                "{}: {why}; not used (times at {} frames/s)",
+                input.display(),
+                cfg.runtime.fps
+            )),
+            (Ok(Some((what, stated_fps))), None) => {
+                let unused = if config_sets_fps(self.config.as_deref())
+                    && differs(cfg.runtime.fps, stated_fps)
+                {
+                    format!(" (the config's runtime.fps {} is not used)", cfg.runtime.fps)
+                } else {
+                    String::new()
+                };
+                cfg.runtime.fps = stated_fps;
+                Some(format!(
+                    "{}: {stated_fps:.4} frames/s from {what}{unused}",
+                    input.display()
+                ))
+            }
+            (Ok(Some((what, stated_fps))), Some(f)) if differs(f, stated_fps) => Some(format!(
+                "{}: --fps {f} used, but {what} gives {stated_fps:.4} frames/s",
+                input.display()
+            )),
+            _ => None,
+        }
     }
 
     /// Where and what the pipeline writes.
@@ -255,7 +295,7 @@ pub(crate) fn print_summary(s: &Summary, out: &Path) {
 
 /// The truth.json that `organflow simulate` writes beside its frames (None
 /// without one, or for any other truth.json).
-fn simulated_truth(dir: &Path) -> Option<(PathBuf, crate::simulate::Truth)> {
+pub(crate) fn simulated_truth(dir: &Path) -> Option<(PathBuf, crate::simulate::Truth)> {
     let path = dir.join("truth.json");
     let truth = std::fs::read_to_string(&path)
         .ok()
@@ -265,7 +305,7 @@ fn simulated_truth(dir: &Path) -> Option<(PathBuf, crate::simulate::Truth)> {
 
 /// The frame rate a simulate truth.json states, or why it cannot be one
 /// (as for a 4D header's step).
-fn simulated_fps(path: &Path, truth: &crate::simulate::Truth) -> Result<(String, f64), String> {
+pub(crate) fn simulated_fps(path: &Path, truth: &crate::simulate::Truth) -> Result<(String, f64), String> {
     if truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS {
         Ok((format!("{} (organflow simulate)", path.display()), truth.fps))
     } else {
@@ -305,9 +345,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None
     };
     // A 4D file states its rate, and so does the truth.json beside frames
-    // `organflow simulate` wrote: it sets the frame times unless --fps does
-    // (forgetting --fps for a 5 fps file read its breathing 1.6x too fast).
-    let mut rate_note = None;
+    // `organflow simulate` wrote (forgetting --fps for a 5 fps file read its
+    // breathing 1.6x too fast).
     let truth = match &four_d {
         Some(_) => None,
         None => args
@@ -324,36 +363,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (None, Some((path, t))) => simulated_fps(path, t).map(Some),
         (None, None) => Ok(None),
     };
-    match (stated, args.pipeline.fps) {
-        (Err(why), _) => {
-            rate_note = Some(format!(
-                "{}: {why}; not used (times at {} frames/s)",
-                args.input.display(),
-                cfg.runtime.fps
-            ))
-        }
-        (Ok(Some((what, stated_fps))), None) => {
-            let unused = if config_sets_fps(args.pipeline.config.as_deref())
-                && (cfg.runtime.fps / stated_fps - 1.0).abs() > 0.01
-            {
-                format!(" (the config's runtime.fps {} is not used)", cfg.runtime.fps)
-            } else {
-                String::new()
-            };
-            cfg.runtime.fps = stated_fps;
-            rate_note = Some(format!(
-                "{}: {stated_fps:.4} frames/s from {what}{unused}",
-                args.input.display()
-            ));
-        }
-        (Ok(Some((what, stated_fps))), Some(f)) if (f / stated_fps - 1.0).abs() > 0.01 => {
-            rate_note = Some(format!(
-                "{}: --fps {f} used, but {what} gives {stated_fps:.4} frames/s",
-                args.input.display()
-            ));
-        }
-        _ => {}
-    }
+    let rate_note = args.pipeline.apply_stated_rate(&mut cfg, &args.input, stated);
     let fps = cfg.runtime.fps;
     // (index, payload, the input it came from: named in its record)
     type Input = (usize, crate::stream::FramePayload, String);
@@ -372,8 +382,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         None => {
             let mut l = list_frames(&args.input)?;
-            // A partly copied or mixed folder: its truth.json no longer describes it.
             if let Some((path, t)) = &truth {
+                // Read for its rate: not "skipped".
+                let skipped = source::not_nifti_note(path);
+                l.notes.retain(|n| *n != skipped);
+                // A partly copied or mixed folder: its truth.json no longer describes it.
                 if t.n_frames != l.frames.len() {
                     l.notes.push(format!(
                         "{}: n_frames {} but {} frames are listed",

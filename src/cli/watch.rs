@@ -1,7 +1,9 @@
 //! `organflow watch` (issue #6): frames as the reconstruction host writes them.
 
-use super::replay::{finish, spawn_printer, stop_flag, PipelineArgs};
-use crate::stream::source::{watch, WatchEnd, WatchOptions};
+use super::replay::{
+    finish, simulated_fps, simulated_truth, spawn_printer, stop_flag, PipelineArgs,
+};
+use crate::stream::source::{not_nifti_note, watch, WatchEnd, WatchOptions};
 use crate::stream::Pipeline;
 use anyhow::Context;
 use std::path::PathBuf;
@@ -22,8 +24,16 @@ pub struct Args {
 
 /// Runs `organflow watch`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = args.pipeline.config()?;
+    let mut cfg = args.pipeline.config()?;
     args.pipeline.ensure_not_an_input(&args.dir, None)?;
+    // A simulated sequence copied into the folder states its rate, as for
+    // replay (a truth.json written later is not looked for).
+    let truth = simulated_truth(&args.dir);
+    let rate_note = truth.as_ref().and_then(|(path, t)| {
+        let stated = simulated_fps(path, t).map(Some);
+        args.pipeline.apply_stated_rate(&mut cfg, &args.dir, stated)
+    });
+    let skipped_truth = truth.map(|(path, _)| not_nifti_note(&path));
     let idle_timeout = match args.idle_timeout {
         Some(t) => Some(super::seconds("--idle-timeout", t)?),
         None => None,
@@ -38,7 +48,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let printer = spawn_printer(&pipeline, None, true);
     let stop = stop_flag();
     let tx = pipeline.sender();
-    let end = watch(&args.dir, &opts, &tx, &stop, |n| pipeline.note(n))?;
+    if let Some(n) = rate_note {
+        pipeline.note(n);
+    }
+    let end = watch(&args.dir, &opts, &tx, &stop, |n| {
+        // Read for its rate: not "skipped".
+        if Some(&n) != skipped_truth.as_ref() {
+            pipeline.note(n)
+        }
+    })?;
     tracing::info!("watch ended: {end:?}");
     if end == WatchEnd::Stopped {
         pipeline.mark_interrupted();

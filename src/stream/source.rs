@@ -133,10 +133,7 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             continue;
         }
         if !is_nifti(&path) {
-            let note = format!(
-                "skipped {}: not a NIfTI file (.nii, .nii.gz)",
-                path.display()
-            );
+            let note = not_nifti_note(&path);
             tracing::info!("{note}");
             listing.notes.push(note);
             continue;
@@ -162,6 +159,11 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
                 path,
             })
             .collect();
+        if let Some(first) = listing.frames.first() {
+            listing
+                .notes
+                .extend(first_number_note(first.index, &first.path));
+        }
         for w in listing.frames.windows(2) {
             if w[1].index > w[0].index + 1 {
                 listing.notes.push(format!(
@@ -183,6 +185,24 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .collect();
     }
     Ok(listing)
+}
+
+/// The note on a file of a frames folder that is not NIfTI (the caller
+/// that reads such a file for itself, a simulate truth.json, leaves it out).
+pub fn not_nifti_note(path: &Path) -> String {
+    format!("skipped {}: not a NIfTI file (.nii, .nii.gz)", path.display())
+}
+
+/// The note on a sequence whose first frame number is not 0: times are
+/// number / fps, so they do not start at 0 (files numbered from 1 are common).
+fn first_number_note(index: usize, path: &Path) -> Option<String> {
+    (index > 0).then(|| {
+        format!(
+            "the first frame, {}, is numbered {index}: times are number / fps, so they start \
+             at {index} / fps, not 0",
+            path.display()
+        )
+    })
 }
 
 /// Why an entry that is not a regular file cannot be read as a frame
@@ -617,7 +637,7 @@ pub fn watch(
             }
             if !is_nifti(&path) {
                 if skipped_note.insert(path.clone()) {
-                    note(format!("skipped {}: not a NIfTI file", path.display()));
+                    note(not_nifti_note(&path));
                 }
                 continue;
             }
@@ -679,6 +699,9 @@ pub fn watch(
                 ));
                 i
             } else {
+                if let Some(first) = first_number_note(n, &path).filter(|_| last_index.is_none()) {
+                    note(first);
+                }
                 if let Some(l) = last_index {
                     if n > l + 1 {
                         note(format!(

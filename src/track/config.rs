@@ -44,8 +44,9 @@ pub struct TrackConfig {
     /// control-point grid, mm.
     pub control_margin: f64,
     /// Drop control points farther than this many kernel widths from every
-    /// source vertex (a documented approximation; `None` keeps the full grid,
-    /// as the paper). Default 1.0: on the 386-vertex bladder 504 -> 312
+    /// source vertex (a documented approximation; `None` or 0 keeps the full
+    /// grid, as the paper: 0 is how a TOML file says so, where a missing key
+    /// means the default). Default 1.0: on the 386-vertex bladder 504 -> 312
     /// points, evaluations 1.7x cheaper, and every accuracy figure unchanged
     /// within 0.002 mm (README).
     pub prune_factor: Option<f64>,
@@ -168,7 +169,7 @@ impl TrackConfig {
             Included(MAX_MARGIN_WIDTHS * self.kernel_width),
             "mm, at most 5 kernel widths",
         )?;
-        if let Some(f) = self.prune_factor {
+        if let Some(f) = self.prune_factor.filter(|&f| f != 0.0) {
             // Every point lies within sqrt(3)/2 control spacings of a grid
             // node: a prune radius at least that keeps a control point near
             // every vertex (1e-300 kept none and "tracked" an unmoved mesh).
@@ -178,7 +179,8 @@ impl TrackConfig {
                 f,
                 Included(least),
                 std::ops::Bound::Unbounded,
-                "kernel widths; below sqrt(3)/2 control spacings no control point may be left",
+                "kernel widths, or 0 for the full grid; below sqrt(3)/2 control spacings no \
+                 control point may be left",
             )?;
         }
         bounds::number(

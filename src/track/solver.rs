@@ -357,7 +357,8 @@ impl Tracker {
             return Err(too_many(grid));
         }
         let mut q = control_grid(lo - m, hi + m, s);
-        if let Some(f) = self.cfg.prune_factor {
+        // 0: the full grid (see `TrackConfig::prune_factor`).
+        if let Some(f) = self.cfg.prune_factor.filter(|&f| f > 0.0) {
             let r2 = (f * self.cfg.kernel_width).powi(2);
             q.retain(|c| x.iter().any(|p| (p - c).norm_squared() <= r2));
         }
@@ -521,6 +522,27 @@ mod tests {
     use super::super::lbfgs::{minimize, History, Smooth};
     use super::*;
     use crate::mesh::cube_sphere;
+
+    /// `prune_factor` 0 (how a TOML file asks for it) keeps the paper's full
+    /// control grid, as `None` does; the default 1.0 drops the far corners of
+    /// the grid laid over a ball's bounding box (the grid: 6^3 nodes at the
+    /// 8 mm spacing over a 40 mm box; the corners are 17 mm from the ball).
+    #[test]
+    fn prune_factor_zero_keeps_the_full_grid() {
+        let ball = cube_sphere(6, 20.0, Vec3::zeros());
+        let points = |f: Option<f64>| {
+            let cfg = TrackConfig {
+                prune_factor: f,
+                ..Default::default()
+            };
+            cfg.validate().unwrap();
+            let t = Tracker::new(cfg).unwrap();
+            t.control_points_for(&ball.positions).unwrap().q.len()
+        };
+        assert_eq!(points(None), 216);
+        assert_eq!(points(Some(0.0)), 216);
+        assert!(points(Some(1.0)) < 216, "{}", points(Some(1.0)));
+    }
 
     /// The whole frame-pair cost (RK2 shooting + attachment + regularity)
     /// against central finite differences along random directions of mu0:
