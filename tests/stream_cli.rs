@@ -1335,3 +1335,27 @@ fn a_sequence_numbered_from_one_is_noted() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
 }
+
+/// A ball's curvature map is nearly constant, so its c(t) correlates noise:
+/// the summary says so (an outside check read a curvature depth of 1.245 on
+/// a noise-free ball sequence, with no warning).
+#[test]
+fn a_nearly_constant_reference_map_is_noted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("ball");
+    let o = Command::new(BIN)
+        .args(["simulate", "--shape", "ball", "--frames", "3", "--spacing", "2.5", "--out"])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("out");
+    assert!(replay(&seq, &out, &config_file(tmp.path()), &[]).status.success());
+    let notes = summary(&out).notes;
+    assert!(
+        notes.iter().any(|n| n.starts_with("curvature: the reference map is nearly constant \
+                                            (coefficient of variation")
+            && n.contains("measure noise more than a change of shape")),
+        "{notes:?}"
+    );
+}

@@ -15,6 +15,14 @@ pub use pearson::OnlinePearson;
 
 use serde::{Deserialize, Serialize};
 
+/// Below this coefficient of variation (std / |mean|) a reference map is
+/// nearly constant, and Pearson's c of the later maps with it is set by
+/// noise: on a simulated ball the curvature and geodesic maps have 1.7 % and
+/// 1.3 % (curvature's c fell to -0.25 on a noise-free 2 mm sequence), the
+/// ball with a bump's geodesic map 3.8 % (its depth read 0.82); on bladders,
+/// domes, beans, discs, pears and tubes every map has 6.5 % or more.
+pub const FLAT_MAP_CV: f64 = 0.05;
+
 /// The four descriptors whose maps are correlated with the reference.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -365,6 +373,28 @@ impl MotionAnalysis {
         });
         let rest = pending.or(self.last_rest.as_ref());
         PerDescriptor::from_fn(|d| rest.and_then(|c| *c.get(d)).map(|c| 1.0 - c))
+    }
+
+    /// Descriptors whose reference map F(0) is nearly constant, with its
+    /// coefficient of variation std / |mean| (below [`FLAT_MAP_CV`]): their
+    /// c(t) correlates noise more than shape (curvature and the geodesic
+    /// feature on a ball).
+    pub fn flat_references(&self) -> Vec<(Descriptor, f64)> {
+        let Some(ch) = &self.channels else {
+            return Vec::new();
+        };
+        Descriptor::ALL
+            .into_iter()
+            .filter_map(|d| {
+                let m = &ch.get(d).reference;
+                let n = m.len().max(1) as f64;
+                let mean = m.iter().sum::<f64>() / n;
+                let sd = (m.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+                // A map of zeros is as flat as a map can be.
+                let cv = if sd == 0.0 { 0.0 } else { sd / mean.abs() };
+                (cv < FLAT_MAP_CV).then_some((d, cv))
+            })
+            .collect()
     }
 
     /// Reference maps F(0) (`None` before the first frame).

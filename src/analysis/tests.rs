@@ -334,3 +334,32 @@ fn recorded_pipeline_series_gives_frequency_within_two_percent() {
     assert!((hz - truth).abs() / truth < 0.02, "{hz} vs {truth}");
     assert!(det.pending().is_some_and(|p| p.sample_time_s > 7.5));
 }
+
+/// A nearly constant reference map (a ball's curvature: CV 1.7 %) is named
+/// with its coefficient of variation; a map with a shape (CV 20 %) and the
+/// other descriptors are not.
+#[test]
+fn nearly_constant_reference_maps_are_named() {
+    let n = 200;
+    let shaped: Vec<f64> = (0..n).map(|i| 1.0 + 0.2 * ((i as f64) * 0.7).sin() * 2f64.sqrt()).collect();
+    let flat: Vec<f64> = (0..n).map(|i| 0.1 * (1.0 + 0.017 * ((i as f64) * 0.7).sin() * 2f64.sqrt())).collect();
+    let zeros = vec![0.0; n];
+    let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+    assert!(ma.flat_references().is_empty(), "nothing before the reference");
+    ma.push(
+        0.0,
+        PerDescriptor {
+            geodesic: &shaped,
+            curvature: &flat,
+            elongation: &shaped,
+            distortion: &zeros,
+        },
+    )
+    .unwrap();
+    let f = ma.flat_references();
+    assert_eq!(f.len(), 2, "{f:?}");
+    assert_eq!(f[0].0, Descriptor::Curvature);
+    // sin over many periods has rms 1/sqrt(2): the CV is 1.7 % to 1 %.
+    assert!((f[0].1 - 0.017).abs() < 0.0005, "{f:?}");
+    assert_eq!(f[1], (Descriptor::Distortion, 0.0));
+}

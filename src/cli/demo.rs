@@ -19,8 +19,9 @@ pub struct Args {
     #[arg(long, default_value_t = 8.0)]
     pub fps: f64,
     /// Use the paper's settings (1 mm grid, 350 vertices, 15 time points, 100
-    /// iterations) instead of the live preset (on 2 idle cores they keep up
-    /// at 8 frames/s with p99 latency ~190 ms, against ~50 ms for the preset).
+    /// iterations; the default control-point pruning, as every run) instead
+    /// of the live preset (on 2 idle cores they keep up at 8 frames/s with
+    /// p99 latency ~190 ms, against ~50 ms for the preset).
     #[arg(long)]
     pub paper: bool,
 }

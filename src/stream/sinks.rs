@@ -151,6 +151,18 @@ pub(crate) fn finish(
             1.0 / spacing
         ));
     }
+    for (d, cv) in a.flat_references() {
+        let note = format!(
+            "{}: the reference map is nearly constant (coefficient of variation {:.1} %, under \
+             {} %): its c(t), depth and error ratio measure noise more than a change of shape \
+             (a near-spherical organ?)",
+            d.name(),
+            100.0 * cv,
+            100.0 * crate::analysis::FLAT_MAP_CV
+        );
+        tracing::warn!("{note}");
+        notes.push(note);
+    }
     if let (Some((_, mesh, data)), Some(pattern), Some(reference)) =
         (&fin.reference, a.motion_pattern(), a.reference())
     {
