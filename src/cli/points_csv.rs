@@ -47,8 +47,8 @@ fn fields(line: &str, delim: Option<char>) -> Vec<&str> {
 
 /// Reads a points CSV (`#` lines and blank lines skipped). A header names
 /// the columns x, y, z and optionally `area_mm2`, in any order; other
-/// columns are ignored. The delimiter is the first of `,` `;` tab found in
-/// the first line, else white space.
+/// columns are ignored. The delimiter is the first of `,` `;` found in the
+/// first line, else white space (spaces and tabs alike).
 pub fn read_points_csv(path: &Path, header: Header) -> anyhow::Result<PointsCsv> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(&text); // spreadsheet BOM
@@ -61,7 +61,9 @@ pub fn read_points_csv(path: &Path, header: Header) -> anyhow::Result<PointsCsv>
     let Some(&(_, first)) = lines.peek() else {
         bail!("{}: no points (the file is empty)", path.display());
     };
-    let delim = [',', ';', '\t'].into_iter().find(|&d| first.contains(d));
+    // Tab is white space, not a delimiter of its own: hand-typed and
+    // exported files mix `x y<TAB>z`, and a tab is never inside a number.
+    let delim = [',', ';'].into_iter().find(|&d| first.contains(d));
     let first_fields = fields(first, delim);
     let numeric = first_fields.iter().all(|f| f.parse::<f64>().is_ok());
     // Column index of x, y, z and of the area.
@@ -203,6 +205,24 @@ mod tests {
         let p = read("1 2 3 0.5\n4 5 6 0.25\n", Header::Optional).unwrap();
         assert_eq!(p.points[1], Vec3::new(4.0, 5.0, 6.0));
         assert_eq!(p.areas, Some(vec![0.5, 0.25]));
+        // Tabs and spaces mixed (and runs of them) are one white-space
+        // delimiter, with or without a header.
+        let p = read("-1 -3.5\t-12.5\n2\t\t4  6\n", Header::Optional).unwrap();
+        assert_eq!(
+            p.points,
+            vec![Vec3::new(-1.0, -3.5, -12.5), Vec3::new(2.0, 4.0, 6.0)]
+        );
+        assert_eq!(p.lines, vec![1, 2]);
+        let p = read("z\tx y\n3 1\t2\n", Header::Required).unwrap();
+        assert_eq!(p.points, vec![Vec3::new(1.0, 2.0, 3.0)]);
+        let e = format!(
+            "{:#}",
+            read("1 2\t3\n4\t5\n", Header::Optional).unwrap_err()
+        );
+        assert!(
+            e.contains("line 2: 2 fields where the first line has 3"),
+            "{e}"
+        );
         let e = read("1,2,3\n", Header::Required).unwrap_err().to_string();
         assert!(e.contains("header naming the columns x,y,z"), "{e}");
     }
