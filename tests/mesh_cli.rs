@@ -149,3 +149,34 @@ fn mesh_command_fails_clearly() {
     );
     assert!(!out.exists(), "no output left behind on failure");
 }
+
+/// The tester's case: a round ball of radius 12 voxels meshed at N = 50
+/// (a 5 x 2 x 2 box grid, edge CV 0.27) was told the organ is too
+/// elongated or bent; the warning now blames the vertex count first and
+/// still names the shape as the other cause. The mesh is written.
+#[test]
+fn a_round_ball_at_few_vertices_is_warned_about_the_count() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ball = dir.path().join("ball.nii.gz");
+    write_volume(
+        &ball,
+        &shape_mask(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+    let out = dir.path().join("m.vtk");
+    let (ok, err) = organflow(&[
+        "mesh",
+        ball.to_str().unwrap(),
+        "--vertices",
+        "50",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok && out.is_file(), "{err}");
+    assert!(
+        err.contains("at N = 50, on a box grid of 5 x 2 x 2 cells: likely the vertex count")
+            && err.contains("--vertices, mesh.vertices")
+            && err.contains("Less likely, the organ is too elongated or bent for one box chart"),
+        "{err}"
+    );
+}

@@ -330,14 +330,61 @@ pub fn quad_remesh_surface(
              part is cut off between vertices; more vertices (--vertices, mesh.vertices) follow it"
         );
     }
-    let cv = super::quality::edge_cv(&mesh);
-    if cv > 0.2 {
-        tracing::warn!(
-            "quad mesh edge-length CV {cv:.2}: the organ is too elongated or bent for one \
-             box chart at N = {n} (see the mesh README)"
-        );
+    if let Some(w) = edge_cv_warning(super::quality::edge_cv(&mesh), n, dims, frame.extents) {
+        tracing::warn!("{w}");
     }
     Ok(mesh)
+}
+
+/// Edge-length CV above which a quad mesh gets a warning (README, Limitations).
+const WARN_EDGE_CV: f64 = 0.2;
+
+/// Cell elongation of the box grid (longest cell side / shortest, from the
+/// organ's principal extents) from which a high edge CV is put down to the
+/// vertex count first. Few counts 2(ab + bc + ca) + 2 lie near a small N, so
+/// the closest box may not have the organ's proportions: a round ball of
+/// radius 12 voxels gets 5 x 2 x 2 cells at N = 50 (edge CV 0.27), 10 x 3 x 1
+/// at N = 87 (0.56), but 5 x 5 x 5 at N = 150 (0.09). On organs too elongated
+/// or bent for one chart the box fits their proportions and the CV stays
+/// high as N grows (a dumbbell: 0.20-0.29 at most N from 100 to 420, 0.21
+/// at 1,400).
+const SKEWED_CELLS: f64 = 1.5;
+
+/// The warning for a quad mesh of edge-length CV `cv` at N = `n` on a box
+/// grid of `dims` cells laid over the organ's principal `extents`, if the CV
+/// is high. Both causes are named, the likelier first (the old text blamed
+/// the shape alone, also for a round ball meshed at N = 50).
+fn edge_cv_warning(cv: f64, n: usize, dims: [usize; 3], extents: [f64; 3]) -> Option<String> {
+    if cv <= WARN_EDGE_CV {
+        return None;
+    }
+    let cells: Vec<f64> = (0..3)
+        .map(|i| extents[i].max(1e-9) / dims[i] as f64)
+        .collect();
+    let skew =
+        cells.iter().copied().fold(0.0, f64::max) / cells.iter().copied().fold(f64::MAX, f64::min);
+    let mut sides = dims;
+    sides.sort_unstable();
+    let [a, b, c] = dims;
+    let head = format!(
+        "quad mesh edge-length CV {cv:.2} at N = {n}, on a box grid of {a} x {b} x {c} cells"
+    );
+    let shape = "the organ is too elongated or bent for one box chart (see the mesh README)";
+    Some(if skew >= SKEWED_CELLS {
+        format!(
+            "{head}: likely the vertex count: no box grid with about N vertices has the organ's \
+             proportions, so its cells are {skew:.1} times longer one way than another (the \
+             smallest box faces have {} quads); another count (--vertices, mesh.vertices: more, \
+             or a nearby one) may even the edges out. Less likely, {shape}",
+            sides[0] * sides[1]
+        )
+    } else {
+        format!(
+            "{head}: likely {shape}: the box's cells fit the organ's proportions. Less likely, \
+             N is too low for the shape: more vertices (--vertices, mesh.vertices) may even the \
+             edges out"
+        )
+    })
 }
 
 /// Largest distance of a smoothed vertex from the dense surface, in voxel
@@ -1108,5 +1155,35 @@ mod tests {
         for (a, b) in pos.iter().zip(&noisy) {
             assert!((a - b).norm() <= MAX_SMOOTH_SHIFT + 1e-12);
         }
+    }
+
+    /// The edge-CV warning names both causes, the likelier first: a box
+    /// grid whose cells cannot have the organ's proportions at this N (a
+    /// round organ on 5 x 2 x 2 cells) blames the count, one that fits (a
+    /// cigar's 15 x 5 x 5) the shape; a low CV gets no warning.
+    #[test]
+    fn edge_cv_warning_blames_the_likelier_cause() {
+        let round = [10.0; 3];
+        let low = edge_cv_warning(0.27, 50, [5, 2, 2], round).unwrap();
+        assert!(
+            low.starts_with(
+                "quad mesh edge-length CV 0.27 at N = 50, on a box grid of 5 x 2 x 2 cells: \
+                 likely the vertex count: no box grid with about N vertices has the organ's \
+                 proportions, so its cells are 2.5 times longer one way than another (the \
+                 smallest box faces have 4 quads); another count (--vertices, mesh.vertices"
+            ) && low.ends_with("Less likely, the organ is too elongated or bent for one box chart (see the mesh README)"),
+            "{low}"
+        );
+        let cigar = edge_cv_warning(0.30, 350, [15, 5, 5], [30.0, 10.0, 10.0]).unwrap();
+        assert!(
+            cigar.starts_with(
+                "quad mesh edge-length CV 0.30 at N = 350, on a box grid of 15 x 5 x 5 cells: \
+                 likely the organ is too elongated or bent for one box chart (see the mesh \
+                 README): the box's cells fit the organ's proportions. Less likely, N is too \
+                 low for the shape: more vertices"
+            ),
+            "{cigar}"
+        );
+        assert_eq!(edge_cv_warning(WARN_EDGE_CV, 50, [5, 2, 2], round), None);
     }
 }
