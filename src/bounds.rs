@@ -2,7 +2,6 @@
 //! outside its range (`section.key = value: must be ...`). Every stage's
 //! `Config::validate` checks its fields with these, so all messages read alike.
 
-use std::fmt::Debug;
 use std::ops::{Bound, RangeInclusive};
 
 /// A configuration value outside its accepted range.
@@ -20,11 +19,12 @@ pub struct BadValue {
 }
 
 impl BadValue {
-    /// `key = value` is not `expected`.
-    pub fn new(key: &str, value: impl Debug, expected: impl Into<String>) -> Self {
+    /// `key = value` is not `expected`; `value` is already written as the
+    /// reader gave it (numbers through [`show`] or [`show_list`]).
+    pub fn new(key: &str, value: impl Into<String>, expected: impl Into<String>) -> Self {
         BadValue {
             key: key.to_string(),
-            value: format!("{value:?}"),
+            value: value.into(),
             expected: expected.into(),
         }
     }
@@ -59,7 +59,7 @@ pub fn count(
     }
     Err(BadValue::new(
         key,
-        v,
+        v.to_string(),
         format!("in {}..={} ({what})", range.start(), range.end()),
     ))
 }
@@ -103,7 +103,7 @@ pub fn number(
             format!("in {open}, {close}")
         }
     };
-    Err(BadValue::new(key, v, format!("{range} ({what})")))
+    Err(BadValue::new(key, show(v), format!("{range} ({what})")))
 }
 
 /// A finite number > 0.
@@ -136,6 +136,12 @@ pub fn show(x: f64) -> String {
     }
 }
 
+/// Numbers as [`show`] writes them, as a list (`[1e7, 0, 0]`).
+pub fn show_list(xs: &[f64]) -> String {
+    let shown: Vec<String> = xs.iter().map(|&x| show(x)).collect();
+    format!("[{}]", shown.join(", "))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,7 +164,7 @@ mod tests {
         );
         assert_eq!(
             e.unwrap_err().to_string(),
-            "tolerance = 0.0: must be in [1e-14, 1) (x)"
+            "tolerance = 0: must be in [1e-14, 1) (x)"
         );
         let e = positive("fps", f64::INFINITY, "frames/s").unwrap_err();
         assert_eq!(
@@ -173,21 +179,52 @@ mod tests {
     }
 
     /// A key set by an option is named as the option, in the option's form
-    /// (`--radius 0.0`, no `=`); other keys stay as they are.
+    /// (`--radius 0`, no `=`); other keys stay as they are.
     #[test]
     fn keys_set_by_options_are_named_as_the_options() {
         let options = [("radius_mm", "--radius"), ("tolerance", "--tol")];
         let e = positive("radius_mm", 0.0, "mm").unwrap_err();
         assert_eq!(
             e.for_option(&options).to_string(),
-            "--radius 0.0: must be a finite number > 0 (mm)"
+            "--radius 0: must be a finite number > 0 (mm)"
         );
         let e = positive("margin", 0.0, "mm")
             .unwrap_err()
             .for_option(&options);
         assert_eq!(
             e.to_string(),
-            "margin = 0.0: must be a finite number > 0 (mm)"
+            "margin = 0: must be a finite number > 0 (mm)"
         );
+    }
+
+    /// A refused float reads as a reader writes it, whatever its size or
+    /// sign: `{:?}` printed `0.0`, `-1.0` and `2000000.0` for `0`, `-1`, `2e6`.
+    #[test]
+    fn refused_numbers_are_printed_as_given() {
+        let msg = |v: f64| positive("--noise", v, "mm").unwrap_err().to_string();
+        for (v, shown) in [
+            (0.0, "0"),
+            (-1.0, "-1"),
+            (-2.5, "-2.5"),
+            (-1e-300, "-1e-300"),
+            (f64::NEG_INFINITY, "-inf"),
+        ] {
+            assert_eq!(
+                msg(v),
+                format!("--noise {shown}: must be a finite number > 0 (mm)")
+            );
+        }
+        let e = number(
+            "radius_mm",
+            2e6,
+            Bound::Excluded(0.0),
+            Bound::Included(1e6),
+            "mm",
+        );
+        assert_eq!(
+            e.unwrap_err().in_section("geodesic").to_string(),
+            "geodesic.radius_mm = 2e6: must be in (0, 1e6] (mm)"
+        );
+        assert_eq!(show_list(&[1e7, 0.0, -0.5]), "[1e7, 0, -0.5]");
     }
 }

@@ -20,61 +20,63 @@ fn load(dir: &std::path::Path, text: &str) -> Option<String> {
 }
 
 /// One row per class of bad value and section: the message must name the
-/// file, the key with its section and the value as written (the tester's
-/// reports could not tell which key of which file was meant).
+/// file, the key with its section and the value as a reader writes it,
+/// followed by the colon (`= 0:` for `0.0`, `= 1e15:`: `{:?}` printed
+/// 16 digits; the tester's reports could not tell which key of which file
+/// was meant).
 #[test]
 fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
     let dir = tempfile::tempdir().unwrap();
     let cases: &[(&str, &str)] = &[
         // Counts that exhausted memory or time (OOM abort, endless loops).
-        ("[runtime]\nqueue = 100000000", "runtime.queue = 100000000"),
+        ("[runtime]\nqueue = 100000000", "runtime.queue = 100000000:"),
         (
             "[analysis]\npeak_history = 1000000000000000",
-            "analysis.peak_history = 1000000000000000",
+            "analysis.peak_history = 1000000000000000:",
         ),
         (
             "[track]\ntimepoints = 1000000000",
-            "track.timepoints = 1000000000",
+            "track.timepoints = 1000000000:",
         ),
-        ("[track]\nmax_iter = 100000", "track.max_iter = 100000"),
+        ("[track]\nmax_iter = 100000", "track.max_iter = 100000:"),
         (
             "[geodesic]\nerosion_steps = 1000000000",
-            "geodesic.erosion_steps = 1000000000",
+            "geodesic.erosion_steps = 1000000000:",
         ),
         (
             "[geodesic]\nmax_cycles = 1000000",
-            "geodesic.max_cycles = 1000000",
+            "geodesic.max_cycles = 1000000:",
         ),
         (
             "[geodesic]\nmargin_voxels = 1000000",
-            "geodesic.margin_voxels = 1000000",
+            "geodesic.margin_voxels = 1000000:",
         ),
         (
             "[mesh]\nparam_vertices = 1000000000",
-            "mesh.param_vertices = 1000000000",
+            "mesh.param_vertices = 1000000000:",
         ),
-        ("[mesh]\nflow_steps = 100000", "mesh.flow_steps = 100000"),
+        ("[mesh]\nflow_steps = 100000", "mesh.flow_steps = 100000:"),
         (
             "[mesh]\nrelax_iterations = 100000",
-            "mesh.relax_iterations = 100000",
+            "mesh.relax_iterations = 100000:",
         ),
         (
             "[mesh]\nsmooth_iterations = 100000",
-            "mesh.smooth_iterations = 100000",
+            "mesh.smooth_iterations = 100000:",
         ),
-        ("[mesh]\nvertices = 200001", "mesh.vertices = 200001"),
+        ("[mesh]\nvertices = 200001", "mesh.vertices = 200001:"),
         // Counts of zero that made every frame fail or meant nothing.
-        ("[geodesic]\nmax_cycles = 0", "geodesic.max_cycles = 0"),
+        ("[geodesic]\nmax_cycles = 0", "geodesic.max_cycles = 0:"),
         (
             "[geodesic]\nerosion_steps = 0",
-            "geodesic.erosion_steps = 0",
+            "geodesic.erosion_steps = 0:",
         ),
-        ("[mesh]\nflow_steps = 0", "mesh.flow_steps = 0"),
-        ("[mesh]\nparam_vertices = 10", "mesh.param_vertices = 10"),
-        ("[analysis]\nmin_cycles = 0", "analysis.min_cycles = 0"),
-        ("[track]\ntimepoints = 1", "track.timepoints = 1"),
-        ("[track]\nmax_iter = 0", "track.max_iter = 0"),
-        ("[runtime]\nqueue = 0", "runtime.queue = 0"),
+        ("[mesh]\nflow_steps = 0", "mesh.flow_steps = 0:"),
+        ("[mesh]\nparam_vertices = 10", "mesh.param_vertices = 10:"),
+        ("[analysis]\nmin_cycles = 0", "analysis.min_cycles = 0:"),
+        ("[track]\ntimepoints = 1", "track.timepoints = 1:"),
+        ("[track]\nmax_iter = 0", "track.max_iter = 0:"),
+        ("[runtime]\nqueue = 0", "runtime.queue = 0:"),
         // A relation between two keys: K peak times give K - 1 intervals.
         (
             "[analysis]\nmin_cycles = 4\npeak_history = 4",
@@ -82,99 +84,96 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
         ),
         (
             "[track]\nattachment_width = 4.0\nfield_spacing = 3.0",
-            "track.field_spacing = 3.0: must be in (0, 2]",
+            "track.field_spacing = 3: must be in (0, 2]",
         ),
         // Non-finite floats, including in optional values and arrays.
         (
             "[runtime]\nmax_track_dist_mm = inf",
-            "runtime.max_track_dist_mm = inf",
+            "runtime.max_track_dist_mm = inf:",
         ),
-        ("[geodesic]\nradius_mm = nan", "geodesic.radius_mm = NaN"),
-        ("[geodesic]\nradius_mm = inf", "geodesic.radius_mm = inf"),
+        ("[geodesic]\nradius_mm = nan", "geodesic.radius_mm = NaN:"),
+        ("[geodesic]\nradius_mm = inf", "geodesic.radius_mm = inf:"),
         (
             "[geodesic]\ncentre_mm = [nan, 0.0, 0.0]",
-            "geodesic.centre_mm = [NaN, 0.0, 0.0]",
+            "geodesic.centre_mm = [NaN, 0, 0]",
         ),
         (
             "[geodesic]\ncentre_mm = [inf, 0.0, 0.0]",
             "geodesic.centre_mm = [inf",
         ),
-        ("[mesh]\nflow_step = inf", "mesh.flow_step = inf"),
-        (
-            "[mesh]\nflow_step = 1e15",
-            "mesh.flow_step = 1000000000000000.0",
-        ),
+        ("[mesh]\nflow_step = inf", "mesh.flow_step = inf:"),
+        ("[mesh]\nflow_step = 1e15", "mesh.flow_step = 1e15:"),
         (
             "[describe]\ndegenerate_tolerance = nan",
-            "describe.degenerate_tolerance = NaN",
+            "describe.degenerate_tolerance = NaN:",
         ),
-        ("[track]\nkernel_width = inf", "track.kernel_width = inf"),
-        ("[track]\nfield_spacing = nan", "track.field_spacing = NaN"),
+        ("[track]\nkernel_width = inf", "track.kernel_width = inf:"),
+        ("[track]\nfield_spacing = nan", "track.field_spacing = NaN:"),
         (
             "[analysis.peaks]\nmin_spacing_s = inf",
-            "analysis.peaks.min_spacing_s = inf",
+            "analysis.peaks.min_spacing_s = inf:",
         ),
-        ("[runtime]\nreanchor_mm = inf", "runtime.reanchor_mm = inf"),
+        ("[runtime]\nreanchor_mm = inf", "runtime.reanchor_mm = inf:"),
         // Zero or negative where only positive values mean something.
-        ("[geodesic]\nradius_mm = 0.0", "geodesic.radius_mm = 0.0"),
+        ("[geodesic]\nradius_mm = 0.0", "geodesic.radius_mm = 0:"),
         (
             "[geodesic]\nradius_factor = 0.5",
-            "geodesic.radius_factor = 0.5",
+            "geodesic.radius_factor = 0.5:",
         ),
-        ("[mesh]\nflow_step = 0.0", "mesh.flow_step = 0.0"),
-        ("[track]\nkernel_width = 0.0", "track.kernel_width = 0.0"),
-        ("[track]\nprune_factor = -1.0", "track.prune_factor = -1.0"),
+        ("[mesh]\nflow_step = 0.0", "mesh.flow_step = 0:"),
+        ("[track]\nkernel_width = 0.0", "track.kernel_width = 0:"),
+        ("[track]\nprune_factor = -1.0", "track.prune_factor = -1:"),
         (
             "[track]\ncontrol_spacing = 0.0",
-            "track.control_spacing = 0.0",
+            "track.control_spacing = 0:",
         ),
-        ("[track]\nnoise_std = -0.5", "track.noise_std = -0.5"),
-        ("[runtime]\nfps = 0.0", "runtime.fps = 0.0"),
+        ("[track]\nnoise_std = -0.5", "track.noise_std = -0.5:"),
+        ("[runtime]\nfps = 0.0", "runtime.fps = 0:"),
         (
             "[analysis.peaks]\nrange_window_s = 0.0",
-            "analysis.peaks.range_window_s = 0.0",
+            "analysis.peaks.range_window_s = 0:",
         ),
         // Negative where 0 is the floor.
         (
             "[describe]\ndegenerate_tolerance = -1.0",
-            "describe.degenerate_tolerance = -1.0",
+            "describe.degenerate_tolerance = -1:",
         ),
         (
             "[geodesic]\nwarm_start_max_shift_mm = -5.0",
-            "geodesic.warm_start_max_shift_mm = -5.0",
+            "geodesic.warm_start_max_shift_mm = -5:",
         ),
         (
             "[track]\ncontrol_margin = -1.0",
-            "track.control_margin = -1.0",
+            "track.control_margin = -1:",
         ),
         (
             "[track]\nstep_tolerance_mm = -0.02",
-            "track.step_tolerance_mm = -0.02",
+            "track.step_tolerance_mm = -0.02:",
         ),
         (
             "[runtime]\nmax_volume_change = -0.1",
-            "runtime.max_volume_change = -0.1",
+            "runtime.max_volume_change = -0.1:",
         ),
         (
             "[analysis.peaks]\nmin_prominence = -0.1",
-            "analysis.peaks.min_prominence = -0.1",
+            "analysis.peaks.min_prominence = -0.1:",
         ),
         // Above a ceiling set by the value's meaning.
-        ("[geodesic]\ntolerance = 1.0", "geodesic.tolerance = 1.0"),
+        ("[geodesic]\ntolerance = 1.0", "geodesic.tolerance = 1:"),
         (
             "[geodesic]\nradius_factor = 50.0",
-            "geodesic.radius_factor = 50.0",
+            "geodesic.radius_factor = 50:",
         ),
-        ("[track]\ntolerance = 1.0", "track.tolerance = 1.0"),
+        ("[track]\ntolerance = 1.0", "track.tolerance = 1:"),
         (
             "[analysis.peaks]\nprominence = 2.0",
-            "analysis.peaks.prominence = 2.0",
+            "analysis.peaks.prominence = 2:",
         ),
         (
             "[analysis.peaks]\nmin_prominence = 2.0",
-            "analysis.peaks.min_prominence = 2.0",
+            "analysis.peaks.min_prominence = 2:",
         ),
-        ("[runtime]\nfps = 1e300", "runtime.fps = 1e300"),
+        ("[runtime]\nfps = 1e300", "runtime.fps = 1e300:"),
         // Kernel widths in [0.1, 1000] mm (1e-300 was reported as
         // 18446744073709551615 control points, 1e308 with 309 digits); a
         // control margin of at most 5 kernel widths (1e12 was blamed on the
@@ -190,23 +189,23 @@ fn every_class_of_bad_value_is_refused_naming_file_key_and_value() {
         ),
         (
             "[track]\ncontrol_margin = 1e12",
-            "track.control_margin = 1000000000000.0: must be in [0, 40] (mm, at most 5 kernel widths)",
+            "track.control_margin = 1e12: must be in [0, 40] (mm, at most 5 kernel widths)",
         ),
         (
             "[track]\nprune_factor = 1e-300",
             "track.prune_factor = 1e-300: must be a finite number >= 0.8660254037844386",
         ),
         // Labels are positive (0 is the background of a label image).
-        ("[mask]\nlabel = 0", "mask.label = 0"),
-        ("[mask]\nlabel = -1", "mask.label = -1"),
+        ("[mask]\nlabel = 0", "mask.label = 0:"),
+        ("[mask]\nlabel = -1", "mask.label = -1:"),
         // 0 would refuse any organ touching the border; above 1 means nothing.
         (
             "[mask]\nmax_border_fraction = 0.0",
-            "mask.max_border_fraction = 0.0",
+            "mask.max_border_fraction = 0:",
         ),
         (
             "[mask]\nmax_border_fraction = 1.5",
-            "mask.max_border_fraction = 1.5",
+            "mask.max_border_fraction = 1.5:",
         ),
     ];
     for (text, want) in cases {
@@ -330,7 +329,7 @@ fn serve_and_replay_refuse_bad_settings_at_startup() {
     ]);
     assert!(!ok && !text.contains("listening"), "{text}");
     assert!(
-        text.contains("kw0.toml") && text.contains("track.kernel_width = 0.0"),
+        text.contains("kw0.toml") && text.contains("track.kernel_width = 0:"),
         "{text}"
     );
     let input = dir.path().to_str().unwrap();
@@ -343,7 +342,7 @@ fn serve_and_replay_refuse_bad_settings_at_startup() {
     }
     let (ok, text) = organflow(&["replay", input, "--out", o, "--fps", "0"]);
     assert!(
-        !ok && text.contains("--fps 0.0: must be in (0, 1000]"),
+        !ok && text.contains("--fps 0: must be in (0, 1000]"),
         "{text}"
     );
     assert!(
@@ -353,7 +352,8 @@ fn serve_and_replay_refuse_bad_settings_at_startup() {
 }
 
 /// A value given as a command-line option is refused in the option's name
-/// (`--radius 2000000.0: ...`), one given in a config file in its key's
+/// (`--radius 2e6: ...`, the number as given, not `2000000.0`), one given
+/// in a config file in its key's
 /// (`geodesic.radius_mm = ...`), before any input is read (the inputs here
 /// do not exist). `describe --radius` was reported as `radius_mm`, after
 /// the mesh and mask were read; `feature --tol` as `tolerance`, `track
@@ -369,22 +369,22 @@ fn options_are_named_as_given_and_config_keys_as_written() {
             vec![
                 "describe", &mesh, "--mask", &mask, "--radius", "2e6", "--out", &csv,
             ],
-            "--radius 2000000.0: must be in (0, 1e6] (mm)",
+            "--radius 2e6: must be in (0, 1e6] (mm)",
             "radius_mm",
         ),
         (
             vec!["feature", &mask, "--out", &csv, "--radius", "0"],
-            "--radius 0.0: must be in (0, 1e6] (mm)",
+            "--radius 0: must be in (0, 1e6] (mm)",
             "radius_mm",
         ),
         (
             vec!["feature", &mask, "--out", &csv, "--tol", "0"],
-            "--tol 0.0: must be in [1e-14, 1)",
+            "--tol 0: must be in [1e-14, 1)",
             "tolerance",
         ),
         (
             vec!["feature", &mask, "--out", &csv, "--center", "1e7,0,0"],
-            "--center [10000000.0, 0.0, 0.0]: must be three finite world coordinates",
+            "--center [1e7, 0, 0]: must be three finite world coordinates",
             "centre_mm",
         ),
         (
@@ -399,18 +399,23 @@ fn options_are_named_as_given_and_config_keys_as_written() {
         ),
         (
             vec!["track", &mesh, &mask, "--out", &out, "--noise", "0"],
-            "--noise 0.0: must be a finite number > 0",
+            "--noise 0: must be a finite number > 0",
             "noise_std",
         ),
         (
+            vec!["track", &mesh, &mask, "--out", &out, "--max-dist", "-1"],
+            "--max-dist -1: must be a finite number > 0",
+            "-1.0",
+        ),
+        (
             vec!["simulate", "--out", &out, "--fps", "0"],
-            "invalid --fps: must be positive",
-            "invalid fps",
+            "--fps 0: must be in (0, 1000] (frames/s)",
+            "fps =",
         ),
         (
             vec!["demo", "--out", &out, "--frames", "99999999999999"],
-            "invalid --frames: must be at most 100000",
-            "invalid frames",
+            "--frames 99999999999999: must be in 1..=100000",
+            "frames =",
         ),
     ];
     for (args, want, not) in cases {
@@ -424,7 +429,7 @@ fn options_are_named_as_given_and_config_keys_as_written() {
     std::fs::write(&cfg, "[geodesic]\nradius_mm = 2e6\n").unwrap();
     let (ok, text) = organflow(&["replay", &mask, "--out", &out, "--config", &cfg]);
     assert!(
-        !ok && text.contains("geodesic.radius_mm = 2000000.0: must be in (0, 1e6] (mm)"),
+        !ok && text.contains("geodesic.radius_mm = 2e6: must be in (0, 1e6] (mm)"),
         "{text}"
     );
     assert!(!dir.path().join("out").exists());

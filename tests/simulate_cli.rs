@@ -132,34 +132,48 @@ fn impossible_arguments_fail_with_a_clear_message() {
     for (args, want) in [
         (
             vec!["--breath-hz", "-0.25"],
-            "invalid --breath-hz: must be a positive frequency",
+            "--breath-hz -0.25: must be a finite number >= 0.01 (Hz",
         ),
-        (vec!["--fps", "0"], "invalid --fps: must be positive"),
-        (vec!["--breath-hz", "5"], "above fps/4"),
-        (vec!["--spacing", "1,0,1"], "invalid --spacing"),
+        (
+            vec!["--fps", "0"],
+            "--fps 0: must be in (0, 1000] (frames/s)",
+        ),
+        (
+            vec!["--breath-hz", "5"],
+            "frame rate 8 frames/s: --breath-hz 5 Hz is above fps/4 = 2 Hz",
+        ),
+        (
+            vec!["--spacing", "1,0,1"],
+            "--spacing [1, 0, 1]: must be three",
+        ),
         (vec!["--spacing", "1,1"], "expected 1 or 3 numbers"),
-        (vec!["--frames", "0"], "invalid --frames"),
+        (vec!["--frames", "0"], "--frames 0: must be in 1..=100000"),
         // Unbounded frame counts (a panic at 1e308 frames/s, 259 GB at 1e9,
         // many GB at 1e-7 Hz or 10^11 frames) are refused up front.
         (
             vec!["--fps", "1e308"],
-            "invalid --fps: must be at most 1000 frames/s, got 1e308",
+            "--fps 1e308: must be in (0, 1000] (frames/s)",
         ),
         (
             vec!["--fps", "1e9"],
-            "must be at most 1000 frames/s, got 1000000000.0",
+            "--fps 1e9: must be in (0, 1000] (frames/s)",
         ),
         (
             vec!["--breath-hz", "1e-7"],
-            "invalid --breath-hz: must be at least 0.01 Hz (a 100 s breath), got 1e-7",
+            "--breath-hz 1e-7: must be a finite number >= 0.01 (Hz; a breath of at most 100 s)",
         ),
         (
             vec!["--frames", "99999999999"],
-            "invalid --frames: must be at most 100000, got 99999999999",
+            "--frames 99999999999: must be in 1..=100000 (frames of the sequence)",
         ),
         (
             vec!["--cycles", "100000"],
-            "invalid --cycles: 100000 cycles of up to 34 frames",
+            "--cycles 100000: must be in 1..=2941 (breathing cycles of up to 34 frames at 8 \
+             frames/s and 0.25 Hz: at most 100000 frames)",
+        ),
+        (
+            vec!["--fps", "1000", "--breath-hz", "0.01"],
+            "invalid --cycles: one breathing cycle can have 105000 frames at 1000 frames/s",
         ),
         // A grid too fine for usize is counted in floats (it said 18446744073709551615).
         (

@@ -287,31 +287,32 @@ fn impossible_parameters_are_clear_errors() {
         Ok(_) => panic!("accepted an impossible configuration"),
     };
     let d = SimConfig::default;
-    let cases: Vec<(SimConfig, &str)> = vec![
+    let cases: Vec<(SimConfig, &str)> =
+        vec![
         (
             SimConfig {
                 breath_hz: -0.25,
                 ..d()
             },
-            "invalid breath-hz: must be a positive frequency, got -0.25",
+            "breath_hz = -0.25: must be a finite number >= 0.01 (Hz; a breath of at most 100 s)",
         ),
         (
             SimConfig {
                 breath_hz: 0.0,
                 ..d()
             },
-            "breath-hz",
+            "breath_hz = 0:",
         ),
         (
             SimConfig { fps: 0.0, ..d() },
-            "invalid fps: must be positive, got 0",
+            "fps = 0: must be in (0, 1000] (frames/s)",
         ),
         (
             SimConfig {
                 fps: f64::NAN,
                 ..d()
             },
-            "invalid fps",
+            "fps = NaN:",
         ),
         (
             SimConfig {
@@ -323,21 +324,21 @@ fn impossible_parameters_are_clear_errors() {
         // A tiny rate in exponent form (it printed 300 digits).
         (
             SimConfig { fps: 1e-300, ..d() },
-            "frame rate 1e-300 frames/s: the breath-hz 0.25 Hz is above fps/4 = 2.5e-301 Hz",
+            "frame rate 1e-300 frames/s: breath_hz 0.25 Hz is above fps/4 = 2.5e-301 Hz",
         ),
         (
             SimConfig {
                 spacing: [1.0, 0.0, 1.0],
                 ..d()
             },
-            "invalid spacing: every voxel size must be positive, got 0",
+            "spacing = [1, 0, 1]: must be three finite voxel sizes > 0 (mm)",
         ),
         (
             SimConfig {
                 spacing: [1.0, 1.0, -2.0],
                 ..d()
             },
-            "got -2",
+            "spacing = [1, 1, -2]:",
         ),
         (
             SimConfig {
@@ -351,11 +352,11 @@ fn impossible_parameters_are_clear_errors() {
                 frames: Some(0),
                 ..d()
             },
-            "invalid frames: must be at least 1",
+            "frames = 0: must be in 1..=100000 (frames of the sequence)",
         ),
         (
             SimConfig { cycles: 0, ..d() },
-            "invalid cycles: must be at least 1",
+            "cycles = 0: must be in 1..=2941 (breathing cycles of up to 34 frames",
         ),
         (
             SimConfig {
@@ -364,11 +365,11 @@ fn impossible_parameters_are_clear_errors() {
             },
             "unknown shape 'cube'",
         ),
-        (SimConfig { depth: -1.0, ..d() }, "invalid depth"),
-        (SimConfig { jitter: 0.9, ..d() }, "invalid jitter"),
+        (SimConfig { depth: -1.0, ..d() }, "depth = -1: must be in [0, 4]"),
+        (SimConfig { jitter: 0.9, ..d() }, "jitter = 0.9: must be in [0, 0.5]"),
         (
             SimConfig { noise: 1.5, ..d() },
-            "invalid noise: is a probability",
+            "noise = 1.5: must be in [0, 1] (probability",
         ),
         (
             SimConfig {
@@ -378,7 +379,7 @@ fn impossible_parameters_are_clear_errors() {
                 }]),
                 ..d()
             },
-            "has determinant 1.2, not 1",
+            "top: scaling [1.2, 1, 1] has determinant 1.2, not 1",
         ),
         (
             SimConfig {

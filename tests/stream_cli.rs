@@ -617,12 +617,12 @@ fn demo_and_bench_refuse_unbounded_frame_counts() {
         (
             "demo",
             "99999999999999",
-            "invalid --frames: must be at most 100000, got 99999999999999",
+            "--frames 99999999999999: must be in 1..=100000 (frames of the sequence)",
         ),
         (
             "bench",
             "99999999999999",
-            "invalid --frames: must be at most 100000, got 99999999999999",
+            "--frames 99999999999999: must be in 1..=100000 (frames of the sequence)",
         ),
         // 1 mm voxels at 46 kB a frame: 100000 frames would be 4.6 GB.
         (
@@ -644,6 +644,59 @@ fn demo_and_bench_refuse_unbounded_frame_counts() {
             "{cmd} {frames}: {err}"
         );
         assert!(!out.exists(), "{cmd} {frames} wrote {}", out.display());
+    }
+}
+
+/// One option, one message: `--fps` and `--frames` read the same in
+/// simulate, demo and bench (simulate said `invalid --fps: must be at most
+/// 1000 frames/s, got 2000.0`, bench `--fps 2000.0: must be in (0, 1000]`),
+/// and a rate too slow for the fixed 0.25 Hz breath of demo and bench names
+/// that rate, not a `--breath-hz` those commands do not have.
+#[test]
+fn simulate_demo_and_bench_refuse_a_rate_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let refused = |cmd: &str, args: &[&str]| {
+        let out = dir.path().join(cmd);
+        let o = Command::new(BIN)
+            .arg(cmd)
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert_eq!(o.status.code(), Some(1), "{cmd} {args:?}: {err}");
+        assert!(
+            o.stdout.is_empty(),
+            "{cmd} {args:?} printed before refusing"
+        );
+        assert!(!out.exists(), "{cmd} {args:?} wrote {}", out.display());
+        err
+    };
+    for cmd in ["simulate", "demo", "bench"] {
+        let err = refused(cmd, &["--fps", "2000"]);
+        assert!(
+            err.contains("error: --fps 2000: must be in (0, 1000] (frames/s)"),
+            "{cmd}: {err}"
+        );
+        let err = refused(cmd, &["--frames", "0"]);
+        assert!(
+            err.contains("error: --frames 0: must be in 1..=100000 (frames of the sequence)"),
+            "{cmd}: {err}"
+        );
+    }
+    for (cmd, breath) in [
+        ("demo", "the demo's breathing rate"),
+        ("bench", "bench's breathing rate"),
+    ] {
+        let err = refused(cmd, &["--fps", "0.5"]);
+        assert!(
+            err.contains(&format!(
+                "frame rate 0.5 frames/s: {breath} 0.25 Hz is above fps/4 = 0.125 Hz: a \
+                 breathing cycle needs at least 4 frames, so at least 1 frames/s"
+            )) && !err.contains("breath-hz"),
+            "{cmd}: {err}"
+        );
     }
 }
 

@@ -342,8 +342,18 @@ fn bad_options_and_empty_points_are_refused_up_front() {
             err.contains(opt) && !err.contains("missing.vtk") && !err.contains("panicked"),
             "{opt} {val}: {err}"
         );
-        // Values are printed as given, never with hundreds of digits.
+        // Values are printed as given, never with hundreds of digits nor
+        // as `0.0` or `-1.0` for `0` and `-1` (NaN in one spelling).
         assert!(!err.contains("0000000000"), "{opt} {val}: {err}");
+        let shown = if val.eq_ignore_ascii_case("nan") {
+            "NaN"
+        } else {
+            val
+        };
+        assert!(
+            err.contains(&format!("{opt} {shown}: must be ")),
+            "{opt} {val}: {err}"
+        );
         if opt.ends_with("-width") && val.starts_with('1') {
             assert!(
                 err.contains(&format!("{opt} {val}: must be in [0.1, 1000] (")),

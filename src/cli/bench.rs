@@ -134,7 +134,6 @@ impl Rendered {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
     let tmp;
     let dir = match &args.out {
         Some(d) => d.clone(),
@@ -153,11 +152,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.runtime.policy = LivePolicy::Skip;
     let fps = cfg.runtime.fps;
     // Built before the pipeline: a rate too slow for the breath is the only output.
-    let sim = super::simulator(SimConfig {
-        frames: Some(args.frames),
-        fps,
-        ..SimConfig::default()
-    })?;
+    // The simulator checks --frames (1..=100000) in the form simulate gives.
+    let sim = super::simulator(
+        SimConfig {
+            frames: Some(args.frames),
+            fps,
+            ..SimConfig::default()
+        },
+        "bench's breathing rate",
+    )?;
     let vertices = cfg.mesh.vertices;
     let (s, wall, true_hz) = stream_simulated(cfg, &sim, out, false)?;
     let steady = steady_latency(&dir.join("frames.ndjson"), WARMUP_S)?;

@@ -47,7 +47,6 @@ pub const LIVE_GRID_MM: f64 = 2.0;
 
 /// Runs `organflow demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
     crate::stream::check_fps("--fps", args.fps)?;
     let (mut cfg, spacing) = if args.paper {
         (PipelineConfig::default(), 1.0)
@@ -57,12 +56,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.runtime.fps = args.fps;
     cfg.runtime.policy = LivePolicy::Skip;
     // Built before anything is printed: a rate too slow for the breath is the only output.
-    let sim = super::simulator(SimConfig {
-        frames: Some(args.frames),
-        fps: args.fps,
-        spacing: [spacing; 3],
-        ..SimConfig::default()
-    })?;
+    // The simulator checks --frames (1..=100000) in the form simulate gives.
+    let sim = super::simulator(
+        SimConfig {
+            frames: Some(args.frames),
+            fps: args.fps,
+            spacing: [spacing; 3],
+            ..SimConfig::default()
+        },
+        "the demo's breathing rate",
+    )?;
     println!(
         "organflow demo: {} simulated frames at {} fps (bladder-like, {} mm voxels, 0.25 Hz breathing, 5 % jitter) -> {}",
         args.frames,

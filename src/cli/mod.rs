@@ -92,12 +92,29 @@ pub fn main() -> ExitCode {
 }
 
 /// The simulator of `cfg`; a refused parameter is named as the option that
-/// gives it (`invalid --frames: ...`: the library names the field, `frames`).
+/// gives it (`--frames 0: ...`: the library names the field, `frames`), and
+/// the breathing frequency as `breath` (`demo` has no `--breath-hz`).
 pub(crate) fn simulator(
     cfg: crate::simulate::SimConfig,
+    breath: &str,
 ) -> anyhow::Result<crate::simulate::Simulator> {
-    use crate::simulate::{SimError, Simulator};
+    use crate::simulate::{too_few_frames_per_breath, SimError, Simulator};
     Simulator::new(cfg).map_err(|e| match e {
+        SimError::Range(e) => e
+            .for_option(&[
+                ("fps", "--fps"),
+                ("breath_hz", "--breath-hz"),
+                ("depth", "--depth"),
+                ("jitter", "--jitter"),
+                ("noise", "--noise"),
+                ("spacing", "--spacing"),
+                ("frames", "--frames"),
+                ("cycles", "--cycles"),
+            ])
+            .into(),
+        SimError::TooFewFramesPerBreath { fps, breath_hz } => {
+            anyhow::anyhow!(too_few_frames_per_breath(fps, breath_hz, breath))
+        }
         // Every field is an option of the same name but `regions`.
         SimError::Parameter { name, reason } if name != "regions" => {
             anyhow::anyhow!("invalid --{name}: {reason}")

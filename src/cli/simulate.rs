@@ -165,7 +165,7 @@ fn remove_earlier_sequence(dir: &std::path::Path) -> anyhow::Result<()> {
 
 /// Runs `organflow simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sim = super::simulator(args.config())?;
+    let sim = super::simulator(args.config(), "--breath-hz")?;
     super::ensure_output_dir(&args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output directory {}", args.out.display()))?;

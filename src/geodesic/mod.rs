@@ -88,7 +88,7 @@ impl GeodesicConfig {
             if !c.iter().all(|x| x.abs() <= max_mm) {
                 return Err(BadValue::new(
                     "centre_mm",
-                    c,
+                    bounds::show_list(&c),
                     format!("three finite world coordinates within +-{max_mm:e} mm"),
                 ));
             }

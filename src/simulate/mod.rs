@@ -131,7 +131,10 @@ pub enum SimError {
     /// The shape name is not one of the analytic shapes.
     #[error("unknown shape '{0}' (expected one of ball, ellipsoid, bladder, torus, bump)")]
     UnknownShape(String),
-    /// A parameter is out of its domain.
+    /// A scalar parameter outside its range (the key is the field's name).
+    #[error(transparent)]
+    Range(#[from] crate::bounds::BadValue),
+    /// A parameter that fails a check other than a range.
     #[error("invalid {name}: {reason}")]
     Parameter {
         /// The parameter (as spelled on the command line).
@@ -141,14 +144,7 @@ pub enum SimError {
     },
     /// The frame rate samples a breath with fewer than 4 frames (the error
     /// names the rate, whichever option or config key set it).
-    #[error(
-        "frame rate {} frames/s: the breath-hz {} Hz is above fps/4 = {} Hz: a \
-         breathing cycle needs at least 4 frames, so at least {} frames/s",
-        crate::bounds::show(*fps),
-        crate::bounds::show(*breath_hz),
-        crate::bounds::show(fps / 4.0),
-        crate::bounds::show(4.0 * breath_hz)
-    )]
+    #[error("{}", too_few_frames_per_breath(*fps, *breath_hz, "breath_hz"))]
     TooFewFramesPerBreath {
         /// Frame rate, frames/s.
         fps: f64,
@@ -172,6 +168,21 @@ pub enum SimError {
         /// Sequence length.
         n_frames: usize,
     },
+}
+
+/// The message of [`SimError::TooFewFramesPerBreath`], the breathing
+/// frequency named `breath`: `simulate` names its option, `demo` and `bench`,
+/// which have none, their sequence's fixed rate.
+pub fn too_few_frames_per_breath(fps: f64, breath_hz: f64, breath: &str) -> String {
+    use crate::bounds::show;
+    format!(
+        "frame rate {} frames/s: {breath} {} Hz is above fps/4 = {} Hz: a breathing cycle \
+         needs at least 4 frames, so at least {} frames/s",
+        show(fps),
+        show(breath_hz),
+        show(fps / 4.0),
+        show(4.0 * breath_hz)
+    )
 }
 
 fn bad(name: &'static str, reason: String) -> SimError {
@@ -292,99 +303,87 @@ pub struct Simulator {
     volume_step: f64,
 }
 
-/// Checks every scalar parameter; returns the resolved rest shape.
+/// Checks every scalar parameter; returns the resolved rest shape. Range
+/// errors name the field (`fps = 0: must be ...`), in the form every
+/// configuration check uses, so a command can name its option instead.
 fn validate(cfg: &SimConfig) -> Result<Shape, SimError> {
+    use crate::bounds::{count, number, show_list, BadValue};
+    use std::ops::Bound::{Included, Unbounded};
     let shape =
         Shape::by_name(&cfg.shape).ok_or_else(|| SimError::UnknownShape(cfg.shape.clone()))?;
-    if !positive(cfg.fps) {
-        return Err(bad("fps", format!("must be positive, got {:?}", cfg.fps)));
-    }
-    if cfg.fps > crate::stream::MAX_FPS {
-        return Err(bad(
-            "fps",
-            format!(
-                "must be at most {} frames/s, got {:?}",
-                crate::stream::MAX_FPS,
-                cfg.fps
-            ),
-        ));
-    }
-    if !positive(cfg.breath_hz) {
-        return Err(bad(
-            "breath-hz",
-            format!("must be a positive frequency, got {:?}", cfg.breath_hz),
-        ));
-    }
-    if cfg.breath_hz < MIN_BREATH_HZ {
-        return Err(bad(
-            "breath-hz",
-            format!(
-                "must be at least {MIN_BREATH_HZ} Hz (a {} s breath), got {:?}",
-                1.0 / MIN_BREATH_HZ,
-                cfg.breath_hz
-            ),
-        ));
-    }
+    crate::stream::check_fps("fps", cfg.fps)?;
+    number(
+        "breath_hz",
+        cfg.breath_hz,
+        Included(MIN_BREATH_HZ),
+        Unbounded,
+        "Hz; a breath of at most 100 s",
+    )?;
     if cfg.breath_hz > cfg.fps / 4.0 {
         return Err(SimError::TooFewFramesPerBreath {
             fps: cfg.fps,
             breath_hz: cfg.breath_hz,
         });
     }
-    if !(0.0..=4.0).contains(&cfg.depth) {
-        return Err(bad(
-            "depth",
-            format!("must be in [0, 4], got {:?}", cfg.depth),
-        ));
-    }
-    if !(0.0..=0.5).contains(&cfg.jitter) {
-        return Err(bad(
-            "jitter",
-            format!("must be in [0, 0.5], got {:?}", cfg.jitter),
-        ));
-    }
-    if !(0.0..=1.0).contains(&cfg.noise) {
-        return Err(bad(
-            "noise",
-            format!("is a probability in [0, 1], got {:?}", cfg.noise),
-        ));
-    }
-    if let Some(s) = cfg.spacing.iter().find(|s| !positive(**s)) {
-        return Err(bad(
+    number(
+        "depth",
+        cfg.depth,
+        Included(0.0),
+        Included(4.0),
+        "multiple of the default motion",
+    )?;
+    number(
+        "jitter",
+        cfg.jitter,
+        Included(0.0),
+        Included(0.5),
+        "relative cycle-to-cycle jitter",
+    )?;
+    number(
+        "noise",
+        cfg.noise,
+        Included(0.0),
+        Included(1.0),
+        "probability of flipping a boundary voxel",
+    )?;
+    if !cfg.spacing.iter().all(|&s| positive(s)) {
+        return Err(BadValue::new(
             "spacing",
-            format!(
-                "every voxel size must be positive, got {s:?} in {:?}",
-                cfg.spacing
-            ),
-        ));
+            show_list(&cfg.spacing),
+            "three finite voxel sizes > 0 (mm)",
+        )
+        .into());
     }
     match cfg.frames {
-        Some(0) => return Err(bad("frames", "must be at least 1".into())),
-        Some(n) if n > MAX_FRAMES => {
-            return Err(bad(
-                "frames",
-                format!("must be at most {MAX_FRAMES}, got {n}"),
-            ))
-        }
-        None if cfg.cycles == 0 => return Err(bad("cycles", "must be at least 1".into())),
+        Some(n) => count("frames", n, 1..=MAX_FRAMES, "frames of the sequence")?,
         None => {
             // The longest cycle schedule::cycles can draw, so the bound holds
-            // before the timeline is laid out.
-            let base = schedule::base_frames_per_cycle(cfg.fps, cfg.breath_hz) as f64;
-            let longest = (base * (1.0 + cfg.jitter)).round().max(4.0);
-            let most = cfg.cycles as f64 * longest + 1.0;
-            if most > MAX_FRAMES as f64 {
+            // before the timeline is laid out (the sequence ends on one more frame).
+            let base = schedule::base_frames_per_cycle(cfg.fps, cfg.breath_hz);
+            let longest = (base as f64 * (1.0 + cfg.jitter)).round().max(4.0) as usize;
+            let rate = format!(
+                "{longest} frames at {} frames/s and {} Hz",
+                crate::bounds::show(cfg.fps),
+                crate::bounds::show(cfg.breath_hz)
+            );
+            let most = (MAX_FRAMES - 1) / longest;
+            // No count fits: the rates, not the count, are the problem.
+            if most == 0 {
                 return Err(bad(
                     "cycles",
                     format!(
-                        "{} cycles of up to {longest} frames ({:?} frames/s, {:?} Hz) \
-                         could exceed the {MAX_FRAMES}-frame limit: use fewer cycles",
-                        cfg.cycles, cfg.fps, cfg.breath_hz
+                        "one breathing cycle can have {rate}, more than the {MAX_FRAMES}-frame \
+                         limit: use --frames, or a faster breathing rate"
                     ),
                 ));
             }
+            count(
+                "cycles",
+                cfg.cycles,
+                1..=most,
+                &format!("breathing cycles of up to {rate}: at most {MAX_FRAMES} frames"),
+            )?;
         }
-        Some(_) => {}
     }
     Ok(shape)
 }
@@ -407,8 +406,8 @@ fn region_logs(cfg: &SimConfig) -> Result<Vec<(RegionKind, Vec3)>, SimError> {
             return Err(bad(
                 "regions",
                 format!(
-                    "{name}: scale factors must be positive, got {:?}",
-                    s.scaling
+                    "{name}: scale factors must be positive, got {}",
+                    crate::bounds::show_list(&s.scaling)
                 ),
             ));
         }
@@ -417,8 +416,9 @@ fn region_logs(cfg: &SimConfig) -> Result<Vec<(RegionKind, Vec3)>, SimError> {
             return Err(bad(
                 "regions",
                 format!(
-                    "{name}: scaling {:?} has determinant {det}, not 1 (volume preserving)",
-                    s.scaling
+                    "{name}: scaling {} has determinant {}, not 1 (volume preserving)",
+                    crate::bounds::show_list(&s.scaling),
+                    crate::bounds::show(det)
                 ),
             ));
         }

@@ -38,7 +38,7 @@ impl MaskConfig {
             // make the organ everything but the organs.
             Some(l) if !(1..=MAX_LABEL).contains(&l) => Err(crate::bounds::BadValue::new(
                 "label",
-                l,
+                l.to_string(),
                 format!("in 1..={MAX_LABEL} (a positive organ label; 0 is the background)"),
             )),
             _ => Ok(()),
