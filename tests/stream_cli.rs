@@ -373,6 +373,22 @@ fn sigint_mid_replay_leaves_a_valid_summary() {
     assert_eq!(records(&out).len(), s.frames);
 }
 
+/// Runs `organflow watch DIR --out OUT --config CFG --save-meshes none ARGS`
+/// on a folder that already holds its END file.
+fn watch_to_end(dir: &Path, out: &Path, cfg: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(BIN)
+        .arg("watch")
+        .arg(dir)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(cfg)
+        .args(["--save-meshes", "none"])
+        .args(args)
+        .output()
+        .unwrap()
+}
+
 /// Starts `organflow watch` on `tmp`/incoming (created) into `tmp`/out with
 /// the light config, a 20 s idle timeout, no meshes, and `extra` arguments.
 fn spawn_watch(tmp: &Path, extra: &[&str]) -> (PathBuf, PathBuf, std::process::Child) {
@@ -1264,16 +1280,7 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
     }
     std::fs::write(watched.join("END"), "").unwrap();
     let out = tmp.path().join("watch_out");
-    let o = Command::new(BIN)
-        .arg("watch")
-        .arg(&watched)
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--save-meshes", "none"])
-        .output()
-        .unwrap();
+    let o = watch_to_end(&watched, &out, &cfg, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let t: Vec<f64> = records(&out).iter().map(|r| r.time_s).collect();
     assert_eq!(t, [0.0, 0.25, 0.5]);
@@ -1375,16 +1382,7 @@ fn a_sequence_numbered_from_one_is_noted() {
     assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
     std::fs::write(input.join("END"), "").unwrap();
     let out = tmp.path().join("watched");
-    let o = Command::new(BIN)
-        .arg("watch")
-        .arg(&input)
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--fps", "4", "--save-meshes", "none"])
-        .output()
-        .unwrap();
+    let o = watch_to_end(&input, &out, &cfg, &["--fps", "4"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
 }
