@@ -1270,7 +1270,11 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
         "{n:?}"
     );
     // Read for its rate, the truth.json is not noted as skipped.
-    assert!(!n.iter().any(|n| n.contains("skipped") && n.contains("truth.json")), "{n:?}");
+    assert!(
+        !n.iter()
+            .any(|n| n.contains("skipped") && n.contains("truth.json")),
+        "{n:?}"
+    );
     // watch reads it too (a simulated sequence copied into the folder).
     let watched = tmp.path().join("watched");
     std::fs::create_dir(&watched).unwrap();
@@ -1306,7 +1310,9 @@ fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
         "{n:?}"
     );
     // The light config sets no rate: nothing to say about it.
-    assert!(!notes(&tmp.path().join("stated")).iter().any(|n| n.contains("runtime.fps")));
+    assert!(!notes(&tmp.path().join("stated"))
+        .iter()
+        .any(|n| n.contains("runtime.fps")));
     // --fps wins, with a note; a truth.json that is not simulate's is ignored.
     let out = tmp.path().join("forced");
     let o = replay_command(&seq, &out, &cfg, &["--fps", "8", "--save-meshes", "none"])
@@ -1368,7 +1374,11 @@ fn a_sequence_numbered_from_one_is_noted() {
     let input = tmp.path().join("in");
     std::fs::create_dir(&input).unwrap();
     for i in 1..=3usize {
-        write_volume(&input.join(format!("img_{i}.nii")), &mask(i as f64 / 8.0, 2.5)).unwrap();
+        write_volume(
+            &input.join(format!("img_{i}.nii")),
+            &mask(i as f64 / 8.0, 2.5),
+        )
+        .unwrap();
     }
     let cfg = config_file(tmp.path());
     let out = tmp.path().join("replayed");
@@ -1379,12 +1389,20 @@ fn a_sequence_numbered_from_one_is_noted() {
         input.join("img_1.nii").display()
     );
     assert_eq!(records(&out)[0].time_s, 0.25);
-    assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
+    assert!(
+        summary(&out).notes.contains(&want),
+        "{:?}",
+        summary(&out).notes
+    );
     std::fs::write(input.join("END"), "").unwrap();
     let out = tmp.path().join("watched");
     let o = watch_to_end(&input, &out, &cfg, &["--fps", "4"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(summary(&out).notes.contains(&want), "{:?}", summary(&out).notes);
+    assert!(
+        summary(&out).notes.contains(&want),
+        "{:?}",
+        summary(&out).notes
+    );
 }
 
 /// A ball's curvature map is nearly constant, so its c(t) correlates noise:
@@ -1395,18 +1413,30 @@ fn a_nearly_constant_reference_map_is_noted() {
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("ball");
     let o = Command::new(BIN)
-        .args(["simulate", "--shape", "ball", "--frames", "3", "--spacing", "2.5", "--out"])
+        .args([
+            "simulate",
+            "--shape",
+            "ball",
+            "--frames",
+            "3",
+            "--spacing",
+            "2.5",
+            "--out",
+        ])
         .arg(&seq)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = tmp.path().join("out");
-    assert!(replay(&seq, &out, &config_file(tmp.path()), &[]).status.success());
+    assert!(replay(&seq, &out, &config_file(tmp.path()), &[])
+        .status
+        .success());
     let notes = summary(&out).notes;
     assert!(
-        notes.iter().any(|n| n.starts_with("curvature: the reference map is nearly constant \
-                                            (coefficient of variation")
-            && n.contains("measure noise more than a change of shape")),
+        notes.iter().any(|n| n.starts_with(
+            "curvature: the reference map is nearly constant \
+                                            (coefficient of variation"
+        ) && n.contains("measure noise more than a change of shape")),
         "{notes:?}"
     );
 }

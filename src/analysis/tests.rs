@@ -341,11 +341,18 @@ fn recorded_pipeline_series_gives_frequency_within_two_percent() {
 #[test]
 fn nearly_constant_reference_maps_are_named() {
     let n = 200;
-    let shaped: Vec<f64> = (0..n).map(|i| 1.0 + 0.2 * ((i as f64) * 0.7).sin() * 2f64.sqrt()).collect();
-    let flat: Vec<f64> = (0..n).map(|i| 0.1 * (1.0 + 0.017 * ((i as f64) * 0.7).sin() * 2f64.sqrt())).collect();
+    let shaped: Vec<f64> = (0..n)
+        .map(|i| 1.0 + 0.2 * ((i as f64) * 0.7).sin() * 2f64.sqrt())
+        .collect();
+    let flat: Vec<f64> = (0..n)
+        .map(|i| 0.1 * (1.0 + 0.017 * ((i as f64) * 0.7).sin() * 2f64.sqrt()))
+        .collect();
     let zeros = vec![0.0; n];
     let mut ma = MotionAnalysis::new(AnalysisConfig::default());
-    assert!(ma.flat_references().is_empty(), "nothing before the reference");
+    assert!(
+        ma.flat_references().is_empty(),
+        "nothing before the reference"
+    );
     ma.push(
         0.0,
         PerDescriptor {

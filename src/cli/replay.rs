@@ -92,7 +92,10 @@ impl PipelineArgs {
                 let unused = if config_sets_fps(self.config.as_deref())
                     && differs(cfg.runtime.fps, stated_fps)
                 {
-                    format!(" (the config's runtime.fps {} is not used)", cfg.runtime.fps)
+                    format!(
+                        " (the config's runtime.fps {} is not used)",
+                        cfg.runtime.fps
+                    )
                 } else {
                     String::new()
                 };
@@ -305,9 +308,15 @@ pub(crate) fn simulated_truth(dir: &Path) -> Option<(PathBuf, crate::simulate::T
 
 /// The frame rate a simulate truth.json states, or why it cannot be one
 /// (as for a 4D header's step).
-pub(crate) fn simulated_fps(path: &Path, truth: &crate::simulate::Truth) -> Result<(String, f64), String> {
+pub(crate) fn simulated_fps(
+    path: &Path,
+    truth: &crate::simulate::Truth,
+) -> Result<(String, f64), String> {
     if truth.fps > 0.0 && truth.fps <= crate::stream::MAX_FPS {
-        Ok((format!("{} (organflow simulate)", path.display()), truth.fps))
+        Ok((
+            format!("{} (organflow simulate)", path.display()),
+            truth.fps,
+        ))
     } else {
         Err(format!(
             "{}: fps {} is not a frame rate (0 < fps <= {})",
@@ -363,7 +372,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (None, Some((path, t))) => simulated_fps(path, t).map(Some),
         (None, None) => Ok(None),
     };
-    let rate_note = args.pipeline.apply_stated_rate(&mut cfg, &args.input, stated);
+    let rate_note = args
+        .pipeline
+        .apply_stated_rate(&mut cfg, &args.input, stated);
     let fps = cfg.runtime.fps;
     // (index, payload, the input it came from: named in its record)
     type Input = (usize, crate::stream::FramePayload, String);

@@ -190,7 +190,10 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
 /// The note on a file of a frames folder that is not NIfTI (the caller
 /// that reads such a file for itself, a simulate truth.json, leaves it out).
 pub fn not_nifti_note(path: &Path) -> String {
-    format!("skipped {}: not a NIfTI file (.nii, .nii.gz)", path.display())
+    format!(
+        "skipped {}: not a NIfTI file (.nii, .nii.gz)",
+        path.display()
+    )
 }
 
 /// The note on a sequence whose first frame number is not 0: times are
