@@ -1440,3 +1440,47 @@ fn a_nearly_constant_reference_map_is_noted() {
         "{notes:?}"
     );
 }
+
+/// A simulate truth.json that appears after `watch` started comes too late
+/// to set the frame times: the summary says its rate is not used (it had
+/// said "skipped ...: not a NIfTI file", and the times were silently at 8
+/// frames/s for a 4 fps sequence).
+#[test]
+fn watch_names_a_truth_json_that_came_too_late() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("seq");
+    let o = Command::new(BIN)
+        .args([
+            "simulate",
+            "--frames",
+            "3",
+            "--fps",
+            "4",
+            "--spacing",
+            "2.5",
+            "--out",
+        ])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
+    std::thread::sleep(Duration::from_millis(300));
+    std::fs::copy(seq.join("truth.json"), dir.join("truth.json")).unwrap();
+    for i in 0..3 {
+        let name = format!("frame_{i:04}.nii.gz");
+        std::fs::copy(seq.join(&name), dir.join(format!(".{name}"))).unwrap();
+        std::fs::rename(dir.join(format!(".{name}")), dir.join(&name)).unwrap();
+    }
+    std::fs::write(dir.join("END"), "").unwrap();
+    assert!(child.wait().unwrap().success());
+    assert_eq!(records(&out)[1].time_s, 0.125);
+    let notes = summary(&out).notes;
+    let want = format!(
+        "{}: appeared after watch started; its rate (4 frames/s) is not used, times are at 8 \
+         frames/s (write it before starting, or give --fps)",
+        dir.join("truth.json").display()
+    );
+    assert!(notes.contains(&want), "{notes:?}");
+    assert!(!notes.iter().any(|n| n.contains("skipped")), "{notes:?}");
+}

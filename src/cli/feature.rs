@@ -15,7 +15,8 @@ use std::time::Instant;
 pub struct Args {
     /// Organ mask (NIfTI-1 `.nii` or `.nii.gz`; binary, labelled or probabilistic).
     pub mask: PathBuf,
-    /// Output CSV, header `x,y,z,h,L0,L1,G,feature`, one row per point (world mm).
+    /// Output CSV, header `x,y,z,h,L0,L1,G,feature`, one row per point (x, y, z,
+    /// L0, L1, G in world mm; h and the feature R / G have no unit).
     #[arg(long)]
     pub out: PathBuf,
     /// Outer sphere radius R in mm (default 0.8 x the pole-to-pole length).

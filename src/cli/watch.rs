@@ -27,13 +27,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = args.pipeline.config()?;
     args.pipeline.ensure_not_an_input(&args.dir, None)?;
     // A simulated sequence copied into the folder states its rate, as for
-    // replay (a truth.json written later is not looked for).
+    // replay; one written after the start comes too late for the times.
     let truth = simulated_truth(&args.dir);
     let rate_note = truth.as_ref().and_then(|(path, t)| {
         let stated = simulated_fps(path, t).map(Some);
         args.pipeline.apply_stated_rate(&mut cfg, &args.dir, stated)
     });
-    let skipped_truth = truth.map(|(path, _)| not_nifti_note(&path));
+    let truth_at_start = truth.is_some();
+    let skipped_truth = not_nifti_note(&args.dir.join("truth.json"));
+    let fps = cfg.runtime.fps;
     let idle_timeout = match args.idle_timeout {
         Some(t) => Some(super::seconds("--idle-timeout", t)?),
         None => None,
@@ -52,10 +54,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pipeline.note(n);
     }
     let end = watch(&args.dir, &opts, &tx, &stop, |n| {
-        // Read for its rate: not "skipped".
-        if Some(&n) != skipped_truth.as_ref() {
-            pipeline.note(n)
+        if n != skipped_truth {
+            pipeline.note(n);
+        } else if !truth_at_start {
+            // Not "skipped": a simulate truth.json that came late is named
+            // with the rate it would have set (its frames may already be out).
+            match simulated_truth(&args.dir) {
+                Some((path, t)) if args.pipeline.fps != Some(t.fps) => pipeline.note(format!(
+                    "{}: appeared after watch started; its rate ({} frames/s) is not used, \
+                     times are at {fps} frames/s (write it before starting, or give --fps)",
+                    path.display(),
+                    crate::bounds::show(t.fps)
+                )),
+                Some(_) => {}
+                None => pipeline.note(n),
+            }
         }
+        // (Present at the start, it was read for its rate.)
     })?;
     tracing::info!("watch ended: {end:?}");
     if end == WatchEnd::Stopped {
