@@ -1231,28 +1231,27 @@ fn watch_notes_ignored_bytes_in_the_summary() {
     assert!(notes.contains(&want), "{want}\n{notes:?}");
 }
 
+/// `organflow simulate --frames 3 --spacing 2.5 ARGS --out dir/name`.
+fn simulate_small(dir: &Path, name: &str, args: &[&str]) -> PathBuf {
+    let seq = dir.join(name);
+    let o = Command::new(BIN)
+        .args(["simulate", "--frames", "3", "--spacing", "2.5"])
+        .args(args)
+        .arg("--out")
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    seq
+}
+
 /// A folder `organflow simulate` wrote states its frame rate in truth.json:
 /// replay uses it unless --fps is given (a 4 fps sequence replayed at the
 /// default 8 reported 0.500 Hz for 0.250), and notes either way.
 #[test]
 fn replay_takes_a_simulated_folders_frame_rate_from_its_truth() {
     let tmp = tempfile::tempdir().unwrap();
-    let seq = tmp.path().join("seq");
-    let o = Command::new(BIN)
-        .args([
-            "simulate",
-            "--frames",
-            "3",
-            "--fps",
-            "4",
-            "--spacing",
-            "2.5",
-            "--out",
-        ])
-        .arg(&seq)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seq = simulate_small(tmp.path(), "seq", &["--fps", "4"]);
     let cfg = config_file(tmp.path());
     let notes = |out: &Path| summary(out).notes;
     let out = tmp.path().join("stated");
@@ -1411,22 +1410,7 @@ fn a_sequence_numbered_from_one_is_noted() {
 #[test]
 fn a_nearly_constant_reference_map_is_noted() {
     let tmp = tempfile::tempdir().unwrap();
-    let seq = tmp.path().join("ball");
-    let o = Command::new(BIN)
-        .args([
-            "simulate",
-            "--shape",
-            "ball",
-            "--frames",
-            "3",
-            "--spacing",
-            "2.5",
-            "--out",
-        ])
-        .arg(&seq)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seq = simulate_small(tmp.path(), "ball", &["--shape", "ball"]);
     let out = tmp.path().join("out");
     assert!(replay(&seq, &out, &config_file(tmp.path()), &[])
         .status
@@ -1448,22 +1432,7 @@ fn a_nearly_constant_reference_map_is_noted() {
 #[test]
 fn watch_names_a_truth_json_that_came_too_late() {
     let tmp = tempfile::tempdir().unwrap();
-    let seq = tmp.path().join("seq");
-    let o = Command::new(BIN)
-        .args([
-            "simulate",
-            "--frames",
-            "3",
-            "--fps",
-            "4",
-            "--spacing",
-            "2.5",
-            "--out",
-        ])
-        .arg(&seq)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seq = simulate_small(tmp.path(), "seq", &["--fps", "4"]);
     let (dir, out, mut child) = spawn_watch(tmp.path(), &[]);
     std::thread::sleep(Duration::from_millis(300));
     std::fs::copy(seq.join("truth.json"), dir.join("truth.json")).unwrap();
