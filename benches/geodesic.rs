@@ -1,6 +1,7 @@
 //! Geodesic feature speed (issue #2): a bladder-like mask of about 110 mL at
-//! 1 mm, cold (fresh solver) and warm-started from a neighbouring frame
-//! (targets <= 80 ms and <= 25 ms single-threaded), and the per-step times of
+//! 1 mm, cold (a fresh solver; and a cold start on a solver's recycled
+//! arrays, without the page faults) and warm-started from a neighbouring
+//! frame (targets <= 80 ms and <= 25 ms single-threaded), and the per-step times of
 //! /work/shared/data/sphere_example.nii.gz when that file exists.
 //!
 //! `cargo bench --bench geodesic -- --warm-up-time 1 --measurement-time 3`
@@ -70,6 +71,23 @@ fn cpu_figures() {
         cold.push((thread_cpu_ms() - t, s));
     }
     let cold_sys = (thread_sys_ms() - sys) / reps as f64;
+    // A cold start on a solver that has solved before (no warm start, R and
+    // poles computed again, its arrays recycled): the algorithm's cost
+    // without the page faults of a fresh process's arrays.
+    let mut solver = GeodesicSolver::new(cfg.clone());
+    solver.solve(&b).expect("solve");
+    let mut recycled = Vec::new();
+    let sys = thread_sys_ms();
+    for _ in 0..reps {
+        solver.reset_warm_start();
+        solver.forget_radius();
+        let t = thread_cpu_ms();
+        let f = solver.solve(&a).expect("solve");
+        recycled.push((thread_cpu_ms() - t, f.stats));
+        assert!(!f.stats.warm_started);
+        solver.recycle(f);
+    }
+    let recycled_sys = (thread_sys_ms() - sys) / reps as f64;
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&a).expect("solve");
     let mut warm = Vec::new();
@@ -85,7 +103,11 @@ fn cpu_figures() {
         solver.recycle(f);
     }
     let warm_sys = (thread_sys_ms() - sys) / reps as f64;
-    for (name, mut runs, sys) in [("cold", cold, cold_sys), ("warm", warm, warm_sys)] {
+    for (name, mut runs, sys) in [
+        ("cold", cold, cold_sys),
+        ("cold, recycled arrays", recycled, recycled_sys),
+        ("warm", warm, warm_sys),
+    ] {
         runs.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (cpu, s) = runs[runs.len() / 2];
         let m = s.ms;
