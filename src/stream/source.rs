@@ -126,7 +126,7 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             // otherwise show only as a numbering gap). Other folders are not
             // frames (e.g. an output folder inside the input).
             if is_nifti(&path) {
-                let note = format!("skipped {}: {}", path.display(), not_a_file(&path));
+                let note = not_a_file_note(&path);
                 tracing::warn!("{note}");
                 listing.notes.push(note);
             }
@@ -206,6 +206,11 @@ fn first_number_note(index: usize, path: &Path) -> Option<String> {
             path.display()
         )
     })
+}
+
+/// The note on an entry named like a frame that is not a regular file.
+fn not_a_file_note(path: &Path) -> String {
+    format!("skipped {}: {}", path.display(), not_a_file(path))
 }
 
 /// Why an entry that is not a regular file cannot be read as a frame
@@ -633,7 +638,7 @@ pub fn watch(
                 // file is not a frame (no record, no index), and is noted by
                 // name and cause, once; it showed only as a numbering gap.
                 if is_nifti(&path) {
-                    note(format!("skipped {}: {}", path.display(), not_a_file(&path)));
+                    note(not_a_file_note(&path));
                     done.insert(path);
                 }
                 continue;

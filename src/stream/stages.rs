@@ -349,13 +349,7 @@ impl TrackStage {
             let moved = r
                 .map_err(|e| format!("tracking the reference mesh onto its own frame: {e}"))?
                 .mesh;
-            let mean_move_mm = moved
-                .positions
-                .iter()
-                .zip(&mesh.positions)
-                .map(|(a, b)| (a - b).norm())
-                .sum::<f64>()
-                / mesh.positions.len().max(1) as f64;
+            let mean_move_mm = crate::track::mean_motion_mm(&moved.positions, &mesh.positions);
             mesh = moved;
             if mean_move_mm < SETTLED_VOXELS * voxel_mm {
                 break;

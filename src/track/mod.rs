@@ -74,7 +74,9 @@ mod solver;
 
 pub use attachment::{point_areas, Target};
 pub use config::{check_width, Attachment, TrackConfig, MAX_WIDTH_MM, MIN_WIDTH_MM};
-pub use solver::{area_vectors, control_grid, faces_turned_over, TrackResult, Tracker, WarmStart};
+pub use solver::{
+    area_vectors, control_grid, faces_turned_over, mean_motion_mm, TrackResult, Tracker, WarmStart,
+};
 
 use crate::bounds::{decimals, show};
 use crate::mesh::MeshError;

@@ -149,6 +149,12 @@ fn bounds(p: &[Vec3]) -> (Vec3, Vec3) {
     )
 }
 
+/// Mean distance between corresponding points of `a` and `b` (mm): how far
+/// a mesh's vertices moved.
+pub fn mean_motion_mm(a: &[Vec3], b: &[Vec3]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| (p - q).norm()).sum::<f64>() / a.len().max(1) as f64
+}
+
 /// Faces of `mesh` whose area vector is reversed against `before` (the
 /// [`area_vectors`] of a mesh with the same connectivity): turned over, a fold.
 pub fn faces_turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
@@ -279,13 +285,7 @@ impl Objective for Run<'_, '_> {
     /// Mean vertex motion since the previous kept point below `tol_mm`.
     fn settled(&mut self) -> bool {
         let moved = if self.kept.len() == self.s.x1.len() {
-            let sum: f64 = self
-                .kept
-                .iter()
-                .zip(&self.s.x1)
-                .map(|(a, b)| (a - b).norm())
-                .sum();
-            sum / self.kept.len().max(1) as f64
+            mean_motion_mm(&self.kept, &self.s.x1)
         } else {
             f64::INFINITY
         };
