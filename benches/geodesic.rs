@@ -64,20 +64,20 @@ fn cpu_figures() {
     let cfg = GeodesicConfig::default();
     let reps = 11;
     let mut cold = Vec::new();
-    let sys = thread_sys_ms();
+    let sys = thread_sys();
     for _ in 0..reps {
         let t = thread_cpu_ms();
         let s = compute_feature(&a, &cfg).expect("solve").stats;
         cold.push((thread_cpu_ms() - t, s));
     }
-    let cold_sys = (thread_sys_ms() - sys) / reps as f64;
+    let cold_sys = per_solve(sys, reps);
     // A cold start on a solver that has solved before (no warm start, R and
     // poles computed again, its arrays recycled): the algorithm's cost
     // without the page faults of a fresh process's arrays.
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&b).expect("solve");
     let mut recycled = Vec::new();
-    let sys = thread_sys_ms();
+    let sys = thread_sys();
     for _ in 0..reps {
         solver.reset_warm_start();
         solver.forget_radius();
@@ -87,11 +87,11 @@ fn cpu_figures() {
         assert!(!f.stats.warm_started);
         solver.recycle(f);
     }
-    let recycled_sys = (thread_sys_ms() - sys) / reps as f64;
+    let recycled_sys = per_solve(sys, reps);
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&a).expect("solve");
     let mut warm = Vec::new();
-    let sys = thread_sys_ms();
+    let sys = thread_sys();
     for i in 0..reps {
         let t = thread_cpu_ms();
         let f = solver
@@ -102,7 +102,7 @@ fn cpu_figures() {
         // As the pipeline does once it has sampled a field.
         solver.recycle(f);
     }
-    let warm_sys = (thread_sys_ms() - sys) / reps as f64;
+    let warm_sys = per_solve(sys, reps);
     for (name, mut runs, sys) in [
         ("cold", cold, cold_sys),
         ("cold, recycled arrays", recycled, recycled_sys),
@@ -111,12 +111,14 @@ fn cpu_figures() {
         runs.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (cpu, s) = runs[runs.len() / 2];
         let m = s.ms;
+        let (sys, faults) = sys;
         eprintln!(
-            "bladder {name}: CPU {cpu:.1} ms (median of {reps}; min {:.1}; mean system part {sys:.1}); {} cycles, residual {:.2e} \
+            "bladder {name}: CPU {cpu:.1} ms (median of {reps}; min {:.1}; mean system part {sys:.1}, {faults:.0} page faults); {} (+{} coarse) cycles, residual {:.2e} \
              (initial {:.2e}), {} domain voxels; wall ms: erosion {:.1}, pca {:.1}, setup {:.1}, \
              laplace {:.1}, normals {:.1}, L0/L1 {:.1}, output {:.1}, total {:.1}",
             runs[0].0,
             s.cycles,
+            s.coarse_cycles,
             s.residual,
             s.initial_residual,
             s.domain_voxels,
@@ -132,14 +134,27 @@ fn cpu_figures() {
     }
 }
 
-/// System (kernel: page faults) part of the calling thread's CPU time (ms).
-fn thread_sys_ms() -> f64 {
+/// System (kernel: page faults) part of the calling thread's CPU time (ms)
+/// and its page faults so far.
+fn thread_sys() -> (f64, f64) {
     // SAFETY: getrusage writes one rusage into the valid zeroed `ru`.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
     if unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut ru) } != 0 {
-        return f64::NAN;
+        return (f64::NAN, f64::NAN);
     }
-    ru.ru_stime.tv_sec as f64 * 1e3 + ru.ru_stime.tv_usec as f64 * 1e-3
+    (
+        ru.ru_stime.tv_sec as f64 * 1e3 + ru.ru_stime.tv_usec as f64 * 1e-3,
+        ru.ru_minflt as f64,
+    )
+}
+
+/// Mean system milliseconds and page faults per solve since `start`.
+fn per_solve(start: (f64, f64), reps: usize) -> (f64, f64) {
+    let now = thread_sys();
+    (
+        (now.0 - start.0) / reps as f64,
+        (now.1 - start.1) / reps as f64,
+    )
 }
 
 /// Per-step times of the large example (median of 3 runs), printed.

@@ -35,13 +35,30 @@ fn warm_start_gives_the_same_feature_in_fewer_cycles() {
     cold_solver.set_radius(r);
     let cold = cold_solver.solve(&b).unwrap();
     assert!(!cold.stats.warm_started);
+    // A cold start first solves the problem on the 2x coarser grid (1/8 of
+    // the nodes) and starts the fine cycles from it; the warm start skips
+    // that solve and needs no more fine cycles. Counting every V-cycle run,
+    // coarse or fine, the warm start runs fewer.
+    let (w, c) = (&warm.stats, &cold.stats);
     assert!(
-        warm.stats.cycles < cold.stats.cycles,
-        "warm {} vs cold {} cycles",
-        warm.stats.cycles,
-        cold.stats.cycles
+        w.coarse_cycles == 0 && c.coarse_cycles > 0,
+        "coarse cycles: warm {}, cold {}",
+        w.coarse_cycles,
+        c.coarse_cycles
     );
-    assert!(warm.stats.initial_residual < 0.2 * cold.stats.initial_residual);
+    assert!(
+        w.cycles <= c.cycles && w.cycles + w.coarse_cycles < c.cycles + c.coarse_cycles,
+        "warm {} vs cold {} + {} coarse cycles",
+        w.cycles,
+        c.cycles,
+        c.coarse_cycles
+    );
+    // Relative to a start from h = 0 (relative residual 1).
+    assert!(
+        w.initial_residual < 0.1,
+        "warm initial residual {}",
+        w.initial_residual
+    );
     let pts: Vec<Vec3> = ellipsoid_points(ax_b, &fib_dirs(300))
         .iter()
         .map(|p| p + Vec3::new(0.6, -0.3, 0.2))
@@ -54,8 +71,8 @@ fn warm_start_gives_the_same_feature_in_fewer_cycles() {
         .fold(0.0, f64::max);
     // Both are converged to the default tolerance: <= 1e-4 relative (issue #2).
     eprintln!(
-        "warm {} cycles (initial residual {:.1e}), cold {} cycles; max rel diff {worst:.1e}",
-        warm.stats.cycles, warm.stats.initial_residual, cold.stats.cycles
+        "warm {} cycles (initial residual {:.1e}), cold {} + {} coarse cycles (initial {:.1e}); max rel diff {worst:.1e}",
+        w.cycles, w.initial_residual, c.cycles, c.coarse_cycles, c.initial_residual
     );
     assert!(worst <= 1e-4, "warm vs cold feature differ by {worst}");
 }

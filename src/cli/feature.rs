@@ -142,11 +142,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let s = &field.stats;
     tracing::info!(
-        "R = {:.2} mm, grid {:?}, {} domain voxels, {} CG/V-cycles, residual {:.2e}, {} points",
+        "R = {:.2} mm, grid {:?}, {} domain voxels, {} CG/V-cycles (+{} on the coarse grid), residual {:.2e}, {} points",
         field.radius_mm,
         field.grid.dims,
         s.domain_voxels,
         s.cycles,
+        s.coarse_cycles,
         s.residual,
         points.len()
     );
@@ -157,6 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "grid": field.grid.dims,
             "domain_voxels": s.domain_voxels,
             "cycles": s.cycles,
+            "coarse_cycles": s.coarse_cycles,
             "residual": s.residual,
             "upwind_dropped": s.upwind_dropped,
             "points": points.len(),

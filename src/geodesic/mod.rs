@@ -10,7 +10,7 @@ mod multigrid;
 use crate::bounds::{self, BadValue};
 use crate::volume::{crop_to_content, erode, median_centre, pca_poles, Grid, Mask, VolumeError};
 use crate::Vec3;
-use multigrid::{Multigrid, DOMAIN, INNER, OUTSIDE};
+use multigrid::{CoarseStart, Multigrid, DOMAIN, INNER, OUTSIDE};
 use nalgebra::{Matrix3, Matrix4};
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
@@ -237,7 +237,7 @@ pub struct StepTimes {
     pub pca: f64,
     /// Solver grid, node classes, multigrid lists, warm-start copy.
     pub setup: f64,
-    /// Laplace V-cycles.
+    /// Laplace: the coarse start (cold) and the V-cycles.
     pub laplace: f64,
     /// N = -grad h / |grad h|, the kept upwind terms and the grouping of the
     /// domain into slabs of h.
@@ -253,11 +253,16 @@ pub struct StepTimes {
 /// Figures of one solve.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct SolveStats {
-    /// V-cycles run.
+    /// V-cycles run (CG iterations on the solver grid).
     pub cycles: usize,
+    /// CG iterations of a cold start's first guess, the problem solved on
+    /// the 2x coarser grid (each about 1/8 of a fine cycle's work; 0 when
+    /// warm-started or on a grid too small to coarsen).
+    pub coarse_cycles: usize,
     /// Final relative residual of the Laplace system.
     pub residual: f64,
-    /// Relative residual of the starting h (1 cold; small when warm-started).
+    /// Relative residual of the starting h (the coarse start's when cold,
+    /// the previous frame's h when warm-started; 1 for h = 0).
     pub initial_residual: f64,
     /// True when the previous solve's h was the starting point.
     pub warm_started: bool,
@@ -314,6 +319,8 @@ pub struct GeodesicSolver {
     cfg: GeodesicConfig,
     radius: Option<f64>,
     mg: Multigrid,
+    /// The coarse problem of cold starts (kept for its buffers).
+    coarse: CoarseStart,
     /// Affine and shape of the previous solve's grid (for warm starts).
     prev: Option<(Matrix4<f64>, [usize; 3])>,
     kind: Vec<u8>,
@@ -387,6 +394,7 @@ impl GeodesicSolver {
             radius: cfg.radius_mm,
             cfg,
             mg: Multigrid::default(),
+            coarse: CoarseStart::default(),
             prev: None,
             kind: Vec::new(),
             domain: Vec::new(),
@@ -580,14 +588,14 @@ impl GeodesicSolver {
             &self.kind,
             multigrid::levels_for(dims, MAX_LEVELS),
         );
-        if !warm {
-            self.mg.reset_domain(0.0);
-        }
         st.warm_started = warm;
         st.domain_voxels = self.domain.len();
         st.ms.setup = ms(t);
 
         let t = Instant::now();
+        if !warm {
+            st.coarse_cycles = self.mg.start_from_coarse(&self.kind, &mut self.coarse);
+        }
         let rep = self.mg.solve(cfg.tolerance, cfg.max_cycles);
         st.cycles = rep.cycles;
         st.residual = rep.residual;

@@ -288,6 +288,24 @@ pub struct SolveReport {
     pub initial_residual: f64,
 }
 
+/// The coarse problem of a cold start, kept for the next one's buffers.
+#[derive(Debug, Default)]
+pub struct CoarseStart {
+    mg: Multigrid,
+    /// Node classes on the coarse grid.
+    kind: Vec<u8>,
+}
+
+/// Relative residual to which a cold start solves the coarse problem.
+/// Measured on the bladder bench (113³, 1 mm): 2 coarse CG cycles (1e-2),
+/// then 3 fine cycles from a fine initial residual of 3.6e-2, where a start
+/// from h = 0 takes 5; tighter coarse solves leave the fine cycles at 3 (what
+/// remains is the coarse grid's cruder staircase of S_e), 1 coarse cycle
+/// leaves 4.
+const COARSE_START_TOLERANCE: f64 = 2e-2;
+/// A coarse start is only a first guess: it stops here whatever its residual.
+const COARSE_START_MAX_CYCLES: usize = 10;
+
 /// Pre- and post-smoothing sweeps per level.
 const SWEEPS: usize = 2;
 /// Over-relaxation of the red-black sweeps (symmetric: the post-smoothing
@@ -401,6 +419,57 @@ impl Multigrid {
         for run in &self.levels[0].runs {
             self.h[run.p as usize..(run.p + run.len) as usize].fill(value);
         }
+    }
+
+    /// Cold start: h at the unknowns from the same problem solved on the
+    /// grid of every other node (coarse node I = fine node 2I, node classes by
+    /// injection) to [`COARSE_START_TOLERANCE`], interpolated trilinearly.
+    /// The smooth part of the error, which costs a cold start from h = 0 its
+    /// extra cycles, is then gone. Returns the coarse CG iterations (0, and
+    /// h = 0, on a grid too small to coarsen). `setup` must have run.
+    pub fn start_from_coarse(&mut self, kind: &[u8], start: &mut CoarseStart) -> usize {
+        if self.levels.len() < 2 {
+            self.reset_domain(0.0);
+            return 0;
+        }
+        let fine = &self.levels[0];
+        let cd = self.levels[1].dims;
+        let fs = fine.strides;
+        start.kind.clear();
+        start.kind.reserve(cd[0] * cd[1] * cd[2]);
+        for i in 0..cd[0] {
+            for j in 0..cd[1] {
+                let row = 2 * (i * fs[0] + j * fs[1]);
+                start.kind.extend((0..cd[2]).map(|k| kind[row + 2 * k]));
+            }
+        }
+        let coarse = &mut start.mg;
+        let spacing = self.spacing.map(|s| 2.0 * s);
+        coarse.setup(cd, spacing, &start.kind, self.levels.len() - 2);
+        coarse.reset_domain(0.0);
+        let cycles = coarse
+            .solve(COARSE_START_TOLERANCE, COARSE_START_MAX_CYCLES)
+            .cycles;
+        // Trilinear weights: an even fine index sits on a coarse node, an odd
+        // one halfway between two (the boundary values 1 and 0 included).
+        let ch = &coarse.h;
+        let (ci, cj) = (cd[1] * cd[2], cd[2]);
+        let pair = |x: usize| (x / 2, x / 2 + (x & 1));
+        for run in &fine.runs {
+            let ((ia, ib), (ja, jb)) = (pair(run.i as usize), pair(run.j as usize));
+            let rows = [
+                ia * ci + ja * cj,
+                ia * ci + jb * cj,
+                ib * ci + ja * cj,
+                ib * ci + jb * cj,
+            ];
+            let (p, k0) = (run.p as usize, run.k as usize);
+            for (x, h) in self.h[p..p + run.len as usize].iter_mut().enumerate() {
+                let (ka, kb) = pair(k0 + x);
+                *h = 0.125 * rows.iter().map(|&r| ch[r + ka] + ch[r + kb]).sum::<f64>();
+            }
+        }
+        cycles
     }
 
     /// res = b - A h (b enters through the boundary values held in h); returns |res|^2.
