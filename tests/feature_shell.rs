@@ -164,40 +164,38 @@ fn solver_reports_convergence() {
 #[test]
 fn trajectories_through_a_saddle_of_h_have_their_length() {
     // A torus (major radius 25, minor 10 mm) at 1 mm: h has a saddle at the
-    // centre of the hole. From the inner equator (15 mm from the axis) the
-    // trajectory runs in the mid-plane to the centre, then along the axis
-    // to the sphere: G = 15 + R up to S_e's one voxel of erosion. Where N
-    // points at the saddle, the upwind terms towards the tie are dropped
-    // and only tiny weights are left; stepping by 1 / weight gave L0 = 3e7 mm.
+    // centre of the hole. From the inner equator the trajectory runs in the
+    // mid-plane to the centre, then along the axis to the sphere: G = 16 + R
+    // (S_e, eroded by one voxel, starts 16 mm from the axis). Where N points
+    // at the saddle, the upwind terms towards its tie are dropped and only
+    // tiny weights are left: an uncapped step 1 / weight gave L0 = 3e7 mm.
     let shape = Shape::Torus {
         major: 25.0,
         minor: 10.0,
     };
+    // Half a voxel off the lattice along y, as the simulator places it: the
+    // two nodes nearest the saddle then tie in h.
+    let c = Vec3::new(0.0, 0.5, 0.0);
     let grid = grid_around(&shape, Vec3::zeros(), [1.0; 3], 5.0);
-    let mask = rasterize(&grid, |p| shape.contains(p));
+    let mask = rasterize(&grid, |p| shape.contains(p - c));
     let f = compute_feature(&mask, &GeodesicConfig::default()).unwrap();
-    let r = f.radius_mm;
+    let expected = 16.0 + f.radius_mm;
     let pts: Vec<Vec3> = (0..24)
         .map(|i| {
             let a = (i as f64 + 0.3) * std::f64::consts::PI / 12.0;
-            Vec3::new(15.0 * a.cos(), 15.0 * a.sin(), 0.0)
+            c + Vec3::new(15.0 * a.cos(), 15.0 * a.sin(), 0.0)
         })
         .collect();
     for (p, s) in pts.iter().zip(f.sample(&pts).unwrap()) {
-        eprintln!(
-            "{p:?}: L0 {:.2} L1 {:.2} G {:.2} (15 + R = {:.2})",
-            s.l0,
-            s.l1,
-            s.g,
-            15.0 + r
-        );
-        // 3 mm: the scheme's error of about a voxel on each of the two legs,
-        // plus S_e's one voxel of erosion.
+        // 2.5 mm: the scheme's error of up to 0.9 voxel on each of the two
+        // legs (a ball's L0 is off by up to 0.87 voxel), plus the staircase
+        // of the turn at the saddle.
         assert!(
-            (s.g - (15.0 + r)).abs() < 3.0,
-            "at {p:?}: G {} against 15 + R = {}",
+            (s.g - expected).abs() < 2.5,
+            "at {p:?}: G {} (L0 {}, L1 {}) against 16 + R = {expected}",
             s.g,
-            15.0 + r
+            s.l0,
+            s.l1
         );
     }
 }

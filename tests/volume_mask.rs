@@ -7,6 +7,9 @@ use organflow::volume::{
 };
 use organflow::Vec3;
 
+mod log_capture;
+use log_capture::logged;
+
 fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
     let d = data.dim();
     Image {
@@ -102,11 +105,39 @@ fn fills_enclosed_holes_only() {
             *v = 1.0;
         }
     }
-    let m = clean_mask(&image(d.clone(), VoxelType::U8), &MaskConfig::default()).unwrap();
-    assert_eq!(m.count(), 343);
+    let (m, log) = logged(|| clean_mask(&image(d.clone(), VoxelType::U8), &MaskConfig::default()));
+    assert_eq!(m.unwrap().count(), 343);
+    // A cavity of 57 % of the wall is no speck: the user hears of it.
+    assert!(
+        log.contains("mask: filled 125 voxels of enclosed cavities (57 % of the mask's 218)"),
+        "{log}"
+    );
     d[[4, 4, 7]] = 0.0; // open the lid
-    let m = clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()).unwrap();
-    assert_eq!(m.count(), 7 * 7 * 7 - 125 - 1);
+    let (m, log) = logged(|| clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()));
+    assert_eq!(m.unwrap().count(), 7 * 7 * 7 - 125 - 1);
+    assert!(!log.contains("filled"), "{log}");
+}
+
+#[test]
+fn a_large_dropped_component_is_named_with_its_size() {
+    // A 3x3x3 cube and a separate 2x2x2 one (30 % of its size): kept and named.
+    let mut d = ndarray::Array3::zeros((10, 10, 10));
+    for ((i, j, k), v) in d.indexed_iter_mut() {
+        if (1..4).contains(&i) && (1..4).contains(&j) && (1..4).contains(&k)
+            || (6..8).contains(&i) && (6..8).contains(&j) && (6..8).contains(&k)
+        {
+            *v = 1.0;
+        }
+    }
+    let (m, log) = logged(|| clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()));
+    assert_eq!(m.unwrap().count(), 27);
+    assert!(
+        log.contains(
+            "kept the largest connected component (27 voxels); the largest component dropped \
+             has 8 voxels (30 % of the kept one's size)"
+        ),
+        "{log}"
+    );
 }
 
 #[test]

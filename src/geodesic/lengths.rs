@@ -168,8 +168,8 @@ impl Sorted {
 }
 
 /// Upwind solution of one length equation (grad L0 . N = -1 or grad L1 . N = 1):
-/// L[x] (sum_a |N_a| / s_a) = |N| + sum_a |N_a| / s_a L[x + side sign(N_a) e_a]
-/// (|N| = 1; over the kept terms, N restricted to their axes),
+/// L[x] (sum_a |N_a| / s_a) = 1 + sum_a |N_a| / s_a L[x + side sign(N_a) e_a]
+/// (with the step 1 / sum at most the voxel diagonal),
 /// with `side` = +1 for L0 (neighbours towards the sphere, L0 = 0 outside) and
 /// -1 for L1 (towards S_e, L1 = 0 on S_e); off-domain neighbours hold the
 /// boundary value 0. Over the terms `Sorted::fill` kept, each node after the
@@ -203,6 +203,7 @@ fn pass<const REV: bool>(
 ) {
     let st = [dims[1] * dims[2], dims[2], 1];
     let inv_s = [1.0 / spacing[0], 1.0 / spacing[1], 1.0 / spacing[2]];
+    let diagonal = spacing.iter().map(|s| s * s).sum::<f64>().sqrt();
     let shift = if REV { 3 } else { 0 };
     let no_term = if REV { NO_L1_TERM } else { NO_L0_TERM };
     let slabs = sorted.bounds.len().saturating_sub(1);
@@ -238,28 +239,25 @@ fn pass<const REV: bool>(
             l[p] = v.max(0.0) + spacing[a];
             return true;
         }
-        // The step is taken along N projected onto the kept axes and
-        // renormalised: |N_kept| in place of METHOD.md's 1 (the same when no
-        // term dropped). With the plain 1, a node whose only kept term has a
-        // tiny weight (at a saddle of h, where N's other components point to
-        // a tie) takes a step of 1 / weight: 3e7 mm at a torus's hole.
-        let (mut kept2, mut num, mut den, mut ready) = (0.0, 0.0, 0.0, true);
+        let (mut num, mut den, mut ready) = (0.0, 0.0, true);
         for a in 0..3 {
             let keep = (node.keep >> (shift + a)) & 1;
-            let na = f64::from(keep) * node.n[a].abs() as f64;
-            let c = na * inv_s[a];
+            let c = f64::from(keep) * node.n[a].abs() as f64 * inv_s[a];
             let up = (node.n[a] > 0.0) != REV;
             let q = if up { p + st[a] } else { p - st[a] };
             let v = l[q];
             ready &= keep == 0 || v >= 0.0;
-            kept2 += na * na;
             num += c * v.max(0.0);
             den += c;
         }
         if !ready && !force {
             return false;
         }
-        l[p] = (kept2.sqrt() + num) / den;
+        // The step 1 / den (METHOD.md's 1 in the numerator) is at most the
+        // voxel diagonal: it only exceeds it where terms dropped, and where
+        // the one kept term has a tiny weight (at a saddle of h, N's other
+        // components pointing at a tie) 1 / den was 3e7 mm (a torus's hole).
+        l[p] = ((1.0f64).min(diagonal * den) + num) / den;
         true
     };
     for s in 0..slabs {
@@ -331,7 +329,7 @@ mod tests {
                 g[a] = (h[p - st[a]] - h[p + st[a]]) * 0.5 / sp[a];
             }
             let m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-            let (mut kept2, mut num, mut den) = (0.0, 0.0, 0.0);
+            let (mut num, mut den) = (0.0, 0.0);
             for a in 0..3 {
                 let na = (g[a] / m) as f32;
                 if na == 0.0 {
@@ -344,13 +342,13 @@ mod tests {
                 };
                 if rank_earlier(q, p) {
                     let c = na.abs() as f64 / sp[a];
-                    kept2 += (na as f64) * (na as f64);
                     num += c * l[q];
                     den += c;
                 }
             }
             assert!(den > 0.0, "test field has no flat spots");
-            l[p] = (kept2.sqrt() + num) / den;
+            let diagonal = sp.iter().map(|s| s * s).sum::<f64>().sqrt();
+            l[p] = ((1.0f64).min(diagonal * den) + num) / den;
         }
         l
     }

@@ -164,14 +164,24 @@ fn clean_flat(
             // organ or a split one, which the user should hear about.
             if dropped as f64 >= 0.1 * kept as f64 {
                 tracing::warn!(
-                    "{name}: kept the largest connected component ({kept} voxels); dropped one \
-                     of {dropped} voxels ({:.0} % of it)",
+                    "{name}: kept the largest connected component ({kept} voxels); the largest \
+                     component dropped has {dropped} voxels ({:.0} % of the kept one's size)",
                     100.0 * dropped as f64 / kept as f64
                 );
             }
         }
         if cfg.fill_holes {
-            fill_holes(&mut sub, sub_dims);
+            let filled = fill_holes(&mut sub, sub_dims);
+            // Filled pinholes are noise; a cavity this large (a hollow
+            // organ, an inverted wall) changes the shape analysed.
+            let set = sub.iter().filter(|&&v| v != 0).count() - filled;
+            if filled as f64 >= 0.1 * set as f64 {
+                tracing::warn!(
+                    "{name}: filled {filled} voxels of enclosed cavities ({:.0} % of the mask's \
+                     {set}): the organ is analysed as solid",
+                    100.0 * filled as f64 / set as f64
+                );
+            }
         }
         for i in 0..sub_dims[0] {
             for j in 0..sub_dims[1] {
@@ -401,7 +411,8 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> (usize, usize) {
 /// corner is filled: marching cubes closes such a pocket into a separate
 /// surface, which the quad remeshing of the reference frame refuses (boundary
 /// noise makes them).
-fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
+/// Returns the number of voxels filled.
+fn fill_holes(m: &mut [u8], dims: [usize; 3]) -> usize {
     let [nx, ny, nz] = dims;
     let runs = Runs::of(m, dims, false);
     let comp = runs.components(dims);
@@ -416,13 +427,17 @@ fn fill_holes(m: &mut [u8], dims: [usize; 3]) {
             }
         }
     }
+    let mut filled = 0;
     for r in 0..nx * ny {
         for x in runs.of_row(r) {
             if !outside[comp[x] as usize] {
+                let [a, b] = runs.runs[x];
+                filled += (b - a) as usize;
                 runs.fill(m, nz, r, x, 1);
             }
         }
     }
+    filled
 }
 
 /// The mask cut to the bounding box of its set voxels grown by one voxel
