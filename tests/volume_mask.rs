@@ -129,12 +129,24 @@ fn a_large_dropped_component_is_named_with_its_size() {
             *v = 1.0;
         }
     }
+    let (m, log) = logged(|| clean_mask(&image(d.clone(), VoxelType::U8), &MaskConfig::default()));
+    assert_eq!(m.unwrap().count(), 27);
+    assert!(
+        log.contains(
+            "kept the largest connected component (27 voxels); dropped one other of 8 voxels \
+             (30 % of the kept one's size)"
+        ),
+        "{log}"
+    );
+    // And a third piece: the count and the total are named too.
+    d[[8, 1, 1]] = 1.0;
+    d[[8, 1, 2]] = 1.0;
     let (m, log) = logged(|| clean_mask(&image(d, VoxelType::U8), &MaskConfig::default()));
     assert_eq!(m.unwrap().count(), 27);
     assert!(
         log.contains(
-            "kept the largest connected component (27 voxels); the largest component dropped \
-             has 8 voxels (30 % of the kept one's size)"
+            "kept the largest connected component (27 voxels); dropped 2 others of 10 voxels in \
+             all, the largest of 8 voxels (30 % of the kept one's size)"
         ),
         "{log}"
     );

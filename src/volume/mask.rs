@@ -159,14 +159,23 @@ fn clean_flat(
         let sub_dims = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         let mut sub = copy_box(&m, dims, lo, sub_dims);
         if cfg.keep_largest {
-            let (kept, dropped) = keep_largest_component(&mut sub, sub_dims);
+            let c = keep_largest_component(&mut sub, sub_dims);
             // Boundary noise makes specks; a piece this large is a second
             // organ or a split one, which the user should hear about.
-            if dropped as f64 >= 0.1 * kept as f64 {
+            if c.largest_other as f64 >= 0.1 * c.kept as f64 {
+                let share = 100.0 * c.largest_other as f64 / c.kept as f64;
+                let dropped = if c.others == 1 {
+                    format!("dropped one other of {} voxels", c.largest_other)
+                } else {
+                    format!(
+                        "dropped {} others of {} voxels in all, the largest of {} voxels",
+                        c.others, c.others_voxels, c.largest_other
+                    )
+                };
                 tracing::warn!(
-                    "{name}: kept the largest connected component ({kept} voxels); the largest \
-                     component dropped has {dropped} voxels ({:.0} % of the kept one's size)",
-                    100.0 * dropped as f64 / kept as f64
+                    "{name}: kept the largest connected component ({} voxels); {dropped} \
+                     ({share:.0} % of the kept one's size)",
+                    c.kept
                 );
             }
         }
@@ -378,9 +387,7 @@ impl Runs {
 
 /// Zeroes every 6-connected component but the largest (the one holding the
 /// first voxel in C order on ties).
-/// Returns the sizes (voxels) of the kept component and of the largest
-/// dropped one (0 when there was one component).
-fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> (usize, usize) {
+fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> Components {
     let runs = Runs::of(m, dims, true);
     let comp = runs.components(dims);
     let mut size = vec![0usize; comp.len()];
@@ -389,13 +396,19 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> (usize, usize) {
     }
     // Representatives are their component's first run: ties go to the earliest.
     let Some(best) = (0..comp.len()).max_by_key(|&c| (size[c], usize::MAX - c)) else {
-        return (0, 0);
+        return Components::default();
     };
-    let dropped = (0..comp.len())
-        .filter(|&c| c != best)
-        .map(|c| size[c])
-        .max()
-        .unwrap_or(0);
+    let mut out = Components {
+        kept: size[best],
+        ..Components::default()
+    };
+    for (c, &n) in size.iter().enumerate() {
+        if c != best && n > 0 {
+            out.others += 1;
+            out.others_voxels += n;
+            out.largest_other = out.largest_other.max(n);
+        }
+    }
     for r in 0..dims[0] * dims[1] {
         for x in runs.of_row(r) {
             if comp[x] as usize != best {
@@ -403,7 +416,19 @@ fn keep_largest_component(m: &mut [u8], dims: [usize; 3]) -> (usize, usize) {
             }
         }
     }
-    (size[best], dropped)
+    out
+}
+
+/// Sizes (voxels) of the components `keep_largest_component` kept and dropped.
+#[derive(Debug, Default)]
+struct Components {
+    kept: usize,
+    /// Number of components dropped.
+    others: usize,
+    /// Their voxels in all.
+    others_voxels: usize,
+    /// Voxels of the largest one dropped.
+    largest_other: usize,
 }
 
 /// Sets background voxels not face-connected (6-connected) to the image
