@@ -9,7 +9,7 @@
 //! `GEODESIC_PROFILE=cold|warm` repeats one kind of solve for a profiler).
 
 use criterion::{criterion_group, Criterion};
-use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver};
+use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver, SolveStats};
 use organflow::simulate::shapes::{grid_around, rasterize, Shape};
 use organflow::stream::thread_cpu_ms;
 use organflow::volume::{clean_mask, read_image, Mask, MaskConfig};
@@ -63,46 +63,33 @@ fn cpu_figures() {
     let (a, b) = frames();
     let cfg = GeodesicConfig::default();
     let reps = 11;
-    let mut cold = Vec::new();
-    let sys = thread_sys();
-    for _ in 0..reps {
-        let t = thread_cpu_ms();
-        let s = compute_feature(&a, &cfg).expect("solve").stats;
-        cold.push((thread_cpu_ms() - t, s));
-    }
-    let cold_sys = per_solve(sys, reps);
+    let (cold, cold_sys) = timed(reps, |_| compute_feature(&a, &cfg).expect("solve").stats);
     // A cold start on a solver that has solved before (no warm start, R and
     // poles computed again, its arrays recycled): the algorithm's cost
     // without the page faults of a fresh process's arrays.
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&b).expect("solve");
-    let mut recycled = Vec::new();
-    let sys = thread_sys();
-    for _ in 0..reps {
+    let (recycled, recycled_sys) = timed(reps, |_| {
         solver.reset_warm_start();
         solver.forget_radius();
-        let t = thread_cpu_ms();
         let f = solver.solve(&a).expect("solve");
-        recycled.push((thread_cpu_ms() - t, f.stats));
-        assert!(!f.stats.warm_started);
+        let s = f.stats;
+        assert!(!s.warm_started);
         solver.recycle(f);
-    }
-    let recycled_sys = per_solve(sys, reps);
+        s
+    });
     let mut solver = GeodesicSolver::new(cfg.clone());
     solver.solve(&a).expect("solve");
-    let mut warm = Vec::new();
-    let sys = thread_sys();
-    for i in 0..reps {
-        let t = thread_cpu_ms();
+    let (warm, warm_sys) = timed(reps, |i| {
         let f = solver
             .solve(if i % 2 == 0 { &b } else { &a })
             .expect("solve");
-        warm.push((thread_cpu_ms() - t, f.stats));
-        assert!(f.stats.warm_started);
+        let s = f.stats;
+        assert!(s.warm_started);
         // As the pipeline does once it has sampled a field.
         solver.recycle(f);
-    }
-    let warm_sys = per_solve(sys, reps);
+        s
+    });
     for (name, mut runs, sys) in [
         ("cold", cold, cold_sys),
         ("cold, recycled arrays", recycled, recycled_sys),
@@ -148,13 +135,23 @@ fn thread_sys() -> (f64, f64) {
     )
 }
 
-/// Mean system milliseconds and page faults per solve since `start`.
-fn per_solve(start: (f64, f64), reps: usize) -> (f64, f64) {
-    let now = thread_sys();
-    (
-        (now.0 - start.0) / reps as f64,
-        (now.1 - start.1) / reps as f64,
-    )
+/// `solve(i)` for i in 0..reps: the thread CPU ms and stats of each, and the
+/// mean system ms and page faults per solve.
+fn timed(
+    reps: usize,
+    mut solve: impl FnMut(usize) -> SolveStats,
+) -> (Vec<(f64, SolveStats)>, (f64, f64)) {
+    let start = thread_sys();
+    let runs = (0..reps)
+        .map(|i| {
+            let t = thread_cpu_ms();
+            let s = solve(i);
+            (thread_cpu_ms() - t, s)
+        })
+        .collect();
+    let end = thread_sys();
+    let per = |a: f64, b: f64| (b - a) / reps as f64;
+    (runs, (per(start.0, end.0), per(start.1, end.1)))
 }
 
 /// Per-step times of the large example (median of 3 runs), printed.

@@ -6,6 +6,15 @@ use organflow::volume::write_volume;
 use organflow::Vec3;
 use std::process::Command;
 
+/// Writes a ball of radius 12 mm at 1 mm to `path`.
+fn write_ball(path: &std::path::Path) {
+    write_volume(
+        path,
+        &shape_mask(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3]),
+    )
+    .unwrap();
+}
+
 fn organflow(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_organflow"))
         .args(args)
@@ -80,11 +89,7 @@ fn mesh_command_writes_mesh_and_report() {
 fn mesh_command_fails_clearly() {
     let dir = tempfile::tempdir().expect("tempdir");
     let ball = dir.path().join("ball.nii");
-    write_volume(
-        &ball,
-        &shape_mask(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3]),
-    )
-    .unwrap();
+    write_ball(&ball);
     let torus = dir.path().join("torus.nii");
     let t = Shape::Torus {
         major: 14.0,
@@ -158,11 +163,7 @@ fn mesh_command_fails_clearly() {
 fn a_round_ball_at_few_vertices_is_warned_about_the_count() {
     let dir = tempfile::tempdir().expect("tempdir");
     let ball = dir.path().join("ball.nii.gz");
-    write_volume(
-        &ball,
-        &shape_mask(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3]),
-    )
-    .unwrap();
+    write_ball(&ball);
     let out = dir.path().join("m.vtk");
     let (ok, err) = organflow(&[
         "mesh",

@@ -322,6 +322,7 @@ mod tests {
                 before(h[p], p, h[q], q)
             }
         };
+        let diagonal = sp.iter().map(|s| s * s).sum::<f64>().sqrt();
         let mut l = vec![0.0; h.len()];
         for &p in &order {
             let mut g = [0.0; 3];
@@ -347,7 +348,6 @@ mod tests {
                 }
             }
             assert!(den > 0.0, "test field has no flat spots");
-            let diagonal = sp.iter().map(|s| s * s).sum::<f64>().sqrt();
             l[p] = ((1.0f64).min(diagonal * den) + num) / den;
         }
         l

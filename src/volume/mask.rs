@@ -182,9 +182,14 @@ fn clean_flat(
         if cfg.fill_holes {
             let filled = fill_holes(&mut sub, sub_dims);
             // Filled pinholes are noise; a cavity this large (a hollow
-            // organ, an inverted wall) changes the shape analysed.
-            let set = sub.iter().filter(|&&v| v != 0).count() - filled;
-            if filled as f64 >= 0.1 * set as f64 {
+            // organ, an inverted wall) changes the shape analysed. (The
+            // mask is only counted when something was filled.)
+            let set = if filled > 0 {
+                sub.iter().filter(|&&v| v != 0).count() - filled
+            } else {
+                0
+            };
+            if filled > 0 && filled as f64 >= 0.1 * set as f64 {
                 tracing::warn!(
                     "{name}: filled {filled} voxels of enclosed cavities ({:.0} % of the mask's \
                      {set}): the organ is analysed as solid",
