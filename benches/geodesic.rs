@@ -1,7 +1,8 @@
 //! Geodesic feature speed (issue #2): a bladder-like mask of about 110 mL at
 //! 1 mm, cold (a fresh solver; and a cold start on a solver's recycled
 //! arrays, without the page faults) and warm-started from a neighbouring
-//! frame (targets <= 80 ms and <= 25 ms single-threaded), and the per-step times of
+//! frame (targets <= 80 ms and <= 25 ms single-threaded), warm solves along a
+//! simulated breathing sequence, and the per-step times of
 //! /work/shared/data/sphere_example.nii.gz when that file exists.
 //!
 //! `cargo bench --bench geodesic -- --warm-up-time 1 --measurement-time 3`
@@ -9,8 +10,9 @@
 //! `GEODESIC_PROFILE=cold|warm` repeats one kind of solve for a profiler).
 
 use criterion::{criterion_group, Criterion};
-use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver, SolveStats};
+use organflow::geodesic::{compute_feature, GeodesicConfig, GeodesicSolver, SolveStats, StepTimes};
 use organflow::simulate::shapes::{grid_around, rasterize, Shape};
+use organflow::simulate::{SimConfig, Simulator};
 use organflow::stream::thread_cpu_ms;
 use organflow::volume::{clean_mask, read_image, Mask, MaskConfig};
 use organflow::Vec3;
@@ -119,6 +121,55 @@ fn cpu_figures() {
             m.total,
         );
     }
+}
+
+/// Warm solves along the simulator's default sequence (bladder, 8 frames/s,
+/// one breath of 32 frames; each frame warm-started from the one before, as
+/// in the stream): the neighbours of a real sequence, next to the bench's
+/// fixed pair above (a harder neighbour: its initial residual is 3.6e-2
+/// against 0.6-2.4e-2 here). The second pass over the frames is timed.
+fn sequence_figures() {
+    let sim = Simulator::new(SimConfig {
+        frames: Some(32),
+        ..SimConfig::default()
+    })
+    .expect("simulator");
+    let masks: Vec<Mask> = (0..sim.n_frames())
+        .map(|i| sim.frame(i).expect("frame"))
+        .collect();
+    let mut solver = GeodesicSolver::new(GeodesicConfig::default());
+    for m in &masks {
+        let f = solver.solve(m).expect("solve");
+        solver.recycle(f);
+    }
+    let (runs, _) = timed(masks.len(), |i| {
+        let f = solver.solve(&masks[i]).expect("solve");
+        let s = f.stats;
+        assert!(s.warm_started);
+        solver.recycle(f);
+        s
+    });
+    let n = runs.len() as f64;
+    let mean = |v: &dyn Fn(&(f64, SolveStats)) -> f64| runs.iter().map(v).sum::<f64>() / n;
+    let cycles = mean(&|r| r.1.cycles as f64);
+    let cpu = mean(&|r| r.0);
+    let m = |step: fn(&StepTimes) -> f64| mean(&|r| step(&r.1.ms));
+    let mut cpus: Vec<f64> = runs.iter().map(|r| r.0).collect();
+    cpus.sort_by(f64::total_cmp);
+    eprintln!(
+        "bladder sequence ({} frames, warm from the previous frame): CPU {:.1} ms median, {cpu:.1} mean; \
+         {cycles:.2} cycles on average; mean wall ms: erosion {:.1}, pca {:.1}, setup {:.1}, laplace {:.1}, \
+         normals {:.1}, L0/L1 {:.1}, output {:.1}",
+        masks.len(),
+        cpus[cpus.len() / 2],
+        m(|t| t.erosion),
+        m(|t| t.pca),
+        m(|t| t.setup),
+        m(|t| t.laplace),
+        m(|t| t.normals),
+        m(|t| t.lengths),
+        m(|t| t.output),
+    );
 }
 
 /// System (kernel: page faults) part of the calling thread's CPU time (ms)
@@ -234,6 +285,7 @@ fn main() {
         benches();
     }
     cpu_figures();
+    sequence_figures();
     sphere_example();
     Criterion::default().configure_from_args().final_summary();
 }

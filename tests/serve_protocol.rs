@@ -73,6 +73,12 @@ fn simulated_sequence_matches_nifti_frames_and_replies_records() {
     let summary: serde_json::Value = serde_json::from_str(&other[0]).unwrap();
     assert_eq!(summary["frames"], n);
     assert_eq!(summary["errors"], 0);
+    // The stamps' rate is named (the configured fps only times unstamped frames).
+    let notes = summary["notes"].to_string();
+    assert!(
+        notes.contains("6 stamped frames at 8.000 frames/s"),
+        "{notes}"
+    );
 
     // Each decoded frame equals what read_image gives for a NIfTI of the same
     // mask: same samples, and the same affine up to the f32 storage of both
@@ -273,18 +279,25 @@ fn sessions_beyond_the_bound_are_refused_and_later_ones_served() {
     a.send_raw(&good);
     server.frames_of(0); // waits until A's session exists
     let mut b = Client::connect(server.addr);
+    b.send(&Message::Close);
     let replies = b.replies();
     let (_, other, closed) = texts(&replies);
     assert!(closed);
-    assert!(other[0].contains("server busy"), "{other:?}");
-    // A client that streams its images before reading anything, as a real
-    // client's serializer does, can still send them after the refusal (the
-    // server drains them instead of resetting the connection) and reads it.
+    assert_eq!(
+        other,
+        ["ERROR server busy: 1 session running (--max-sessions 1)"]
+    );
+    // A client that streams its images before reading anything, as
+    // python-ismrmrd-server's client does, sends them all after the refusal
+    // (the server reads them to the client's CLOSE, and only then closes:
+    // a CLOSE before makes that client's reader shut the socket under its
+    // sender, a broken pipe).
     let mut b2 = Client::connect(server.addr);
     std::thread::sleep(Duration::from_millis(300));
     for _ in 0..20 {
         b2.send_raw(&good);
     }
+    b2.send(&Message::Close);
     let (_, other, closed) = texts(&b2.replies());
     assert!(closed && other[0].contains("server busy"), "{other:?}");
     a.send(&Message::Close);
@@ -304,6 +317,63 @@ fn sessions_beyond_the_bound_are_refused_and_later_ones_served() {
         std::thread::sleep(Duration::from_millis(20));
     }
     assert!(server.out_path().join("session_0002").is_dir());
+}
+
+#[test]
+fn a_refused_client_gets_close_after_its_own_close_or_its_silence() {
+    // max_sessions 0: every connection is refused.
+    let server = TestServer::start(0, Duration::from_millis(300));
+    let mut a = Client::connect(server.addr);
+    a.send(&Message::Close);
+    let (_, other, closed) = texts(&a.replies());
+    assert!(closed && other.len() == 1 && other[0].contains("server busy"), "{other:?}");
+    // A client that sends nothing gets its CLOSE after the read timeout.
+    let t = std::time::Instant::now();
+    let mut silent = Client::connect(server.addr);
+    let (_, other, closed) = texts(&silent.replies());
+    assert!(closed && other[0].contains("server busy"), "{other:?}");
+    let waited = t.elapsed();
+    assert!(
+        waited >= Duration::from_millis(250) && waited < Duration::from_secs(30),
+        "{waited:?}"
+    );
+    assert_eq!(server.session_count(), 0);
+}
+
+#[test]
+fn a_refused_image_ends_the_session_and_the_stream_is_read_to_its_close() {
+    // As python-ismrmrd-server's client streams a file of 2D slices: every
+    // image is sent before CLOSE, whatever the server replies meanwhile.
+    let server = TestServer::start(2, Duration::from_secs(5));
+    let good = encoded(&Message::Image(small_image(DataType::UShort, [4, 4, 4])));
+    let flat = encoded(&Message::Image(small_image(DataType::UShort, [4, 4, 1])));
+    let mut c = Client::connect(server.addr);
+    c.send_raw(&good);
+    c.send_raw(&flat);
+    for _ in 0..3 {
+        c.send_raw(&flat);
+    }
+    c.send(&Message::Text("still here".into()));
+    c.send(&Message::Close);
+    let (info, other, closed) = texts(&c.replies());
+    assert!(closed, "{other:?}");
+    assert_eq!(info.len(), 2, "{info:?}");
+    let last: serde_json::Value = serde_json::from_str(&info[1]).unwrap();
+    assert!(
+        last["error"].as_str().unwrap_or_default().contains("image 1: 2D image"),
+        "{last}"
+    );
+    assert_eq!(other.len(), 2, "{other:?}");
+    assert!(other[0].starts_with("ERROR image 1: 2D image"), "{other:?}");
+    let summary: serde_json::Value = serde_json::from_str(&other[1]).unwrap();
+    assert_eq!(summary["frames"], 2);
+    assert_eq!(summary["errors"], 1);
+    let notes = summary["notes"].to_string();
+    assert!(
+        notes.contains("3 further images after the refused one not processed"),
+        "{notes}"
+    );
+    assert_eq!(server.frames_of(0).len(), 2);
 }
 
 #[test]

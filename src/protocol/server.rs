@@ -1,11 +1,11 @@
 //! The TCP server: one session per connection, at most `max_sessions` at once
-//! (further connections get `ERROR server busy` and CLOSE), each with its own
+//! (further connections get `ERROR server busy`, and CLOSE after theirs), each with its own
 //! output folder `OUTDIR/session_NNNN`.
 
 use super::message::{write_message, Message};
-use super::session::{run_session, FrameConsumer, SessionConfig};
+use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig};
 use std::collections::HashMap;
-use std::io::Write;
+use std::io::{BufReader, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -47,40 +47,64 @@ fn new_session_dir(dir: &Path) -> std::io::Result<PathBuf> {
     Err(std::io::Error::other("no free session folder"))
 }
 
-/// Tells a client we will not serve it, then closes.
-fn refuse(mut stream: TcpStream, reason: &str) {
+/// Tells a client we will not serve it: `ERROR <reason>`, then, once the
+/// client has sent its CLOSE (its stream read and dropped on a thread, as a
+/// session would read it), CLOSE. A client that streams its whole file
+/// before it reads, as python-ismrmrd-server's does, then ends cleanly: a
+/// CLOSE sent first makes its reader shut the socket under its sender.
+/// Waits end after `REFUSE_SILENCE` (or the sessions' shorter read timeout)
+/// without a byte; beyond `MAX_REFUSALS`
+/// at once, CLOSE follows the error at once.
+fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
     tracing::warn!("refusing a connection: {reason}");
     let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
-    let _ = write_message(&mut stream, &Message::Text(format!("ERROR {reason}")))
-        .and_then(|_| write_message(&mut stream, &Message::Close))
-        .and_then(|_| stream.flush());
-    // Closing with unread bytes from a client that sent first resets the
-    // connection, and the reset can discard the reply before the client reads
-    // it: read and drop what it sends (on a thread, at most REFUSE_DRAIN).
-    let _ = stream.shutdown(std::net::Shutdown::Write);
-    let _ = std::thread::Builder::new()
+    if write_message(&mut stream, &Message::Text(format!("ERROR {reason}")))
+        .and_then(|_| stream.flush())
+        .is_err()
+    {
+        return;
+    }
+    let close = |mut stream: TcpStream| {
+        let _ = write_message(&mut stream, &Message::Close).and_then(|_| stream.flush());
+        let _ = stream.shutdown(Shutdown::Write);
+        stream
+    };
+    static REFUSING: AtomicUsize = AtomicUsize::new(0);
+    if REFUSING.fetch_add(1, Ordering::AcqRel) >= MAX_REFUSALS {
+        REFUSING.fetch_sub(1, Ordering::AcqRel);
+        // Drop what the client already sent before closing: closing with
+        // unread bytes resets the connection, and the reset can discard the
+        // reply before the client reads it.
+        let mut stream = close(stream);
+        let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
+        let _ = std::io::copy(&mut std::io::Read::take(&mut stream, 1 << 20), &mut std::io::sink());
+        return;
+    }
+    let (limits, silence) = (cfg.limits, cfg.read_timeout.min(REFUSE_SILENCE));
+    let spawned = std::thread::Builder::new()
         .name("organflow-refuse".into())
         .spawn(move || {
-            let start = std::time::Instant::now();
-            let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
-            let mut buf = [0u8; 1 << 14];
-            while start.elapsed() < REFUSE_DRAIN {
-                match std::io::Read::read(&mut stream, &mut buf) {
-                    Ok(0) => break,
-                    Ok(_) => {}
-                    Err(e)
-                        if matches!(
-                            e.kind(),
-                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                        ) => {}
-                    Err(_) => break,
-                }
-            }
+            let _ = stream.set_read_timeout(Some(silence.max(Duration::from_millis(1))));
+            let images = drain_until_close(&mut BufReader::new(&stream), &limits);
+            tracing::debug!("refused connection: {images} images dropped");
+            close(stream);
+            REFUSING.fetch_sub(1, Ordering::AcqRel);
         });
+    if spawned.is_err() {
+        REFUSING.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
-/// How long a refused connection's incoming bytes are read and dropped.
-const REFUSE_DRAIN: Duration = Duration::from_secs(2);
+/// Longest silence of a refused client before its CLOSE is sent anyway.
+const REFUSE_SILENCE: Duration = Duration::from_secs(5);
+/// Refused connections read to their CLOSE at the same time, at most.
+const MAX_REFUSALS: usize = 16;
+
+/// "N session(s) running" for the busy reply.
+fn busy_reason(max_sessions: usize) -> String {
+    let s = if max_sessions == 1 { "" } else { "s" };
+    format!("server busy: {max_sessions} session{s} running (--max-sessions {max_sessions})")
+}
 
 impl Server {
     /// Binds the listening socket.
@@ -128,7 +152,8 @@ impl Server {
                 if active.load(Ordering::Acquire) >= self.cfg.max_sessions {
                     refuse(
                         stream,
-                        &format!("server busy: {} sessions running", self.cfg.max_sessions),
+                        &busy_reason(self.cfg.max_sessions),
+                        &self.cfg.session,
                     );
                     continue;
                 }
@@ -142,7 +167,7 @@ impl Server {
                 let (dir, consumer) = match consumer {
                     Ok(c) => c,
                     Err(e) => {
-                        refuse(stream, &e);
+                        refuse(stream, &e, &self.cfg.session);
                         continue;
                     }
                 };

@@ -93,6 +93,8 @@ struct FrameClock {
     last: Option<(u32, f64)>,
     /// The previous frame's time.
     prev: f64,
+    /// Stamped frames, and the (index, time) of the first and last of them.
+    stamped: (usize, (usize, f64), (usize, f64)),
 }
 
 impl FrameClock {
@@ -101,7 +103,22 @@ impl FrameClock {
             fps,
             last: None,
             prev: f64::NEG_INFINITY,
+            stamped: (0, (0, 0.0), (0, 0.0)),
         }
+    }
+
+    /// The rate the stamps gave, for the summary (the configured fps only
+    /// times unstamped frames, so it alone would misreport a stamped session).
+    fn stamped_note(&self) -> Option<String> {
+        let (n, (i0, t0), (i1, t1)) = self.stamped;
+        (n >= 2 && t1 > t0).then(|| {
+            format!(
+                "frame times from acquisition_time_stamp: {n} stamped frames at {:.3} frames/s \
+                 (first to last; fps {} only times frames without a stamp)",
+                (i1 - i0) as f64 / (t1 - t0),
+                crate::bounds::show(self.fps)
+            )
+        })
     }
 
     fn time(&mut self, index: usize, stamp: u32) -> f64 {
@@ -125,6 +142,11 @@ impl FrameClock {
             }
         };
         self.prev = t;
+        if stamp != 0 {
+            let (n, first, _) = self.stamped;
+            let now = (index, t);
+            self.stamped = (n + 1, if n == 0 { now } else { first }, now);
+        }
         t
     }
 }
@@ -136,26 +158,30 @@ fn send_text(w: &mut impl Write, text: String) -> std::io::Result<()> {
 
 /// Forwards records to the client until the consumer has finished (`done`) and
 /// no record is pending; keeps draining after a write failure so the consumer
-/// never blocks on a gone client.
+/// never blocks on a gone client. Returns the stream and the number of
+/// records that could not be sent (0: the client is still there).
 fn forward_records<R: Serialize>(
     records: Receiver<R>,
     mut out: TcpStream,
     done: Arc<AtomicBool>,
-) -> (TcpStream, bool) {
-    let mut alive = true;
-    let mut forward = |r: R, alive: &mut bool| {
-        if *alive {
+) -> (TcpStream, usize) {
+    let mut undelivered = 0;
+    let mut forward = |r: R, undelivered: &mut usize| {
+        if *undelivered == 0 {
             let line =
                 serde_json::to_string(&r).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"));
-            *alive = send_text(&mut out, format!("INFO {line}")).is_ok();
+            if send_text(&mut out, format!("INFO {line}")).is_ok() {
+                return;
+            }
         }
+        *undelivered += 1;
     };
     loop {
         match records.recv_timeout(Duration::from_millis(20)) {
-            Ok(r) => forward(r, &mut alive),
+            Ok(r) => forward(r, &mut undelivered),
             Err(RecvTimeoutError::Timeout) if done.load(Ordering::Acquire) => {
                 while let Ok(r) = records.try_recv() {
-                    forward(r, &mut alive);
+                    forward(r, &mut undelivered);
                 }
                 break;
             }
@@ -163,7 +189,24 @@ fn forward_records<R: Serialize>(
             Err(RecvTimeoutError::Disconnected) => break,
         }
     }
-    (out, alive)
+    (out, undelivered)
+}
+
+/// Reads and drops messages until the client's CLOSE, the end of its stream,
+/// a read error or timeout; returns the images dropped. A client that is
+/// told its stream is refused may still be sending (python-ismrmrd-server's
+/// client sends its whole file before it reads): replying CLOSE before its
+/// own CLOSE makes its reader shut the socket under its sender (a broken
+/// pipe). Every allocation stays within `limits`, as in a session.
+pub(crate) fn drain_until_close(reader: &mut impl std::io::Read, limits: &Limits) -> usize {
+    let mut images = 0;
+    loop {
+        match read_message(reader, limits) {
+            Ok(Some(Message::Close)) | Ok(None) | Err(_) => return images,
+            Ok(Some(Message::Image(_))) => images += 1,
+            Ok(Some(_)) => {}
+        }
+    }
 }
 
 /// Reads messages until CLOSE or an error; returns (frames pushed, error).
@@ -176,6 +219,18 @@ fn read_frames<C: FrameConsumer>(
     let mut reader = BufReader::with_capacity(1 << 16, stream);
     let mut clock = FrameClock::new(cfg.fps);
     let mut index = 0;
+    // The session's error frame: the reason as a record at the next index.
+    let push_error = |consumer: &mut C, clock: &mut FrameClock, index: &mut usize, reason: &str| {
+        let frame = SessionFrame {
+            index: *index,
+            time_s: clock.time(*index, 0),
+            payload: Err(reason.to_string()),
+            received: Instant::now(),
+        };
+        if consumer.push(frame).is_ok() {
+            *index += 1;
+        }
+    };
     let error = loop {
         let msg = read_message(&mut reader, &cfg.limits);
         let received = Instant::now();
@@ -202,7 +257,22 @@ fn read_frames<C: FrameConsumer>(
                 // A stream of complex, multi-channel or 2D images will not turn
                 // into masks later: refuse it with the reason and end the session.
                 if let Some(reason) = unsupported_reason(&img.header) {
-                    break Some(format!("image {index}: {reason}"));
+                    // The framing is intact: record the refusal now, then read
+                    // the rest of the stream to the client's CLOSE (see
+                    // `drain_until_close`), counting what is not processed.
+                    let reason = format!("image {index}: {reason}");
+                    push_error(consumer, &mut clock, &mut index, &reason);
+                    let dropped = drain_until_close(&mut reader, &cfg.limits);
+                    if dropped > 0 {
+                        consumer.note(format!(
+                            "{dropped} further image{} after the refused one not processed",
+                            if dropped == 1 { "" } else { "s" }
+                        ));
+                    }
+                    if let Some(note) = clock.stamped_note() {
+                        consumer.note(note);
+                    }
+                    return (index, Some(reason));
                 }
                 let time_s = clock.time(index, img.header.acquisition_time_stamp);
                 let payload = image_from_mrd(&img).map_err(|e| format!("image {index}: {e}"));
@@ -231,16 +301,10 @@ fn read_frames<C: FrameConsumer>(
         }
     };
     if let Some(reason) = &error {
-        let time_s = clock.time(index, 0);
-        let frame = SessionFrame {
-            index,
-            time_s,
-            payload: Err(reason.clone()),
-            received: Instant::now(),
-        };
-        if consumer.push(frame).is_ok() {
-            index += 1;
-        }
+        push_error(consumer, &mut clock, &mut index, reason);
+    }
+    if let Some(note) = clock.stamped_note() {
+        consumer.note(note);
     }
     (index, error)
 }
@@ -288,7 +352,7 @@ pub fn run_session<C: FrameConsumer>(
     }
     let summary = consumer.finish();
     done.store(true, Ordering::Release);
-    let (mut out, alive) = match writer.join() {
+    let (mut out, undelivered) = match writer.join() {
         Ok(r) => r,
         Err(_) => {
             return SessionReport {
@@ -302,7 +366,12 @@ pub fn run_session<C: FrameConsumer>(
         Ok(s) => serde_json::to_string(&s).map_err(|e| e.to_string()),
         Err(e) => Err(e),
     };
-    if alive {
+    if undelivered > 0 {
+        tracing::warn!(
+            "the client stopped reading: {undelivered} frame replies, the summary and CLOSE \
+             not delivered (the session's files are complete)"
+        );
+    } else {
         let mut replies = Vec::new();
         if let Some(reason) = &error {
             replies.push(format!("ERROR {reason}"));
@@ -340,6 +409,24 @@ mod tests {
         assert!((c.time(1, 1000) - 0.125).abs() < 1e-12);
         assert!((c.time(2, 1050) - 0.25).abs() < 1e-12);
         assert!((c.time(3, 1100) - 0.375).abs() < 1e-12);
+    }
+
+    /// The note names the stamps' rate, counted over frame indices (an
+    /// unstamped frame between stamped ones is one interval too), and the
+    /// configured fps.
+    #[test]
+    fn stamped_rate_note_counts_frames_between_the_first_and_last_stamp() {
+        let mut c = FrameClock::new(8.0);
+        assert_eq!(c.stamped_note(), None);
+        // 40 ticks = 100 ms: 10 frames/s; frame 2 carries no stamp.
+        for (i, stamp) in [(0, 1000), (1, 1040), (2, 0), (3, 1120), (4, 1160)] {
+            c.time(i, stamp);
+        }
+        let note = c.stamped_note().unwrap();
+        assert!(
+            note.contains("4 stamped frames at 10.000 frames/s") && note.contains("fps 8 only"),
+            "{note}"
+        );
     }
 
     /// Stamps 2.5 ms apart: the first stamped frame keeps its nominal time and

@@ -42,6 +42,7 @@ pub struct FakeConsumer {
     pushed: usize,
     errors: usize,
     interrupted: bool,
+    notes: Vec<String>,
 }
 
 impl FrameConsumer for FakeConsumer {
@@ -77,10 +78,14 @@ impl FrameConsumer for FakeConsumer {
             "frames": self.pushed,
             "errors": self.errors,
             "interrupted": self.interrupted,
+            "notes": self.notes,
         }))
     }
     fn interrupted(&mut self) {
         self.interrupted = true;
+    }
+    fn note(&mut self, note: String) {
+        self.notes.push(note);
     }
 }
 
@@ -130,6 +135,7 @@ impl TestServer {
                         pushed: 0,
                         errors: 0,
                         interrupted: false,
+                        notes: Vec::new(),
                     })
                 };
                 server.run(make, &stop).unwrap();
