@@ -235,6 +235,32 @@ fn missing_file_is_named() {
         .unwrap_err()
         .to_string();
     assert!(msg.ends_with("empty is missing summary.json"), "{msg}");
+    // A directory where a file should be is not "missing".
+    std::fs::remove_file(dirs[1].join("reference.vtk")).unwrap();
+    std::fs::create_dir(dirs[1].join("reference.vtk")).unwrap();
+    let msg = compare_runs(&dirs[..2], None, &CompareConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.ends_with("reference.vtk: is not a file"), "{msg}");
+}
+
+#[cfg(unix)]
+#[test]
+fn an_output_that_is_a_dangling_link_is_named_as_such() {
+    let root = tempfile::tempdir().unwrap();
+    let dirs = cohort(root.path());
+    let out = root.path().join("dangling");
+    std::os::unix::fs::symlink(root.path().join("nowhere"), &out).unwrap();
+    let stderr = fails(&[
+        dirs[0].as_os_str(),
+        dirs[1].as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(
+        stderr.contains("dangling: the output directory is a symbolic link to a missing target"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -344,6 +370,16 @@ fn labels_must_name_distinct_rows() {
         .unwrap_err()
         .to_string();
     assert!(msg.contains("label 2") && msg.contains("is empty"), "{msg}");
+    // Spaces around a label are not part of it: "a" and "a " name one row.
+    let msg = compare_runs(&two, Some(&["a".into(), "a ".into()]), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("have the same label \"a\""), "{msg}");
+    // `--labels ''`: one empty label, said as such (not a count mismatch).
+    let msg = compare_runs(&two, Some(&["".into()]), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert_eq!(msg, "--labels is empty");
     // One directory twice, unlabelled, however spelt: no way to tell the
     // rows apart.
     let spellings = [
@@ -531,4 +567,23 @@ fn a_broken_mesh_is_named_once() {
         msg.starts_with(&format!("{name}: ")) && msg.matches(&name).count() == 1,
         "{msg}"
     );
+}
+
+#[test]
+fn the_nodal_domain_refusal_reads_in_the_singular_too() {
+    let one = CompareError::NodalDomains {
+        found: 1,
+        searched: 6,
+    }
+    .to_string();
+    assert!(
+        one.starts_with("only 1 of the first 6 non-trivial eigenfunctions has exactly"),
+        "{one}"
+    );
+    let two = CompareError::NodalDomains {
+        found: 2,
+        searched: 6,
+    }
+    .to_string();
+    assert!(two.contains("eigenfunctions have exactly"), "{two}");
 }

@@ -326,7 +326,10 @@ fn a_refused_client_gets_close_after_its_own_close_or_its_silence() {
     let mut a = Client::connect(server.addr);
     a.send(&Message::Close);
     let (_, other, closed) = texts(&a.replies());
-    assert!(closed && other.len() == 1 && other[0].contains("server busy"), "{other:?}");
+    assert!(
+        closed && other.len() == 1 && other[0].contains("server busy"),
+        "{other:?}"
+    );
     // A client that sends nothing gets its CLOSE after the read timeout.
     let t = std::time::Instant::now();
     let mut silent = Client::connect(server.addr);
@@ -360,7 +363,10 @@ fn a_refused_image_ends_the_session_and_the_stream_is_read_to_its_close() {
     assert_eq!(info.len(), 2, "{info:?}");
     let last: serde_json::Value = serde_json::from_str(&info[1]).unwrap();
     assert!(
-        last["error"].as_str().unwrap_or_default().contains("image 1: 2D image"),
+        last["error"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("image 1: 2D image"),
         "{last}"
     );
     assert_eq!(other.len(), 2, "{other:?}");

@@ -148,6 +148,12 @@ pub(crate) fn ensure_output_dir(dir: &std::path::Path) -> anyhow::Result<()> {
         "{}: the output directory is an existing file",
         dir.display()
     );
+    // exists() follows links: a link to nothing would fail later as "File exists".
+    anyhow::ensure!(
+        dir.exists() || std::fs::symlink_metadata(dir).is_err(),
+        "{}: the output directory is a symbolic link to a missing target",
+        dir.display()
+    );
     Ok(())
 }
 

@@ -86,7 +86,7 @@ pub enum CompareError {
     #[error("Laplace-Beltrami eigensolver: {0}")]
     Eigen(String),
     /// Fewer than three of the computed eigenfunctions have two nodal domains.
-    #[error("only {found} of the first {searched} non-trivial eigenfunctions have exactly two nodal domains (need 3)")]
+    #[error("only {found} of the first {searched} non-trivial eigenfunctions {} exactly two nodal domains (need 3)", if *found == 1 { "has" } else { "have" })]
     NodalDomains {
         /// Eigenfunctions with two nodal domains.
         found: usize,

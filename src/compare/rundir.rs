@@ -46,7 +46,14 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
         });
     }
     for file in [SUMMARY, REFERENCE, MOTION_PATTERN] {
-        if !dir.join(file).is_file() {
+        let path = dir.join(file);
+        if path.exists() && !path.is_file() {
+            return Err(CompareError::File {
+                path,
+                reason: "is not a file".into(),
+            });
+        }
+        if !path.is_file() {
             return Err(CompareError::MissingFile {
                 dir: dir.to_path_buf(),
                 file: file.into(),
@@ -72,9 +79,10 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
             Some(v)
         } else {
             tracing::warn!(
-                "{}: {} depth {v:.6e} is not in [0, 2]; ignored",
+                "{}: {} depth {} is not in [0, 2]; ignored",
                 dir.join(SUMMARY).display(),
-                d.name()
+                d.name(),
+                crate::bounds::show(v)
             );
             None
         }
@@ -155,14 +163,20 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
 /// or each directory's name (of its canonical path, so `.` gets a name),
 /// falling back to the paths as given where names collide.
 pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<String>, CompareError> {
-    let labels = match given {
+    let labels: Vec<String> = match given {
+        // `--labels ''` is one empty label, not a count to argue about.
+        Some([only]) if only.trim().is_empty() && dirs.len() > 1 => {
+            return Err(CompareError::Labels("--labels is empty".into()))
+        }
         Some(labels) if labels.len() != dirs.len() => {
             return Err(CompareError::LabelCount {
                 labels: labels.len(),
                 runs: dirs.len(),
             })
         }
-        Some(labels) => labels.to_vec(),
+        // Spaces around a label are not part of it (`a, b` is a and b; they
+        // would not show in the heatmap, so `c` and `c ` would look alike).
+        Some(labels) => labels.iter().map(|l| l.trim().to_string()).collect(),
         None => {
             // One directory given twice (by any path): no label can tell them apart.
             let canonical: Vec<Option<PathBuf>> =
@@ -204,7 +218,7 @@ pub fn run_labels(dirs: &[PathBuf], given: Option<&[String]>) -> Result<Vec<Stri
         }
     };
     // The matrices' rows and columns are known only by their labels.
-    if let Some(i) = labels.iter().position(|l| l.trim().is_empty()) {
+    if let Some(i) = labels.iter().position(|l| l.is_empty()) {
         return Err(CompareError::Labels(format!(
             "label {} (of run {}) is empty",
             i + 1,

@@ -77,7 +77,10 @@ fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
         // reply before the client reads it.
         let mut stream = close(stream);
         let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
-        let _ = std::io::copy(&mut std::io::Read::take(&mut stream, 1 << 20), &mut std::io::sink());
+        let _ = std::io::copy(
+            &mut std::io::Read::take(&mut stream, 1 << 20),
+            &mut std::io::sink(),
+        );
         return;
     }
     let (limits, silence) = (cfg.limits, cfg.read_timeout.min(REFUSE_SILENCE));
