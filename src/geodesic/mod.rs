@@ -360,12 +360,20 @@ impl Spare {
         let n = kind.len();
         match self.lengths.take() {
             Some((mut l0, mut l1, mut old)) if old.len() == n => {
-                for (p, (&k, o)) in kind.iter().zip(&mut old).enumerate() {
-                    if *o == DOMAIN && k != DOMAIN {
-                        l0[p] = 0.0;
-                        l1[p] = 0.0;
+                // Classes change only at a few nodes per frame: compare 64
+                // at a time and look closer only where a block differs.
+                const BLOCK: usize = 64;
+                for (b, (new, o)) in kind.chunks(BLOCK).zip(old.chunks_mut(BLOCK)).enumerate() {
+                    if new == o {
+                        continue;
                     }
-                    *o = k;
+                    for (x, (&k, o)) in new.iter().zip(o.iter_mut()).enumerate() {
+                        if *o == DOMAIN && k != DOMAIN {
+                            l0[b * BLOCK + x] = 0.0;
+                            l1[b * BLOCK + x] = 0.0;
+                        }
+                        *o = k;
+                    }
                 }
                 (l0, l1, old)
             }
