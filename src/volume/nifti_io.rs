@@ -212,8 +212,14 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
         let layout = parse_header(path, &head)?;
         let gz_err =
             |e: std::io::Error| invalid(path, format!("corrupt or truncated gzip stream: {e}"));
-        // Keep only the first volume in memory (grows with the data actually
-        // present, so a lying header cannot make us allocate); count the rest.
+        // Keep only the first volume in memory; count the rest. The buffer is
+        // reserved once for what the header says, as far as the compressed
+        // size can hold (deflate expands at most 1032:1, so a lying header
+        // cannot make us reserve more), instead of growing by doubling: each
+        // doubling copies and faults in fresh pages (~2x the volume's size).
+        let declared = layout.data_end().saturating_sub(352);
+        let possible = (bytes.len() as u64).saturating_mul(MAX_DEFLATE_RATIO);
+        head.reserve_exact(declared.min(possible).min(MAX_RESERVE) as usize);
         (&mut dec)
             .take(layout.data_end().saturating_sub(352))
             .read_to_end(&mut head)
@@ -235,6 +241,12 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
         decode(path, bytes, layout, beyond.into_iter().collect())
     }
 }
+
+/// Largest expansion of deflate (a stream of maximal back-references).
+const MAX_DEFLATE_RATIO: u64 = 1032;
+/// Most bytes reserved up front for a gzip file's data (larger data grows the
+/// buffer as it arrives).
+const MAX_RESERVE: u64 = 1 << 30;
 
 /// Logs `warning` and gives it back for [`Image::warnings`].
 pub(crate) fn warned(warning: String) -> String {
