@@ -1,6 +1,6 @@
 //! The TCP server: one session per connection, at most `max_sessions` at once
-//! (further connections get `ERROR server busy`, and CLOSE after theirs), each with its own
-//! output folder `OUTDIR/session_NNNN`.
+//! (further connections get `ERROR server busy`, and CLOSE after theirs),
+//! each with its own output folder `OUTDIR/session_NNNN`.
 
 use super::message::{write_message, Message};
 use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig};
@@ -53,8 +53,8 @@ fn new_session_dir(dir: &Path) -> std::io::Result<PathBuf> {
 /// before it reads, as python-ismrmrd-server's does, then ends cleanly: a
 /// CLOSE sent first makes its reader shut the socket under its sender.
 /// Waits end after `REFUSE_SILENCE` (or the sessions' shorter read timeout)
-/// without a byte; beyond `MAX_REFUSALS`
-/// at once, CLOSE follows the error at once.
+/// without a byte; beyond `MAX_REFUSALS` at once, CLOSE follows the error
+/// at once.
 fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
     tracing::warn!("refusing a connection: {reason}");
     let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
