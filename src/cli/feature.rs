@@ -2,7 +2,7 @@
 //! sampled at surface points and written as CSV.
 
 use super::points_csv::{read_points_csv, Header};
-use crate::geodesic::{GeodesicConfig, GeodesicError, GeodesicField, GeodesicSolver};
+use crate::geodesic::{compute_feature, GeodesicConfig, GeodesicError, GeodesicField};
 use crate::volume::{clean_mask, read_image, write_volume_coded, MaskConfig, SpaceCodes, Volume};
 use crate::Vec3;
 use anyhow::{bail, Context};
@@ -108,9 +108,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{}: {}", args.mask.display(), strip_name(&e.to_string())))?;
     let cleanup_ms = ms(t);
 
-    let mut solver = GeodesicSolver::new(cfg);
-    let field = solver
-        .solve(&mask)
+    // One solve: the one-shot function hands over the solver's own arrays
+    // (h, and L0 in the CG direction's buffer) instead of fresh copies.
+    let field = compute_feature(&mask, &cfg)
         .map_err(|e| anyhow::anyhow!("{}: {}", args.mask.display(), strip_name(&e.to_string())))?;
 
     let t = Instant::now();

@@ -618,6 +618,10 @@ impl GeodesicSolver {
             });
         }
 
+        // A one-shot solve has no next frame: L0 goes into the CG
+        // direction's buffer (0 off the domain; the pass writes every domain
+        // node), 11.5 MB of fresh pages fewer on the bladder.
+        let one_shot_l0 = (!keep_h).then(|| self.mg.take_direction());
         let t = Instant::now();
         let h = self.mg.solution();
         let c_idx = grid.to_index(centre).unwrap_or_default();
@@ -627,7 +631,10 @@ impl GeodesicSolver {
         st.ms.normals = ms(t);
 
         let t = Instant::now();
-        let (mut l0, mut l1, kind_out) = self.spare.lengths(&self.kind);
+        let (mut l0, mut l1, kind_out) = match one_shot_l0 {
+            Some(l0) => (l0, vec![0.0; self.kind.len()], self.kind.clone()),
+            None => self.spare.lengths(&self.kind),
+        };
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
         lengths::upwind_pass(&mut l0, h, dims, spacing, sorted, 1.0);
         lengths::upwind_pass(&mut l1, h, dims, spacing, sorted, -1.0);

@@ -345,7 +345,8 @@ impl Multigrid {
         let same = self.levels.first().is_some_and(|l| l.dims == dims)
             && self.spacing == spacing
             && self.levels.len() == coarse_levels + 1
-            && self.h.len() == kind.len();
+            && self.h.len() == kind.len()
+            && self.dir.len() == kind.len();
         if !same {
             self.levels.clear();
             let mut d = dims;
@@ -412,6 +413,13 @@ impl Multigrid {
     /// `setup`; a field taken out entirely makes `setup` allocate a new one).
     pub fn solution_mut(&mut self) -> &mut Vec<f64> {
         &mut self.h
+    }
+
+    /// Takes the CG direction buffer out (grid-sized, 0 off the domain after
+    /// a solve): a one-shot solve's L0 needs such an array and this one's
+    /// pages are already faulted in. `setup` allocates a new one.
+    pub fn take_direction(&mut self) -> Vec<f64> {
+        std::mem::take(&mut self.dir)
     }
 
     /// Sets every fine domain node of h to `value` (cold start).
