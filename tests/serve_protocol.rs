@@ -353,13 +353,10 @@ fn a_refused_image_ends_the_session_and_the_stream_is_read_to_its_close() {
     let mut c = Client::connect(server.addr);
     c.send_raw(&good);
     c.send_raw(&flat);
-    for _ in 0..3 {
-        c.send_raw(&flat);
-    }
-    c.send(&Message::Text("still here".into()));
-    c.send(&Message::Close);
-    let (info, other, closed) = texts(&c.replies());
-    assert!(closed, "{other:?}");
+    // The replies come at once, before the client's CLOSE: both records,
+    // the ERROR and the summary.
+    let (info, other, closed) = texts(&c.read_n(4));
+    assert!(!closed);
     assert_eq!(info.len(), 2, "{info:?}");
     let last: serde_json::Value = serde_json::from_str(&info[1]).unwrap();
     assert!(
@@ -376,10 +373,31 @@ fn a_refused_image_ends_the_session_and_the_stream_is_read_to_its_close() {
     assert_eq!(summary["errors"], 1);
     let notes = summary["notes"].to_string();
     assert!(
-        notes.contains("3 further images after the refused one not processed"),
+        notes.contains("after the refused image was read to its CLOSE, not processed"),
         "{notes}"
     );
+    // The rest of the stream is read (no reset under the sender), and CLOSE
+    // answers the client's.
+    for _ in 0..3 {
+        c.send(&Message::Image(small_image(DataType::UShort, [4, 4, 1])));
+    }
+    c.send(&Message::Text("still here".into()));
+    c.send(&Message::Close);
+    assert_eq!(c.replies(), [Message::Close]);
     assert_eq!(server.frames_of(0).len(), 2);
+
+    // A client that waits after its last image gets CLOSE after a short
+    // silence (2 s), not the session's read timeout (5 s here).
+    let mut quiet = Client::connect(server.addr);
+    quiet.send_raw(&flat);
+    let t = std::time::Instant::now();
+    let (_, other, closed) = texts(&quiet.replies());
+    let waited = t.elapsed();
+    assert!(closed && other.len() == 2, "{other:?}");
+    assert!(
+        waited >= Duration::from_millis(1500) && waited < Duration::from_millis(4500),
+        "{waited:?}"
+    );
 }
 
 #[test]

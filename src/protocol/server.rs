@@ -3,7 +3,7 @@
 //! each with its own output folder `OUTDIR/session_NNNN`.
 
 use super::message::{write_message, Message};
-use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig};
+use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig, REST_SILENCE};
 use std::collections::HashMap;
 use std::io::{BufReader, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -52,7 +52,7 @@ fn new_session_dir(dir: &Path) -> std::io::Result<PathBuf> {
 /// session would read it), CLOSE. A client that streams its whole file
 /// before it reads, as python-ismrmrd-server's does, then ends cleanly: a
 /// CLOSE sent first makes its reader shut the socket under its sender.
-/// Waits end after `REFUSE_SILENCE` (or the sessions' shorter read timeout)
+/// Waits end after `REST_SILENCE` (or the sessions' shorter read timeout)
 /// without a byte; beyond `MAX_REFUSALS` at once, CLOSE follows the error
 /// at once.
 fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
@@ -83,7 +83,7 @@ fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
         );
         return;
     }
-    let (limits, silence) = (cfg.limits, cfg.read_timeout.min(REFUSE_SILENCE));
+    let (limits, silence) = (cfg.limits, cfg.read_timeout.min(REST_SILENCE));
     let spawned = std::thread::Builder::new()
         .name("organflow-refuse".into())
         .spawn(move || {
@@ -98,8 +98,6 @@ fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
     }
 }
 
-/// Longest silence of a refused client before its CLOSE is sent anyway.
-const REFUSE_SILENCE: Duration = Duration::from_secs(5);
 /// Refused connections read to their CLOSE at the same time, at most.
 const MAX_REFUSALS: usize = 16;
 

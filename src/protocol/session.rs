@@ -192,6 +192,10 @@ fn forward_records<R: Serialize>(
     (out, undelivered)
 }
 
+/// Longest silence of a client whose stream was refused before the server's
+/// CLOSE goes out anyway (a client that waits for it after its last message).
+pub(crate) const REST_SILENCE: Duration = Duration::from_secs(2);
+
 /// Reads and drops messages until the client's CLOSE, the end of its stream,
 /// a read error or timeout; returns the images dropped. A client that is
 /// told its stream is refused may still be sending (python-ismrmrd-server's
@@ -209,13 +213,15 @@ pub(crate) fn drain_until_close(reader: &mut impl std::io::Read, limits: &Limits
     }
 }
 
-/// Reads messages until CLOSE or an error; returns (frames pushed, error).
-fn read_frames<C: FrameConsumer>(
-    stream: &TcpStream,
+/// Reads messages until CLOSE or an error; returns (frames pushed, error,
+/// and the reader when the rest of the stream is to be read to the
+/// client's CLOSE: after a refused image, whose framing is intact).
+fn read_frames<'s, C: FrameConsumer>(
+    stream: &'s TcpStream,
     consumer: &mut C,
     cfg: &SessionConfig,
     shutdown: &AtomicBool,
-) -> (usize, Option<String>) {
+) -> (usize, Option<String>, Option<BufReader<&'s TcpStream>>) {
     let mut reader = BufReader::with_capacity(1 << 16, stream);
     let mut clock = FrameClock::new(cfg.fps);
     let mut index = 0;
@@ -257,22 +263,20 @@ fn read_frames<C: FrameConsumer>(
                 // A stream of complex, multi-channel or 2D images will not turn
                 // into masks later: refuse it with the reason and end the session.
                 if let Some(reason) = unsupported_reason(&img.header) {
-                    // The framing is intact: record the refusal now, then read
-                    // the rest of the stream to the client's CLOSE (see
-                    // `drain_until_close`), counting what is not processed.
+                    // The framing is intact: the replies go out now and the
+                    // rest of the stream is read to the client's CLOSE
+                    // (`run_session`, `drain_until_close`).
                     let reason = format!("image {index}: {reason}");
                     push_error(consumer, &mut clock, &mut index, &reason);
-                    let dropped = drain_until_close(&mut reader, &cfg.limits);
-                    if dropped > 0 {
-                        consumer.note(format!(
-                            "{dropped} further image{} after the refused one not processed",
-                            if dropped == 1 { "" } else { "s" }
-                        ));
-                    }
+                    consumer.note(
+                        "what the client sent after the refused image was read to its CLOSE, \
+                         not processed"
+                            .into(),
+                    );
                     if let Some(note) = clock.stamped_note() {
                         consumer.note(note);
                     }
-                    return (index, Some(reason));
+                    return (index, Some(reason), Some(reader));
                 }
                 let time_s = clock.time(index, img.header.acquisition_time_stamp);
                 let payload = image_from_mrd(&img).map_err(|e| format!("image {index}: {e}"));
@@ -282,7 +286,7 @@ fn read_frames<C: FrameConsumer>(
                     payload,
                     received,
                 }) {
-                    return (index, Some(format!("frame consumer failed: {e}")));
+                    return (index, Some(format!("frame consumer failed: {e}")), None);
                 }
                 index += 1;
             }
@@ -306,7 +310,7 @@ fn read_frames<C: FrameConsumer>(
     if let Some(note) = clock.stamped_note() {
         consumer.note(note);
     }
-    (index, error)
+    (index, error, None)
 }
 
 /// Runs one session on an accepted connection until CLOSE, an error or the
@@ -346,7 +350,7 @@ pub fn run_session<C: FrameConsumer>(
         let done = done.clone();
         std::thread::spawn(move || forward_records(records, out, done))
     };
-    let (frames, error) = read_frames(&stream, &mut consumer, cfg, shutdown);
+    let (frames, error, rest) = read_frames(&stream, &mut consumer, cfg, shutdown);
     if shutdown.load(Ordering::Acquire) && error.is_some() {
         consumer.interrupted();
     }
@@ -383,7 +387,17 @@ pub fn run_session<C: FrameConsumer>(
         let sent = replies
             .into_iter()
             .try_for_each(|t| send_text(&mut out, t))
-            .and_then(|_| write_message(&mut out, &Message::Close))
+            .and_then(|_| {
+                if let Some(mut rest) = rest {
+                    let silence = REST_SILENCE.min(cfg.read_timeout);
+                    let _ = stream.set_read_timeout(Some(silence.max(Duration::from_millis(1))));
+                    let dropped = drain_until_close(&mut rest, &cfg.limits);
+                    if dropped > 0 {
+                        tracing::warn!("{dropped} images after the refused one not processed");
+                    }
+                }
+                write_message(&mut out, &Message::Close)
+            })
             .and_then(|_| out.flush());
         if let Err(e) = sent {
             tracing::warn!("could not send the summary: {e}");

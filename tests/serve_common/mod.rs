@@ -214,6 +214,15 @@ impl Client {
         let _ = self.stream.shutdown(Shutdown::Write);
     }
 
+    /// Reads exactly `n` replies (whatever they are).
+    pub fn read_n(&mut self, n: usize) -> Vec<Message> {
+        let limits = Limits::default();
+        let mut r = BufReader::with_capacity(1, &self.stream);
+        (0..n)
+            .map_while(|_| read_message(&mut r, &limits).unwrap())
+            .collect()
+    }
+
     /// Reads replies up to and including CLOSE (or the end of the stream).
     pub fn replies(&mut self) -> Vec<Message> {
         let limits = Limits::default();
