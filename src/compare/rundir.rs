@@ -47,17 +47,20 @@ pub fn read_run(dir: &Path, label: &str) -> Result<Subject, CompareError> {
     }
     for file in [SUMMARY, REFERENCE, MOTION_PATTERN] {
         let path = dir.join(file);
-        if path.exists() && !path.is_file() {
-            return Err(CompareError::File {
-                path,
-                reason: "is not a file".into(),
-            });
-        }
-        if !path.is_file() {
-            return Err(CompareError::MissingFile {
-                dir: dir.to_path_buf(),
-                file: file.into(),
-            });
+        match std::fs::metadata(&path) {
+            Ok(m) if m.is_file() => {}
+            Ok(_) => {
+                return Err(CompareError::File {
+                    path,
+                    reason: "is not a file".into(),
+                })
+            }
+            Err(_) => {
+                return Err(CompareError::MissingFile {
+                    dir: dir.to_path_buf(),
+                    file: file.into(),
+                })
+            }
         }
     }
     let file_err = |file: &str, reason: String| CompareError::File {

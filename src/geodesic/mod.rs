@@ -448,10 +448,15 @@ impl GeodesicSolver {
         self.solve_keeping(mask, true)
     }
 
-    /// `solve`; `keep_h` false hands the solver's own h to the field instead
-    /// of a copy (a one-shot solve: no next frame to warm-start, and the
-    /// copy of a fresh 10 MB array costs its page faults).
-    fn solve_keeping(&mut self, mask: &Mask, keep_h: bool) -> Result<GeodesicField, GeodesicError> {
+    /// `solve`; `keep_arrays` false (a one-shot solve: no next frame to
+    /// warm-start) hands the solver's own arrays to the field instead of
+    /// copies: h, the node classes, and the CG direction's buffer as L0
+    /// (fresh 10 MB arrays cost their page faults).
+    fn solve_keeping(
+        &mut self,
+        mask: &Mask,
+        keep_arrays: bool,
+    ) -> Result<GeodesicField, GeodesicError> {
         let t_all = Instant::now();
         let cfg = self.cfg.clone();
         cfg.validate()
@@ -618,10 +623,9 @@ impl GeodesicSolver {
             });
         }
 
-        // A one-shot solve has no next frame: L0 goes into the CG
-        // direction's buffer (0 off the domain; the pass writes every domain
-        // node), 11.5 MB of fresh pages fewer on the bladder.
-        let one_shot_l0 = (!keep_h).then(|| self.mg.take_direction());
+        // The CG direction's buffer is 0 off the domain, and the pass writes
+        // every domain node: 11.5 MB of fresh pages fewer on the bladder.
+        let one_shot_l0 = (!keep_arrays).then(|| self.mg.take_direction());
         let t = Instant::now();
         let h = self.mg.solution();
         let c_idx = grid.to_index(centre).unwrap_or_default();
@@ -632,7 +636,11 @@ impl GeodesicSolver {
 
         let t = Instant::now();
         let (mut l0, mut l1, kind_out) = match one_shot_l0 {
-            Some(l0) => (l0, vec![0.0; self.kind.len()], self.kind.clone()),
+            Some(l0) => (
+                l0,
+                vec![0.0; self.kind.len()],
+                std::mem::take(&mut self.kind),
+            ),
             None => self.spare.lengths(&self.kind),
         };
         // L0 from the sphere inwards (increasing h), L1 from S_e outwards.
@@ -646,7 +654,7 @@ impl GeodesicSolver {
         let arr = |v: Vec<f64>| {
             Array3::from_shape_vec(shape, v).map_err(|e| GeodesicError::Config(e.to_string()))
         };
-        let field_h = if keep_h {
+        let field_h = if keep_arrays {
             arr(self.spare.h(h))?
         } else {
             self.prev = None;

@@ -3,7 +3,7 @@
 //! each with its own output folder `OUTDIR/session_NNNN`.
 
 use super::message::{write_message, Message};
-use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig, REST_SILENCE};
+use super::session::{drain_until_close, run_session, FrameConsumer, SessionConfig};
 use std::collections::HashMap;
 use std::io::{BufReader, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -52,9 +52,8 @@ fn new_session_dir(dir: &Path) -> std::io::Result<PathBuf> {
 /// session would read it), CLOSE. A client that streams its whole file
 /// before it reads, as python-ismrmrd-server's does, then ends cleanly: a
 /// CLOSE sent first makes its reader shut the socket under its sender.
-/// Waits end after `REST_SILENCE` (or the sessions' shorter read timeout)
-/// without a byte; beyond `MAX_REFUSALS` at once, CLOSE follows the error
-/// at once.
+/// Waits end after a short silence (see `drain_until_close`); beyond
+/// `MAX_REFUSALS` at once, CLOSE follows the error at once.
 fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
     tracing::warn!("refusing a connection: {reason}");
     let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
@@ -83,12 +82,11 @@ fn refuse(mut stream: TcpStream, reason: &str, cfg: &SessionConfig) {
         );
         return;
     }
-    let (limits, silence) = (cfg.limits, cfg.read_timeout.min(REST_SILENCE));
+    let cfg = cfg.clone();
     let spawned = std::thread::Builder::new()
         .name("organflow-refuse".into())
         .spawn(move || {
-            let _ = stream.set_read_timeout(Some(silence.max(Duration::from_millis(1))));
-            let images = drain_until_close(&mut BufReader::new(&stream), &limits);
+            let images = drain_until_close(&stream, &mut BufReader::new(&stream), &cfg);
             tracing::debug!("refused connection: {images} images dropped");
             close(stream);
             REFUSING.fetch_sub(1, Ordering::AcqRel);

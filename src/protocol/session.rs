@@ -93,8 +93,10 @@ struct FrameClock {
     last: Option<(u32, f64)>,
     /// The previous frame's time.
     prev: f64,
-    /// Stamped frames, and the (index, time) of the first and last of them.
-    stamped: (usize, (usize, f64), (usize, f64)),
+    /// Stamped frames so far.
+    stamped: usize,
+    /// (index, time) of the first and of the last stamped frame.
+    stamped_span: Option<((usize, f64), (usize, f64))>,
 }
 
 impl FrameClock {
@@ -103,15 +105,17 @@ impl FrameClock {
             fps,
             last: None,
             prev: f64::NEG_INFINITY,
-            stamped: (0, (0, 0.0), (0, 0.0)),
+            stamped: 0,
+            stamped_span: None,
         }
     }
 
     /// The rate the stamps gave, for the summary (the configured fps only
     /// times unstamped frames, so it alone would misreport a stamped session).
     fn stamped_note(&self) -> Option<String> {
-        let (n, (i0, t0), (i1, t1)) = self.stamped;
-        (n >= 2 && t1 > t0).then(|| {
+        let ((i0, t0), (i1, t1)) = self.stamped_span?;
+        let n = self.stamped;
+        (t1 > t0).then(|| {
             format!(
                 "frame times from acquisition_time_stamp: {n} stamped frames at {:.3} frames/s \
                  (first to last; fps {} only times frames without a stamp)",
@@ -143,9 +147,9 @@ impl FrameClock {
         };
         self.prev = t;
         if stamp != 0 {
-            let (n, first, _) = self.stamped;
             let now = (index, t);
-            self.stamped = (n + 1, if n == 0 { now } else { first }, now);
+            self.stamped += 1;
+            self.stamped_span = Some((self.stamped_span.map_or(now, |(first, _)| first), now));
         }
         t
     }
@@ -194,18 +198,26 @@ fn forward_records<R: Serialize>(
 
 /// Longest silence of a client whose stream was refused before the server's
 /// CLOSE goes out anyway (a client that waits for it after its last message).
-pub(crate) const REST_SILENCE: Duration = Duration::from_secs(2);
+const REST_SILENCE: Duration = Duration::from_secs(2);
 
-/// Reads and drops messages until the client's CLOSE, the end of its stream,
-/// a read error or timeout; returns the images dropped. A client that is
-/// told its stream is refused may still be sending (python-ismrmrd-server's
-/// client sends its whole file before it reads): replying CLOSE before its
-/// own CLOSE makes its reader shut the socket under its sender (a broken
-/// pipe). Every allocation stays within `limits`, as in a session.
-pub(crate) fn drain_until_close(reader: &mut impl std::io::Read, limits: &Limits) -> usize {
+/// Reads and drops the messages of `stream` (through `reader`) until the
+/// client's CLOSE, the end of its stream, a read error, or `REST_SILENCE`
+/// (the read timeout if shorter) without a byte; returns the images
+/// dropped. A client that is told its stream is refused may still be
+/// sending (python-ismrmrd-server's client sends its whole file before it
+/// reads): replying CLOSE before its own CLOSE makes its reader shut the
+/// socket under its sender (a broken pipe). Every allocation stays within
+/// the limits, as in a session.
+pub(crate) fn drain_until_close(
+    stream: &TcpStream,
+    reader: &mut impl std::io::Read,
+    cfg: &SessionConfig,
+) -> usize {
+    let silence = REST_SILENCE.min(cfg.read_timeout);
+    let _ = stream.set_read_timeout(Some(silence.max(Duration::from_millis(1))));
     let mut images = 0;
     loop {
-        match read_message(reader, limits) {
+        match read_message(reader, &cfg.limits) {
             Ok(Some(Message::Close)) | Ok(None) | Err(_) => return images,
             Ok(Some(Message::Image(_))) => images += 1,
             Ok(Some(_)) => {}
@@ -225,18 +237,8 @@ fn read_frames<'s, C: FrameConsumer>(
     let mut reader = BufReader::with_capacity(1 << 16, stream);
     let mut clock = FrameClock::new(cfg.fps);
     let mut index = 0;
-    // The session's error frame: the reason as a record at the next index.
-    let push_error = |consumer: &mut C, clock: &mut FrameClock, index: &mut usize, reason: &str| {
-        let frame = SessionFrame {
-            index: *index,
-            time_s: clock.time(*index, 0),
-            payload: Err(reason.to_string()),
-            received: Instant::now(),
-        };
-        if consumer.push(frame).is_ok() {
-            *index += 1;
-        }
-    };
+    // Set after a refused image: the rest of the stream is read to CLOSE.
+    let mut read_rest = false;
     let error = loop {
         let msg = read_message(&mut reader, &cfg.limits);
         let received = Instant::now();
@@ -266,17 +268,13 @@ fn read_frames<'s, C: FrameConsumer>(
                     // The framing is intact: the replies go out now and the
                     // rest of the stream is read to the client's CLOSE
                     // (`run_session`, `drain_until_close`).
-                    let reason = format!("image {index}: {reason}");
-                    push_error(consumer, &mut clock, &mut index, &reason);
                     consumer.note(
                         "what the client sent after the refused image was read to its CLOSE, \
                          not processed"
                             .into(),
                     );
-                    if let Some(note) = clock.stamped_note() {
-                        consumer.note(note);
-                    }
-                    return (index, Some(reason), Some(reader));
+                    read_rest = true;
+                    break Some(format!("image {index}: {reason}"));
                 }
                 let time_s = clock.time(index, img.header.acquisition_time_stamp);
                 let payload = image_from_mrd(&img).map_err(|e| format!("image {index}: {e}"));
@@ -305,12 +303,21 @@ fn read_frames<'s, C: FrameConsumer>(
         }
     };
     if let Some(reason) = &error {
-        push_error(consumer, &mut clock, &mut index, reason);
+        let time_s = clock.time(index, 0);
+        let frame = SessionFrame {
+            index,
+            time_s,
+            payload: Err(reason.clone()),
+            received: Instant::now(),
+        };
+        if consumer.push(frame).is_ok() {
+            index += 1;
+        }
     }
     if let Some(note) = clock.stamped_note() {
         consumer.note(note);
     }
-    (index, error, None)
+    (index, error, read_rest.then_some(reader))
 }
 
 /// Runs one session on an accepted connection until CLOSE, an error or the
@@ -389,9 +396,7 @@ pub fn run_session<C: FrameConsumer>(
             .try_for_each(|t| send_text(&mut out, t))
             .and_then(|_| {
                 if let Some(mut rest) = rest {
-                    let silence = REST_SILENCE.min(cfg.read_timeout);
-                    let _ = stream.set_read_timeout(Some(silence.max(Duration::from_millis(1))));
-                    let dropped = drain_until_close(&mut rest, &cfg.limits);
+                    let dropped = drain_until_close(&stream, &mut rest, cfg);
                     if dropped > 0 {
                         tracing::warn!("{dropped} images after the refused one not processed");
                     }
