@@ -72,6 +72,40 @@ fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
     }
 }
 
+/// A flat, elongated ellipsoid (80 x 40 x 24 mm, tip radii of curvature 3.6
+/// and 10 mm): the relaxation once let the vertices drift off the long-axis
+/// tips (tangential offsets to the neighbours foreshortened by the
+/// curvature), leaving edge_cv 0.135 / 0.291 at N = 350 / 1,400 and the
+/// tips 3.7 / 4.1 mm outside the mesh. Bounds: the 0.12 for the edge
+/// CV; 2.5 voxels for the surface beyond the mesh (the sagitta of a 4.4 mm
+/// edge over the 3.6 mm tip radius is 0.7 mm, and the tip lies between
+/// vertices). Not asserted: the mean distance, 0.15-0.17 mm on this shape
+/// (the curvature diffusion rounds the rims; README, Limitations).
+#[test]
+fn a_flat_elongated_ellipsoid_keeps_its_tips_and_even_edges() {
+    let shape = Shape::Ellipsoid {
+        semi_axes: [40.0, 20.0, 12.0],
+    };
+    let mask = shape_mask(&shape, Vec3::new(0.2, -0.3, 0.1), [1.0; 3]);
+    let dense = marching_cubes(&mask);
+    for n in [350, 1400] {
+        let cfg = RemeshConfig {
+            vertices: n,
+            ..Default::default()
+        };
+        let q = quad_remesh_surface(&mask, &dense, &cfg).expect("remesh");
+        assert!(is_closed_quad_manifold(q.topology()) && q.topology().euler() == 2);
+        let cv = edge_cv(&q);
+        let (_, off) = organflow::mesh::quality::surface_to_mesh(&dense, &q);
+        println!("N={n}: edge_cv {cv:.4}, surface beyond the mesh {off:.2} mm");
+        assert!(cv <= 0.12, "N={n}: edge_cv {cv}");
+        assert!(
+            off <= 2.5,
+            "N={n}: the surface reaches {off} mm from the mesh"
+        );
+    }
+}
+
 #[test]
 fn concave_anisotropic_and_border_touching_masks_meet_the_targets() {
     // A dent (concave cap, not convex), the bladder on a 0.8 x 1 x 2.5 mm

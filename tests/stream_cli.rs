@@ -1404,6 +1404,50 @@ fn a_sequence_numbered_from_one_is_noted() {
     );
 }
 
+/// The numbering of the files does not decide whether the reference is at
+/// rest: only earlier frames that failed do (a sequence numbered from 1 lost
+/// its first breath interval: "not estimable" where the same frames
+/// numbered from 0 gave 2 cycles).
+#[test]
+fn a_sequence_numbered_from_one_keeps_its_first_breath() {
+    let tmp = tempfile::tempdir().unwrap();
+    let args = ["--breath-hz", "1", "--cycles", "3"];
+    let from0 = tmp.path().join("from0");
+    let o = Command::new(BIN)
+        .args(["simulate", "--spacing", "2.5", "--format", "nii"])
+        .args(args)
+        .arg("--out")
+        .arg(&from0)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let from1 = tmp.path().join("from1");
+    std::fs::create_dir(&from1).unwrap();
+    let mut n = 0;
+    while from0.join(format!("frame_{n:04}.nii")).exists() {
+        std::fs::copy(
+            from0.join(format!("frame_{n:04}.nii")),
+            from1.join(format!("img_{}.nii", n + 1)),
+        )
+        .unwrap();
+        n += 1;
+    }
+    assert!(n >= 24, "3 breaths of 8 frames: {n}");
+    let cfg = config_file(tmp.path());
+    let mut figures = Vec::new();
+    for input in [&from0, &from1] {
+        let out = input.with_extension("out");
+        let o = replay(input, &out, &cfg, &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = summary(&out);
+        assert_eq!(s.errors, 0);
+        figures.push((s.cycles, s.resp_hz));
+    }
+    // The closing rest is the last frame (never a confirmed maximum): 2 intervals.
+    assert_eq!(figures[0].0, 2, "{figures:?}");
+    assert_eq!(figures[0], figures[1], "numbered from 0 / from 1");
+}
+
 /// A ball's curvature map is nearly constant, so its c(t) correlates noise:
 /// the summary says so (an outside check read a curvature depth of 1.245 on
 /// a noise-free ball sequence, with no warning).

@@ -333,3 +333,58 @@ fn an_open_source_mesh_and_an_empty_control_grid_are_refused() {
         "{e}"
     );
 }
+
+/// A rigid shift the surface distance cannot follow tangentially: a 20 mm
+/// sphere tracked onto the same ball 12 mm away ends on the target's
+/// surface, but its edges are strained (a shift keeps every edge), and the
+/// report warns of it.
+#[test]
+fn a_strained_mesh_is_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let (st, _, report) = track_ball(dir.path(), 20.0, Vec3::new(12.0, 0.0, 0.0), 5, 20.0, "100");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    println!("{r}");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let warnings = r["warnings"].to_string();
+    assert!(warnings.contains("slid along the surface"), "{r}");
+}
+
+/// An attachment width too small for the grid to hold names the option and
+/// the smallest width whose grid fits.
+#[test]
+fn a_too_small_attachment_width_names_the_least_that_fits() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, _, _) = track_ball(dir.path(), 20.0, Vec3::zeros(), 5, 19.0, "1");
+    let run = |width: &str| {
+        organflow()
+            .arg("track")
+            .arg(dir.path().join("src.vtk"))
+            .arg(dir.path().join("ball.nii.gz"))
+            .arg("--out")
+            .arg(dir.path().join("w.vtk"))
+            .args(["--attachment-width", width, "--max-iter", "2"])
+            .output()
+            .unwrap()
+    };
+    let o = run("0.2");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !err.contains("panicked"), "{err}");
+    let least = err
+        .split("--attachment-width, track.attachment_width) to at least ")
+        .nth(1)
+        .and_then(|s| s.split(" mm").next())
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(least.parse::<f64>().unwrap() > 0.2, "{err}");
+    // That width's grid fits (the run may still fail on its own merits: at
+    // so small a width the measures barely overlap).
+    let err = String::from_utf8_lossy(&run(least).stderr).into_owned();
+    assert!(
+        !err.contains("attachment grid") && !err.contains("panicked"),
+        "{err}"
+    );
+}

@@ -372,3 +372,29 @@ fn bad_options_and_empty_points_are_refused_up_front() {
     );
     assert!(moved.is_none());
 }
+
+/// Point areas given as relative weights (summing to 1) are in the wrong
+/// units: refused, naming the column and the area the spacing gives (they
+/// once read as an organ 1000x too small).
+#[test]
+fn relative_point_weights_are_refused_naming_the_units() {
+    let dir = tempfile::tempdir().unwrap();
+    let pts: Vec<Vec3> = cube_sphere(12, 16.0, Vec3::zeros()).positions;
+    let path = dir.path().join("pts.csv");
+    let w = 1.0 / pts.len() as f64;
+    write_points(
+        &path,
+        "x,y,z,area_mm2",
+        pts.iter().map(|p| format!("{},{},{},{w}", p.x, p.y, p.z)),
+    );
+    let (st, report, moved) =
+        track_points(dir.path(), &cube_sphere(5, 15.0, Vec3::zeros()), &path, &[]);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!st.status.success() && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("the area_mm2 column sums to 1.000e0 mm^2")
+            && err.contains("not relative weights"),
+        "{err}"
+    );
+    assert!(moved.is_none() && report.is_none());
+}

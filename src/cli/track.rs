@@ -2,7 +2,7 @@
 
 use super::points_csv::{read_points_csv, Header, PointsCsv, AREA_COLUMN};
 use crate::bounds::show;
-use crate::mesh::{marching_cubes, write_mesh, SurfaceDistance};
+use crate::mesh::{marching_cubes, write_mesh, QuadMesh, SurfaceDistance};
 use crate::stream::peak_rss_mb;
 use crate::track::{point_areas, Attachment, Target, TrackConfig, Tracker};
 use crate::volume::{read_mask, MaskConfig};
@@ -99,6 +99,62 @@ fn tracker_config(args: &Args) -> anyhow::Result<TrackConfig> {
     Ok(cfg)
 }
 
+/// What the report measures distances against.
+enum Truth {
+    /// The target mask's dense surface.
+    Surface(SurfaceDistance),
+    /// Target points and their areas.
+    Points(Vec<Vec3>, Vec<f64>),
+}
+
+impl Truth {
+    /// Mean and max distance of `mesh` to the target, mm. Mask targets: the
+    /// mesh's vertices to the dense surface. Point targets: each point to
+    /// the mesh (area-weighted mean), which, unlike the distance to the
+    /// nearest point, does not grow with the point spacing.
+    fn distances(&self, mesh: &QuadMesh) -> (f64, f64) {
+        let (d, w): (Vec<f64>, Option<&[f64]>) = match self {
+            Truth::Surface(sd) => (
+                mesh.positions.iter().map(|&p| sd.distance(p)).collect(),
+                None,
+            ),
+            Truth::Points(pts, areas) => {
+                let sd = SurfaceDistance::new(&mesh.triangulate());
+                (pts.iter().map(|&p| sd.distance(p)).collect(), Some(areas))
+            }
+        };
+        let mean = match w {
+            Some(a) => d.iter().zip(a).map(|(d, a)| d * a).sum::<f64>() / a.iter().sum::<f64>(),
+            None => d.iter().sum::<f64>() / d.len().max(1) as f64,
+        };
+        (mean, d.iter().cloned().fold(0.0, f64::max))
+    }
+}
+
+/// Factor between a points file's areas and the areas its point spacing
+/// gives beyond which the areas are taken to be in other units.
+const AREA_UNITS_RATIO: f64 = 10.0;
+
+/// Edge-length ratio (tracked / source) beyond which the report warns of a
+/// strained mesh.
+const MAX_EDGE_RATIO: f64 = 1.5;
+
+/// Smallest and largest ratio of an edge's length in `moved` to its length in
+/// `source` (same connectivity); source edges of zero length are skipped.
+fn edge_ratios(source: &QuadMesh, moved: &QuadMesh) -> (f64, f64) {
+    let len =
+        |m: &QuadMesh, [a, b]: [u32; 2]| (m.positions[a as usize] - m.positions[b as usize]).norm();
+    source
+        .topology()
+        .edges()
+        .into_iter()
+        .filter(|&e| len(source, e) > 0.0)
+        .map(|e| len(moved, e) / len(source, e))
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), r| {
+            (lo.min(r), hi.max(r))
+        })
+}
+
 /// Runs `organflow track`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = tracker_config(&args)?;
@@ -115,11 +171,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     // As describe reads it: a mesh with a hole or a flipped face is refused.
     let source = super::read_closed_quad_mesh(&args.source).context("source mesh")?;
-    // The target and what the report measures distances against.
-    enum Truth {
-        Surface(SurfaceDistance),
-        Points(Vec<Vec3>, Vec<f64>),
-    }
     let (target, truth) = match (&args.target, &args.target_points) {
         (Some(path), _) => {
             let mask = read_mask(path, &MaskConfig::default())
@@ -132,7 +183,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (None, Some(path)) => {
             let PointsCsv { points, areas, .. } = read_points_csv(path, Header::Optional)?;
             let areas = match areas {
-                Some(a) => a,
+                Some(a) => {
+                    // Relative weights (summing to 1) or cm^2 passed the
+                    // reader but read as an organ 1000x too small.
+                    let given: f64 = a.iter().sum();
+                    let spacing: f64 = point_areas(&points)
+                        .with_context(|| format!("target points {}", path.display()))?
+                        .iter()
+                        .sum();
+                    let ratio = given / spacing;
+                    if !(ratio > 1.0 / AREA_UNITS_RATIO && ratio < AREA_UNITS_RATIO) {
+                        bail!(
+                            "{}: the {AREA_COLUMN} column sums to {given:.3e} mm^2, but the \
+                             points' spacing gives about {spacing:.0} mm^2: point areas in \
+                             mm^2 expected (not relative weights or cm^2); without the \
+                             column the areas are estimated from the spacing",
+                            path.display()
+                        );
+                    }
+                    a
+                }
                 None => {
                     // Equal 1/N weights are biased by the sampling density (METHOD.md §2).
                     let a = point_areas(&points)
@@ -173,30 +243,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             return Err(e);
         }
     };
-    // Mask targets: moved vertices to the dense surface. Point targets: each
-    // point to the moved mesh (area-weighted mean), which, unlike the
-    // distance to the nearest point, does not grow with the point spacing.
-    let (mean, max, what) = match &truth {
-        Truth::Surface(sd) => {
-            let d: Vec<f64> = r.mesh.positions.iter().map(|&p| sd.distance(p)).collect();
-            let mean = d.iter().sum::<f64>() / d.len().max(1) as f64;
-            (
-                mean,
-                d.iter().cloned().fold(0.0, f64::max),
-                "tracked vertices end",
-            )
-        }
-        Truth::Points(pts, areas) => {
-            let sd = SurfaceDistance::new(&r.mesh.triangulate());
-            let d: Vec<f64> = pts.iter().map(|&p| sd.distance(p)).collect();
-            let total: f64 = areas.iter().sum();
-            let mean = d.iter().zip(areas).map(|(d, a)| d * a).sum::<f64>() / total;
-            (
-                mean,
-                d.iter().cloned().fold(0.0, f64::max),
-                "target points lie",
-            )
-        }
+    let (mean, max) = truth.distances(&r.mesh);
+    let what = match truth {
+        Truth::Surface(_) => "tracked vertices end",
+        Truth::Points(..) => "target points lie",
     };
     let mut problems = Vec::new();
     // Far from the target after the optimiser stopped: the prior cannot reach
@@ -238,6 +288,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         warnings.push(format!(
             "the optimiser stopped at --max-iter {} before converging",
             args.max_iter
+        ));
+    }
+    // The distance cannot see a slide along the surface; a strained mesh
+    // shows it (rigid shifts of 10-20 mm came out as "ok" meshes with edge
+    // ratios 0.35-1.94 where a shift keeps 1, and so did a varifold fit
+    // that moved a mesh 3.2 mm on its own mask; breathing frames stay
+    // within a few tens of percent).
+    let (shrunk, stretched) = edge_ratios(&source, &r.mesh);
+    if stretched > MAX_EDGE_RATIO || shrunk < 1.0 / MAX_EDGE_RATIO {
+        warnings.push(format!(
+            "edges of the tracked mesh changed length by x{shrunk:.2} to x{stretched:.2}: the \
+             mesh slid along the surface (a surface distance cannot see that; a rigid motion \
+             of several mm is best removed before tracking, or a wider --kernel-width used)"
         ));
     }
     for w in &warnings {

@@ -262,9 +262,9 @@ pub fn quad_remesh_surface(
         &topology,
         &mut positions,
         &dense_distance,
-        2 * cfg.relax_iterations,
+        COARSE_SWEEPS * cfg.relax_iterations,
     );
-    for &fine in chain.iter().rev().skip(1) {
+    for (level, &fine) in chain.iter().enumerate().rev().skip(1) {
         let (fine_lattice, fine_quads) = box_lattice(fine);
         positions = upsample(&lattice, &positions, dims, &fine_lattice, fine)
             .into_iter()
@@ -272,12 +272,13 @@ pub fn quad_remesh_surface(
             .collect();
         (lattice, quads, dims) = (fine_lattice, fine_quads, fine);
         topology = Arc::new(QuadTopology::new(positions.len(), quads.clone())?);
-        relax(
-            &topology,
-            &mut positions,
-            &dense_distance,
-            cfg.relax_iterations,
-        );
+        // Below the finest level sweeps are cheap (a quarter of its vertices or fewer).
+        let iterations = if level == 0 {
+            level_iterations(cfg.relax_iterations, positions.len())
+        } else {
+            COARSE_SWEEPS * cfg.relax_iterations
+        };
+        relax(&topology, &mut positions, &dense_distance, iterations);
     }
     lap("relax");
     if cfg.smooth_iterations > 0 {
@@ -921,12 +922,29 @@ fn project(surface: &SurfaceDistance, p: Vec3) -> (Vec3, Vec3) {
     }
 }
 
-const SPRING: f64 = 0.0;
+/// Relaxation sweeps on the finest level, of `vertices`: `base` up to
+/// N = 350, then in proportion to the vertex count (the relaxation evens the
+/// spacing out by diffusion, ~L^2 ∝ N sweeps across a grid of L cells; the
+/// 80 x 40 x 24 mm ellipsoid at N = 1,400 kept edge_cv 0.145 after 30, 0.122
+/// after 120), at most [`COARSE_SWEEPS`] base.
+fn level_iterations(base: usize, vertices: usize) -> usize {
+    (base * vertices / 350).clamp(base, COARSE_SWEEPS * base)
+}
+
+/// Relaxation sweeps of the coarser levels, in units of `relax_iterations`.
+const COARSE_SWEEPS: usize = 4;
+
+/// Fraction of the way to the relaxation target a sweep moves a vertex.
 const STEP: f64 = 0.5;
 
-/// Tangential relaxation on the surface: move each vertex towards the
-/// area-weighted centroid of its quads' centroids, corrected so its edges
-/// approach the mean length, restricted to the tangent plane, then project.
+/// Tangential relaxation on the surface: each vertex moves towards the
+/// area-weighted mean of the offsets to its quads' centroids, each offset
+/// turned into the tangent plane with its length kept, then is projected
+/// back onto the surface. Kept lengths, not tangential components: on a
+/// curved surface the neighbours towards a more curved part are
+/// foreshortened in the tangent plane, so plain tangential smoothing drifts
+/// vertices off tips (an 80 x 40 x 24 mm ellipsoid at N = 1,400: tips 4 mm
+/// outside the mesh, edge_cv 0.29).
 fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, iterations: usize) {
     let n = pos.len();
     let mut hints: Vec<Option<usize>> = vec![None; n];
@@ -938,44 +956,24 @@ fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, itera
         }
     }
     let mut next = pos.to_vec();
-    let edges = topo.edges();
     for _ in 0..iterations {
-        let mean_edge = {
-            let e = &edges;
-            e.iter()
-                .map(|&[a, b]| (pos[a as usize] - pos[b as usize]).norm())
-                .sum::<f64>()
-                / e.len().max(1) as f64
-        };
         for v in 0..n {
-            let p = pos[v];
+            let (p, nv) = (pos[v], normals[v]);
             let mut target = Vec3::zeros();
             let mut wsum = 0.0;
             for &f in topo.faces_of(v) {
                 let q = topo.quads()[f as usize].map(|i| pos[i as usize]);
                 let area = 0.5 * (q[2] - q[0]).cross(&(q[3] - q[1])).norm();
-                target += area * (q[0] + q[1] + q[2] + q[3]) / 4.0;
+                let d = (q[0] + q[1] + q[2] + q[3]) / 4.0 - p;
+                let t = d - d.dot(&nv) * nv;
+                target += area * t.try_normalize(1e-12).map_or(t, |u| d.norm() * u);
                 wsum += area;
             }
-            let mut delta = if wsum > 0.0 {
-                target / wsum - p
+            next[v] = if wsum > 0.0 {
+                p + STEP * target / wsum
             } else {
-                Vec3::zeros()
+                p
             };
-            // Spring term: each edge pulls/pushes towards the mean length.
-            let nb = topo.neighbours(v);
-            let mut spring = Vec3::zeros();
-            for &w in nb {
-                let e = pos[w as usize] - p;
-                let l = e.norm();
-                if l > 0.0 {
-                    spring += (l - mean_edge) / l * e;
-                }
-            }
-            delta += SPRING * spring / nb.len().max(1) as f64;
-            let nv = normals[v];
-            delta -= delta.dot(&nv) * nv;
-            next[v] = p + STEP * delta;
         }
         for v in 0..n {
             if let Some(c) = surface.closest_with_hint(next[v], hints[v]) {

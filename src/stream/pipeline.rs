@@ -661,7 +661,10 @@ fn analyse(
     save: super::SaveMeshes,
     outputs: &mut Outputs,
 ) -> Result<(), String> {
-    if fin.reference.is_none() && rec.frame > 0 {
+    // Records before the reference are frames that failed (or were
+    // skipped), whatever the files' numbering starts from (1 for many
+    // converters: a sequence numbered so lost its first breath interval).
+    if fin.reference.is_none() && fin.frames > 0 {
         fin.analysis.reference_not_at_rest();
     }
     let step = fin

@@ -338,17 +338,30 @@ fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64),
         .min(0.5 * w);
     // Coarser than w / 2 the field would be wrong: past that, refuse (an
     // extent of metres is a spacing or unit error, not an organ).
-    if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
+    let fits = |w: f64| {
+        let e = hi_c - lo_c + Vec3::repeat(4.0 * w);
+        e.iter().product::<f64>() / (0.5 * w).powi(3) <= 1.01 * MAX_NODES
+    };
+    if !fits(w) {
         let e = hi_c - lo_c;
+        // The smallest width whose grid fits, to 5 % (an organ's extent over
+        // ~150 nodes of w / 2: 0.9 mm for a 70 mm bladder).
+        let mut least = w;
+        while !fits(least) && least < 1e9 {
+            least *= 1.05;
+        }
         return Err(TrackError::BadTarget(format!(
             "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
-             holds at width {} mm ({MAX_NODES:.0} nodes of {} mm): not an organ in world \
-             millimetres (check the voxel spacing)",
+             holds at width {} mm ({MAX_NODES:.0} nodes of {} mm): widen the attachment \
+             width (--attachment-width, track.attachment_width) to at least {:.1} mm, or, \
+             if the organ is not that large, check the voxel spacing (world millimetres \
+             expected)",
             e.x,
             e.y,
             e.z,
             crate::bounds::show(w),
-            crate::bounds::show(h)
+            crate::bounds::show(h),
+            (least * 10.0).ceil() / 10.0
         )));
     }
     Ok((lo_c, hi_c, h))
