@@ -143,7 +143,12 @@ fn replay_survives_bad_files_gaps_and_grid_changes() {
         "{notes}"
     );
     assert!(notes.contains("numbering gap: frames 5..5"), "{notes}");
-    assert!(notes.contains("frame 6: grid changed ("), "{notes}");
+    // Every part of the change is named (the dims too, if they changed).
+    assert!(
+        notes.contains("frame 6: grid changed (")
+            && notes.contains("spacing [2.0, 2.0, 2.0] -> [2.5, 2.5, 2.5] mm)"),
+        "{notes}"
+    );
     assert_eq!(s.config.mesh.vertices, 100);
 }
 

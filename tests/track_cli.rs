@@ -375,9 +375,9 @@ fn a_too_small_attachment_width_names_the_least_that_fits() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && !err.contains("panicked"), "{err}");
     let least = err
-        .split("--attachment-width, track.attachment_width) to at least ")
+        .split("a width too small for it: at least ")
         .nth(1)
-        .and_then(|s| s.split(" mm").next())
+        .and_then(|s| s.split(" mm fits (--attachment-width").next())
         .unwrap_or_else(|| panic!("{err}"));
     assert!(least.parse::<f64>().unwrap() > 0.2, "{err}");
     // That width's grid fits (the run may still fail on its own merits: at

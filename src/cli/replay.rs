@@ -368,7 +368,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stated = match (&four_d, &truth) {
         (Some(v), _) => v
             .time_step_s()
-            .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), 1.0 / dt))),
+            .map(|s| s.map(|dt| (format!("the header's {dt} s per volume"), rate_of(dt)))),
         (None, Some((path, t))) => simulated_fps(path, t).map(Some),
         (None, None) => Ok(None),
     };
@@ -454,4 +454,25 @@ pub(crate) fn finish(
     let _ = printer.join();
     print_summary(&summary, out);
     Ok(())
+}
+
+/// Frames per second of a header's time step, to the f32 precision the step
+/// has, in its shortest decimal form (1/12 s gives 12, not 11.999999616).
+fn rate_of(dt: f64) -> f64 {
+    let rate = (1.0 / dt) as f32;
+    rate.to_string().parse().unwrap_or(f64::from(rate))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rate_of;
+
+    /// A step read from an f32 header gives the rate it was written from.
+    #[test]
+    fn header_rates_are_given_to_the_steps_precision() {
+        for fps in [12.0, 5.0, 7.3, 8.0, 0.5] {
+            let dt = f64::from((1.0 / fps) as f32);
+            assert_eq!(rate_of(dt), fps, "step {dt}");
+        }
+    }
 }

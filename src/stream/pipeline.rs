@@ -340,8 +340,14 @@ fn push_note(notes: &Mutex<Vec<String>>, note: String) {
 /// reader has logged as a warning already).
 fn keep_note(notes: &Mutex<Vec<String>>, note: String) {
     if let Ok(mut n) = notes.lock() {
-        if n.len() < MAX_NOTES {
+        if n.len() + 1 < MAX_NOTES {
             n.push(note);
+        } else if n.len() + 1 == MAX_NOTES {
+            // The last slot says that the list is cut (an affine moving every
+            // frame once filled it with grid notes and cut it silently).
+            n.push(format!(
+                "further notes are in the log only (the summary keeps {MAX_NOTES})"
+            ));
         }
     }
 }
@@ -394,13 +400,23 @@ fn prepare_loop(
             Some(Err(e)) => Kind::Failed(e),
             Some(Ok(mask)) => {
                 if let Some(g) = last_grid.as_ref().filter(|g| **g != mask.grid) {
-                    let change = if g.dims != mask.grid.dims {
-                        format!("{:?} -> {:?} voxels", g.dims, mask.grid.dims)
-                    } else if g.spacing() != mask.grid.spacing() {
-                        format!("spacing {:?} -> {:?} mm", g.spacing(), mask.grid.spacing())
-                    } else {
-                        "orientation or position".to_string()
-                    };
+                    // Every part that changed (a dims-and-spacing change
+                    // once read as a dims change alone).
+                    let mut parts = Vec::new();
+                    if g.dims != mask.grid.dims {
+                        parts.push(format!("{:?} -> {:?} voxels", g.dims, mask.grid.dims));
+                    }
+                    if g.spacing() != mask.grid.spacing() {
+                        parts.push(format!(
+                            "spacing {:?} -> {:?} mm",
+                            g.spacing(),
+                            mask.grid.spacing()
+                        ));
+                    }
+                    if parts.is_empty() {
+                        parts.push("orientation or position".to_string());
+                    }
+                    let change = parts.join(", ");
                     push_note(
                         notes,
                         format!(
@@ -699,4 +715,26 @@ fn analyse(
         outputs.write_frame_mesh(rec.frame, &tracked.mesh, &maps.point_data)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The summary keeps at most MAX_NOTES notes, the last saying that the
+    /// list is cut (beyond it notes were dropped with no sign).
+    #[test]
+    fn a_full_notes_list_says_it_is_cut() {
+        let notes = Mutex::new(Vec::new());
+        for i in 0..MAX_NOTES + 50 {
+            keep_note(&notes, format!("note {i}"));
+        }
+        let n = notes.into_inner().unwrap();
+        assert_eq!(n.len(), MAX_NOTES);
+        assert_eq!(n[MAX_NOTES - 2], format!("note {}", MAX_NOTES - 2));
+        assert_eq!(
+            n[MAX_NOTES - 1],
+            "further notes are in the log only (the summary keeps 100)"
+        );
+    }
 }

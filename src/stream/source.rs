@@ -96,6 +96,13 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             .file_name()
             .map(|n| n.to_string_lossy().chars().collect())
             .unwrap_or_default();
+        // A shell's [...] class would match nothing here, silently.
+        if pat.contains(&'[') && !input.exists() {
+            return Err(StreamError::Input(format!(
+                "{}: only the wildcards * and ? are supported, not [...] classes",
+                input.display()
+            )));
+        }
         (dir, Some(pat))
     } else {
         let why = if input.exists() {
@@ -125,17 +132,15 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             // Named like a frame: say why it is not one (its number would
             // otherwise show only as a numbering gap). Other folders are not
             // frames (e.g. an output folder inside the input).
+            // The notes are logged where they are added to the summary
+            // (`Pipeline::note`), once.
             if is_nifti(&path) {
-                let note = not_a_file_note(&path);
-                tracing::warn!("{note}");
-                listing.notes.push(note);
+                listing.notes.push(not_a_file_note(&path));
             }
             continue;
         }
         if !is_nifti(&path) {
-            let note = not_nifti_note(&path);
-            tracing::info!("{note}");
-            listing.notes.push(note);
+            listing.notes.push(not_nifti_note(&path));
             continue;
         }
         files.push(path);
@@ -175,9 +180,27 @@ pub fn list_frames(input: &Path) -> Result<Listing, StreamError> {
             }
         }
     } else {
-        listing.notes.push(
-            "file names do not carry distinct frame numbers: frames indexed by name order".into(),
-        );
+        // Name the first clash: two files of one number, or one without any.
+        let clash = numbered
+            .windows(2)
+            .find(|w| w[0].0.is_some() && w[0].0 == w[1].0)
+            .map(|w| {
+                format!(
+                    " ({} and {} have the same number)",
+                    w[0].1.display(),
+                    w[1].1.display()
+                )
+            })
+            .or_else(|| {
+                numbered
+                    .iter()
+                    .find(|f| f.0.is_none())
+                    .map(|f| format!(" ({} has no number)", f.1.display()))
+            })
+            .unwrap_or_default();
+        listing.notes.push(format!(
+            "file names do not carry distinct frame numbers{clash}: frames indexed by name order"
+        ));
         listing.frames = numbered
             .into_iter()
             .enumerate()
@@ -776,6 +799,41 @@ mod tests {
             let e = time_step_s(p, 10).unwrap_err();
             assert!(e.contains("not a dynamic sequence's"), "{e}");
         }
+    }
+
+    /// A bracket class in a glob is refused as such (it matched nothing and
+    /// the message said that no frames were found).
+    #[test]
+    fn a_bracket_glob_is_refused_as_unsupported() {
+        let dir = tempfile::tempdir().unwrap();
+        let glob = dir.path().join("frame_00[0-2]?.nii.gz");
+        let Err(StreamError::Input(e)) = list_frames(&glob) else {
+            panic!("a [...] glob was accepted");
+        };
+        assert!(
+            e.contains("only the wildcards * and ? are supported, not [...]"),
+            "{e}"
+        );
+    }
+
+    /// Two files of one number switch the folder to name order, and the
+    /// note names them (it named neither, and the frames after shifted).
+    #[test]
+    fn a_duplicate_frame_number_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["frame_6.nii", "frame_07.nii", "frame_7.nii", "frame_8.nii"] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        let l = list_frames(dir.path()).unwrap();
+        let want = format!(
+            "file names do not carry distinct frame numbers ({} and {} have the same \
+             number): frames indexed by name order",
+            dir.path().join("frame_07.nii").display(),
+            dir.path().join("frame_7.nii").display()
+        );
+        assert_eq!(l.notes, vec![want]);
+        let idx: Vec<usize> = l.frames.iter().map(|f| f.index).collect();
+        assert_eq!(idx, vec![0, 1, 2, 3]);
     }
 
     /// Entries named like frames that are not regular files are skipped

@@ -352,10 +352,9 @@ fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64),
         }
         return Err(TrackError::BadTarget(format!(
             "the surface spans {:.0} x {:.0} x {:.0} mm, more than the attachment grid \
-             holds at width {} mm ({MAX_NODES:.0} nodes of {} mm): widen the attachment \
-             width (--attachment-width, track.attachment_width) to at least {:.1} mm, or, \
-             if the organ is not that large, check the voxel spacing (world millimetres \
-             expected)",
+             holds at width {} mm ({MAX_NODES:.0} nodes of {} mm): not an organ in world \
+             millimetres (check the voxel spacing), or a width too small for it: at least \
+             {:.1} mm fits (--attachment-width, track.attachment_width)",
             e.x,
             e.y,
             e.z,
