@@ -55,6 +55,15 @@ fn assert_targets(
     println!("{what}: V {v} valence4 {val4:.4} edge_cv {cv:.4} dist {mean:.2e}/{max:.2e}");
 }
 
+/// The default remesh of `mask` (dense surface `dense`) at N = `n`.
+fn remesh_at(mask: &Mask, dense: &organflow::mesh::TriMesh, n: usize) -> QuadMesh {
+    let cfg = RemeshConfig {
+        vertices: n,
+        ..Default::default()
+    };
+    quad_remesh_surface(mask, dense, &cfg).expect("remesh")
+}
+
 #[test]
 fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
     for name in ["ball", "ellipsoid", "bladder"] {
@@ -62,11 +71,7 @@ fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
         let mask = shape_mask(&shape, Vec3::new(0.2, -0.3, 0.1), [1.0; 3]);
         let dense = marching_cubes(&mask);
         for n in [350, 1400] {
-            let cfg = RemeshConfig {
-                vertices: n,
-                ..Default::default()
-            };
-            let q = quad_remesh_surface(&mask, &dense, &cfg).expect("remesh");
+            let q = remesh_at(&mask, &dense, n);
             assert_targets(&format!("{name} N={n}"), &q, &dense, n, 1.0);
         }
     }
@@ -89,11 +94,7 @@ fn a_flat_elongated_ellipsoid_keeps_its_tips_and_even_edges() {
     let mask = shape_mask(&shape, Vec3::new(0.2, -0.3, 0.1), [1.0; 3]);
     let dense = marching_cubes(&mask);
     for n in [350, 1400] {
-        let cfg = RemeshConfig {
-            vertices: n,
-            ..Default::default()
-        };
-        let q = quad_remesh_surface(&mask, &dense, &cfg).expect("remesh");
+        let q = remesh_at(&mask, &dense, n);
         assert!(is_closed_quad_manifold(q.topology()) && q.topology().euler() == 2);
         let cv = edge_cv(&q);
         let (_, off) = organflow::mesh::quality::surface_to_mesh(&dense, &q);
