@@ -444,6 +444,41 @@ fn loop_closure_survives_a_grid_change() {
     }
 }
 
+/// An organ drifting rigidly through a fixed field of view (a patient
+/// shifting: 2 mm, one voxel, per breath) still closes the loop at its
+/// rests: the rest mask and mesh are moved by the whole voxels of the drift
+/// first. Before, the closure compared the masks in place and stopped at the
+/// first rest (0 of 3 re-anchored), and c at the rests fell with the chain's
+/// drift.
+#[test]
+fn a_drifting_organ_keeps_its_loop_closure() {
+    let dir = tempfile::tempdir().unwrap();
+    let shape = Shape::Ellipsoid {
+        semi_axes: [30.0, 24.0, 20.0],
+    };
+    let grid = grid_around(&shape, Vec3::zeros(), [2.0; 3], 14.0);
+    let frames = (0..26).map(|i| {
+        let phase = i as f64 / 8.0;
+        let (s, dx) = (
+            1.0 + 0.2 * (std::f64::consts::PI * phase).sin().powi(2),
+            2.0 * phase,
+        );
+        let q = 1.0 / s.sqrt();
+        let m = rasterize(&grid, |p| {
+            shape.contains(Vec3::new((p.x - dx) / s, p.y / q, p.z / q))
+        });
+        Frame::new(i, i as f64 / 4.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(4.0), dir.path(), frames);
+    assert_eq!(s.ok, 26);
+    eprintln!("geodesic c(t): {}", geodesic_series(&recs));
+    for f in [8, 16, 24] {
+        assert!(recs[f].reanchored, "frame {f} not re-anchored");
+        let c = recs[f].corr.geodesic.unwrap();
+        assert!(c >= 0.999, "frame {f}: geodesic c = {c}");
+    }
+}
+
 /// A frame whose organ reaches the image border (cut by the field of view,
 /// but within the volume check) is processed and noted once.
 #[test]

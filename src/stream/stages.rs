@@ -6,7 +6,8 @@ use crate::describe::{DescriptorSolver, Descriptors};
 use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{
-    boundary_displacement_mm, clean_binary_mask, clean_mask_named, resample_nearest, Mask,
+    boundary_displacement_mm, clean_binary_mask, clean_mask_named, drift_voxels, resample_nearest,
+    shifted, Mask,
 };
 use crossbeam_channel::Receiver;
 use std::collections::VecDeque;
@@ -378,12 +379,28 @@ impl TrackStage {
         let mesh = match (&self.last_good, &mut self.reference) {
             (Some(prev), Some(reference)) => {
                 // Disabled (0): no displacement to compute (~4 ms per frame).
+                // The rest mask is first moved by the whole voxels the organ
+                // has drifted (a patient shifting 4 mm over a scan once
+                // switched the closure off for good: 58 -> 15 re-anchored
+                // frames, frequency +2.2 %, geodesic c at rests 0.87), and
+                // the reference mesh with it.
                 let area_mm2 = reference.area_mm2;
-                reanchored = self.reanchor_mm > 0.0
-                    && reference.mask_on(&p.mask.grid).is_some_and(|rest| {
-                        boundary_displacement_mm(&p.mask, rest, area_mm2, REANCHOR_BLUR_VOXELS)
-                            .is_some_and(|d| d <= self.reanchor_mm)
-                    });
+                let mut drift = [0i64; 3];
+                if self.reanchor_mm > 0.0 {
+                    if let Some(rest) = reference.mask_on(&p.mask.grid) {
+                        drift = drift_voxels(&p.mask, rest);
+                        let moved;
+                        let rest = if drift == [0; 3] {
+                            rest
+                        } else {
+                            moved = shifted(rest, drift);
+                            &moved
+                        };
+                        reanchored =
+                            boundary_displacement_mm(&p.mask, rest, area_mm2, REANCHOR_BLUR_VOXELS)
+                                .is_some_and(|d| d <= self.reanchor_mm);
+                    }
+                }
                 // A switch between chained and re-anchored tracking starts
                 // from a fixed state: the state the first such switch of a
                 // breath left (zero momenta into the first run), so that a
@@ -404,7 +421,15 @@ impl TrackStage {
                     }
                 }
                 self.last_reanchored = reanchored;
-                let source = if reanchored { &reference.mesh } else { prev };
+                let moved_reference;
+                let source = match reanchored {
+                    false => prev,
+                    true if drift == [0; 3] => &reference.mesh,
+                    true => {
+                        moved_reference = translated(&reference.mesh, &p.mask.grid, drift)?;
+                        &moved_reference
+                    }
+                };
                 match self.tracker.track(source, &p.target) {
                     Ok(r) => {
                         tracing::debug!(
@@ -471,6 +496,18 @@ impl TrackStage {
             flipped_faces,
         })
     }
+}
+
+/// `mesh` moved by `s` voxels of `grid` (in world mm).
+fn translated(
+    mesh: &QuadMesh,
+    grid: &crate::volume::Grid,
+    s: [i64; 3],
+) -> Result<QuadMesh, String> {
+    let o = grid.to_world(crate::Vec3::zeros());
+    let t = grid.to_world(crate::Vec3::new(s[0] as f64, s[1] as f64, s[2] as f64)) - o;
+    let positions = mesh.positions.iter().map(|p| p + t).collect();
+    QuadMesh::new(mesh.topology().clone(), positions).map_err(|e| e.to_string())
 }
 
 /// The maps of one frame: those correlated (per descriptor) and every

@@ -50,6 +50,41 @@ pub fn boundary_displacement_mm(a: &Mask, b: &Mask, area_mm2: f64, radius: usize
     Some(volume / area_mm2)
 }
 
+/// Whole-voxel shift s (per grid axis) that best moves `b` onto `a`: the
+/// difference of their voxel centroids, rounded; zeros when either is empty.
+pub fn drift_voxels(a: &Mask, b: &Mask) -> [i64; 3] {
+    let centroid = |m: &Mask| {
+        let (mut sum, mut n) = ([0.0f64; 3], 0usize);
+        for ((i, j, k), &v) in m.data.indexed_iter() {
+            if v != 0 {
+                sum[0] += i as f64;
+                sum[1] += j as f64;
+                sum[2] += k as f64;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| sum.map(|x| x / n as f64))
+    };
+    match (centroid(a), centroid(b)) {
+        (Some(ca), Some(cb)) => std::array::from_fn(|c| (ca[c] - cb[c]).round() as i64),
+        _ => [0; 3],
+    }
+}
+
+/// `mask` moved by `s` voxels along the grid axes (voxel i takes the value of
+/// i - s; 0 where that lies outside the grid).
+pub fn shifted(mask: &Mask, s: [i64; 3]) -> Mask {
+    let d = mask.grid.dims;
+    let mut out = Mask::filled(mask.grid.clone(), 0);
+    for ((i, j, k), v) in out.data.indexed_iter_mut() {
+        let q = [i as i64 - s[0], j as i64 - s[1], k as i64 - s[2]];
+        if (0..3).all(|a| q[a] >= 0 && (q[a] as usize) < d[a]) {
+            *v = mask.data[[q[0] as usize, q[1] as usize, q[2] as usize]];
+        }
+    }
+    out
+}
+
 /// `mask` sampled on `grid` by nearest voxel in world coordinates (0 outside
 /// it): exact when `grid` holds the same voxel centres in another storage
 /// order (permuted or flipped axes). `None` when an affine is singular.
@@ -95,6 +130,20 @@ mod tests {
 
     fn ball(grid: &crate::volume::Grid, r: f64) -> Mask {
         rasterize(grid, |p| p.norm() <= r)
+    }
+
+    /// A mask moved by whole voxels is found moved by them, and moving it
+    /// back restores it (the loop closure's drift compensation).
+    #[test]
+    fn a_whole_voxel_drift_is_found_and_undone() {
+        let grid = grid_around(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3], 6.0);
+        let a = ball(&grid, 12.0);
+        let s = [2, 0, -3];
+        let b = shifted(&a, s);
+        assert_eq!(b.count(), a.count(), "the ball stays inside the grid");
+        assert_eq!(drift_voxels(&b, &a), s);
+        assert_eq!(shifted(&b, s.map(|x| -x)).data, a.data);
+        assert_eq!(drift_voxels(&a, &Mask::filled(grid.clone(), 0)), [0; 3]);
     }
 
     #[test]
