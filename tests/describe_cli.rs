@@ -265,3 +265,30 @@ fn an_output_that_is_an_input_is_refused() {
     }
     assert_eq!(std::fs::read(&a).unwrap(), before, "the mesh was changed");
 }
+
+/// Degenerate faces are warned about in the reference as in the described
+/// mesh, naming the file (the reference's went unmentioned).
+#[test]
+fn a_reference_with_degenerate_faces_is_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = cube_sphere(6, 20.0, Vec3::zeros());
+    let q = m.topology().quads()[40];
+    let centroid = q.iter().map(|&i| m.positions[i as usize]).sum::<Vec3>() / 4.0;
+    let mut collapsed = m.positions.clone();
+    for &i in &q {
+        collapsed[i as usize] = centroid;
+    }
+    let (mesh, reference) = (dir.path().join("m.obj"), dir.path().join("ref.obj"));
+    write_obj(&mesh, &m.positions, m.topology().quads());
+    write_obj(&reference, &collapsed, m.topology().quads());
+    let out = dir.path().join("d.csv");
+    let o = organflow(&[&mesh, p("--reference"), &reference, p("--out"), &out]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let want = format!("{}: 5 degenerate (zero-area) face(s)", reference.display());
+    assert!(err.contains(&want), "{err}");
+    assert!(
+        !err.contains(&format!("{}: 5 degenerate", mesh.display())),
+        "{err}"
+    );
+}

@@ -64,6 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let d = solver
                 .compute(&r, None, None)
                 .with_context(|| format!("reference {}", path.display()))?;
+            warn_degenerate(path, d.degenerate_faces);
             Some(d)
         }
         None => None,
@@ -84,13 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(r) => format!("describing {} against {}", args.mesh.display(), r.display()),
             None => format!("describing {}", args.mesh.display()),
         })?;
-    if d.degenerate_faces > 0 {
-        tracing::warn!(
-            "{}: {} degenerate (zero-area) face(s) left out of the dihedral angles and curvature",
-            args.mesh.display(),
-            d.degenerate_faces
-        );
-    }
+    warn_degenerate(&args.mesh, d.degenerate_faces);
     if let Some(k) = &d.implicit_curvature {
         let undefined = k.values.iter().filter(|v| v.is_nan()).count();
         if undefined > 0 {
@@ -139,4 +134,16 @@ fn write_csv(path: &Path, mesh: &QuadMesh, d: &Descriptors) -> anyhow::Result<()
         w.flush()
     };
     write(&mut w).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Warns of the degenerate faces of a mesh (the described one or its
+/// reference: the reference's once went unmentioned).
+fn warn_degenerate(path: &std::path::Path, faces: usize) {
+    if faces > 0 {
+        tracing::warn!(
+            "{}: {faces} degenerate (zero-area) face(s) left out of the dihedral angles and \
+             curvature",
+            path.display()
+        );
+    }
 }
