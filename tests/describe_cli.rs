@@ -155,6 +155,17 @@ fn user_errors_are_clear() {
         &f("d.csv"),
     ]));
     assert!(e.contains("--mask"), "{e}");
+    // A negative radius is refused as a value, not as an unknown flag "-5".
+    let e = stderr(organflow(&[
+        &f("a.vtk"),
+        p("--mask"),
+        &f("missing.nii"),
+        p("--radius"),
+        p("-5"),
+        p("--out"),
+        &f("d.csv"),
+    ]));
+    assert!(e.contains("--radius -5: must be in (0, 1e6] (mm)"), "{e}");
 }
 
 /// Writes `quads` over the positions of a cube-sphere as an OBJ file.

@@ -129,6 +129,19 @@ fn mesh_command_fails_clearly() {
         !ok && err.contains("--vertices 3: must be in 24..=200000"),
         "{err}"
     );
+    // A negative count is a value of --vertices, not an unknown flag "-5".
+    let (ok, err) = organflow(&[
+        "mesh",
+        ball.to_str().unwrap(),
+        "--vertices",
+        "-5",
+        "--out",
+        o,
+    ]);
+    assert!(
+        !ok && err.contains("invalid value '-5' for '--vertices"),
+        "{err}"
+    );
     // Before any input is read, named as the option (a missing mask had
     // been reported first).
     let (ok, err) = organflow(&[

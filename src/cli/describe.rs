@@ -26,7 +26,7 @@ pub struct Args {
     pub mask: Option<PathBuf>,
     /// Outer sphere radius R of the geodesic feature in mm (default 0.8 x the
     /// mask's pole-to-pole length). Needs --mask.
-    #[arg(long, requires = "mask")]
+    #[arg(long, requires = "mask", allow_negative_numbers = true)]
     pub radius: Option<f64>,
     /// Output: .csv (header x,y,z,<descriptors>, one row per vertex) or .vtk
     /// (the mesh with every descriptor as point data).

@@ -20,7 +20,7 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Outer sphere radius R in mm (default 0.8 x the pole-to-pole length).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub radius: Option<f64>,
     /// Sphere centre X,Y,Z in world mm (default: the coordinate-wise median of the mask region).
     #[arg(

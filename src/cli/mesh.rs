@@ -15,7 +15,7 @@ pub struct Args {
     /// probabilistic: thresholded, largest component kept, holes filled).
     pub mask: PathBuf,
     /// Target vertex count N (the result is within +-10 %).
-    #[arg(long, default_value_t = 350)]
+    #[arg(long, default_value_t = 350, allow_negative_numbers = true)]
     pub vertices: usize,
     /// Output mesh: `.vtk` (legacy POLYDATA), `.obj` or `.ply`; VTK and PLY
     /// are binary (PLY little-endian) unless `--ascii`.
