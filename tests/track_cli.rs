@@ -351,7 +351,10 @@ fn a_strained_mesh_is_warned_about() {
         String::from_utf8_lossy(&st.stderr)
     );
     let warnings = r["warnings"].to_string();
-    assert!(warnings.contains("slid along the surface"), "{r}");
+    assert!(
+        warnings.contains("strained by a slide along the surface"),
+        "{r}"
+    );
 }
 
 /// An attachment width too small for the grid to hold names the option and

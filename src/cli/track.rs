@@ -183,7 +183,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (None, Some(path)) => {
             let PointsCsv { points, areas, .. } = read_points_csv(path, Header::Optional)?;
             let areas = match areas {
-                Some(a) => {
+                // Negative or non-finite areas get the tracker's own message.
+                Some(a) if a.iter().all(|&x| x.is_finite() && x >= 0.0) => {
                     // Relative weights (summing to 1) or cm^2 passed the
                     // reader but read as an organ 1000x too small.
                     let given: f64 = a.iter().sum();
@@ -203,6 +204,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     }
                     a
                 }
+                Some(a) => a,
                 None => {
                     // Equal 1/N weights are biased by the sampling density (METHOD.md §2).
                     let a = point_areas(&points)
@@ -298,9 +300,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (shrunk, stretched) = edge_ratios(&source, &r.mesh);
     if stretched > MAX_EDGE_RATIO || shrunk < 1.0 / MAX_EDGE_RATIO {
         warnings.push(format!(
-            "edges of the tracked mesh changed length by x{shrunk:.2} to x{stretched:.2}: the \
-             mesh slid along the surface (a surface distance cannot see that; a rigid motion \
-             of several mm is best removed before tracking, or a wider --kernel-width used)"
+            "edges of the tracked mesh changed length by x{shrunk:.2} to x{stretched:.2}: \
+             strained by a slide along the surface (which a surface distance cannot see: a \
+             rigid motion of several mm is best removed before tracking, or a wider \
+             --kernel-width used) or by a large change of size"
         ));
     }
     for w in &warnings {

@@ -258,13 +258,14 @@ pub fn quad_remesh_surface(
     }
     lap("locate");
     let mut topology = Arc::new(QuadTopology::new(positions.len(), quads.clone())?);
+    let sweeps = relax_sweeps(cfg.relax_iterations, n);
     relax(
         &topology,
         &mut positions,
         &dense_distance,
-        COARSE_SWEEPS * cfg.relax_iterations,
+        sweeps.max(2 * cfg.relax_iterations),
     );
-    for (level, &fine) in chain.iter().enumerate().rev().skip(1) {
+    for &fine in chain.iter().rev().skip(1) {
         let (fine_lattice, fine_quads) = box_lattice(fine);
         positions = upsample(&lattice, &positions, dims, &fine_lattice, fine)
             .into_iter()
@@ -272,13 +273,7 @@ pub fn quad_remesh_surface(
             .collect();
         (lattice, quads, dims) = (fine_lattice, fine_quads, fine);
         topology = Arc::new(QuadTopology::new(positions.len(), quads.clone())?);
-        // Below the finest level sweeps are cheap (a quarter of its vertices or fewer).
-        let iterations = if level == 0 {
-            level_iterations(cfg.relax_iterations, positions.len())
-        } else {
-            COARSE_SWEEPS * cfg.relax_iterations
-        };
-        relax(&topology, &mut positions, &dense_distance, iterations);
+        relax(&topology, &mut positions, &dense_distance, sweeps);
     }
     lap("relax");
     if cfg.smooth_iterations > 0 {
@@ -922,17 +917,16 @@ fn project(surface: &SurfaceDistance, p: Vec3) -> (Vec3, Vec3) {
     }
 }
 
-/// Relaxation sweeps on the finest level, of `vertices`: `base` up to
-/// N = 350, then in proportion to the vertex count (the relaxation evens the
-/// spacing out by diffusion, ~L^2 ∝ N sweeps across a grid of L cells; the
-/// 80 x 40 x 24 mm ellipsoid at N = 1,400 kept edge_cv 0.145 after 30, 0.122
-/// after 120), at most [`COARSE_SWEEPS`] base.
-fn level_iterations(base: usize, vertices: usize) -> usize {
-    (base * vertices / 350).clamp(base, COARSE_SWEEPS * base)
+/// Relaxation sweeps of every grid for a mesh of N = `vertices`: `base` up
+/// to N = 350, then in proportion to N, at most 4 base (the relaxation evens
+/// the spacing out by diffusion, ~L^2 ∝ N sweeps across a grid of L cells;
+/// the 80 x 40 x 24 mm ellipsoid at N = 1,400 kept edge_cv 0.145 with 30 per
+/// grid, 0.119 with 120). The coarsest grid gets at least 2 base. Up to
+/// N = 350 the counts are those of before session 13: more sweeps there
+/// doubled the curvature and distortion error ratios of a 2 mm stream.
+fn relax_sweeps(base: usize, vertices: usize) -> usize {
+    (base * vertices / 350).clamp(base, 4 * base)
 }
-
-/// Relaxation sweeps of the coarser levels, in units of `relax_iterations`.
-const COARSE_SWEEPS: usize = 4;
 
 /// Fraction of the way to the relaxation target a sweep moves a vertex.
 const STEP: f64 = 0.5;
