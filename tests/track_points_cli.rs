@@ -397,4 +397,16 @@ fn relative_point_weights_are_refused_naming_the_units() {
         "{err}"
     );
     assert!(moved.is_none() && report.is_none());
+    // Negative areas are not a question of units: they keep their own message.
+    write_points(
+        &path,
+        "x,y,z,area_mm2",
+        pts.iter().map(|p| format!("{},{},{},-1", p.x, p.y, p.z)),
+    );
+    let (st, _, _) = track_points(dir.path(), &cube_sphere(5, 15.0, Vec3::zeros()), &path, &[]);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        !st.status.success() && err.contains("point areas must be finite and >= 0"),
+        "{err}"
+    );
 }
