@@ -7,7 +7,7 @@ use crate::geodesic::GeodesicSolver;
 use crate::mesh::{marching_cubes, QuadMesh, SurfaceDistance, TriMesh};
 use crate::volume::{
     boundary_displacement_mm, clean_binary_mask, clean_mask_named, drift_voxels, resample_nearest,
-    shifted, Mask,
+    shifted, voxel_centroid, Mask,
 };
 use crossbeam_channel::Receiver;
 use std::collections::VecDeque;
@@ -170,6 +170,8 @@ struct Reference {
     /// The mask resampled onto the grid of the latest frame on another grid
     /// (a grid change mid-sequence), for the loop-closure test.
     on_other_grid: Option<Mask>,
+    /// The mask's voxel centroid on the latest frame's grid (for the drift).
+    centroid: Option<(crate::volume::Grid, [f64; 3])>,
 }
 
 impl Reference {
@@ -183,6 +185,17 @@ impl Reference {
             self.on_other_grid = resample_nearest(&self.mask, grid);
         }
         self.on_other_grid.as_ref()
+    }
+
+    /// The reference mask on `grid` and its voxel centroid there (computed
+    /// once per grid, not per frame); `None` also for an empty mask.
+    fn rest_on(&mut self, grid: &crate::volume::Grid) -> Option<(&Mask, [f64; 3])> {
+        if self.centroid.as_ref().is_none_or(|(g, _)| g != grid) {
+            let c = voxel_centroid(self.mask_on(grid)?)?;
+            self.centroid = Some((grid.clone(), c));
+        }
+        let c = self.centroid.as_ref()?.1;
+        Some((self.mask_on(grid)?, c))
     }
 }
 
@@ -387,8 +400,10 @@ impl TrackStage {
                 let area_mm2 = reference.area_mm2;
                 let mut drift = [0i64; 3];
                 if self.reanchor_mm > 0.0 {
-                    if let Some(rest) = reference.mask_on(&p.mask.grid) {
-                        drift = drift_voxels(&p.mask, rest);
+                    if let (Some((rest, rest_centroid)), Some(centroid)) =
+                        (reference.rest_on(&p.mask.grid), voxel_centroid(&p.mask))
+                    {
+                        drift = drift_voxels(centroid, rest_centroid);
                         let moved;
                         let rest = if drift == [0; 3] {
                             rest
@@ -487,6 +502,7 @@ impl TrackStage {
             mask: p.mask.clone(),
             area_mm2: p.target.area_mm2(),
             on_other_grid: None,
+            centroid: None,
         });
         self.pending = Some((mesh.clone(), reference));
         Ok(Tracked {

@@ -331,18 +331,21 @@ fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64),
         lo_c = lo_c.inf(c);
         hi_c = hi_c.sup(c);
     }
-    let box_mm3: f64 = (hi_c - lo_c + Vec3::repeat(4.0 * w)).iter().product();
+    // The grid's box at width w (samples plus 2 w on every side), mm^3.
+    let box_at = |w: f64| {
+        (hi_c - lo_c + Vec3::repeat(4.0 * w))
+            .iter()
+            .product::<f64>()
+    };
+    let box_mm3 = box_at(w);
     let h = cfg
         .grid_spacing()
         .max((box_mm3 / MAX_NODES).cbrt())
         .min(0.5 * w);
     // Coarser than w / 2 the field would be wrong: past that, refuse (an
     // extent of metres is a spacing or unit error, not an organ).
-    let fits = |w: f64| {
-        let e = hi_c - lo_c + Vec3::repeat(4.0 * w);
-        e.iter().product::<f64>() / (0.5 * w).powi(3) <= 1.01 * MAX_NODES
-    };
-    if !fits(w) {
+    let fits = |w: f64| box_at(w) / (0.5 * w).powi(3) <= 1.01 * MAX_NODES;
+    if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
         let e = hi_c - lo_c;
         // The smallest width whose grid fits, to 5 % (an organ's extent over
         // ~150 nodes of w / 2: 0.9 mm for a 70 mm bladder).

@@ -50,25 +50,25 @@ pub fn boundary_displacement_mm(a: &Mask, b: &Mask, area_mm2: f64, radius: usize
     Some(volume / area_mm2)
 }
 
-/// Whole-voxel shift s (per grid axis) that best moves `b` onto `a`: the
-/// difference of their voxel centroids, rounded; zeros when either is empty.
-pub fn drift_voxels(a: &Mask, b: &Mask) -> [i64; 3] {
-    let centroid = |m: &Mask| {
-        let (mut sum, mut n) = ([0.0f64; 3], 0usize);
-        for ((i, j, k), &v) in m.data.indexed_iter() {
-            if v != 0 {
-                sum[0] += i as f64;
-                sum[1] += j as f64;
-                sum[2] += k as f64;
-                n += 1;
-            }
+/// Mean voxel index of the set voxels of `m`; `None` when it is empty.
+pub fn voxel_centroid(m: &Mask) -> Option<[f64; 3]> {
+    let (mut sum, mut n) = ([0.0f64; 3], 0usize);
+    for ((i, j, k), &v) in m.data.indexed_iter() {
+        if v != 0 {
+            sum[0] += i as f64;
+            sum[1] += j as f64;
+            sum[2] += k as f64;
+            n += 1;
         }
-        (n > 0).then(|| sum.map(|x| x / n as f64))
-    };
-    match (centroid(a), centroid(b)) {
-        (Some(ca), Some(cb)) => std::array::from_fn(|c| (ca[c] - cb[c]).round() as i64),
-        _ => [0; 3],
     }
+    (n > 0).then(|| sum.map(|x| x / n as f64))
+}
+
+/// Whole-voxel shift s (per grid axis) that best moves a mask of voxel
+/// centroid `b` onto one of centroid `a` (see [`voxel_centroid`]): their
+/// difference, rounded.
+pub fn drift_voxels(a: [f64; 3], b: [f64; 3]) -> [i64; 3] {
+    std::array::from_fn(|c| (a[c] - b[c]).round() as i64)
 }
 
 /// `mask` moved by `s` voxels along the grid axes (voxel i takes the value of
@@ -141,9 +141,10 @@ mod tests {
         let s = [2, 0, -3];
         let b = shifted(&a, s);
         assert_eq!(b.count(), a.count(), "the ball stays inside the grid");
-        assert_eq!(drift_voxels(&b, &a), s);
+        let centroid = |m: &Mask| voxel_centroid(m).expect("not empty");
+        assert_eq!(drift_voxels(centroid(&b), centroid(&a)), s);
         assert_eq!(shifted(&b, s.map(|x| -x)).data, a.data);
-        assert_eq!(drift_voxels(&a, &Mask::filled(grid.clone(), 0)), [0; 3]);
+        assert_eq!(voxel_centroid(&Mask::filled(grid.clone(), 0)), None);
     }
 
     #[test]
