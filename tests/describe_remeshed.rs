@@ -104,7 +104,11 @@ fn ellipsoid_h(ax: [f64; 3], p: &Vec3) -> f64 {
 /// (Pearson of H with the closed form, vertices with H < 0) on the
 /// (34, 24, 17) mm ellipsoid's mask at `spacing`, remeshed at `vertices`.
 fn remeshed_ellipsoid(spacing: [f64; 3], vertices: usize) -> (f64, usize) {
-    let ax = [34.0, 24.0, 17.0];
+    remeshed_ellipsoid_of([34.0, 24.0, 17.0], spacing, vertices)
+}
+
+/// As [`remeshed_ellipsoid`] for the semi-axes `ax` (mm).
+fn remeshed_ellipsoid_of(ax: [f64; 3], spacing: [f64; 3], vertices: usize) -> (f64, usize) {
     let mask = shape_mask(&Shape::Ellipsoid { semi_axes: ax }, Vec3::zeros(), spacing);
     let cfg = RemeshConfig {
         vertices,
@@ -128,7 +132,7 @@ fn remeshed_ellipsoid(spacing: [f64; 3], vertices: usize) -> (f64, usize) {
     let r = sxy / (sxx * syy).sqrt();
     let negative = h.iter().filter(|&&x| x < 0.0).count();
     println!(
-        "remeshed ellipsoid, {spacing:?} mm, {} vertices: Pearson {r:.4}, {negative} with H < 0",
+        "remeshed ellipsoid {ax:?}, {spacing:?} mm, {} vertices: Pearson {r:.4}, {negative} with H < 0",
         h.len()
     );
     (r, negative)
@@ -138,11 +142,27 @@ fn remeshed_ellipsoid(spacing: [f64; 3], vertices: usize) -> (f64, usize) {
 fn remeshed_ellipsoid_curvature_correlates_with_closed_form() {
     // Issue: Pearson >= 0.97 on the (34, 24, 17) mm ellipsoid, met on the
     // analytic mesh (0.998, describe_geometry). From its 1 mm mask remeshed
-    // at the default 350 vertices we measure 0.973 (0.992 at 1,388
+    // at the default 350 vertices we measure 0.977 (0.993 at 1,388
     // vertices; 0.970 / 0.895 with the vertices on the terraced dense
     // surface).
     let (r, _) = remeshed_ellipsoid([1.0; 3], 350);
     assert!(r >= 0.97, "Pearson {r}");
+    let (r, _) = remeshed_ellipsoid([1.0; 3], 1400);
+    assert!(r >= 0.97, "1,400 vertices: Pearson {r}");
+}
+
+#[test]
+fn a_flattened_organ_keeps_the_curvature_of_its_rim() {
+    // A 50 x 50 x 20 mm oblate ellipsoid (rim radius of curvature 4 mm): the
+    // curvature diffusion's 9-voxel smoothing rounded its rim, Pearson 0.958
+    // at 1,408 vertices; shortened where H varies, 0.982 (obliquely rotated
+    // 0.964 -> 0.980; at 350 vertices 0.939 -> 0.959, where 4.5 mm edges
+    // span the rim). The issue's 0.97, at 1,400 vertices.
+    let (r, negative) = remeshed_ellipsoid_of([25.0, 25.0, 10.0], [1.0; 3], 1400);
+    assert!(
+        r >= 0.97 && negative == 0,
+        "Pearson {r}, {negative} with H < 0"
+    );
 }
 
 #[test]
@@ -151,8 +171,9 @@ fn thick_slices_keep_the_curvature_of_a_convex_organ_positive() {
     // the terraces at the poles are 2.5 mm tall. With the smoothing capped
     // at 0.3 of the smallest spacing they stayed in: Pearson 0.62 and 75
     // vertices with H < 0 at 1,400 vertices (0.93 at 350). Capped along the
-    // normal, measured 0.919 / 0 and 0.965 at 350; the bound leaves ~0.05
-    // for other centre placements.
+    // normal, measured 0.919 / 0 and 0.965 at 350 (0.973 / 0.970 after
+    // session 13's relaxation fix, 0.977 / 0.971 with the diffusion's second
+    // pass); the bound leaves ~0.05 for other centre placements.
     let (r, negative) = remeshed_ellipsoid([0.8, 0.8, 2.5], 1400);
     assert!(
         r >= 0.87 && negative == 0,

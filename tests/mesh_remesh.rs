@@ -82,10 +82,10 @@ fn ball_ellipsoid_and_bladder_meet_the_targets_at_350_and_1400() {
 /// tips (tangential offsets to the neighbours foreshortened by the
 /// curvature), leaving edge_cv 0.135 / 0.291 at N = 350 / 1,400 and the
 /// tips 3.7 / 4.1 mm outside the mesh. Bounds: the 0.12 for the edge
-/// CV; 2.5 voxels for the surface beyond the mesh (the sagitta of a 4.4 mm
-/// edge over the 3.6 mm tip radius is 0.7 mm, and the tip lies between
-/// vertices). Not asserted: the mean distance, 0.15-0.17 mm on this shape
-/// (the curvature diffusion rounds the rims; README, Limitations).
+/// CV and 0.15 mm for the mean distance (0.15-0.17 while the curvature
+/// diffusion rounded the rims at 9 voxels everywhere); 2.5 voxels for the
+/// surface beyond the mesh (the sagitta of a 4.4 mm edge over the 3.6 mm tip
+/// radius is 0.7 mm, and the tip lies between vertices).
 #[test]
 fn a_flat_elongated_ellipsoid_keeps_its_tips_and_even_edges() {
     let shape = Shape::Ellipsoid {
@@ -98,13 +98,83 @@ fn a_flat_elongated_ellipsoid_keeps_its_tips_and_even_edges() {
         assert!(is_closed_quad_manifold(q.topology()) && q.topology().euler() == 2);
         let cv = edge_cv(&q);
         let (_, off) = organflow::mesh::quality::surface_to_mesh(&dense, &q);
-        println!("N={n}: edge_cv {cv:.4}, surface beyond the mesh {off:.2} mm");
+        let (mean, _) = surface_distances(&q.positions, &SurfaceDistance::new(&dense));
+        println!(
+            "N={n}: edge_cv {cv:.4}, mean distance {mean:.3}, surface beyond the mesh {off:.2} mm"
+        );
         assert!(cv <= 0.12, "N={n}: edge_cv {cv}");
+        assert!(mean <= 0.15, "N={n}: mean distance {mean}");
         assert!(
             off <= 2.5,
             "N={n}: the surface reaches {off} mm from the mesh"
         );
     }
+}
+
+/// Flattened organs (an emptied bladder is a cushion): a 50 x 50 x 20 mm
+/// oblate ellipsoid, a 60 x 60 x 14 mm one and a coin 50 mm wide and 7 voxels
+/// thick with square edges.
+/// - The curvature diffusion rounded their rims: mean distance 0.21 / 0.16 mm
+///   at N = 350 / 1,400 on the first (0.15 is the bound).
+/// - The 60 x 60 x 14 mm one at N = 1,400 was refused: its coarsest grid
+///   had 3 x 3 x 1 cells, one cell across its thickness, and relaxed to a
+///   point (0 % covered).
+/// - The coin was refused at N = 350 (8 % covered).
+/// The coin's square edges lie between vertices, up to 2.2 mm off the mesh.
+#[test]
+fn flattened_organs_meet_the_targets() {
+    let oblate = shape_mask(
+        &Shape::Ellipsoid {
+            semi_axes: [25.0, 25.0, 10.0],
+        },
+        Vec3::new(0.3, -0.2, 0.1),
+        [1.0; 3],
+    );
+    let dense = marching_cubes(&oblate);
+    for n in [350, 1400] {
+        assert_targets(
+            &format!("oblate N={n}"),
+            &remesh_at(&oblate, &dense, n),
+            &dense,
+            n,
+            1.0,
+        );
+    }
+    let thin = shape_mask(
+        &Shape::Ellipsoid {
+            semi_axes: [30.0, 30.0, 7.0],
+        },
+        Vec3::new(0.3, -0.2, 0.1),
+        [1.0; 3],
+    );
+    let dense = marching_cubes(&thin);
+    // Its edge CV is 0.116-0.124 depending on the grid offset (4:1 shapes
+    // are past what one box chart evens out; README): bounded at 0.15.
+    let q = remesh_at(&thin, &dense, 1400);
+    assert!(is_closed_quad_manifold(q.topology()) && q.topology().euler() == 2);
+    let (mean, max) = surface_distances(&q.positions, &SurfaceDistance::new(&dense));
+    let area = q.triangulate().area() / dense.area();
+    println!(
+        "thin N=1400: edge_cv {:.4}, distance {mean:.3}/{max:.3}, area ratio {area:.3}",
+        edge_cv(&q)
+    );
+    assert!(
+        edge_cv(&q) <= 0.15 && mean <= 0.15 && max <= 0.5,
+        "thin: {mean} {max}"
+    );
+    assert!(area > 0.95, "thin: the mesh covers {area} of the surface");
+    let grid = Grid::axis_aligned([64, 64, 16], [1.0; 3], Vec3::zeros());
+    let coin = organflow::simulate::shapes::rasterize(&grid, |p| {
+        (p.x - 31.6).powi(2) + (p.y - 31.4).powi(2) <= 625.0 && (p.z - 7.5).abs() <= 3.0
+    });
+    let dense = marching_cubes(&coin);
+    assert_targets(
+        "coin N=350",
+        &remesh_at(&coin, &dense, 350),
+        &dense,
+        350,
+        1.0,
+    );
 }
 
 #[test]
@@ -224,11 +294,12 @@ fn bad_inputs_are_refused_with_messages() {
     });
     let e = err(&two, 100);
     assert!(e.contains("2 separate surfaces"), "{e}");
-    // A disc 7 voxels thick: its map squeezed the mesh into a 1-6 mm patch
-    // that lay on the surface (distances fine) but covered 3-5 % of it.
+    // A disc 2 voxels thick (7 voxels mesh, see above): its map squeezed
+    // the mesh into a patch that lay on the surface (distances fine) but
+    // covered 1 % of it.
     let grid = Grid::axis_aligned([64, 64, 16], [1.0; 3], Vec3::zeros());
     let disc = organflow::simulate::shapes::rasterize(&grid, |p| {
-        (p.x - 31.6).powi(2) + (p.y - 31.4).powi(2) <= 625.0 && (p.z - 7.5).abs() <= 3.0
+        (p.x - 31.6).powi(2) + (p.y - 31.4).powi(2) <= 625.0 && (p.z - 7.5).abs() <= 1.0
     });
     let e = err(&disc, 350);
     assert!(e.contains("covers only") && e.contains("too thin"), "{e}");

@@ -58,8 +58,9 @@ pub struct RemeshConfig {
     /// Approximate vertex count of the surface the spherical map is computed
     /// on (default 1,500; it only places the coarsest grid).
     pub param_vertices: usize,
-    /// Final curvature-diffusion iterations along the normals (see
-    /// `diffuse_curvature`): they take the vertices off the voxel terraces
+    /// Final curvature-diffusion iterations along the normals, per pass
+    /// (see `diffuse_curvature`; a second pass runs where the organ's own
+    /// curvature varies): they take the vertices off the voxel terraces
     /// of the dense surface, which would otherwise scatter curvature from
     /// normal differences, without shrinking the organ. Default 100, and
     /// more on fine meshes until the pull to the dense surface has settled
@@ -227,13 +228,17 @@ pub fn quad_remesh_surface(
     let axis_map = AxisMap::new(&param, &sphere, frame.axes.column(0).into_owned());
     // Coarse-to-fine box grids: each level halves the cell counts, down to
     // about COARSEST vertices; the sphere map places only the coarsest grid.
+    // No level gets one cell across an axis that has more: a one-cell-thick
+    // box folds on a thin organ (a 60 x 60 x 14 mm disc at N = 1,400: its
+    // 3 x 3 x 1 grid relaxed to a point).
     let mut chain = vec![box_dims(n, frame.extents)];
     loop {
         let last = chain[chain.len() - 1];
-        if box_count(last) <= COARSEST || last.iter().all(|&d| d == 1) {
+        let next = last.map(|d| d.div_ceil(2));
+        if box_count(last) <= COARSEST || (0..3).any(|a| next[a] == 1 && last[a] > 1) {
             break;
         }
-        chain.push(last.map(|d| d.div_ceil(2)));
+        chain.push(next);
     }
     let dense_distance = SurfaceDistance::new(dense);
     let mut dims = chain[chain.len() - 1];
@@ -991,6 +996,13 @@ fn relax(topo: &QuadTopology, pos: &mut [Vec3], surface: &SurfaceDistance, itera
 /// above the cut-off, and every vertex stays within [`MAX_SMOOTH_SHIFT`]
 /// voxel lengths (along its normal; `axes` = the grid's voxel axes in world
 /// mm) of its start `pos` on the dense surface.
+///
+/// Where the organ's own curvature varies within the cut-off (the rim of a
+/// flattened organ, the tips of an elongated one) that smoothing rounds the
+/// shape: it settles at an offset of about CUTOFF^4 times the surface
+/// Laplacian of H. So a second pass shortens the smoothing length there (see
+/// [`SHAPE_VARIATION`]), with the H of the first pass telling shape from
+/// terraces: on a ball it is constant and nothing changes.
 fn diffuse_curvature(
     topo: &QuadTopology,
     pos: &mut [Vec3],
@@ -1016,10 +1028,42 @@ fn diffuse_curvature(
     // 1.34 % after the 1,064 that settle it).
     let settle = (SETTLE / (DIFFUSION_STEP * beta)).ceil() as usize;
     let iterations = iterations.max(settle.min(MAX_DIFFUSION_ITERATIONS));
+    let start = pos.to_vec();
+    let mut betas = vec![beta; n];
+    let h = diffuse(topo, pos, &start, &betas, iterations, &cap);
+    let rings = (CUTOFF * voxel / mean_edge).round() as usize;
+    let variation = curvature_range(topo, &h, rings);
+    let largest_side = (0..3).map(|i| axes.column(i).norm()).fold(0.0, f64::max);
+    let shortest = MIN_SMOOTHING_SIDES * largest_side;
+    let mut shortened = false;
+    for (b, dh) in betas.iter_mut().zip(&variation) {
+        let length = (SHAPE_VARIATION / dh.max(f64::MIN_POSITIVE)).max(shortest);
+        let local = (mean_edge / length).powi(4).min(1.0);
+        if local > *b {
+            *b = local;
+            shortened = true;
+        }
+    }
+    if shortened {
+        diffuse(topo, pos, &start, &betas, iterations, &cap);
+    }
+}
+
+/// `iterations` Jacobi steps of the curvature diffusion with per-vertex pull
+/// weights `betas` towards `start`, each move clamped to `cap(normal)` from
+/// it; returns the vertex mean curvatures H_v of the last step.
+fn diffuse(
+    topo: &QuadTopology,
+    pos: &mut [Vec3],
+    start: &[Vec3],
+    betas: &[f64],
+    iterations: usize,
+    cap: &dyn Fn(&Vec3) -> f64,
+) -> Vec<f64> {
+    let n = pos.len();
     let mut normals = vec![Vec3::zeros(); n];
     let mut h = vec![0.0; n];
     let mut scale = vec![0.0; n];
-    let start = pos.to_vec();
     for _ in 0..iterations {
         normals.iter_mut().for_each(|x| *x = Vec3::zeros());
         for q in topo.quads() {
@@ -1050,7 +1094,7 @@ fn diffuse_curvature(
             let target = nb.iter().map(|&w| h[w as usize]).sum::<f64>() / nb.len() as f64;
             // Pull towards and clamp around the start on the dense surface:
             // |p - start| bounds the distance to it without a query.
-            let pull = beta * (start[v] - pos[v]).dot(&normals[v]);
+            let pull = betas[v] * (start[v] - pos[v]).dot(&normals[v]);
             let p =
                 pos[v] + DIFFUSION_STEP * (0.5 * (target - h[v]) * scale[v] + pull) * normals[v];
             let d = p - start[v];
@@ -1059,7 +1103,54 @@ fn diffuse_curvature(
             pos[v] = if l > cap { start[v] + cap / l * d } else { p };
         }
     }
+    h
 }
+
+/// Per vertex, the range (max - min) of the one-ring mean of `h` over the
+/// vertices within `rings` edges of it.
+fn curvature_range(topo: &QuadTopology, h: &[f64], rings: usize) -> Vec<f64> {
+    let n = h.len();
+    let smooth: Vec<f64> = (0..n)
+        .map(|v| {
+            let nb = topo.neighbours(v);
+            if nb.is_empty() {
+                h[v]
+            } else {
+                nb.iter().map(|&w| h[w as usize]).sum::<f64>() / nb.len() as f64
+            }
+        })
+        .collect();
+    let (mut hi, mut lo) = (smooth.clone(), smooth);
+    for _ in 0..rings {
+        let spread = |x: &[f64], pick: fn(f64, f64) -> f64| -> Vec<f64> {
+            (0..n)
+                .map(|v| {
+                    topo.neighbours(v)
+                        .iter()
+                        .fold(x[v], |a, &w| pick(a, x[w as usize]))
+                })
+                .collect()
+        };
+        hi = spread(&hi, f64::max);
+        lo = spread(&lo, f64::min);
+    }
+    hi.iter().zip(&lo).map(|(a, b)| a - b).collect()
+}
+
+/// Where H varies by dH (1/mm) within the cut-off around a vertex, the
+/// second diffusion pass smooths it over SHAPE_VARIATION / dH mm at most:
+/// 2 mm on the rim of a 50 x 50 x 20 mm oblate ellipsoid (dH ~ 0.1 /mm),
+/// unchanged on a ball. Tuned over balls (r = 12-45 mm), ellipsoids from
+/// 34 x 24 x 17 to 30 x 30 x 7 mm, bladders and a bean at 350 and 1,400
+/// vertices against the closed forms: the rounding of flat rims was
+/// 0.16-0.21 mm of mean distance to the dense surface at 9 voxels, 0.05-0.10
+/// with this (README, mesh figures).
+const SHAPE_VARIATION: f64 = 0.2;
+
+/// Shortest smoothing length of the second pass, in largest voxel sides:
+/// the terraces of a thick slice are not shape (0.8 x 0.8 x 3 mm ellipsoid
+/// at 1,400 vertices: H correlation 0.90 with this floor, 0.69 without).
+const MIN_SMOOTHING_SIDES: f64 = 2.5;
 
 /// Decay (in e-folds) of the pull's slowest transient the diffusion runs
 /// for at least (e^-4: 2 %).
