@@ -120,6 +120,7 @@ fn a_flat_elongated_ellipsoid_keeps_its_tips_and_even_edges() {
 ///   had 3 x 3 x 1 cells, one cell across its thickness, and relaxed to a
 ///   point (0 % covered).
 /// - The coin was refused at N = 350 (8 % covered).
+///
 /// The coin's square edges lie between vertices, up to 2.2 mm off the mesh.
 #[test]
 fn flattened_organs_meet_the_targets() {
