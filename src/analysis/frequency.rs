@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 /// Relative distance to the median interval within which an interval is a
 /// regular breath (breath-to-breath variability is 5-15 %; a split or missed
 /// peak changes an interval by 50 % or more).
-const INLIER: f64 = 0.25;
+pub(crate) const INLIER: f64 = 0.25;
 
 /// The current frequency estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

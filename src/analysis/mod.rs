@@ -223,6 +223,23 @@ pub struct MotionAnalysis {
     last_rest: Option<PerDescriptor<Option<f64>>>,
 }
 
+/// The maximum of c still pending at the end of the data ([`PeakDetector::pending`])
+/// when it can be a rest: once the rhythm is known, only within [`frequency::INLIER`]
+/// of a period after the last peak. A sequence that ends mid-exhale with
+/// c levelling off for a frame (2 mm voxels, 3 % boundary noise: a dip of
+/// 1e-5 half a period after the last rest) gave its flat top as the rest,
+/// and 1 - c there as every error ratio (geodesic 0.019 instead of 0.004).
+pub fn pending_rest(rests: &PeakDetector, frequency: &FrequencyEstimator) -> Option<Peak> {
+    let p = rests.pending()?;
+    let in_rhythm = match (frequency.estimate(), frequency.peak_times().last()) {
+        (Some(e), Some(&last)) => {
+            ((p.time_s - last) - e.period_s).abs() <= frequency::INLIER * e.period_s
+        }
+        _ => true,
+    };
+    in_rhythm.then_some(p)
+}
+
 impl MotionAnalysis {
     /// An analysis waiting for its reference frame.
     pub fn new(cfg: AnalysisConfig) -> Self {
@@ -367,7 +384,7 @@ impl MotionAnalysis {
     /// so also when the data end while c is still rising (1 - c there is not
     /// a revisit).
     pub fn error_ratio(&self) -> PerDescriptor<Option<f64>> {
-        let pending = self.rests.pending().and_then(|p| {
+        let pending = pending_rest(&self.rests, &self.frequency).and_then(|p| {
             let (t, c) = self.rest_candidate.as_ref()?;
             (p.sample_time_s > self.reference_time && *t == p.sample_time_s).then_some(c)
         });

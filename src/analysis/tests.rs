@@ -370,3 +370,34 @@ fn nearly_constant_reference_maps_are_named() {
     assert!((f[0].1 - 0.017).abs() < 0.0005, "{f:?}");
     assert_eq!(f[1], (Descriptor::Distortion, 0.0));
 }
+
+#[test]
+fn a_flat_top_half_a_breath_after_the_last_rest_is_not_a_rest() {
+    // Breaths of 32 frames at 8 fps, a(i) = 0.75 sin^2(pi i / 32): rests
+    // (c = 1) at frames 0, 32, 64, 96. The data end at frame 119 while c
+    // still rises, after a one-frame dip (a up by 0.01 at the last frame):
+    // frame 118 is a pending maximum, 2.75 s after the rest at 12 s, where
+    // the rhythm (4 s) puts none; its 1 - c = 0.11 was every error ratio.
+    let mut rng = Rng(17);
+    let (r, p) = orthogonal_pair(300, &mut rng);
+    let s2 = |i: usize| (std::f64::consts::PI * i as f64 / 32.0).sin().powi(2);
+    let mut ma = MotionAnalysis::new(AnalysisConfig::default());
+    for i in 0..120 {
+        let a = if i == 119 {
+            0.75 * s2(118) + 0.01
+        } else {
+            0.75 * s2(i)
+        };
+        let f: Vec<f64> = r.iter().zip(&p).map(|(x, y)| x + a * y).collect();
+        push_same(&mut ma, i as f64 / 8.0, &f);
+    }
+    assert!(ma.rests.pending().is_some(), "the flat top is pending");
+    let period = ma.frequency().expect("three breaths").period_s;
+    assert!((period - 4.0).abs() < 1e-9, "period {period}");
+    let er = ma.error_ratio();
+    for d in Descriptor::ALL {
+        // The rest at frame 96: c = 1 exactly, up to rounding.
+        let e = er.get(d).expect("a revisit");
+        assert!(e.abs() < 1e-12, "{d:?}: {e}");
+    }
+}

@@ -9,7 +9,7 @@ use super::{
     FrameRecord, LatencyHistogram, OutputOptions, PipelineConfig, StagePercentiles, Status,
     StreamError, Summary,
 };
-use crate::analysis::{Descriptor, PeakDetector};
+use crate::analysis::{pending_rest, Descriptor, FrequencyEstimator, PeakDetector};
 use crate::mesh::QuadMesh;
 use plotters::prelude::*;
 use std::fs::File;
@@ -308,6 +308,7 @@ fn plot_correlation(
     // one, is hollow.
     let fd = cfg.analysis.frequency_descriptor;
     let mut det = PeakDetector::new(cfg.analysis.peaks.clone());
+    let mut rhythm = FrequencyEstimator::new(cfg.analysis.peak_history, cfg.analysis.min_cycles);
     let mut peaks = Vec::new();
     for (i, (t, c)) in records(ndjson)?
         .filter(ok)
@@ -316,8 +317,9 @@ fn plot_correlation(
     {
         if i == 0 {
             det.push_reference(t, c);
-        } else {
-            peaks.extend(det.push(t, c));
+        } else if let Some(p) = det.push(t, c) {
+            rhythm.push(p.time_s);
+            peaks.push(p);
         }
     }
     chart
@@ -328,7 +330,7 @@ fn plot_correlation(
         )?
         .label(format!("peaks ({}), at the times used", fd.name()))
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.filled()));
-    if let Some(p) = det.pending() {
+    if let Some(p) = pending_rest(&det, &rhythm) {
         chart
             .draw_series([Circle::new((p.time_s, p.value), 5, BLACK.stroke_width(2))])?
             .label("pending maximum (error ratio)")
