@@ -1031,7 +1031,9 @@ fn diffuse_curvature(
     let start = pos.to_vec();
     let mut betas = vec![beta; n];
     let h = diffuse(topo, pos, &start, &betas, iterations, &cap);
-    let rings = (CUTOFF * voxel / mean_edge).round() as usize;
+    // Bounded: a mesh the relaxation collapsed (mean edge ~0, refused by
+    // the coverage check afterwards) would ask for ~1e15 rings.
+    let rings = ((CUTOFF * voxel / mean_edge).round() as usize).min(MAX_RANGE_RINGS);
     let variation = curvature_range(topo, &h, rings);
     let largest_side = (0..3).map(|i| axes.column(i).norm()).fold(0.0, f64::max);
     let shortest = MIN_SMOOTHING_SIDES * largest_side;
@@ -1147,6 +1149,10 @@ fn curvature_range(topo: &QuadTopology, h: &[f64], rings: usize) -> Vec<f64> {
 /// with this (README, mesh figures).
 const SHAPE_VARIATION: f64 = 0.2;
 
+/// Most rings [`curvature_range`] spans (a 1 mm cut-off of 9 voxels at
+/// 0.3 mm edges is 30).
+const MAX_RANGE_RINGS: usize = 32;
+
 /// Shortest smoothing length of the second pass, in largest voxel sides:
 /// the terraces of a thick slice are not shape (0.8 x 0.8 x 3 mm ellipsoid
 /// at 1,400 vertices: H correlation 0.90 with this floor, 0.69 without).
@@ -1209,6 +1215,17 @@ mod tests {
     /// rms of |p| - r over the vertices.
     fn radial_rms(pos: &[Vec3], r: f64) -> f64 {
         (pos.iter().map(|p| (p.norm() - r).powi(2)).sum::<f64>() / pos.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn curvature_diffusion_of_a_collapsed_mesh_ends() {
+        // All vertices at one point (a relaxation that collapsed, refused by
+        // the coverage check after the diffusion): a mean edge of 0 asked
+        // for ~1e15 rings of the curvature range, an endless loop.
+        let sphere = super::super::cube_sphere(3, 10.0, Vec3::zeros());
+        let mut pos = vec![Vec3::new(1.0, 2.0, 3.0); sphere.positions.len()];
+        diffuse_curvature(sphere.topology(), &mut pos, 100, &Matrix3::identity());
+        assert!(pos.iter().all(|p| *p == Vec3::new(1.0, 2.0, 3.0)));
     }
 
     #[test]
