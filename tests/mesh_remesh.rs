@@ -304,6 +304,7 @@ fn bad_inputs_are_refused_with_messages() {
     });
     let e = err(&disc, 350);
     assert!(e.contains("covers only") && e.contains("too thin"), "{e}");
+    assert!(e.contains("another vertex count (--vertices"), "{e}");
     assert!(!e.contains("anisotropic"), "isotropic voxels: {e}");
     // An ellipsoid in 4 slices of 10 mm under 0.5 mm in-plane voxels (an
     // outside check: 3 % covered; the same organ at 1 x 1 x 10 mm meshes):

@@ -292,8 +292,10 @@ pub fn quad_remesh_surface(
     }
     let mesh = QuadMesh::new(topology, positions)?;
     // A map that squeezed part of the organ into a few cells leaves a mesh
-    // that lies on the surface but covers only part of it (a 7-voxel-thick
-    // disc: a 1 mm patch of a 50 mm disc), which no distance check sees.
+    // that lies on the surface but covers only part of it (a 2-voxel-thick
+    // disc: 1 % of a 50 mm disc), which no distance check sees. Which counts
+    // fail is not monotonic (that disc is meshed at N = 1,400), hence the
+    // message's hint.
     let coverage = mesh.triangulate().area() / dense.area();
     if coverage < MIN_COVERAGE {
         // Fine in-plane voxels under thick slices (0.5 x 0.5 x 10 mm: 3 %)
@@ -317,7 +319,8 @@ pub fn quad_remesh_surface(
         };
         return Err(MeshError::Surface(format!(
             "the quad mesh covers only {:.0} % of the surface's area: the organ is too thin, \
-             elongated or bent for one box chart at N = {n} (see the mesh README){voxels}",
+             elongated or bent for one box chart at N = {n} (see the mesh README); another \
+             vertex count (--vertices, mesh.vertices) may cover it{voxels}",
             100.0 * coverage
         )));
     }
