@@ -394,6 +394,39 @@ proptest! {
     }
 }
 
+/// Without an sform, a pixdim that is no voxel size (0, negative, NaN) is
+/// read as 1 mm with a warning naming it (it was read so silently); with an
+/// sform, pixdim is not used and nothing is said.
+#[test]
+fn a_pixdim_that_is_no_voxel_size_is_warned_about() {
+    let mut b = small_u8();
+    put_i16(&mut b, 254, 0); // sform_code
+    put_i16(&mut b, 252, 0); // qform_code
+    put_f32(&mut b, 80, 2.0);
+    put_f32(&mut b, 84, 0.0);
+    put_f32(&mut b, 88, f32::NAN);
+    let img = read("p.nii", &b).unwrap();
+    let a = img.volume.grid.affine;
+    let want = Matrix4::new_nonuniform_scaling(&Vec3::new(2.0, 1.0, 1.0));
+    assert!((a - want).abs().max() < 1e-6, "{a}");
+    assert_eq!(img.warnings.len(), 2, "{:?}", img.warnings);
+    assert!(
+        img.warnings[0].contains("p.nii: pixdim[2] = 0 is not a voxel size")
+            && img.warnings[0].contains("read as 1 mm"),
+        "{:?}",
+        img.warnings
+    );
+    assert!(
+        img.warnings[1].contains("pixdim[3] = NaN"),
+        "{:?}",
+        img.warnings
+    );
+    // With the sform of small_u8, pixdim is not used: no warning.
+    let mut b = small_u8();
+    put_f32(&mut b, 84, 0.0);
+    assert!(read("s.nii", &b).unwrap().warnings.is_empty());
+}
+
 /// An sform with 1e-4 mm voxels is refused for what it is, spacing too
 /// small, with the value (it was called "singular"); a zero axis or parallel
 /// axes are singular; NaN entries are "not finite".

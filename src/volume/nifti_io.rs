@@ -555,6 +555,20 @@ fn decode(
     let data = ndarray::Array3::from_shape_vec(ndarray::ShapeBuilder::f((nx, ny, nz)), values)
         .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
     let affine = header_affine(path, h)?;
+    let mut warnings = warnings;
+    if h.sform_code <= 0 {
+        // Without an sform the spacing comes from pixdim, and one that is
+        // no voxel size was read as 1 mm without a word.
+        for a in 1..=3 {
+            let p = h.pixdim[a];
+            if !(p.is_finite() && p > 0.0) {
+                warnings.push(warned(format!(
+                    "{}: pixdim[{a}] = {p} is not a voxel size (and there is no sform): read as 1 mm",
+                    path.display()
+                )));
+            }
+        }
+    }
     Ok(Image {
         volume: Volume {
             grid: Grid {
