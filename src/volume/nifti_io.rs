@@ -554,21 +554,8 @@ fn decode(
     // NIfTI stores x fastest: that is Fortran order for an [i, j, k] array.
     let data = ndarray::Array3::from_shape_vec(ndarray::ShapeBuilder::f((nx, ny, nz)), values)
         .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
-    let affine = header_affine(path, h)?;
     let mut warnings = warnings;
-    if h.sform_code <= 0 {
-        // Without an sform the spacing comes from pixdim, and one that is
-        // no voxel size was read as 1 mm without a word.
-        for a in 1..=3 {
-            let p = h.pixdim[a];
-            if !(p.is_finite() && p > 0.0) {
-                warnings.push(warned(format!(
-                    "{}: pixdim[{a}] = {p} is not a voxel size (and there is no sform): read as 1 mm",
-                    path.display()
-                )));
-            }
-        }
-    }
+    let affine = header_affine(path, h, &mut warnings)?;
     Ok(Image {
         volume: Volume {
             grid: Grid {
@@ -589,12 +576,22 @@ fn decode(
 }
 
 /// Voxel -> world affine: sform if set, else qform, else pixdim scaling.
-fn header_affine(path: &Path, h: &nifti::NiftiHeader) -> Result<Matrix4<f64>, NiftiError> {
-    let pix = |a: usize| {
-        let p = h.pixdim[a] as f64;
+/// A pixdim that is no voxel size is read as 1 mm with a warning in
+/// `warnings` (it was read so without a word).
+fn header_affine(
+    path: &Path,
+    h: &nifti::NiftiHeader,
+    warnings: &mut Vec<String>,
+) -> Result<Matrix4<f64>, NiftiError> {
+    let mut pix = |a: usize| {
+        let p = h.pixdim[a];
         if p.is_finite() && p > 0.0 {
-            p
+            p as f64
         } else {
+            warnings.push(warned(format!(
+                "{}: pixdim[{a}] = {p} is not a voxel size (and there is no sform): read as 1 mm",
+                path.display()
+            )));
             1.0
         }
     };
