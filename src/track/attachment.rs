@@ -343,9 +343,10 @@ fn grid_bounds(centres: &[Vec3], cfg: &TrackConfig) -> Result<(Vec3, Vec3, f64),
         .max((box_mm3 / MAX_NODES).cbrt())
         .min(0.5 * w);
     // Coarser than w / 2 the field would be wrong: past that, refuse (an
-    // extent of metres is a spacing or unit error, not an organ).
+    // extent of metres is a spacing or unit error, not an organ). The test
+    // at h is this one: h is w / 2 unless a finer grid already fits.
     let fits = |w: f64| box_at(w) / (0.5 * w).powi(3) <= 1.01 * MAX_NODES;
-    if !(box_mm3 / h.powi(3) <= 1.01 * MAX_NODES) {
+    if !fits(w) {
         let e = hi_c - lo_c;
         // The smallest width whose grid fits, to 5 % (an organ's extent over
         // ~150 nodes of w / 2: 0.9 mm for a 70 mm bladder).
