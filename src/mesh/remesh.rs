@@ -1033,11 +1033,11 @@ fn diffuse_curvature(
     let iterations = iterations.max(settle.min(MAX_DIFFUSION_ITERATIONS));
     let start = pos.to_vec();
     let mut betas = vec![beta; n];
-    let h = diffuse(topo, pos, &start, &betas, iterations, &cap);
+    let mean_h = diffuse(topo, pos, &start, &betas, iterations, &cap);
     // Bounded: a mesh the relaxation collapsed (mean edge ~0, refused by
     // the coverage check afterwards) would ask for ~1e15 rings.
     let rings = ((CUTOFF * voxel / mean_edge).round() as usize).min(MAX_RANGE_RINGS);
-    let variation = curvature_range(topo, &h, rings);
+    let variation = curvature_range(topo, &mean_h, rings);
     let largest_side = (0..3).map(|i| axes.column(i).norm()).fold(0.0, f64::max);
     let shortest = MIN_SMOOTHING_SIDES * largest_side;
     let mut shortened = false;
@@ -1056,7 +1056,8 @@ fn diffuse_curvature(
 
 /// `iterations` Jacobi steps of the curvature diffusion with per-vertex pull
 /// weights `betas` towards `start`, each move clamped to `cap(normal)` from
-/// it; returns the vertex mean curvatures H_v of the last step.
+/// it; returns the one-ring means of the vertex mean curvatures H_v of the
+/// last step (the diffusion's targets).
 fn diffuse(
     topo: &QuadTopology,
     pos: &mut [Vec3],
@@ -1069,6 +1070,7 @@ fn diffuse(
     let mut normals = vec![Vec3::zeros(); n];
     let mut h = vec![0.0; n];
     let mut scale = vec![0.0; n];
+    let mut targets = vec![0.0; n];
     for _ in 0..iterations {
         normals.iter_mut().for_each(|x| *x = Vec3::zeros());
         for q in topo.quads() {
@@ -1094,9 +1096,11 @@ fn diffuse(
         for v in 0..n {
             let nb = topo.neighbours(v);
             if nb.is_empty() {
+                targets[v] = h[v];
                 continue;
             }
             let target = nb.iter().map(|&w| h[w as usize]).sum::<f64>() / nb.len() as f64;
+            targets[v] = target;
             // Pull towards and clamp around the start on the dense surface:
             // |p - start| bounds the distance to it without a query.
             let pull = betas[v] * (start[v] - pos[v]).dot(&normals[v]);
@@ -1108,34 +1112,23 @@ fn diffuse(
             pos[v] = if l > cap { start[v] + cap / l * d } else { p };
         }
     }
-    h
+    targets
 }
 
-/// Per vertex, the range (max - min) of the one-ring mean of `h` over the
-/// vertices within `rings` edges of it.
-fn curvature_range(topo: &QuadTopology, h: &[f64], rings: usize) -> Vec<f64> {
-    let n = h.len();
-    let smooth: Vec<f64> = (0..n)
-        .map(|v| {
-            let nb = topo.neighbours(v);
-            if nb.is_empty() {
-                h[v]
-            } else {
-                nb.iter().map(|&w| h[w as usize]).sum::<f64>() / nb.len() as f64
-            }
-        })
-        .collect();
-    let (mut hi, mut lo) = (smooth.clone(), smooth);
+/// Per vertex, the range (max - min) of `values` over the vertices within
+/// `rings` edges of it.
+fn curvature_range(topo: &QuadTopology, values: &[f64], rings: usize) -> Vec<f64> {
+    let spread = |x: &[f64], pick: fn(f64, f64) -> f64| -> Vec<f64> {
+        (0..x.len())
+            .map(|v| {
+                topo.neighbours(v)
+                    .iter()
+                    .fold(x[v], |a, &w| pick(a, x[w as usize]))
+            })
+            .collect()
+    };
+    let (mut hi, mut lo) = (values.to_vec(), values.to_vec());
     for _ in 0..rings {
-        let spread = |x: &[f64], pick: fn(f64, f64) -> f64| -> Vec<f64> {
-            (0..n)
-                .map(|v| {
-                    topo.neighbours(v)
-                        .iter()
-                        .fold(x[v], |a, &w| pick(a, x[w as usize]))
-                })
-                .collect()
-        };
         hi = spread(&hi, f64::max);
         lo = spread(&lo, f64::min);
     }
