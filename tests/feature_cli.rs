@@ -311,7 +311,7 @@ fn saved_fields_carry_the_masks_frame_in_sform_and_qform() {
     let ball = organflow::simulate::shapes::rasterize(&grid, |p| (p - centre).norm() <= 11.0);
     let mask = dir.path().join("scanner.nii.gz");
     let scanner = SpaceCodes { sform: 1, qform: 0 };
-    write_volume_coded(&mask, &ball, scanner).unwrap();
+    write_volume_coded(&mask, &ball, scanner, None).unwrap();
     let fields = dir.path().join("fields");
     let csv = dir.path().join("f.csv");
     let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--save-fields", s(&fields)]);
@@ -322,20 +322,6 @@ fn saved_fields_carry_the_masks_frame_in_sform_and_qform() {
         .solve(&cleaned)
         .unwrap()
         .grid;
-    // Largest distance (mm) between where an affine's rows `a` and the solver
-    // grid put the grid's corners.
-    let corner_gap = |a: [[f64; 4]; 3]| -> f64 {
-        let mut worst = 0.0f64;
-        for c in 0..8 {
-            let ijk = [0, 1, 2].map(|b| ((c >> b) & 1) as f64 * (solved.dims[b] - 1) as f64);
-            let want = solved.to_world(Vec3::new(ijk[0], ijk[1], ijk[2]));
-            for r in 0..3 {
-                let got = a[r][3] + (0..3).map(|k| a[r][k] * ijk[k]).sum::<f64>();
-                worst = worst.max((got - want[r]).abs());
-            }
-        }
-        worst
-    };
     for name in ["h", "L0", "L1", "G"] {
         let h = nifti::NiftiHeader::from_file(fields.join(format!("{name}.nii.gz"))).unwrap();
         assert_eq!((h.sform_code, h.qform_code), (1, 1), "{name}");
@@ -345,13 +331,83 @@ fn saved_fields_carry_the_masks_frame_in_sform_and_qform() {
             ("sform", h.sform_affine::<f64>()),
             ("qform", h.qform_affine::<f64>()),
         ] {
-            let gap = corner_gap(rows(&m));
+            let gap = corner_gap(rows(&m), &solved, Vec3::zeros());
             assert!(
                 gap < 1e-4,
                 "{name} {form}: corners {gap} mm off the solver grid"
             );
         }
     }
+}
+
+/// Largest distance (mm) between where an affine's rows `a` put the corners
+/// of `grid` and where `grid` moved by `shift` puts them.
+fn corner_gap(a: [[f64; 4]; 3], grid: &Grid, shift: Vec3) -> f64 {
+    let mut worst = 0.0f64;
+    for c in 0..8 {
+        let ijk = [0, 1, 2].map(|b| ((c >> b) & 1) as f64 * (grid.dims[b] - 1) as f64);
+        let want = grid.to_world(Vec3::new(ijk[0], ijk[1], ijk[2])) + shift;
+        for r in 0..3 {
+            let got = a[r][3] + (0..3).map(|k| a[r][k] * ijk[k]).sum::<f64>();
+            worst = worst.max((got - want[r]).abs());
+        }
+    }
+    worst
+}
+
+/// A mask whose qform places it 50 mm away from its sform (both code 1): the
+/// solver uses the sform (the standard's preference), and the saved fields
+/// carry the sform's placement of the solver grid as their sform and the
+/// qform's as their qform, so that they overlay the mask in a reader
+/// preferring either (their qform was the sform's: 64 mm off the mask in a
+/// qform reader).
+#[test]
+fn saved_fields_follow_a_qform_that_disagrees_with_the_sform() {
+    use organflow::geodesic::{GeodesicConfig, GeodesicSolver};
+    use organflow::volume::{clean_mask, write_volume_coded, MaskConfig, SpaceCodes};
+    let dir = tempfile::tempdir().unwrap();
+    let centre = Vec3::new(12.3, -7.6, 20.4);
+    let grid = Grid::axis_aligned(
+        [40, 36, 32],
+        [1.0, 1.2, 1.1],
+        centre - Vec3::new(20.0, 21.0, 17.0),
+    );
+    let ball = organflow::simulate::shapes::rasterize(&grid, |p| (p - centre).norm() <= 12.0);
+    let shift = Vec3::new(50.0, -40.0, 30.0);
+    let mut qform = grid.affine;
+    for r in 0..3 {
+        qform[(r, 3)] += shift[r];
+    }
+    let mask = dir.path().join("two_forms.nii");
+    let codes = SpaceCodes { sform: 1, qform: 1 };
+    write_volume_coded(&mask, &ball, codes, Some(&qform)).unwrap();
+    let image = read_image(&mask).unwrap();
+    assert!(
+        image.other_qform.is_some(),
+        "the qform is read as another placement"
+    );
+    let fields = dir.path().join("fields");
+    let csv = dir.path().join("f.csv");
+    let (ok, _, stderr) = run(&[s(&mask), "--out", s(&csv), "--save-fields", s(&fields)]);
+    assert!(ok, "{stderr}");
+    let cleaned = clean_mask(&image, &MaskConfig::default()).unwrap();
+    let solved = GeodesicSolver::new(GeodesicConfig::default())
+        .solve(&cleaned)
+        .unwrap()
+        .grid;
+    let h = nifti::NiftiHeader::from_file(fields.join("h.nii.gz")).unwrap();
+    assert_eq!((h.sform_code, h.qform_code), (1, 1));
+    // 1e-4 mm: the header holds f32s.
+    let sform_gap = corner_gap(rows(&h.sform_affine::<f64>()), &solved, Vec3::zeros());
+    let qform_gap = corner_gap(rows(&h.qform_affine::<f64>()), &solved, shift);
+    assert!(
+        sform_gap < 1e-4,
+        "sform corners {sform_gap} mm off the solver grid"
+    );
+    assert!(
+        qform_gap < 1e-4,
+        "qform corners {qform_gap} mm off the qform's placement"
+    );
 }
 
 /// The top three rows of a 4x4 matrix (the `nifti` crate's nalgebra is not ours).

@@ -153,7 +153,7 @@ fn space_codes_and_qform_are_written_as_documented() {
     }
     let header = |b: &[u8]| nifti::NiftiHeader::from_reader(&b[..348]).unwrap();
     let v = volume_of(|i, j, k| ((i + j + k) % 3) as u8);
-    let b = encode_volume_coded(&v, c(1, 3));
+    let b = encode_volume_coded(&v, c(1, 3), None);
     assert_eq!(read("c.nii", &b).unwrap().space_codes, c(1, 3));
     let h = header(&b);
     assert_eq!((h.sform_code, h.qform_code), (1, 3));
@@ -177,7 +177,7 @@ fn space_codes_and_qform_are_written_as_documented() {
         for (a, x) in d.iter().enumerate() {
             w.grid.affine[(a, a)] = *x;
         }
-        let h = header(&encode_volume_coded(&w, c(1, 1)));
+        let h = header(&encode_volume_coded(&w, c(1, 1), None));
         let gap = (h.qform_affine::<f64>() - h.sform_affine::<f64>())
             .abs()
             .max();
@@ -186,7 +186,7 @@ fn space_codes_and_qform_are_written_as_documented() {
     // With shear there is no qform to write: code 0, the sform keeps its own.
     let mut sheared = v.clone();
     sheared.grid.affine[(0, 1)] += 0.3;
-    let h = header(&encode_volume_coded(&sheared, c(1, 1)));
+    let h = header(&encode_volume_coded(&sheared, c(1, 1), None));
     assert_eq!((h.sform_code, h.qform_code), (1, 0));
 }
 

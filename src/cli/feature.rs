@@ -136,7 +136,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let t = Instant::now();
     write_csv(&args.out, &points, &samples)?;
     if let Some(dir) = &args.save_fields {
-        save_fields(dir, &field, image.space_codes.derived())?;
+        save_fields(
+            dir,
+            &field,
+            image.space_codes.derived(),
+            image.qform_of(&field.grid),
+        )?;
     }
     let write_ms = ms(t);
 
@@ -214,13 +219,20 @@ fn write_csv(
 }
 
 /// h, L0, L1, G as f32 NIfTI on the solver grid (its affine overlays the
-/// mask), sform and qform declaring the mask's frame (`codes`).
+/// mask), sform and qform declaring the mask's frame (`codes`); `qform` is
+/// where the mask's own qform places the solver grid, when it differs from
+/// the sform (so that the fields overlay the mask in either reading).
 /// The files `--save-fields DIR` writes: h, L0, L1 and G (in this order).
 fn field_files(dir: &Path) -> [std::path::PathBuf; 4] {
     ["h", "L0", "L1", "G"].map(|name| dir.join(format!("{name}.nii.gz")))
 }
 
-fn save_fields(dir: &Path, field: &GeodesicField, codes: SpaceCodes) -> anyhow::Result<()> {
+fn save_fields(
+    dir: &Path,
+    field: &GeodesicField,
+    codes: SpaceCodes,
+    qform: Option<nalgebra::Matrix4<f64>>,
+) -> anyhow::Result<()> {
     let g = &field.l0 + &field.l1;
     for (path, data) in field_files(dir)
         .iter()
@@ -230,7 +242,7 @@ fn save_fields(dir: &Path, field: &GeodesicField, codes: SpaceCodes) -> anyhow::
             grid: field.grid.clone(),
             data: data.mapv(|x| x as f32),
         };
-        write_volume_coded(path, &v, codes)?;
+        write_volume_coded(path, &v, codes, qform.as_ref())?;
     }
     Ok(())
 }

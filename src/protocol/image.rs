@@ -193,6 +193,7 @@ pub fn image_from_mrd(img: &MrdImage) -> Result<Image, String> {
         scaled: false,
         volumes_in_file: 1,
         space_codes: Default::default(),
+        other_qform: None,
         warnings: Vec::new(),
     })
 }

@@ -144,10 +144,27 @@ pub struct Image {
     pub volumes_in_file: usize,
     /// The header's sform/qform codes (all 0 for images not read from NIfTI).
     pub space_codes: SpaceCodes,
+    /// The header's qform when the sform gave the grid's affine and the
+    /// qform places the voxels elsewhere (a reader preferring the qform puts
+    /// the image there): see [`Image::qform_of`].
+    pub other_qform: Option<Matrix4<f64>>,
     /// What the reader warned about, in the words it logged (data beyond what
     /// the header declares, zero padding after the gzip stream), each naming
     /// the file: the streaming commands copy them into the run's notes.
     pub warnings: Vec<String>,
+}
+
+impl Image {
+    /// Where the header's qform (when it places the voxels elsewhere than the
+    /// affine used, [`Image::other_qform`]) places `grid`, a grid on this
+    /// image's lattice (the same axes, whole or fractional voxel shifts): so
+    /// that an image written on `grid` overlays this one also in a reader
+    /// that prefers the qform.
+    pub fn qform_of(&self, grid: &Grid) -> Option<Matrix4<f64>> {
+        let q = self.other_qform?;
+        let to_voxel = self.volume.grid.affine.try_inverse()?;
+        Some(q * to_voxel * grid.affine)
+    }
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> NiftiError {
@@ -556,6 +573,15 @@ fn decode(
         .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
     let mut warnings = warnings;
     let affine = header_affine(path, h, &mut warnings)?;
+    let pixdim = [1, 2, 3].map(|a| h.pixdim[a] as f64);
+    let other_qform =
+        (h.sform_code > 0 && h.qform_code > 0 && pixdim.iter().all(|p| p.is_finite() && *p > 0.0))
+            .then(|| qform_affine(h, pixdim))
+            .filter(|q| {
+                // Within f32 rounding of the sform it is the same place.
+                let apart = (q - affine).iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                check_affine(q).is_ok() && apart > 1e-5 * (1.0 + affine.abs().max())
+            });
     Ok(Image {
         volume: Volume {
             grid: Grid {
@@ -571,6 +597,7 @@ fn decode(
             sform: h.sform_code,
             qform: h.qform_code,
         },
+        other_qform,
         warnings,
     })
 }
@@ -605,21 +632,7 @@ fn header_affine(
         }
         m
     } else if h.qform_code > 0 {
-        let (b, c, d) = (h.quatern_b as f64, h.quatern_c as f64, h.quatern_d as f64);
-        let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
-        let rot = UnitQuaternion::from_quaternion(Quaternion::new(a, b, c, d)).to_rotation_matrix();
-        let qfac = if h.pixdim[0] < 0.0 { -1.0 } else { 1.0 };
-        let mut m = Matrix4::identity();
-        let scale = [pix(1), pix(2), pix(3) * qfac];
-        for i in 0..3 {
-            for j in 0..3 {
-                m[(i, j)] = rot[(i, j)] * scale[j];
-            }
-        }
-        m[(0, 3)] = h.quatern_x as f64;
-        m[(1, 3)] = h.quatern_y as f64;
-        m[(2, 3)] = h.quatern_z as f64;
-        m
+        qform_affine(h, [pix(1), pix(2), pix(3)])
     } else {
         let mut m = Matrix4::identity();
         for a in 0..3 {
@@ -629,6 +642,26 @@ fn header_affine(
     };
     check_affine(&m).map_err(|why| invalid(path, why))?;
     Ok(m)
+}
+
+/// The qform's voxel -> world affine: quaternion, the voxel sizes `pixdim`
+/// (pixdim[1..=3]) with qfac, offset.
+fn qform_affine(h: &nifti::NiftiHeader, pixdim: [f64; 3]) -> Matrix4<f64> {
+    let (b, c, d) = (h.quatern_b as f64, h.quatern_c as f64, h.quatern_d as f64);
+    let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+    let rot = UnitQuaternion::from_quaternion(Quaternion::new(a, b, c, d)).to_rotation_matrix();
+    let qfac = if h.pixdim[0] < 0.0 { -1.0 } else { 1.0 };
+    let mut m = Matrix4::identity();
+    let scale = [pixdim[0], pixdim[1], pixdim[2] * qfac];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[(i, j)] = rot[(i, j)] * scale[j];
+        }
+    }
+    m[(0, 3)] = h.quatern_x as f64;
+    m[(1, 3)] = h.quatern_y as f64;
+    m[(2, 3)] = h.quatern_z as f64;
+    m
 }
 
 /// Smallest voxel volume accepted, mm^3 (a 1e-4 mm cube): below it the
@@ -695,7 +728,7 @@ nifti_scalar!(f64, VoxelType::F64);
 /// name ends in `.gz`), its grid affine as sform and qform, both "aligned"
 /// (see [`write_volume_coded`]).
 pub fn write_volume<T: NiftiScalar>(path: &Path, volume: &Volume<T>) -> Result<(), NiftiError> {
-    write_volume_coded(path, volume, SpaceCodes::ALIGNED)
+    write_volume_coded(path, volume, SpaceCodes::ALIGNED, None)
 }
 
 /// As [`write_volume`], declaring the frame with `codes`: see [`encode_volume_coded`].
@@ -703,8 +736,9 @@ pub fn write_volume_coded<T: NiftiScalar>(
     path: &Path,
     volume: &Volume<T>,
     codes: SpaceCodes,
+    qform: Option<&Matrix4<f64>>,
 ) -> Result<(), NiftiError> {
-    let bytes = encode_volume_coded(volume, codes);
+    let bytes = encode_volume_coded(volume, codes, qform);
     let file = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
     let mut w = std::io::BufWriter::new(file);
     if is_gz(path) {
@@ -724,7 +758,7 @@ pub fn write_volume_coded<T: NiftiScalar>(
 /// The bytes of an uncompressed single-file NIfTI-1 image of `volume`, its
 /// sform and qform "aligned" ([`SpaceCodes::ALIGNED`]).
 pub fn encode_volume<T: NiftiScalar>(volume: &Volume<T>) -> Vec<u8> {
-    encode_volume_coded(volume, SpaceCodes::ALIGNED)
+    encode_volume_coded(volume, SpaceCodes::ALIGNED, None)
 }
 
 /// Largest |cosine| between two grid axes for which a qform is written: a
@@ -754,7 +788,15 @@ fn qform_of(affine: &Matrix4<f64>, spacing: [f64; 3]) -> ([f64; 3], f64, [f64; 3
 /// grid affine as sform with `codes.sform`, and as qform with `codes.qform`
 /// when its axes are orthogonal (|cos| <= [`MAX_QFORM_SHEAR`]; otherwise
 /// qform_code 0, as a qform cannot hold shear).
-pub fn encode_volume_coded<T: NiftiScalar>(volume: &Volume<T>, codes: SpaceCodes) -> Vec<u8> {
+///
+/// `qform` (an affine without shear), when given, is written as the qform
+/// instead of the grid's affine: the placement that a reader preferring the
+/// qform gives the image this one derives from ([`Image::qform_of`]).
+pub fn encode_volume_coded<T: NiftiScalar>(
+    volume: &Volume<T>,
+    codes: SpaceCodes,
+    qform: Option<&Matrix4<f64>>,
+) -> Vec<u8> {
     let g = &volume.grid;
     let sp = g.spacing();
     let mut h = vec![0u8; 352];
@@ -772,7 +814,13 @@ pub fn encode_volume_coded<T: NiftiScalar>(volume: &Volume<T>, codes: SpaceCodes
     }
     put_i16(&mut h, 70, T::TYPE.code());
     put_i16(&mut h, 72, (T::TYPE.size() * 8) as i16);
-    let qform = (g.shear() <= MAX_QFORM_SHEAR).then(|| qform_of(&g.affine, sp));
+    let qform = match qform {
+        Some(q) => {
+            let sizes = [0, 1, 2].map(|a| q.fixed_view::<3, 1>(0, a).norm());
+            Some(qform_of(q, sizes))
+        }
+        None => (g.shear() <= MAX_QFORM_SHEAR).then(|| qform_of(&g.affine, sp)),
+    };
     put_f32(&mut h, 76, qform.map_or(1.0, |q| q.1) as f32); // pixdim[0] = qfac
     for a in 0..3 {
         put_f32(&mut h, 80 + 4 * a, sp[a] as f32);
