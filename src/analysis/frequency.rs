@@ -55,6 +55,16 @@ impl FrequencyEstimator {
         self.times.push_overwrite(time_s);
     }
 
+    /// Adds a peak's time, or puts it in place of the last one when the peak
+    /// [`replaces`](crate::analysis::Peak::replaces) it (a refined time, or a
+    /// higher maximum too close to it).
+    pub fn add(&mut self, peak: &crate::analysis::Peak) {
+        match self.times.iter_mut().last() {
+            Some(last) if peak.replaces => *last = peak.time_s,
+            _ => self.push(peak.time_s),
+        }
+    }
+
     /// Peak times remembered, oldest first.
     pub fn peak_times(&self) -> Vec<f64> {
         self.times.iter().copied().collect()

@@ -185,7 +185,8 @@ pub enum AnalysisError {
 pub struct AnalysisStep {
     /// c(t) per descriptor (`None` when undefined: constant map).
     pub corr: PerDescriptor<Option<f64>>,
-    /// Peaks of the frequency descriptor confirmed by this frame.
+    /// Peak of the frequency descriptor confirmed by this frame, or the
+    /// last one again with its refined time ([`Peak::replaces`]).
     pub peak: Option<Peak>,
     /// Current frequency estimate.
     pub frequency: Option<FrequencyEstimate>,
@@ -335,7 +336,7 @@ impl MotionAnalysis {
                             rest_confirmed = Some(pk.sample_time_s);
                         }
                         if self.reference_at_rest || !at_reference {
-                            self.frequency.push(pk.time_s);
+                            self.frequency.add(&pk);
                             peak = Some(pk);
                         }
                     }

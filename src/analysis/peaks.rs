@@ -74,6 +74,23 @@ pub struct Peak {
     pub sample_time_s: f64,
     /// Value of the highest sample.
     pub value: f64,
+    /// This peak takes the place of the last one emitted: its refined time
+    /// (same sample), or a higher maximum closer than `min_spacing_s` to it.
+    #[serde(default)]
+    pub replaces: bool,
+}
+
+/// The last emitted peak, until the trough after it is known: its time is
+/// then refined from crossings at `prominence` x each side's own depth.
+#[derive(Debug, Clone)]
+struct Unrefined {
+    peak: Peak,
+    /// Lowest value of the trough before it.
+    trough_before: f64,
+    /// Samples from that trough to the maximum.
+    rising: VecDeque<Sample>,
+    /// Samples from the maximum on (its falling flank and the next trough).
+    falling: VecDeque<Sample>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -103,7 +120,10 @@ pub struct PeakDetector {
     trough: Option<f64>,
     /// Lowest value of the last completed trough (for the end-of-stream flush).
     last_trough: Option<f64>,
-    last_peak_t: Option<f64>,
+    /// Sample time and value of the last emitted peak.
+    last_peak: Option<(f64, f64)>,
+    /// The last peak while its falling side's trough is not yet known.
+    unrefined: Option<Unrefined>,
 }
 
 impl PeakDetector {
@@ -116,7 +136,8 @@ impl PeakDetector {
             candidate: None,
             trough: None,
             last_trough: None,
-            last_peak_t: None,
+            last_peak: None,
+            unrefined: None,
         }
     }
 
@@ -179,24 +200,49 @@ impl PeakDetector {
                     return None;
                 }
                 let time_s = self.crossing_centre(cand, max.y - prom).unwrap_or(max.t);
+                // Kept for the refinement (none without a trough before it).
+                let flanks = self.last_trough.map(|lo| {
+                    let rising: VecDeque<Sample> = self.cycle.range(..=cand).copied().collect();
+                    (lo, rising, self.cycle.range(cand..).copied().collect())
+                });
                 self.trough = Some(y);
                 self.candidate = None;
                 self.cycle.clear();
                 self.cycle.push_back(s);
-                // Spacing on sample times: a coarse gate, independent of the refinement.
-                let spaced = self
-                    .last_peak_t
-                    .is_none_or(|lp| max.t - lp >= self.cfg.min_spacing_s);
-                spaced.then(|| {
-                    self.last_peak_t = Some(max.t);
-                    Peak {
-                        time_s,
-                        sample_time_s: max.t,
-                        value: max.y,
+                // Spacing on sample times: a coarse gate, independent of the
+                // refinement. Of two maxima closer than that, the higher is the
+                // rest (a cough's small maximum just before it was kept, and
+                // the rest dropped).
+                let replaces = match self.last_peak {
+                    Some((lt, lv)) if max.t - lt < self.cfg.min_spacing_s => {
+                        if max.y <= lv {
+                            return None;
+                        }
+                        true
                     }
-                })
+                    _ => false,
+                };
+                let peak = Peak {
+                    time_s,
+                    sample_time_s: max.t,
+                    value: max.y,
+                    replaces,
+                };
+                self.last_peak = Some((max.t, max.y));
+                self.unrefined = flanks.map(|(trough_before, rising, falling)| Unrefined {
+                    peak,
+                    trough_before,
+                    rising,
+                    falling,
+                });
+                Some(peak)
             }
             Some(lowest) => {
+                if let Some(u) = &mut self.unrefined {
+                    if u.falling.len() < MAX_SAMPLES {
+                        u.falling.push_back(s);
+                    }
+                }
                 if y < lowest {
                     // The cycle starts at the lowest point of the trough.
                     self.cycle.clear();
@@ -207,10 +253,34 @@ impl PeakDetector {
                     self.last_trough = Some(lowest);
                     self.trough = None;
                     self.candidate = Some(self.cycle.len() - 1);
+                    return self.refine(lowest);
                 }
                 None
             }
         }
+    }
+
+    /// The last peak with its time refined, now that the trough after it
+    /// (`lowest`) is known: the centre of the crossings of max - `prominence`
+    /// x each side's own depth, which sit at the same phase of a deep and a
+    /// shallow breath. One level for both sides (a fraction of the recent
+    /// range) put the centre off the rest between them, by +-0.27 s on
+    /// alternating amplitudes (intervals 1.95 and 3.05 s for 2.5 s breaths:
+    /// the frequency -16 %).
+    fn refine(&mut self, lowest: f64) -> Option<Peak> {
+        let u = self.unrefined.take()?;
+        let v = u.peak.value;
+        let f = self.cfg.prominence;
+        let rising = cross(
+            u.rising.iter().rev().copied(),
+            v - f * (v - u.trough_before),
+        )?;
+        let falling = cross(u.falling.iter().copied(), v - f * (v - lowest))?;
+        Some(Peak {
+            time_s: 0.5 * (rising + falling),
+            replaces: true,
+            ..u.peak
+        })
     }
 
     fn keep(&mut self, s: Sample) {
@@ -225,15 +295,8 @@ impl PeakDetector {
     /// last upward crossing before it and the first downward one after it.
     fn crossing_centre(&self, k: usize, level: f64) -> Option<f64> {
         let c = &self.cycle;
-        let cross = |a: Sample, b: Sample| a.t + (level - a.y) / (b.y - a.y) * (b.t - a.t);
-        let up = (1..=k)
-            .rev()
-            .find(|&i| c[i - 1].y < level && c[i].y >= level)
-            .map(|i| cross(c[i - 1], c[i]))?;
-        let down = (k + 1..c.len())
-            .find(|&i| c[i - 1].y >= level && c[i].y < level)
-            .map(|i| cross(c[i - 1], c[i]))?;
-        Some(0.5 * (up + down))
+        let up = cross(c.range(..=k).rev().copied(), level)?;
+        Some(0.5 * (up + cross(c.range(k..).copied(), level)?))
     }
 
     /// Time of the highest sample since the last trough while a maximum is
@@ -259,20 +322,54 @@ impl PeakDetector {
             time_s: m.t,
             sample_time_s: m.t,
             value: m.y,
+            replaces: false,
         })
     }
+}
+
+/// Time at which the segment a -> b crosses `level`.
+fn interpolate(a: Sample, b: Sample, level: f64) -> f64 {
+    a.t + (level - a.y) / (b.y - a.y) * (b.t - a.t)
+}
+
+/// Where `samples`, walked away from a maximum (forwards down its falling
+/// flank, or backwards down its rising one), first fall below `level`,
+/// interpolated linearly.
+fn cross(samples: impl Iterator<Item = Sample>, level: f64) -> Option<f64> {
+    let mut prev: Option<Sample> = None;
+    for s in samples {
+        if let Some(p) = prev {
+            if p.y >= level && s.y < level {
+                return Some(interpolate(p, s, level));
+            }
+        }
+        prev = Some(s);
+    }
+    None
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// The peaks of (ts, ys) as a consumer keeps them (a peak that replaces
+    /// the last takes its place).
+    fn run_with(cfg: PeakConfig, ts: &[f64], ys: &[f64]) -> Vec<Peak> {
+        let mut d = PeakDetector::new(cfg);
+        let mut peaks: Vec<Peak> = Vec::new();
+        for (&t, &y) in ts.iter().zip(ys) {
+            if let Some(p) = d.push(t, y) {
+                if p.replaces {
+                    peaks.pop();
+                }
+                peaks.push(p);
+            }
+        }
+        peaks
+    }
+
     fn run(ts: &[f64], ys: &[f64]) -> Vec<Peak> {
-        let mut d = PeakDetector::new(PeakConfig::default());
-        ts.iter()
-            .zip(ys)
-            .filter_map(|(&t, &y)| d.push(t, y))
-            .collect()
+        run_with(PeakConfig::default(), ts, ys)
     }
 
     #[test]
@@ -331,17 +428,57 @@ mod tests {
             min_prominence: 0.0,
             ..PeakConfig::default()
         };
-        let mut d = PeakDetector::new(cfg);
         let ys = [1.0, 0.5, 0.0, 0.5, 1.0, 0.0, 1.0, 0.0];
         let ts = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 1.5, 1.6];
-        let p: Vec<Peak> = ts
-            .iter()
-            .zip(&ys)
-            .filter_map(|(&t, &y)| d.push(t, y))
-            .collect();
-        // t = 0.4 is 0.4 s after the peak at 0: dropped; t = 1.5 kept.
+        let p = run_with(cfg, &ts, &ys);
+        // t = 0.4 is 0.4 s after the peak at 0 and no higher: dropped; t = 1.5 kept.
         let times: Vec<f64> = p.iter().map(|p| p.sample_time_s).collect();
         assert_eq!(times, vec![0.0, 1.5]);
+    }
+
+    /// Rests every 2 s (c = 1) between breaths whose depth alternates 0.04 /
+    /// 0.014 (amplitudes 1 and 0.5 at 4 frames/s, as an outside check's):
+    /// each refined peak lies within 0.06 s of its rest. With one level for
+    /// both sides (30 % of the recent range) the centres sat +-0.17 s off
+    /// here, alternately (+-0.27 s on the outside check's sequence, whose
+    /// frequency came out 16 % low).
+    #[test]
+    fn alternating_breath_depths_keep_the_peaks_at_the_rests() {
+        let depth = |k: i64| if k % 2 == 0 { 0.04 } else { 0.014 };
+        let ts: Vec<f64> = (0..60).map(|i| i as f64 / 4.0).collect();
+        let ys: Vec<f64> = ts
+            .iter()
+            .map(|t| {
+                // Breath k spans [2k, 2k + 2] s; c = 1 - depth sin^4 (flat tops).
+                let k = (t / 2.0).floor() as i64;
+                let s = (std::f64::consts::PI * (t / 2.0 - k as f64)).sin();
+                1.0 - depth(k) * s.powi(4)
+            })
+            .collect();
+        let p = run(&ts, &ys);
+        assert!(p.len() >= 6, "{p:?}");
+        for pk in &p[..p.len() - 1] {
+            let rest = 2.0 * (pk.time_s / 2.0).round();
+            assert!((pk.time_s - rest).abs() < 0.06, "{pk:?} (rest {rest} s)");
+        }
+    }
+
+    /// A cough's small maximum (c 0.976) 0.6 s before the rest (c = 1): the
+    /// higher of two maxima closer than `min_spacing_s` is the peak (the
+    /// small one was kept and the rest dropped, and with it the frequency).
+    #[test]
+    fn of_two_close_maxima_the_higher_is_the_peak() {
+        let ys = [
+            1.0, 0.99, 0.97, 0.96, 0.97, 0.976, 0.959, 0.99, 1.0, 0.99, 0.97, 0.96, 0.97, 0.99,
+            1.0, 0.99, 0.97,
+        ];
+        let ts: Vec<f64> = (0..ys.len()).map(|i| i as f64 * 0.3).collect();
+        let p = run(&ts, &ys);
+        let times: Vec<f64> = p.iter().map(|p| p.sample_time_s).collect();
+        assert_eq!(times.len(), 3, "{p:?}");
+        for (got, want) in times.iter().zip([0.0, 2.4, 4.2]) {
+            assert!((got - want).abs() < 1e-9, "{times:?}");
+        }
     }
 
     #[test]

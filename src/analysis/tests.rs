@@ -234,7 +234,9 @@ fn jittered_noisy_rhythm_within_two_percent() {
             .zip(&p)
             .map(|(x, y)| x + ai * y + 0.1 * rng.normal())
             .collect();
-        peaks += push_same(&mut ma, i as f64 / 8.0, &f).peak.is_some() as usize;
+        // A refined time of the last peak is not another peak.
+        let step = push_same(&mut ma, i as f64 / 8.0, &f);
+        peaks += step.peak.is_some_and(|p| !p.replaces) as usize;
     }
     // One peak per cycle boundary: the reference and the 11 confirmed revisits.
     assert_eq!(peaks, 12);
@@ -319,7 +321,10 @@ fn recorded_pipeline_series_gives_frequency_within_two_percent() {
     let mut peaks = vec![];
     for (i, &c) in PIPELINE_GEODESIC_C.iter().enumerate().skip(1) {
         if let Some(p) = det.push(i as f64 / 8.0, c) {
-            freq.push(p.time_s);
+            freq.add(&p);
+            if p.replaces {
+                peaks.pop();
+            }
             peaks.push(p.time_s);
         }
     }

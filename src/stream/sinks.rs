@@ -318,7 +318,10 @@ fn plot_correlation(
         if i == 0 {
             det.push_reference(t, c);
         } else if let Some(p) = det.push(t, c) {
-            rhythm.push(p.time_s);
+            rhythm.add(&p);
+            if p.replaces {
+                peaks.pop();
+            }
             peaks.push(p);
         }
     }
