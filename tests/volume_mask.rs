@@ -21,6 +21,7 @@ fn image(data: ndarray::Array3<f64>, voxel_type: VoxelType) -> Image {
         scaled: false,
         volumes_in_file: 1,
         space_codes: Default::default(),
+        other_qform: None,
         warnings: Vec::new(),
     }
 }
