@@ -486,3 +486,34 @@ fn a_huge_point_is_printed_in_exponent_form() {
         "{err}"
     );
 }
+
+/// A mask whose voxels are 1e20 mm, or whose origin is 1e7 mm away, is
+/// refused as the mesh refuses it (the first said only that the Laplace
+/// solve stopped at a residual of 6e-1; the second was solved).
+#[test]
+fn a_mask_beyond_world_millimetres_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = shape_mask(&Shape::Ball { radius: 8.0 }, Vec3::zeros(), [1.0; 3]);
+    let mut huge = ball.clone();
+    for a in 0..3 {
+        huge.grid.affine[(a, a)] = 1e20;
+    }
+    let mut far = ball;
+    for a in 0..3 {
+        far.grid.affine[(a, 3)] += 1e7;
+    }
+    for (name, mask, centre) in [("huge.nii", huge, "e21, "), ("far.nii", far, "1.000e7")] {
+        let file = dir.path().join(name);
+        write_volume(&file, &mask).unwrap();
+        expect_error(
+            &file,
+            &[
+                "the sphere about the organ (centre (",
+                centre,
+                "reaches a coordinate of",
+                "beyond 1e6 mm: not an organ in world millimetres (check the voxel spacing and \
+                 the affine)",
+            ],
+        );
+    }
+}

@@ -182,6 +182,25 @@ pub enum GeodesicError {
         /// R / extent.
         ratio: f64,
     },
+    /// The sphere reaches beyond [`crate::mesh::MAX_COORDINATE_MM`] from the
+    /// world origin: not an organ in world millimetres (a wrong voxel spacing
+    /// or affine), which the Laplace solve only reported as not converging.
+    #[error(
+        "the sphere about the organ (centre ({}, {}, {}) mm, R = {} mm) reaches a \
+         coordinate of {reach_mm:.3e} mm, beyond {:.0e} mm: not an organ in world millimetres \
+         (check the voxel spacing and the affine)",
+        bounds::decimals(centre[0], 3), bounds::decimals(centre[1], 3), bounds::decimals(centre[2], 3),
+        bounds::decimals(*radius_mm, 1),
+        crate::mesh::MAX_COORDINATE_MM
+    )]
+    BeyondWorld {
+        /// Sphere centre (world mm).
+        centre: [f64; 3],
+        /// R (mm).
+        radius_mm: f64,
+        /// Largest |coordinate| of the sphere: max |centre| + R (mm).
+        reach_mm: f64,
+    },
     /// The Laplace solve did not reach its tolerance.
     #[error("the Laplace solve stopped at relative residual {residual:.3e} after {cycles} V-cycles (tolerance {tolerance:.1e})")]
     NotConverged {
@@ -520,6 +539,16 @@ impl GeodesicSolver {
             Some(c) => Vec3::from(c),
             None => median_centre(mask)?,
         };
+        // As the mesh refuses such a surface: beyond it the grid's world
+        // positions lose their precision and the solve fails without a reason.
+        let reach_mm = centre.amax() + radius;
+        if !(reach_mm <= crate::mesh::MAX_COORDINATE_MM) {
+            return Err(GeodesicError::BeyondWorld {
+                centre: centre.into(),
+                radius_mm: radius,
+                reach_mm,
+            });
+        }
         st.ms.pca = ms(t);
 
         let t = Instant::now();
