@@ -290,12 +290,11 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     assert!(recs[..3].iter().all(|r| r.status == Status::Ok));
     let e = recs[3].error.clone().unwrap_or_default();
     assert!(e.contains("volume 3") && e.contains("truncated"), "{e}");
-    // A header declaring 2^30 volumes (dim[4] = dim[5] = 32767) over the
-    // four: the four, then one record for all the missing ones (one each
-    // filled the disk), and the replay ends.
-    bytes[40..42].copy_from_slice(&5i16.to_le_bytes());
+    // A header declaring 32767 volumes over the four: the four, then one
+    // record for all the missing ones (one each filled the disk), and the
+    // replay ends. (dim[5] counts values per voxel, not volumes: refused,
+    // see `replay_refuses_a_5d_file`.)
     bytes[48..50].copy_from_slice(&32767i16.to_le_bytes());
-    bytes[50..52].copy_from_slice(&32767i16.to_le_bytes());
     std::fs::write(&file, &bytes).unwrap();
     let out = tmp.path().join("huge");
     let o = replay(&file, &out, &cfg, &[]);
@@ -306,9 +305,7 @@ fn replay_reads_a_4d_nifti_volume_by_volume() {
     let e = recs[4].error.clone().unwrap_or_default();
     assert!(
         e.contains("volume 4")
-            && e.contains(
-                "declares 1073676289 volumes; this one and the 1073676284 after it are missing"
-            ),
+            && e.contains("declares 32767 volumes; this one and the 32762 after it are missing"),
         "{e}"
     );
     // A used dim of -1 (read as 65535 volumes before) is refused.
@@ -1029,7 +1026,8 @@ fn runs_without_an_ok_frame_report_no_latency() {
 }
 
 /// An empty placeholder file (a frame that never comes) holds the frames
-/// after it up for at most a second, not for ever.
+/// after it up for at most a second, not for ever; it gets its error record
+/// as they go past it.
 #[test]
 fn an_empty_placeholder_does_not_stall_watch() {
     let tmp = tempfile::tempdir().unwrap();
@@ -1043,7 +1041,9 @@ fn an_empty_placeholder_does_not_stall_watch() {
     std::fs::write(dir.join("END"), "").unwrap();
     assert!(child.wait().unwrap().success());
     let recs = records(&out);
-    assert_eq!(recs.iter().map(|r| r.frame).collect::<Vec<_>>(), vec![1]);
+    assert_eq!(recs.iter().map(|r| r.frame).collect::<Vec<_>>(), vec![0, 1]);
+    let e = recs[0].error.clone().unwrap_or_default();
+    assert!(e.ends_with("frame_0000.nii: empty file (0 bytes)"), "{e}");
 }
 
 /// An output path that is a file: the OS error is said once (the error chain
@@ -1501,4 +1501,109 @@ fn watch_names_a_truth_json_that_came_too_late() {
     );
     assert!(notes.contains(&want), "{notes:?}");
     assert!(!notes.iter().any(|n| n.contains("skipped")), "{notes:?}");
+}
+
+/// A 5D file (dim[5] = 2: two values per voxel) is refused, replayed on its
+/// own (a clear failure, as for other refused 4D headers) or as a frame of
+/// a folder (its error record); before, its dim[5] entries streamed as time
+/// frames.
+#[test]
+fn replay_refuses_a_5d_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config_file(tmp.path());
+    let m = mask(0.0, 2.5);
+    let mut bytes = four_d(&[m.clone(), m]);
+    bytes[40..42].copy_from_slice(&5i16.to_le_bytes());
+    bytes[48..50].copy_from_slice(&1i16.to_le_bytes());
+    bytes[50..52].copy_from_slice(&2i16.to_le_bytes());
+    let want = "vec.nii: dim[5] = 2: several values per voxel (NIfTI's dim[5..7]: vectors, \
+                tensors), not a mask";
+    let file = tmp.path().join("vec.nii");
+    std::fs::write(&file, &bytes).unwrap();
+    let o = replay(&file, &tmp.path().join("alone"), &cfg, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains(want), "{err}");
+    let dir = tmp.path().join("frames");
+    write_frames(&dir, 2);
+    std::fs::write(dir.join("vec.nii"), &bytes).unwrap();
+    let out = tmp.path().join("out");
+    assert!(replay(&dir, &out, &cfg, &[]).status.success());
+    let e = records(&out)
+        .iter()
+        .find_map(|r| r.error.clone())
+        .unwrap_or_default();
+    assert!(e.ends_with(want), "{e}");
+}
+
+/// A 4D file's header warning (a vox_offset that is no number) reaches the
+/// summary's notes, once for all its volumes.
+#[test]
+fn a_4d_files_header_warning_is_noted_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let vols: Vec<Mask> = (0..3).map(|i| mask(i as f64 / 8.0, 2.5)).collect();
+    let mut bytes = four_d(&vols);
+    bytes[108..112].copy_from_slice(&f32::NAN.to_le_bytes());
+    let file = tmp.path().join("nan.nii");
+    std::fs::write(&file, &bytes).unwrap();
+    let out = tmp.path().join("out");
+    let o = replay(&file, &out, &config_file(tmp.path()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(records(&out).len(), 3);
+    let want = "nan.nii: vox_offset NaN is not a byte offset; reading the data from byte 352";
+    let notes = summary(&out).notes;
+    assert_eq!(
+        notes.iter().filter(|n| n.ends_with(want)).count(),
+        1,
+        "{notes:?}"
+    );
+}
+
+/// An empty frame file gets an error record saying so: in replay (".gz but
+/// not gzip-compressed" before), and in watch, whether a later frame goes
+/// past it or the watch ends with it still empty (no record at all before,
+/// only a numbering gap note).
+#[test]
+fn empty_frame_files_get_their_records() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config_file(tmp.path());
+    let dir = tmp.path().join("frames");
+    std::fs::create_dir(&dir).unwrap();
+    for i in [0usize, 2] {
+        write_volume(
+            &dir.join(format!("frame_{i:04}.nii.gz")),
+            &mask(i as f64 / 8.0, 2.5),
+        )
+        .unwrap();
+    }
+    std::fs::write(dir.join("frame_0001.nii.gz"), b"").unwrap();
+    std::fs::write(dir.join("frame_0003.nii"), b"").unwrap();
+    let check = |out: &Path| {
+        let recs = records(out);
+        let got: Vec<(usize, Option<String>)> =
+            recs.iter().map(|r| (r.frame, r.error.clone())).collect();
+        let empty = |name: &str| {
+            Some(format!(
+                "{}: empty file (0 bytes)",
+                dir.join(name).display()
+            ))
+        };
+        assert_eq!(
+            got,
+            vec![
+                (0, None),
+                (1, empty("frame_0001.nii.gz")),
+                (2, None),
+                (3, empty("frame_0003.nii")),
+            ]
+        );
+        let notes = summary(out).notes.join("\n");
+        assert!(!notes.contains("numbering gap"), "{notes}");
+    };
+    let out = tmp.path().join("replayed");
+    assert!(replay(&dir, &out, &cfg, &[]).status.success());
+    check(&out);
+    let out = tmp.path().join("watched");
+    let o = watch_to_end(&dir, &out, &cfg, &["--fps", "4", "--idle-timeout", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check(&out);
 }

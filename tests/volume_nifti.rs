@@ -466,3 +466,109 @@ fn tiny_zero_and_nan_voxel_axes_are_named() {
     let e = read("n.nii", &sform([f32::NAN, 1.0, 1.0], 0.0)).unwrap_err();
     assert!(e.contains("not finite"), "{e}");
 }
+
+/// A dim beyond the 4th above 1 holds values per voxel, not volumes: refused
+/// (a 5D file was read as "4D image with 2 volumes; using the first").
+#[test]
+fn a_5d_file_is_refused() {
+    for a in 5..8 {
+        let mut b = small_u8();
+        put_i16(&mut b, 40, a as i16);
+        put_i16(&mut b, 40 + 2 * a, 2);
+        let second = b[352..].to_vec();
+        b.extend(second);
+        let err = read("vectors.nii", &b).unwrap_err();
+        let want = format!(
+            "vectors.nii: dim[{a}] = 2: several values per voxel (NIfTI's dim[5..7]: vectors, \
+             tensors), not a mask"
+        );
+        assert_eq!(err, want);
+    }
+    // dim[5] = 1 (a 5D header with one component) is a 3D image.
+    let mut b = small_u8();
+    put_i16(&mut b, 40, 5);
+    assert_eq!(read("one.nii", &b).unwrap().volumes_in_file, 1);
+}
+
+/// The data half of a .hdr/.img pair is named as such (it said "sizeof_hdr
+/// is 0, not 348"), compressed or not and however short; the .hdr keeps its
+/// own refusal.
+#[test]
+fn the_img_half_of_a_pair_is_named() {
+    let data = vec![0u8; 60];
+    let want = "the data half of an Analyze/NIfTI .hdr/.img pair, which is not read (its \
+                header is in the .hdr): convert the pair to a single-file .nii";
+    for (name, bytes) in [
+        ("pair.img", data.repeat(10)),
+        ("PAIR.IMG", data.clone()),
+        ("pair.img.gz", gz(&data.repeat(10))),
+        ("pair.img.gz", gz(&data)),
+    ] {
+        let err = read(name, &bytes).unwrap_err();
+        assert_eq!(err, format!("{name}: {want}"));
+    }
+    // Another name keeps the header's own words.
+    let err = read("x.nii", &data.repeat(10)).unwrap_err();
+    assert!(err.contains("sizeof_hdr is 0, not 348"), "{err}");
+    let mut hdr = small_u8()[..348].to_vec();
+    hdr[344..348].copy_from_slice(b"ni1\0");
+    let err = read("pair.hdr", &hdr).unwrap_err();
+    assert!(err.contains("magic \"ni1\""), "{err}");
+}
+
+/// A vox_offset that is not a number is said to be so (it was "before the
+/// end of the header"), and the warning reaches Image::warnings (a stream's
+/// notes) as the reader's other warnings do.
+#[test]
+fn a_vox_offset_that_is_no_number_is_warned_about() {
+    for (v, shown, what) in [
+        (f32::NAN, "NaN", "is not a byte offset"),
+        (f32::INFINITY, "inf", "is not a byte offset"),
+        (f32::NEG_INFINITY, "-inf", "is not a byte offset"),
+        (0.0, "0", "is before the end of the header"),
+    ] {
+        let mut b = small_u8();
+        put_f32(&mut b, 108, v);
+        let img = read("v.nii", &b).unwrap();
+        let want = format!("v.nii: vox_offset {shown} {what}; reading the data from byte 352");
+        assert_eq!(img.warnings, vec![want]);
+    }
+}
+
+/// An empty file says so, named .gz or not (a .nii.gz said "named .gz but
+/// not gzip-compressed").
+#[test]
+fn an_empty_file_says_so() {
+    for name in ["e.nii", "e.nii.gz"] {
+        let err = read(name, &[]).unwrap_err();
+        assert_eq!(err, format!("{name}: empty file (0 bytes)"));
+    }
+}
+
+/// What the README says of scl_slope/scl_inter: applied when the slope is
+/// finite and non-zero; a slope of 0, NaN or infinity is no scaling (the
+/// intercept then unused too); a NaN or infinite intercept with a usable
+/// slope is read as 0, without a warning.
+#[test]
+fn scaling_by_a_slope_or_intercept_that_is_no_number() {
+    let scaled = |slope: f32, inter: f32| {
+        let mut b = small_u8();
+        put_f32(&mut b, 112, slope);
+        put_f32(&mut b, 116, inter);
+        let img = read("s.nii", &b).unwrap();
+        assert!(img.warnings.is_empty(), "{:?}", img.warnings);
+        let one = img.volume.data.iter().position(|&x| x != 0.0).unwrap();
+        (
+            img.volume.data.iter().nth(one).copied().unwrap(),
+            img.scaled,
+        )
+    };
+    // Voxel values are 0, 1, 2: the first non-zero stored one is 1.
+    for slope in [0.0, f32::NAN, f32::INFINITY] {
+        assert_eq!(scaled(slope, 5.0), (1.0, false), "slope {slope}");
+    }
+    for inter in [f32::NAN, f32::INFINITY] {
+        assert_eq!(scaled(2.0, inter), (2.0, true), "intercept {inter}");
+        assert_eq!(scaled(1.0, inter), (1.0, false), "intercept {inter}");
+    }
+}

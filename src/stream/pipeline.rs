@@ -375,7 +375,10 @@ fn prepare_loop(
         // reach a user who reads only the outputs, skipped frame or not.
         if let FramePayload::Image(img) = &f.payload {
             for w in &img.warnings {
-                keep_note(notes, w.clone());
+                // Once: a 4D file's header warnings come with each volume.
+                if !notes.lock().is_ok_and(|n| n.contains(w)) {
+                    keep_note(notes, w.clone());
+                }
             }
         }
         let cleaned = if skipped {

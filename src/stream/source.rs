@@ -2,7 +2,9 @@
 //! and a watched directory that the reconstruction host writes into.
 
 use super::{Frame, FramePayload, StreamError};
-use crate::volume::nifti_io::{read_image_bytes, read_nifti, warned};
+use crate::volume::nifti_io::{
+    checked_dims, nifti2, no_header, read_image_bytes, read_nifti, volume_count, warned, EMPTY_FILE,
+};
 use crate::volume::{Image, NiftiError};
 use crossbeam_channel::Sender;
 use flate2::read::MultiGzDecoder;
@@ -333,9 +335,12 @@ impl Nifti4d {
             path: path.to_path_buf(),
             error: source,
         })?;
+        if f.metadata().is_ok_and(|m| m.len() == 0) {
+            return Err(bad(EMPTY_FILE.into()));
+        }
         let mut magic = [0u8; 2];
         f.read_exact(&mut magic)
-            .map_err(|e| bad(format!("cannot read: {e}")))?;
+            .map_err(|e| bad(no_header(path, format!("cannot read: {e}"))))?;
         let f = std::fs::File::open(path).map_err(|source| StreamError::Io {
             path: path.to_path_buf(),
             error: source,
@@ -348,16 +353,16 @@ impl Nifti4d {
         let mut header = vec![0u8; 348];
         reader
             .read_exact(&mut header)
-            .map_err(|e| bad(format!("truncated header: {e}")))?;
-        if let Some(why) = crate::volume::nifti_io::nifti2(&header) {
+            .map_err(|e| bad(no_header(path, format!("truncated header: {e}"))))?;
+        if let Some(why) = nifti2(&header) {
             return Err(bad(why.to_string()));
         }
-        let dim = crate::volume::nifti_io::checked_dims(&header).map_err(bad)?;
+        let dim = checked_dims(path, &header).map_err(bad)?;
         let h = nifti::NiftiHeader::from_reader(&header[..])
             .map_err(|e| bad(format!("not a NIfTI-1 header: {e}")))?;
         // Each volume is read and checked as it comes; a count beyond the
         // data ends at the first missing volume (one record, see `next`).
-        let volumes: usize = dim[4..].iter().product();
+        let volumes = volume_count(&dim).map_err(bad)?;
         if volumes <= 1 {
             return Ok(None);
         }
@@ -579,6 +584,9 @@ pub enum WatchEnd {
 /// Files present before the start are part of the sequence. An entry named
 /// like a frame that is not a regular file is skipped with a note, as
 /// [`list_frames`] does: not a frame, so its number is a numbering gap.
+/// A file that never became complete (one left empty) gets an error record,
+/// as in replay: when a later frame goes past it (it could no longer be
+/// placed), else when the watch ends.
 pub fn watch(
     dir: &Path,
     opts: &WatchOptions,
@@ -593,22 +601,21 @@ pub fn watch(
             dir.display()
         )));
     }
-    // path -> (size, time the size was first seen)
-    let mut seen: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
-    let mut done: HashSet<PathBuf> = HashSet::new();
+    let mut taken = Taken {
+        seen: HashMap::new(),
+        done: HashSet::new(),
+        errored: HashMap::new(),
+        last_index: None,
+        next_auto: 0,
+        last_new: Instant::now(),
+    };
     let mut skipped_note: HashSet<PathBuf> = HashSet::new();
     // Files whose read failed: (size then, time of the first failure at it).
     let mut failed: HashMap<PathBuf, (u64, Instant)> = HashMap::new();
-    // Files sent as error records: (size then, frame index), to note a later
-    // change (a writer that resumed after the retry time).
-    let mut errored: HashMap<PathBuf, (u64, usize)> = HashMap::new();
-    let mut last_new = Instant::now();
-    let mut last_index: Option<usize> = None;
-    let mut next_auto = 0usize;
     let mut end_seen: Option<Instant> = None;
-    loop {
+    let ended = loop {
         if stop.load(Ordering::SeqCst) {
-            return Ok(WatchEnd::Stopped);
+            break WatchEnd::Stopped;
         }
         let end = dir.join("END").exists();
         let entries = match std::fs::read_dir(dir) {
@@ -619,23 +626,25 @@ pub fn watch(
                 } else {
                     "disappeared".to_string()
                 };
-                let after =
-                    last_index.map_or("before any frame".into(), |l| format!("after frame {l}"));
+                let after = taken
+                    .last_index
+                    .map_or("before any frame".into(), |l| format!("after frame {l}"));
                 note(format!(
                     "the watched folder {} {why} {after}: the stream ended there, with the \
                      frames received",
                     dir.display()
                 ));
-                return Ok(WatchEnd::FolderLost);
+                break WatchEnd::FolderLost;
             }
         };
         let now = Instant::now();
         let mut ready: BTreeMap<(usize, PathBuf), ()> = BTreeMap::new();
         // Lowest frame number still being written: later files wait for it.
         let mut writing = usize::MAX;
+        let mut listed: HashSet<PathBuf> = HashSet::new();
         for e in entries.flatten() {
             let path = e.path();
-            if let Some(&(size, index)) = errored.get(&path) {
+            if let Some(&(size, index)) = taken.errored.get(&path) {
                 if e.metadata().is_ok_and(|m| m.len() != size) {
                     // Not re-read: records leave in frame order, and frame
                     // `index` has its record (later frames may have gone).
@@ -646,10 +655,10 @@ pub fn watch(
                         path.display(),
                         opts.retry.as_secs_f64()
                     ));
-                    errored.remove(&path);
+                    taken.errored.remove(&path);
                 }
             }
-            if done.contains(&path) {
+            if taken.done.contains(&path) {
                 continue;
             }
             let name = e.file_name().to_string_lossy().to_string();
@@ -662,7 +671,7 @@ pub fn watch(
                 // name and cause, once; it showed only as a numbering gap.
                 if is_nifti(&path) {
                     note(not_a_file_note(&path));
-                    done.insert(path);
+                    taken.done.insert(path);
                 }
                 continue;
             }
@@ -672,8 +681,9 @@ pub fn watch(
                 }
                 continue;
             }
+            listed.insert(path.clone());
             let size = e.metadata().map(|m| m.len()).unwrap_or(0);
-            let entry = seen.entry(path.clone()).or_insert((size, now));
+            let entry = taken.seen.entry(path.clone()).or_insert((size, now));
             if entry.0 != size {
                 *entry = (size, now);
             }
@@ -686,26 +696,18 @@ pub fn watch(
                 writing = writing.min(n);
             }
         }
+        // A file renamed away (a writer's temporary name) is not waited for.
+        taken.seen.retain(|p, _| listed.contains(p));
         for ((n, path), ()) in ready {
             if n != usize::MAX && n > writing {
                 break;
             }
-            if n != usize::MAX && last_index.is_some_and(|l| n <= l) {
-                // Frames leave in order: a file arriving after a later frame
-                // cannot be placed, and giving it the next index would shift
-                // every frame after it. Noted, not silently dropped.
-                note(format!(
-                    "{}: arrived after frame {}; out of order, not processed",
-                    path.display(),
-                    last_index.unwrap_or_default()
-                ));
-                done.insert(path.clone());
-                seen.remove(&path);
+            if taken.out_of_order(&path, n, &mut note) {
                 continue;
             }
             // A file that failed before: unchanged since, wait (no re-read)
             // until `retry` has passed; changed, read it again.
-            let size = seen.get(&path).map_or(0, |e| e.0);
+            let size = taken.seen.get(&path).map_or(0, |e| e.0);
             let first = failed.get(&path).filter(|f| f.0 == size).map(|f| f.1);
             let expired = first.is_some_and(|t| now.duration_since(t) >= opts.retry);
             if first.is_some() && !expired {
@@ -722,39 +724,25 @@ pub fn watch(
             }
             let payload = frame_payload(&path, read);
             failed.remove(&path);
-            let index = if n == usize::MAX {
-                let i = last_index.map_or(next_auto, |l| l + 1);
-                note(format!(
-                    "{}: no frame number in the name; indexed {i}",
-                    path.display()
-                ));
-                i
-            } else {
-                if let Some(first) = first_number_note(n, &path).filter(|_| last_index.is_none()) {
-                    note(first);
-                }
-                if let Some(l) = last_index {
-                    if n > l + 1 {
-                        note(format!(
-                            "numbering gap: frames {}..{} missing; times from the index",
-                            l + 1,
-                            n - 1
-                        ));
+            // Empty files numbered below this frame (placeholders left
+            // empty for over `retry`) could not be placed after it: their
+            // records go first, instead of a numbering gap.
+            if n != usize::MAX {
+                let passed: Vec<(usize, PathBuf)> = taken
+                    .left_over()
+                    .into_iter()
+                    .filter(|(m, p)| *m < n && taken.seen.get(p).is_some_and(|s| s.0 == 0))
+                    .collect();
+                for (m, p) in passed {
+                    if taken.out_of_order(&p, m, &mut note) {
+                        continue;
+                    }
+                    if !taken.send(p.clone(), m, read_frame(&p), opts, tx, &mut note) {
+                        return Ok(WatchEnd::Closed);
                     }
                 }
-                n
-            };
-            if matches!(payload, FramePayload::Failed(_)) {
-                errored.insert(path.clone(), (size, index));
             }
-            last_index = Some(index);
-            next_auto = index + 1;
-            done.insert(path.clone());
-            seen.remove(&path);
-            last_new = Instant::now();
-            let frame = Frame::new(index, index as f64 / opts.fps, payload)
-                .with_source(path.display().to_string());
-            if tx.send(frame).is_err() {
+            if !taken.send(path, n, payload, opts, tx, &mut note) {
                 return Ok(WatchEnd::Closed);
             }
         }
@@ -763,13 +751,130 @@ pub fn watch(
         if end && failed.is_empty() {
             let since = *end_seen.get_or_insert(now);
             if now.duration_since(since) >= 2 * opts.settle {
-                return Ok(WatchEnd::EndFile);
+                break WatchEnd::EndFile;
             }
         }
-        if failed.is_empty() && opts.idle_timeout.is_some_and(|t| last_new.elapsed() >= t) {
-            return Ok(WatchEnd::Idle);
+        if failed.is_empty()
+            && opts
+                .idle_timeout
+                .is_some_and(|t| taken.last_new.elapsed() >= t)
+        {
+            break WatchEnd::Idle;
         }
         std::thread::sleep(opts.poll);
+    };
+    // Nothing received is dropped without a word: the files never taken (left
+    // empty, still being written, or waiting behind one that was) are read
+    // as replay reads them, and get their records.
+    for (n, path) in taken.left_over() {
+        // (Gone with the folder: its note says that the stream ended there.)
+        if !path.is_file() {
+            continue;
+        }
+        if taken.out_of_order(&path, n, &mut note) {
+            continue;
+        }
+        if !taken.send(path.clone(), n, read_frame(&path), opts, tx, &mut note) {
+            return Ok(WatchEnd::Closed);
+        }
+    }
+    Ok(ended)
+}
+
+/// The files [`watch`] has seen and the records it has sent.
+struct Taken {
+    /// path -> (size, time the size was first seen), for files not yet taken.
+    seen: std::collections::HashMap<PathBuf, (u64, Instant)>,
+    /// Files taken (sent, or passed over with a note).
+    done: std::collections::HashSet<PathBuf>,
+    /// Files sent as error records: (size then, frame index), to note a
+    /// later change (a writer that resumed after the retry time).
+    errored: std::collections::HashMap<PathBuf, (u64, usize)>,
+    /// Index of the last record sent.
+    last_index: Option<usize>,
+    /// Index of the next file without a number before any record.
+    next_auto: usize,
+    /// When the last record was sent.
+    last_new: Instant,
+}
+
+impl Taken {
+    /// The files seen and not taken, by frame number (`usize::MAX`: none) and name.
+    fn left_over(&self) -> Vec<(usize, PathBuf)> {
+        let mut files: Vec<(usize, PathBuf)> = self
+            .seen
+            .keys()
+            .filter(|p| !self.done.contains(*p))
+            .map(|p| (frame_number(p).unwrap_or(usize::MAX), p.clone()))
+            .collect();
+        files.sort();
+        files
+    }
+
+    /// Whether file `path`, frame number `n`, comes after a later frame has
+    /// gone: then it is noted and taken, not sent.
+    fn out_of_order(&mut self, path: &Path, n: usize, note: &mut impl FnMut(String)) -> bool {
+        let Some(last) = self.last_index.filter(|&l| n != usize::MAX && n <= l) else {
+            return false;
+        };
+        // Frames leave in order: a file arriving after a later frame
+        // cannot be placed, and giving it the next index would shift
+        // every frame after it. Noted, not silently dropped.
+        note(format!(
+            "{}: arrived after frame {last}; out of order, not processed",
+            path.display()
+        ));
+        self.done.insert(path.to_path_buf());
+        self.seen.remove(path);
+        true
+    }
+
+    /// Sends `payload`, read from `path` (frame number `n`, `usize::MAX`
+    /// without one), as the next record, with the notes on its index; false
+    /// when the pipeline takes no more frames.
+    fn send(
+        &mut self,
+        path: PathBuf,
+        n: usize,
+        payload: FramePayload,
+        opts: &WatchOptions,
+        tx: &Sender<Frame>,
+        note: &mut impl FnMut(String),
+    ) -> bool {
+        let index = if n == usize::MAX {
+            let i = self.last_index.map_or(self.next_auto, |l| l + 1);
+            note(format!(
+                "{}: no frame number in the name; indexed {i}",
+                path.display()
+            ));
+            i
+        } else {
+            if let Some(first) = first_number_note(n, &path).filter(|_| self.last_index.is_none()) {
+                note(first);
+            }
+            if let Some(l) = self.last_index {
+                if n > l + 1 {
+                    note(format!(
+                        "numbering gap: frames {}..{} missing; times from the index",
+                        l + 1,
+                        n - 1
+                    ));
+                }
+            }
+            n
+        };
+        if matches!(payload, FramePayload::Failed(_)) {
+            let size = self.seen.get(&path).map_or(0, |e| e.0);
+            self.errored.insert(path.clone(), (size, index));
+        }
+        self.last_index = Some(index);
+        self.next_auto = index + 1;
+        self.seen.remove(&path);
+        self.last_new = Instant::now();
+        let frame = Frame::new(index, index as f64 / opts.fps, payload)
+            .with_source(path.display().to_string());
+        self.done.insert(path);
+        tx.send(frame).is_ok()
     }
 }
 

@@ -217,6 +217,10 @@ pub fn read_nifti(path: &Path) -> Result<Image, NiftiError> {
 
 /// As [`read_nifti`], from the file's bytes; `path` only names the source in errors.
 pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> {
+    // Said first: "not gzip-compressed" or "truncated header" hid what it is.
+    if bytes.is_empty() {
+        return Err(invalid(path, EMPTY_FILE));
+    }
     let gz = bytes.len() >= 2 && bytes[0] == 0x1f && bytes[1] == 0x8b;
     if is_gz(path) && !gz {
         return Err(invalid(path, "named .gz but not gzip-compressed"));
@@ -224,8 +228,12 @@ pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, NiftiError> 
     if gz {
         let mut dec = GzMembers::new(bytes);
         let mut head = vec![0u8; 352];
-        dec.read_exact(&mut head)
-            .map_err(|e| invalid(path, format!("corrupt or truncated gzip stream: {e}")))?;
+        dec.read_exact(&mut head).map_err(|e| {
+            invalid(
+                path,
+                no_header(path, format!("corrupt or truncated gzip stream: {e}")),
+            )
+        })?;
         let layout = parse_header(path, &head)?;
         let gz_err =
             |e: std::io::Error| invalid(path, format!("corrupt or truncated gzip stream: {e}"));
@@ -264,6 +272,26 @@ const MAX_DEFLATE_RATIO: u64 = 1032;
 /// Most bytes reserved up front for a gzip file's data (larger data grows the
 /// buffer as it arrives).
 const MAX_RESERVE: u64 = 1 << 30;
+
+/// Why a file of no bytes is refused (an image file is never empty).
+pub(crate) const EMPTY_FILE: &str = "empty file (0 bytes)";
+
+/// `reason` for refusing a file whose start is no NIfTI-1 header, unless it
+/// is named `.img` / `.img.gz`: then it is the data half of a .hdr/.img pair
+/// (its first bytes are voxels; "sizeof_hdr is 0" told nothing).
+pub(crate) fn no_header(path: &Path, reason: String) -> String {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_lowercase())
+        .unwrap_or_default();
+    if name.ends_with(".img") || name.ends_with(".img.gz") {
+        "the data half of an Analyze/NIfTI .hdr/.img pair, which is not read (its header is \
+         in the .hdr): convert the pair to a single-file .nii"
+            .into()
+    } else {
+        reason
+    }
+}
 
 /// Logs `warning` and gives it back for [`Image::warnings`].
 pub(crate) fn warned(warning: String) -> String {
@@ -384,6 +412,8 @@ struct Layout {
     volumes: u64,
     voxel_type: VoxelType,
     offset: u64,
+    /// What reading the header warned about (for [`Image::warnings`]).
+    warnings: Vec<String>,
 }
 
 impl Layout {
@@ -415,15 +445,16 @@ pub(crate) fn nifti2(header: &[u8]) -> Option<&'static str> {
 /// dim >= 1; the unused ones are 1. The nifti crate reads dims as u16 (a
 /// dim of -5 became 65531) and guesses the byte order from dim[0] (dim[0] =
 /// 8 read as a byte-swapped header with a nonsense sizeof_hdr). `header`
-/// holds at least the first 56 bytes.
-pub(crate) fn checked_dims(header: &[u8]) -> Result<[usize; 8], String> {
+/// holds at least the first 56 bytes; `path` names the file (see [`no_header`]).
+pub(crate) fn checked_dims(path: &Path, header: &[u8]) -> Result<[usize; 8], String> {
     let word = |at: usize| [header[at], header[at + 1], header[at + 2], header[at + 3]];
     let little = match (i32::from_le_bytes(word(0)), i32::from_be_bytes(word(0))) {
         (348, _) => true,
         (_, 348) => false,
         (le, _) => {
-            return Err(format!(
-                "sizeof_hdr is {le}, not 348: not a NIfTI-1 header (NIfTI-2 is not read)"
+            return Err(no_header(
+                path,
+                format!("sizeof_hdr is {le}, not 348: not a NIfTI-1 header (NIfTI-2 is not read)"),
             ))
         }
     };
@@ -454,21 +485,39 @@ pub(crate) fn checked_dims(header: &[u8]) -> Result<[usize; 8], String> {
     Ok(dims)
 }
 
+/// The number of volumes, dim[4], of a header's checked `dim`
+/// ([`checked_dims`]): a dim beyond the 4th above 1 is refused, since
+/// NIfTI's dim[5..7] hold several values per voxel, not time (a 5D file's
+/// dim[5] was streamed as frames).
+pub(crate) fn volume_count(dim: &[usize; 8]) -> Result<usize, String> {
+    match (5..8).find(|&a| dim[a] > 1) {
+        Some(a) => Err(format!(
+            "dim[{a}] = {}: several values per voxel (NIfTI's dim[5..7]: vectors, tensors), \
+             not a mask",
+            dim[a]
+        )),
+        None => Ok(dim[4]),
+    }
+}
+
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
     if bytes.len() < 348 {
         return Err(invalid(
             path,
-            format!("truncated header ({} bytes, need 348)", bytes.len()),
+            no_header(
+                path,
+                format!("truncated header ({} bytes, need 348)", bytes.len()),
+            ),
         ));
     }
     if let Some(why) = nifti2(bytes) {
         return Err(invalid(path, why));
     }
-    let dim = checked_dims(bytes).map_err(|e| invalid(path, e))?;
+    let dim = checked_dims(path, bytes).map_err(|e| invalid(path, e))?;
     let header = nifti::NiftiHeader::from_reader(&bytes[..348])
         .map_err(|e| invalid(path, format!("not a NIfTI-1 header: {e}")))?;
     let dims = [dim[1], dim[2], dim[3]];
-    let volumes = dim[4..].iter().map(|&d| d as u64).product::<u64>();
+    let volumes = volume_count(&dim).map_err(|e| invalid(path, e))? as u64;
     // dims are <= 32767: the 3D product fits in u64; with the volumes it may saturate.
     let n: u64 = dims
         .iter()
@@ -497,6 +546,7 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
             "two-file NIfTI (.hdr/.img, magic \"ni1\") is not supported; convert to single-file .nii",
         ));
     }
+    let mut warnings = Vec::new();
     // vox_offset below the header means "right after the header" in sloppy writers.
     let offset = if header.vox_offset.is_finite() && header.vox_offset >= 348.0 {
         if header.vox_offset > 1e9 {
@@ -507,11 +557,17 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
         }
         header.vox_offset as u64
     } else {
-        tracing::warn!(
-            "{}: vox_offset {} is before the end of the header; reading the data from byte 352",
+        // NaN and infinity are not "before the header": say what they are.
+        let what = if header.vox_offset.is_finite() {
+            "is before the end of the header"
+        } else {
+            "is not a byte offset"
+        };
+        warnings.push(warned(format!(
+            "{}: vox_offset {} {what}; reading the data from byte 352",
             path.display(),
             header.vox_offset
-        );
+        )));
         352
     };
     Ok(Layout {
@@ -520,13 +576,14 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Layout, NiftiError> {
         volumes,
         voxel_type,
         offset,
+        warnings,
     })
 }
 
 fn decode(
     path: &Path,
     bytes: &[u8],
-    layout: Layout,
+    mut layout: Layout,
     warnings: Vec<String>,
 ) -> Result<Image, NiftiError> {
     if (bytes.len() as u64) < layout.data_end() {
@@ -571,7 +628,8 @@ fn decode(
     // NIfTI stores x fastest: that is Fortran order for an [i, j, k] array.
     let data = ndarray::Array3::from_shape_vec(ndarray::ShapeBuilder::f((nx, ny, nz)), values)
         .map_err(|e| invalid(path, format!("internal shape error: {e}")))?;
-    let mut warnings = warnings;
+    // The header's warnings first, in the order they were logged.
+    let mut warnings = [std::mem::take(&mut layout.warnings), warnings].concat();
     let affine = header_affine(path, h, &mut warnings)?;
     let pixdim = [1, 2, 3].map(|a| h.pixdim[a] as f64);
     let other_qform =
