@@ -176,13 +176,20 @@ struct Reference {
 
 impl Reference {
     /// The reference mask on `grid`: itself, or resampled (nearest voxel;
-    /// exact for the same voxels stored in another order), once per grid.
+    /// exact for the same voxels stored in another order), once per grid;
+    /// `None` when `grid` does not hold all of it.
     fn mask_on(&mut self, grid: &crate::volume::Grid) -> Option<&Mask> {
         if self.mask.grid == *grid {
             return Some(&self.mask);
         }
         if self.on_other_grid.as_ref().is_none_or(|m| m.grid != *grid) {
-            self.on_other_grid = resample_nearest(&self.mask, grid);
+            // A grid that cuts the organ cannot show a revisit of the rest: a
+            // frame cropped by the field of view matched the rest cropped the
+            // same way, was re-anchored, and the next 13 frames were tracked
+            // 0.02-0.03 lower in geodesic c (an outside check).
+            self.on_other_grid = crate::volume::holds(grid, &self.mask)
+                .then(|| resample_nearest(&self.mask, grid))
+                .flatten();
         }
         self.on_other_grid.as_ref()
     }

@@ -103,6 +103,23 @@ pub fn resample_nearest(mask: &Mask, grid: &super::Grid) -> Option<Mask> {
     Some(out)
 }
 
+/// Whether every set voxel of `mask` lies on `grid` (its centre within half a
+/// voxel of the grid's index box): a grid that cuts the organ (a frame
+/// cropped by the field of view) holds only part of it. `false` when an
+/// affine is singular.
+pub fn holds(grid: &super::Grid, mask: &Mask) -> bool {
+    let Some(to_grid) = grid.affine.try_inverse().map(|inv| inv * mask.grid.affine) else {
+        return false;
+    };
+    let d = grid.dims;
+    mask.data.indexed_iter().all(|((i, j, k), &v)| {
+        v == 0 || {
+            let h = to_grid * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
+            (0..3).all(|a| h[a] > -0.5 && h[a] < d[a] as f64 - 0.5)
+        }
+    })
+}
+
 /// Moving average over 2 r + 1 samples (zero beyond the ends), in place.
 fn box_average(mut lane: ndarray::ArrayViewMut1<f32>, buf: &mut Vec<f32>, r: usize) {
     buf.clear();
@@ -145,6 +162,25 @@ mod tests {
         assert_eq!(drift_voxels(centroid(&b), centroid(&a)), s);
         assert_eq!(shifted(&b, s.map(|x| -x)).data, a.data);
         assert_eq!(voxel_centroid(&Mask::filled(grid.clone(), 0)), None);
+    }
+
+    /// A grid cropped through the organ does not hold it; the same voxels
+    /// stored with the axes flipped, or a larger grid, do.
+    #[test]
+    fn a_grid_that_cuts_the_organ_does_not_hold_it() {
+        let grid = grid_around(&Shape::Ball { radius: 12.0 }, Vec3::zeros(), [1.0; 3], 3.0);
+        let a = ball(&grid, 12.0);
+        assert!(holds(&grid, &a));
+        let mut cut = grid.clone();
+        cut.dims[0] -= 10;
+        assert!(!holds(&cut, &a), "10 of {} slices cut off", grid.dims[0]);
+        let mut flipped = grid.clone();
+        let far = grid.to_world(Vec3::new(grid.dims[0] as f64 - 1.0, 0.0, 0.0));
+        flipped.affine[(0, 0)] = -flipped.affine[(0, 0)];
+        flipped.affine[(0, 3)] = far.x;
+        assert!(holds(&flipped, &a));
+        let big = grid_around(&Shape::Ball { radius: 20.0 }, Vec3::zeros(), [1.5; 3], 3.0);
+        assert!(holds(&big, &a));
     }
 
     #[test]

@@ -11,7 +11,7 @@ use nalgebra::Matrix4;
 use ndarray::Array3;
 
 pub use displacement::{
-    boundary_displacement_mm, drift_voxels, resample_nearest, shifted, voxel_centroid,
+    boundary_displacement_mm, drift_voxels, holds, resample_nearest, shifted, voxel_centroid,
 };
 pub use mask::{
     clean_binary_mask, clean_mask, clean_mask_named, crop_to_content, erode, read_mask, MaskConfig,
