@@ -245,3 +245,74 @@ fn writers_report_unwritable_paths_and_bad_scalars() {
         .to_string()
         .contains("needs 4"));
 }
+
+/// MeshLab writes wedge texture coordinates as a float list on faces
+/// (`property list uchar float texcoord`); it was read as vertex indices
+/// ("invalid vertex index 0.5"). The indices come from `vertex_indices`
+/// whichever side of it the other list is, in ASCII and binary.
+#[test]
+fn ply_face_float_lists_are_skipped() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let quads = [[0u32, 1, 2, 3], [3, 2, 1, 0]];
+    let tex = [0.5f32, 0.25, 0.75, 0.125, 1.5, 2.5, 0.5, 0.0];
+    for tex_first in [false, true] {
+        let list = "property list uchar int vertex_indices\n";
+        let texp = "property list uchar float texcoord\n";
+        let face_props = if tex_first {
+            format!("{texp}{list}")
+        } else {
+            format!("{list}{texp}")
+        };
+        let header = |format: &str| {
+            format!(
+                "ply\nformat {format} 1.0\nelement vertex 4\nproperty double x\n\
+                 property double y\nproperty double z\nelement face 2\n{face_props}end_header\n"
+            )
+        };
+        let corners = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0],
+        ];
+        // ASCII.
+        let mut text = header("ascii");
+        for c in &corners {
+            text += &format!("{} {} {}\n", c[0], c[1], c[2]);
+        }
+        for q in &quads {
+            let idx = format!("4 {} {} {} {}", q[0], q[1], q[2], q[3]);
+            let t = format!("8 {}", tex.map(|t| t.to_string()).join(" "));
+            text += &if tex_first {
+                format!("{t} {idx}\n")
+            } else {
+                format!("{idx} {t}\n")
+            };
+        }
+        // Binary little-endian.
+        let mut bin = header("binary_little_endian").into_bytes();
+        for c in &corners {
+            for v in c {
+                bin.extend_from_slice(&f64::to_le_bytes(*v));
+            }
+        }
+        for q in &quads {
+            let mut idx = vec![4u8];
+            q.iter()
+                .for_each(|i| idx.extend_from_slice(&(*i as i32).to_le_bytes()));
+            let mut t = vec![8u8];
+            tex.iter()
+                .for_each(|v| t.extend_from_slice(&v.to_le_bytes()));
+            let (a, b) = if tex_first { (t, idx) } else { (idx, t) };
+            bin.extend_from_slice(&a);
+            bin.extend_from_slice(&b);
+        }
+        for (name, bytes) in [("a.ply", text.into_bytes()), ("b.ply", bin)] {
+            let p = dir.path().join(name);
+            std::fs::write(&p, bytes).unwrap();
+            let m = read_mesh(&p).unwrap_or_else(|e| panic!("{name} (tex first {tex_first}): {e}"));
+            assert_eq!(m.faces, quads.map(|q| q.to_vec()).to_vec(), "{name}");
+            assert_eq!(m.positions.len(), 4);
+        }
+    }
+}

@@ -1305,11 +1305,19 @@ fn parse_ply(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
                             let k = as_index(read_num(&mut c, *tc, enc, n)?, "list length")?;
                             let min = if enc == Encoding::Ascii { 2 } else { ti.size() };
                             c.fits(k as usize, min, n)?;
-                            let idx = (0..k)
-                                .map(|_| as_index(read_num(&mut c, *ti, enc, n)?, "vertex index"))
-                                .collect::<R<Vec<u32>>>()?;
+                            // Only the connectivity list holds indices; other
+                            // lists (MeshLab's float `texcoord`) are skipped.
                             if is_face && (n == "vertex_indices" || n == "vertex_index") {
+                                let idx = (0..k)
+                                    .map(|_| {
+                                        as_index(read_num(&mut c, *ti, enc, n)?, "vertex index")
+                                    })
+                                    .collect::<R<Vec<u32>>>()?;
                                 mesh.faces.push(idx);
+                            } else {
+                                for _ in 0..k {
+                                    read_num(&mut c, *ti, enc, n)?;
+                                }
                             }
                         }
                     }
