@@ -90,6 +90,14 @@ fn reference_with_other_connectivity_is_a_clear_error_and_solver_survives() {
         .values
         .iter()
         .all(|e| e.abs() < 1e-12));
+    // The same quads listed in another order (a MeshLab or Blender round
+    // trip re-sorts faces): per-vertex descriptors do not depend on it.
+    let mut reordered = quads.clone();
+    reordered.reverse();
+    let d = solver
+        .compute(&with_quads(reordered), Some(&reference), None)
+        .expect("the same quads in another order");
+    assert!(d.elongation.unwrap().values.iter().all(|e| e.abs() < 1e-12));
     // A face turned over is another connectivity: named.
     quads[3].reverse();
     let msg = solver
@@ -98,8 +106,7 @@ fn reference_with_other_connectivity_is_a_clear_error_and_solver_survives() {
         .to_string();
     assert!(
         msg.contains(&format!(
-            "quad 3 is {:?} in the reference, {:?} in the mesh",
-            coarse.topology().quads()[3],
+            "quad 3 of the mesh, {:?}, is in no order or rotation a quad of the reference",
             quads[3]
         )),
         "{msg}"

@@ -8,6 +8,7 @@ use super::{DescribeConfig, DescribeError, Descriptors};
 use crate::geodesic::GeodesicField;
 use crate::mesh::{QuadMesh, QuadTopology, VertexMap};
 use crate::Vec3;
+use std::collections::HashMap;
 use std::sync::Arc;
 
 /// Computes [`Descriptors`] frame after frame.
@@ -143,13 +144,33 @@ fn topology_difference(m: &QuadTopology, r: &QuadTopology) -> Option<String> {
             qm.len()
         ));
     }
-    let same_cycle =
-        |a: &[u32; 4], b: &[u32; 4]| (0..4).any(|s| (0..4).all(|c| a[c] == b[(c + s) % 4]));
-    let q = (0..qm.len()).find(|&q| !same_cycle(&qm[q], &qr[q]))?;
+    // The descriptors compared are per vertex, so the quads may be listed in
+    // any order (tools re-sort faces) and from any corner, but not reversed.
+    // Multisets, so a duplicated quad cannot stand in for a missing one.
+    let mut in_reference: HashMap<[u32; 4], usize> = HashMap::with_capacity(qr.len());
+    for quad in qr {
+        *in_reference.entry(from_least_corner(quad)).or_default() += 1;
+    }
+    let q = (0..qm.len()).find(
+        |&q| match in_reference.get_mut(&from_least_corner(&qm[q])) {
+            Some(n) if *n > 0 => {
+                *n -= 1;
+                false
+            }
+            _ => true,
+        },
+    )?;
     Some(format!(
-        "quad {q} is {:?} in the reference, {:?} in the mesh",
-        qr[q], qm[q]
+        "quad {q} of the mesh, {:?}, is in no order or rotation a quad of the reference",
+        qm[q]
     ))
+}
+
+/// The quad's cycle started at its least vertex index (same cycle, same
+/// orientation: equal for two listings of one quad).
+fn from_least_corner(q: &[u32; 4]) -> [u32; 4] {
+    let s = (0..4).min_by_key(|&c| q[c]).unwrap_or(0);
+    [q[s], q[(s + 1) % 4], q[(s + 2) % 4], q[(s + 3) % 4]]
 }
 
 fn same_topology(a: &Arc<QuadTopology>, b: &Arc<QuadTopology>) -> bool {
