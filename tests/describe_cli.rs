@@ -303,3 +303,31 @@ fn a_reference_with_degenerate_faces_is_warned_about() {
         "{err}"
     );
 }
+
+/// Each quad owning its 4 vertices (an unwelded export) reads as boundary
+/// edges everywhere; the refusal says the vertices coincide.
+#[test]
+fn unwelded_quads_are_refused_with_a_weld_hint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mesh, out) = (dir.path().join("u.obj"), dir.path().join("d.csv"));
+    let m = cube_sphere(3, 30.0, Vec3::zeros());
+    let mut pos = Vec::new();
+    let mut quads = Vec::new();
+    for q in m.topology().quads() {
+        let base = pos.len() as u32;
+        pos.extend(q.iter().map(|&i| m.positions[i as usize]));
+        quads.push([base, base + 1, base + 2, base + 3]);
+    }
+    write_obj(&mesh, &pos, &quads);
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("is a boundary edge")
+            && e.contains(&format!(
+                "({} vertices share a position with another: weld duplicate vertices)",
+                pos.len()
+            )),
+        "{e}"
+    );
+}

@@ -316,3 +316,21 @@ fn ply_face_float_lists_are_skipped() {
         }
     }
 }
+
+/// A UTF-8 byte order mark (some Windows exporters) and backslash line
+/// continuations (OBJ spec) are read; they were "not an OBJ statement" and
+/// "bad face index".
+#[test]
+fn obj_with_bom_and_line_continuations_reads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("x.obj");
+    let text = "\u{feff}# made on Windows\nv 0 0 0\nv 1 0 \\\n 0\nv 1 1 0\nv 0 1 0\nf 1 2 \\\n3 \\\n 4\nf 4 3 2 1\n";
+    std::fs::write(&p, text).unwrap();
+    let m = read_mesh(&p).expect("bom and continuations");
+    assert_eq!(m.positions.len(), 4);
+    assert_eq!(m.positions[1], Vec3::new(1.0, 0.0, 0.0));
+    assert_eq!(m.faces, vec![vec![0, 1, 2, 3], vec![3, 2, 1, 0]]);
+    // Line numbers in messages stay those of the file.
+    let bad = "v 0 0 0\nv 1 0 0\nf 1 \\\n 2\nf 1 x\n";
+    expect_err(&p, bad.as_bytes(), "line 5: bad face index \"x\"");
+}

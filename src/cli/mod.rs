@@ -258,16 +258,23 @@ pub(crate) fn read_closed_quad_mesh(
         .to_quad_mesh()
         .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
     let topo = mesh.topology();
-    crate::mesh::polygon_check_closed_manifold(
+    if let Err(e) = crate::mesh::polygon_check_closed_manifold(
         topo.n_vertices(),
         topo.quads().iter().map(|q| &q[..]),
-    )
-    .with_context(|| {
-        format!(
-            "{}: not a closed, consistently oriented quad surface",
+    ) {
+        // Unwelded exports (each quad owning its 4 vertices) read as all
+        // boundary edges; the coincident vertices say why.
+        let shared = coincident_vertices(&mesh.positions);
+        let hint = if shared > 0 {
+            format!(" ({shared} vertices share a position with another: weld duplicate vertices)")
+        } else {
+            String::new()
+        };
+        anyhow::bail!(
+            "{}: not a closed, consistently oriented quad surface: {e}{hint}",
             path.display()
-        )
-    })?;
+        );
+    }
     if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
         anyhow::bail!("{}: vertex {v} belongs to no face", path.display());
     }
@@ -278,6 +285,19 @@ pub(crate) fn read_closed_quad_mesh(
         );
     }
     Ok(mesh)
+}
+
+/// How many vertices share their exact position with another vertex.
+fn coincident_vertices(positions: &[crate::Vec3]) -> usize {
+    let mut count: std::collections::HashMap<[u64; 3], usize> =
+        std::collections::HashMap::with_capacity(positions.len());
+    for p in positions {
+        // + 0.0 makes -0.0 and 0.0 one key.
+        *count
+            .entry([p.x, p.y, p.z].map(|c| (c + 0.0).to_bits()))
+            .or_default() += 1;
+    }
+    count.values().filter(|&&n| n > 1).sum()
 }
 
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's

@@ -1132,11 +1132,38 @@ const OBJ_IGNORED: &[&str] = &[
     "maplib",
 ];
 
+/// The OBJ file's lines with backslash continuations joined (part of the OBJ
+/// spec: a long `f` line may be split), each with the 0-based number of the
+/// line it starts on, for the messages.
+fn obj_logical_lines(text: &str) -> Vec<(usize, String)> {
+    let mut out = Vec::new();
+    let mut pending: Option<(usize, String)> = None;
+    for (no, line) in text.lines().enumerate() {
+        let (start, mut joined) = pending.take().unwrap_or((no, String::new()));
+        match line.trim_end().strip_suffix('\\') {
+            Some(head) => {
+                joined.push_str(head);
+                joined.push(' ');
+                pending = Some((start, joined));
+            }
+            None => {
+                joined.push_str(line);
+                out.push((start, joined));
+            }
+        }
+    }
+    out.extend(pending);
+    out
+}
+
 fn parse_obj(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
     let text = std::str::from_utf8(b).map_err(|_| "garbage: not a text file")?;
+    // Some Windows exporters start the file with a UTF-8 byte order mark.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut mesh = PolyMesh::default();
     let mut space = None;
-    for (no, line) in text.lines().enumerate() {
+    for (no, line) in obj_logical_lines(text) {
+        let line = line.as_str();
         let (l, comment) = line.split_once('#').unwrap_or((line, ""));
         space = merge_space(space, space_tag(comment)?)?;
         let l = l.trim();
