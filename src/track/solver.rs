@@ -157,11 +157,14 @@ pub fn mean_motion_mm(a: &[Vec3], b: &[Vec3]) -> f64 {
 
 /// Faces of `mesh` whose area vector is reversed against `before` (the
 /// [`area_vectors`] of a mesh with the same connectivity): turned over, a fold.
+/// A face of zero area in `before` has no orientation to lose and is not
+/// counted (a collapsed source quad stays zero under the flow and was
+/// reported as a fold).
 pub fn faces_turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
     area_vectors(mesh)
         .iter()
         .zip(before)
-        .filter(|(a, b)| a.dot(b) <= 0.0)
+        .filter(|(a, b)| **b != Vec3::zeros() && a.dot(b) <= 0.0)
         .count()
 }
 
@@ -522,6 +525,24 @@ mod tests {
     use super::super::lbfgs::{minimize, History, Smooth};
     use super::*;
     use crate::mesh::cube_sphere;
+
+    /// A source quad collapsed to a point (zero area vector) is not a
+    /// flipped face; a quad really turned over still is.
+    #[test]
+    fn zero_area_source_faces_are_not_counted_as_flipped() {
+        let m = cube_sphere(4, 30.0, Vec3::zeros());
+        let q = m.topology().quads()[10];
+        let centre = q.iter().map(|&i| m.positions[i as usize]).sum::<Vec3>() / 4.0;
+        let mut p = m.positions.clone();
+        q.iter().for_each(|&i| p[i as usize] = centre);
+        let collapsed = m.with_positions(p).expect("same topology");
+        let before = area_vectors(&collapsed);
+        assert_eq!(before[10], Vec3::zeros());
+        assert_eq!(faces_turned_over(&before, &collapsed), 0);
+        // Against reversed area vectors every other face is turned over.
+        let reversed: Vec<Vec3> = before.iter().map(|b| -b).collect();
+        assert_eq!(faces_turned_over(&reversed, &collapsed), before.len() - 1);
+    }
 
     /// `prune_factor` 0 (how a TOML file asks for it) keeps the paper's full
     /// control grid, as `None` does; the default 1.0 drops the far corners of
