@@ -104,6 +104,34 @@ fn ten_times_larger_target_is_explained() {
     assert!(err.to_string().contains("units"), "{err}");
 }
 
+/// A source past the vertex bound is refused up front (a 60k-vertex source
+/// ran over 5 minutes with nothing printed), naming the count, the bound and
+/// the remedy; this returns at once.
+#[test]
+fn too_many_source_vertices_are_refused_up_front() {
+    let cfg = small_cfg();
+    let target = sphere_target(30.0, Vec3::zeros(), &cfg);
+    let source = cube_sphere(58, 30.0, Vec3::zeros());
+    let n = source.positions.len();
+    assert!(n > organflow::track::MAX_SOURCE_VERTICES);
+    let t = std::time::Instant::now();
+    let err = Tracker::new(cfg)
+        .unwrap()
+        .track(&source, &target)
+        .unwrap_err();
+    assert!(t.elapsed().as_secs_f64() < 1.0, "refused before optimising");
+    assert!(
+        matches!(err, TrackError::TooManyVertices(m) if m == n),
+        "{err}"
+    );
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&format!("{n} vertices: tracking is refused above 20000"))
+            && msg.contains("organflow mesh --vertices"),
+        "{msg}"
+    );
+}
+
 #[test]
 fn bad_config_is_rejected() {
     let cfg = TrackConfig {

@@ -64,9 +64,29 @@ impl PipelineConfig {
         for (section, check) in checks {
             check.map_err(|e| e.in_section(section).to_string())?;
         }
+        // The stream tracks this mesh every frame, and the tracker refuses
+        // sources above its bound: refused here, not at the first frame.
+        if self.mesh.vertices > MAX_STREAM_VERTICES {
+            return Err(BadValue::new(
+                "mesh.vertices",
+                self.mesh.vertices.to_string(),
+                format!(
+                    "at most {MAX_STREAM_VERTICES} in the stream (the mesh is tracked every \
+                     frame: about 30 s a frame at 20,000 vertices, and the tracker refuses \
+                     more than {} source vertices)",
+                    crate::track::MAX_SOURCE_VERTICES
+                ),
+            )
+            .to_string());
+        }
         Ok(())
     }
 }
+
+/// Largest `mesh.vertices` in the stream: the tracker's
+/// [`crate::track::MAX_SOURCE_VERTICES`] less the remesher's +-3 % on the
+/// vertex count, so the frame-0 mesh is always trackable.
+pub const MAX_STREAM_VERTICES: usize = 19_400;
 
 /// Refuses arrays of tables (`[[section]]`) anywhere: every section of the
 /// configuration is a single table.
@@ -263,6 +283,11 @@ mod tests {
             ("[runtime]\nfps = -3\n", "runtime.fps"),
             ("[runtime]\nqueue = 0\n", "runtime.queue"),
             ("[mesh]\nvertices = 8\n", "mesh.vertices"),
+            // Allowed by `mesh`, but minutes a frame to track.
+            (
+                "[mesh]\nvertices = 60000\n",
+                "mesh.vertices = 60000: must be at most 19400",
+            ),
             ("[geodesic]\nradius_factor = 0\n", "geodesic.radius_factor"),
             ("[geodesic]\ntolerance = 0\n", "geodesic.tolerance"),
             ("[analysis]\npeak_history = 1\n", "analysis.peak_history"),

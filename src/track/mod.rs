@@ -81,6 +81,7 @@ pub use solver::{
 use crate::bounds::{decimals, show};
 use crate::mesh::MeshError;
 use solver::MAX_CONTROL_POINTS;
+pub use solver::MAX_SOURCE_VERTICES;
 
 /// Errors of tracking.
 #[derive(Debug, thiserror::Error)]
@@ -94,6 +95,15 @@ pub enum TrackError {
     /// The source mesh has no vertices or no (non-degenerate) faces.
     #[error("source mesh is empty (no vertices or zero area)")]
     EmptySource,
+    /// The source has more vertices than tracking can handle in reasonable
+    /// time (the cost grows with their square).
+    #[error(
+        "the source mesh has {0} vertices: tracking is refused above {MAX_SOURCE_VERTICES} (its \
+         cost grows with the square of the vertex count: 30 s at 20,186 vertices, over 5 minutes \
+         at 60,002); track a mesh with fewer vertices (organflow mesh --vertices N, e.g. the \
+         default 350)"
+    )]
+    TooManyVertices(usize),
     /// A source vertex is NaN or infinite.
     #[error("source mesh vertex {0} has a non-finite position, or one beyond 1e6 mm")]
     NonFiniteSource(usize),

@@ -75,6 +75,13 @@ pub struct Tracker {
 /// spacing needs a few hundred): beyond, tracking is refused, not attempted.
 pub const MAX_CONTROL_POINTS: usize = 20_000;
 
+/// Most source vertices tracked. The exact <S,S> over the quads' Gauss
+/// points costs the square of the vertex count per evaluation: an outside
+/// check measured 0.23 s at 386 vertices, 4.5 s at 5,402, 30.5 s at 20,186
+/// and over 5 minutes, with nothing printed, at 60,002. Beyond, tracking is
+/// refused up front.
+pub const MAX_SOURCE_VERTICES: usize = 20_000;
+
 /// Largest grid whose momenta are transported to a new grid by a dense
 /// solve (128 MB); larger grids start from zero momenta.
 const MAX_TRANSPORTED: usize = 4_000;
@@ -393,6 +400,9 @@ impl Tracker {
         let topo = source.topology().as_ref();
         if x0.is_empty() || topo.quads().is_empty() {
             return Err(TrackError::EmptySource);
+        }
+        if x0.len() > MAX_SOURCE_VERTICES {
+            return Err(TrackError::TooManyVertices(x0.len()));
         }
         if let Some(i) = x0.iter().position(crate::mesh::beyond_world) {
             return Err(TrackError::NonFiniteSource(i));
