@@ -136,6 +136,22 @@ pub fn show(x: f64) -> String {
     }
 }
 
+/// `x` to `digits` significant digits (at least 1), in exponent form
+/// outside [1e-3, 1e6): a source area of 0.0113 mm^2 printed as "0" with
+/// `{:.0}` beside a ratio of 1117679x.
+pub fn significant(x: f64, digits: usize) -> String {
+    let digits = digits.max(1);
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    if !(1e-3..1e6).contains(&x.abs()) {
+        return format!("{x:.prec$e}", prec = digits - 1);
+    }
+    let magnitude = x.abs().log10().floor() as i64;
+    let prec = (digits as i64 - 1 - magnitude).max(0) as usize;
+    format!("{x:.prec$}")
+}
+
 /// Numbers as [`show`] writes them, as a list (`[1e7, 0, 0]`).
 pub fn show_list(xs: &[f64]) -> String {
     let shown: Vec<String> = xs.iter().map(|&x| show(x)).collect();
@@ -148,6 +164,17 @@ mod tests {
 
     /// The messages name the key, the value as given and the range with its
     /// open or closed ends (what the README table and the errors promise).
+    /// Small values keep their digits; large ones are not padded.
+    #[test]
+    fn significant_digits_depend_on_magnitude() {
+        assert_eq!(significant(0.011312, 3), "0.0113");
+        assert_eq!(significant(12535.2, 3), "12535");
+        assert_eq!(significant(3.14159, 3), "3.14");
+        assert_eq!(significant(2.5e-5, 3), "2.50e-5");
+        assert_eq!(significant(1.2e7, 2), "1.2e7");
+        assert_eq!(significant(0.0, 3), "0");
+    }
+
     #[test]
     fn messages_name_key_value_and_range() {
         let e = count("queue", 0, 1..=1024, "frames").unwrap_err();

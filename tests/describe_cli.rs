@@ -304,6 +304,29 @@ fn a_reference_with_degenerate_faces_is_warned_about() {
     );
 }
 
+/// A mesh in metres (a 30 mm ball written as 0.03) passed every check with
+/// exit 0 and no word: it is described, with a warning about the units.
+#[test]
+fn a_mesh_under_a_millimetre_is_warned_about_as_metres() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mesh, out) = (dir.path().join("m.obj"), dir.path().join("d.csv"));
+    let m = cube_sphere(5, 0.03, Vec3::zeros());
+    write_obj(&mesh, &m.positions, m.topology().quads());
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains("an organ of 0.10")
+            && e.contains("mm (bounding-box diagonal): is the mesh in metres?"),
+        "{e}"
+    );
+    // A 30 mm ball is not warned about.
+    let m = cube_sphere(5, 30.0, Vec3::zeros());
+    write_obj(&mesh, &m.positions, m.topology().quads());
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("metres"));
+}
+
 /// Each quad owning its 4 vertices (an unwelded export) reads as boundary
 /// edges everywhere; the refusal says the vertices coincide.
 #[test]

@@ -104,6 +104,35 @@ fn ten_times_larger_target_is_explained() {
     assert!(err.to_string().contains("units"), "{err}");
 }
 
+/// A source in metres (a 0.03 "mm" ball): the message prints its area with
+/// three significant digits (it read "the source's 0 mm^2" beside the ratio).
+#[test]
+fn scale_mismatch_prints_small_areas_with_their_digits() {
+    let cfg = small_cfg();
+    let target = sphere_target(30.0, Vec3::zeros(), &cfg);
+    let source = cube_sphere(4, 0.03, Vec3::zeros());
+    let area: f64 = source.triangulate().area();
+    let msg = Tracker::new(cfg)
+        .unwrap()
+        .track(&source, &target)
+        .unwrap_err()
+        .to_string();
+    let shown = msg
+        .split("the source's ")
+        .nth(1)
+        .and_then(|t| t.split(" mm^2").next())
+        .unwrap_or_else(|| panic!("{msg}"));
+    let shown: f64 = shown.parse().unwrap_or_else(|_| panic!("{msg}"));
+    assert!(
+        (shown / area - 1.0).abs() < 0.02,
+        "{shown} vs {area}: {msg}"
+    );
+    assert!(
+        shown.to_string().len() >= 5,
+        "three significant digits: {msg}"
+    );
+}
+
 /// A source past the vertex bound is refused up front (a 60k-vertex source
 /// ran over 5 minutes with nothing printed), naming the count, the bound and
 /// the remedy; this returns at once.

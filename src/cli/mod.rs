@@ -278,6 +278,23 @@ pub(crate) fn read_closed_quad_mesh(
     if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
         anyhow::bail!("{}: vertex {v} belongs to no face", path.display());
     }
+    // Coordinates in metres pass every other check; an organ is not this small.
+    let (lo, hi) = mesh.positions.iter().fold(
+        (
+            crate::Vec3::repeat(f64::INFINITY),
+            crate::Vec3::repeat(f64::NEG_INFINITY),
+        ),
+        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+    );
+    let diagonal = (hi - lo).norm();
+    if diagonal < MIN_ORGAN_DIAGONAL_MM {
+        tracing::warn!(
+            "{}: an organ of {} mm (bounding-box diagonal): is the mesh in metres? \
+             Coordinates are read as world millimetres",
+            path.display(),
+            crate::bounds::significant(diagonal, 3)
+        );
+    }
     if mesh.triangulate().signed_volume() < 0.0 {
         tracing::warn!(
             "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
@@ -286,6 +303,10 @@ pub(crate) fn read_closed_quad_mesh(
     }
     Ok(mesh)
 }
+
+/// Bounding-box diagonal (mm) below which a mesh is warned about as being in
+/// other units (metres): the smallest organ imaged is several mm across.
+pub const MIN_ORGAN_DIAGONAL_MM: f64 = 1.0;
 
 /// How many vertices share their exact position with another vertex.
 fn coincident_vertices(positions: &[crate::Vec3]) -> usize {

@@ -78,7 +78,7 @@ pub use solver::{
     area_vectors, control_grid, faces_turned_over, mean_motion_mm, TrackResult, Tracker, WarmStart,
 };
 
-use crate::bounds::{decimals, show};
+use crate::bounds::{decimals, show, significant};
 use crate::mesh::MeshError;
 use solver::MAX_CONTROL_POINTS;
 pub use solver::MAX_SOURCE_VERTICES;
@@ -115,10 +115,11 @@ pub enum TrackError {
     BadTarget(String),
     /// Source and target areas differ by more than 3x.
     #[error(
-        "target surface area {target_area:.0} mm^2 is {:.2}x the source's {source_area:.0} mm^2: \
+        "target surface area {} mm^2 is {}x the source's {} mm^2: \
          a different organ size or different units (world mm expected); LDDMM tracking is for \
          neighbouring frames of one organ — remesh the target frame instead",
-        target_area / source_area
+        significant(*target_area, 3), significant(target_area / source_area, 3),
+        significant(*source_area, 3)
     )]
     ScaleMismatch {
         /// Source mesh area, mm^2.
