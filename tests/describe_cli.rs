@@ -303,3 +303,54 @@ fn a_reference_with_degenerate_faces_is_warned_about() {
         "{err}"
     );
 }
+
+/// A mesh in metres (a 30 mm ball written as 0.03) passed every check with
+/// exit 0 and no word: it is described, with a warning about the units.
+#[test]
+fn a_mesh_under_a_millimetre_is_warned_about_as_metres() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mesh, out) = (dir.path().join("m.obj"), dir.path().join("d.csv"));
+    let m = cube_sphere(5, 0.03, Vec3::zeros());
+    write_obj(&mesh, &m.positions, m.topology().quads());
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains("an organ of 0.10")
+            && e.contains("mm (bounding-box diagonal): is the mesh in metres?"),
+        "{e}"
+    );
+    // A 30 mm ball is not warned about.
+    let m = cube_sphere(5, 30.0, Vec3::zeros());
+    write_obj(&mesh, &m.positions, m.topology().quads());
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("metres"));
+}
+
+/// Each quad owning its 4 vertices (an unwelded export) reads as boundary
+/// edges everywhere; the refusal says the vertices coincide.
+#[test]
+fn unwelded_quads_are_refused_with_a_weld_hint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mesh, out) = (dir.path().join("u.obj"), dir.path().join("d.csv"));
+    let m = cube_sphere(3, 30.0, Vec3::zeros());
+    let mut pos = Vec::new();
+    let mut quads = Vec::new();
+    for q in m.topology().quads() {
+        let base = pos.len() as u32;
+        pos.extend(q.iter().map(|&i| m.positions[i as usize]));
+        quads.push([base, base + 1, base + 2, base + 3]);
+    }
+    write_obj(&mesh, &pos, &quads);
+    let o = organflow(&[&mesh, p("--out"), &out]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("is a boundary edge")
+            && e.contains(&format!(
+                "({} vertices share a position with another: weld duplicate vertices)",
+                pos.len()
+            )),
+        "{e}"
+    );
+}

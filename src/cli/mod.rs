@@ -258,18 +258,42 @@ pub(crate) fn read_closed_quad_mesh(
         .to_quad_mesh()
         .with_context(|| format!("{}: not a pure quad mesh", path.display()))?;
     let topo = mesh.topology();
-    crate::mesh::polygon_check_closed_manifold(
+    if let Err(e) = crate::mesh::polygon_check_closed_manifold(
         topo.n_vertices(),
         topo.quads().iter().map(|q| &q[..]),
-    )
-    .with_context(|| {
-        format!(
-            "{}: not a closed, consistently oriented quad surface",
+    ) {
+        // Unwelded exports (each quad owning its 4 vertices) read as all
+        // boundary edges; the coincident vertices say why.
+        let shared = coincident_vertices(&mesh.positions);
+        let hint = if shared > 0 {
+            format!(" ({shared} vertices share a position with another: weld duplicate vertices)")
+        } else {
+            String::new()
+        };
+        anyhow::bail!(
+            "{}: not a closed, consistently oriented quad surface: {e}{hint}",
             path.display()
-        )
-    })?;
+        );
+    }
     if let Some(v) = (0..topo.n_vertices()).find(|&v| topo.faces_of(v).is_empty()) {
         anyhow::bail!("{}: vertex {v} belongs to no face", path.display());
+    }
+    // Coordinates in metres pass every other check; an organ is not this small.
+    let (lo, hi) = mesh.positions.iter().fold(
+        (
+            crate::Vec3::repeat(f64::INFINITY),
+            crate::Vec3::repeat(f64::NEG_INFINITY),
+        ),
+        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+    );
+    let diagonal = (hi - lo).norm();
+    if diagonal < MIN_ORGAN_DIAGONAL_MM {
+        tracing::warn!(
+            "{}: an organ of {} mm (bounding-box diagonal): is the mesh in metres? \
+             Coordinates are read as world millimetres",
+            path.display(),
+            crate::bounds::significant(diagonal, 3)
+        );
     }
     if mesh.triangulate().signed_volume() < 0.0 {
         tracing::warn!(
@@ -278,6 +302,23 @@ pub(crate) fn read_closed_quad_mesh(
         );
     }
     Ok(mesh)
+}
+
+/// Bounding-box diagonal (mm) below which a mesh is warned about as being in
+/// other units (metres): the smallest organ imaged is several mm across.
+pub const MIN_ORGAN_DIAGONAL_MM: f64 = 1.0;
+
+/// How many vertices share their exact position with another vertex.
+fn coincident_vertices(positions: &[crate::Vec3]) -> usize {
+    let mut count: std::collections::HashMap<[u64; 3], usize> =
+        std::collections::HashMap::with_capacity(positions.len());
+    for p in positions {
+        // + 0.0 makes -0.0 and 0.0 one key.
+        *count
+            .entry([p.x, p.y, p.z].map(|c| (c + 0.0).to_bits()))
+            .or_default() += 1;
+    }
+    count.values().filter(|&&n| n > 1).sum()
 }
 
 /// Keeps up to 256 MB of freed heap memory in the process (glibc's

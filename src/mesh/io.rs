@@ -1132,11 +1132,38 @@ const OBJ_IGNORED: &[&str] = &[
     "maplib",
 ];
 
+/// The OBJ file's lines with backslash continuations joined (part of the OBJ
+/// spec: a long `f` line may be split), each with the 0-based number of the
+/// line it starts on, for the messages.
+fn obj_logical_lines(text: &str) -> Vec<(usize, String)> {
+    let mut out = Vec::new();
+    let mut pending: Option<(usize, String)> = None;
+    for (no, line) in text.lines().enumerate() {
+        let (start, mut joined) = pending.take().unwrap_or((no, String::new()));
+        match line.trim_end().strip_suffix('\\') {
+            Some(head) => {
+                joined.push_str(head);
+                joined.push(' ');
+                pending = Some((start, joined));
+            }
+            None => {
+                joined.push_str(line);
+                out.push((start, joined));
+            }
+        }
+    }
+    out.extend(pending);
+    out
+}
+
 fn parse_obj(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
     let text = std::str::from_utf8(b).map_err(|_| "garbage: not a text file")?;
+    // Some Windows exporters start the file with a UTF-8 byte order mark.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut mesh = PolyMesh::default();
     let mut space = None;
-    for (no, line) in text.lines().enumerate() {
+    for (no, line) in obj_logical_lines(text) {
+        let line = line.as_str();
         let (l, comment) = line.split_once('#').unwrap_or((line, ""));
         space = merge_space(space, space_tag(comment)?)?;
         let l = l.trim();
@@ -1305,11 +1332,19 @@ fn parse_ply(b: &[u8]) -> R<(PolyMesh, Option<Space>)> {
                             let k = as_index(read_num(&mut c, *tc, enc, n)?, "list length")?;
                             let min = if enc == Encoding::Ascii { 2 } else { ti.size() };
                             c.fits(k as usize, min, n)?;
-                            let idx = (0..k)
-                                .map(|_| as_index(read_num(&mut c, *ti, enc, n)?, "vertex index"))
-                                .collect::<R<Vec<u32>>>()?;
+                            // Only the connectivity list holds indices; other
+                            // lists (MeshLab's float `texcoord`) are skipped.
                             if is_face && (n == "vertex_indices" || n == "vertex_index") {
+                                let idx = (0..k)
+                                    .map(|_| {
+                                        as_index(read_num(&mut c, *ti, enc, n)?, "vertex index")
+                                    })
+                                    .collect::<R<Vec<u32>>>()?;
                                 mesh.faces.push(idx);
+                            } else {
+                                for _ in 0..k {
+                                    read_num(&mut c, *ti, enc, n)?;
+                                }
                             }
                         }
                     }

@@ -78,9 +78,10 @@ pub use solver::{
     area_vectors, control_grid, faces_turned_over, mean_motion_mm, TrackResult, Tracker, WarmStart,
 };
 
-use crate::bounds::{decimals, show};
+use crate::bounds::{decimals, show, significant};
 use crate::mesh::MeshError;
 use solver::MAX_CONTROL_POINTS;
+pub use solver::MAX_SOURCE_VERTICES;
 
 /// Errors of tracking.
 #[derive(Debug, thiserror::Error)]
@@ -94,6 +95,15 @@ pub enum TrackError {
     /// The source mesh has no vertices or no (non-degenerate) faces.
     #[error("source mesh is empty (no vertices or zero area)")]
     EmptySource,
+    /// The source has more vertices than tracking can handle in reasonable
+    /// time (the cost grows with their square).
+    #[error(
+        "the source mesh has {0} vertices: tracking is refused above {MAX_SOURCE_VERTICES} (its \
+         cost grows with the square of the vertex count: 30 s at 20,186 vertices, over 5 minutes \
+         at 60,002); track a mesh with fewer vertices (organflow mesh --vertices N, e.g. the \
+         default 350)"
+    )]
+    TooManyVertices(usize),
     /// A source vertex is NaN or infinite.
     #[error("source mesh vertex {0} has a non-finite position, or one beyond 1e6 mm")]
     NonFiniteSource(usize),
@@ -105,10 +115,11 @@ pub enum TrackError {
     BadTarget(String),
     /// Source and target areas differ by more than 3x.
     #[error(
-        "target surface area {target_area:.0} mm^2 is {:.2}x the source's {source_area:.0} mm^2: \
+        "target surface area {} mm^2 is {}x the source's {} mm^2: \
          a different organ size or different units (world mm expected); LDDMM tracking is for \
          neighbouring frames of one organ — remesh the target frame instead",
-        target_area / source_area
+        significant(*target_area, 3), significant(target_area / source_area, 3),
+        significant(*source_area, 3)
     )]
     ScaleMismatch {
         /// Source mesh area, mm^2.

@@ -75,6 +75,13 @@ pub struct Tracker {
 /// spacing needs a few hundred): beyond, tracking is refused, not attempted.
 pub const MAX_CONTROL_POINTS: usize = 20_000;
 
+/// Most source vertices tracked. The exact <S,S> over the quads' Gauss
+/// points costs the square of the vertex count per evaluation: an outside
+/// check measured 0.23 s at 386 vertices, 4.5 s at 5,402, 30.5 s at 20,186
+/// and over 5 minutes, with nothing printed, at 60,002. Beyond, tracking is
+/// refused up front.
+pub const MAX_SOURCE_VERTICES: usize = 20_000;
+
 /// Largest grid whose momenta are transported to a new grid by a dense
 /// solve (128 MB); larger grids start from zero momenta.
 const MAX_TRANSPORTED: usize = 4_000;
@@ -157,11 +164,14 @@ pub fn mean_motion_mm(a: &[Vec3], b: &[Vec3]) -> f64 {
 
 /// Faces of `mesh` whose area vector is reversed against `before` (the
 /// [`area_vectors`] of a mesh with the same connectivity): turned over, a fold.
+/// A face of zero area in `before` has no orientation to lose and is not
+/// counted (a collapsed source quad stays zero under the flow and was
+/// reported as a fold).
 pub fn faces_turned_over(before: &[Vec3], mesh: &QuadMesh) -> usize {
     area_vectors(mesh)
         .iter()
         .zip(before)
-        .filter(|(a, b)| a.dot(b) <= 0.0)
+        .filter(|(a, b)| **b != Vec3::zeros() && a.dot(b) <= 0.0)
         .count()
 }
 
@@ -391,6 +401,9 @@ impl Tracker {
         if x0.is_empty() || topo.quads().is_empty() {
             return Err(TrackError::EmptySource);
         }
+        if x0.len() > MAX_SOURCE_VERTICES {
+            return Err(TrackError::TooManyVertices(x0.len()));
+        }
         if let Some(i) = x0.iter().position(crate::mesh::beyond_world) {
             return Err(TrackError::NonFiniteSource(i));
         }
@@ -522,6 +535,24 @@ mod tests {
     use super::super::lbfgs::{minimize, History, Smooth};
     use super::*;
     use crate::mesh::cube_sphere;
+
+    /// A source quad collapsed to a point (zero area vector) is not a
+    /// flipped face; a quad really turned over still is.
+    #[test]
+    fn zero_area_source_faces_are_not_counted_as_flipped() {
+        let m = cube_sphere(4, 30.0, Vec3::zeros());
+        let q = m.topology().quads()[10];
+        let centre = q.iter().map(|&i| m.positions[i as usize]).sum::<Vec3>() / 4.0;
+        let mut p = m.positions.clone();
+        q.iter().for_each(|&i| p[i as usize] = centre);
+        let collapsed = m.with_positions(p).expect("same topology");
+        let before = area_vectors(&collapsed);
+        assert_eq!(before[10], Vec3::zeros());
+        assert_eq!(faces_turned_over(&before, &collapsed), 0);
+        // Against reversed area vectors every other face is turned over.
+        let reversed: Vec<Vec3> = before.iter().map(|b| -b).collect();
+        assert_eq!(faces_turned_over(&reversed, &collapsed), before.len() - 1);
+    }
 
     /// `prune_factor` 0 (how a TOML file asks for it) keeps the paper's full
     /// control grid, as `None` does; the default 1.0 drops the far corners of
