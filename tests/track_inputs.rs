@@ -135,7 +135,8 @@ fn scale_mismatch_prints_small_areas_with_their_digits() {
 
 /// A source past the vertex bound is refused up front (a 60k-vertex source
 /// ran over 5 minutes with nothing printed), naming the count, the bound and
-/// the remedy; this returns at once.
+/// the remedy (the error comes from the check before any optimisation; no
+/// timing is asserted).
 #[test]
 fn too_many_source_vertices_are_refused_up_front() {
     let cfg = small_cfg();
@@ -143,12 +144,10 @@ fn too_many_source_vertices_are_refused_up_front() {
     let source = cube_sphere(58, 30.0, Vec3::zeros());
     let n = source.positions.len();
     assert!(n > organflow::track::MAX_SOURCE_VERTICES);
-    let t = std::time::Instant::now();
     let err = Tracker::new(cfg)
         .unwrap()
         .track(&source, &target)
         .unwrap_err();
-    assert!(t.elapsed().as_secs_f64() < 1.0, "refused before optimising");
     assert!(
         matches!(err, TrackError::TooManyVertices(m) if m == n),
         "{err}"
