@@ -143,12 +143,22 @@ impl PeakDetector {
 
     /// Current prominence threshold.
     fn prominence(&self) -> f64 {
-        let (lo, hi) = self
-            .window
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-                (lo.min(s.y), hi.max(s.y))
-            });
+        // The range of the medians of 3 successive samples: one frame far
+        // off (an organ cut by the field of view: c 0.6 among breaths of
+        // 0.04) is not a breath, and made the prominence 3x every breath's
+        // depth for the next 10 s.
+        let w = &self.window;
+        let (lo, hi) = if w.len() < 3 {
+            w.iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                    (lo.min(s.y), hi.max(s.y))
+                })
+        } else {
+            (1..w.len() - 1).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), i| {
+                let m = median3(w[i - 1].y, w[i].y, w[i + 1].y);
+                (lo.min(m), hi.max(m))
+            })
+        };
         let range = if hi > lo { hi - lo } else { 0.0 };
         (self.cfg.prominence * range).max(self.cfg.min_prominence)
     }
@@ -327,6 +337,11 @@ impl PeakDetector {
     }
 }
 
+/// The middle one of three values.
+fn median3(a: f64, b: f64, c: f64) -> f64 {
+    a.max(b).min(a.min(b).max(c))
+}
+
 /// Time at which the segment a -> b crosses `level`.
 fn interpolate(a: Sample, b: Sample, level: f64) -> f64 {
     a.t + (level - a.y) / (b.y - a.y) * (b.t - a.t)
@@ -460,6 +475,33 @@ mod tests {
         for pk in &p[..p.len() - 1] {
             let rest = 2.0 * (pk.time_s / 2.0).round();
             assert!((pk.time_s - rest).abs() < 0.06, "{pk:?} (rest {rest} s)");
+        }
+    }
+
+    /// One frame far off (c 0.6: an organ cut by the field of view) among
+    /// breaths of depth 0.04 (rests every 2 s): the rests after it are still
+    /// found. The range of the raw samples made the prominence 0.12, three
+    /// times every breath's depth, for the next 10 s: no peak at all.
+    #[test]
+    fn one_frame_far_off_does_not_hide_the_breaths() {
+        let ts: Vec<f64> = (0..72).map(|i| i as f64 / 8.0).collect();
+        let ys: Vec<f64> = ts
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let s = (std::f64::consts::PI * t / 2.0).sin();
+                if i == 20 {
+                    0.6
+                } else {
+                    1.0 - 0.04 * s.powi(4)
+                }
+            })
+            .collect();
+        let p = run(&ts, &ys);
+        let times: Vec<f64> = p.iter().map(|p| p.time_s).collect();
+        assert_eq!(times.len(), 5, "{p:?}");
+        for (got, rest) in times.iter().zip([0.0, 2.0, 4.0, 6.0, 8.0]) {
+            assert!((got - rest).abs() < 0.1, "{times:?}");
         }
     }
 
