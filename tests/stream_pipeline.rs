@@ -444,6 +444,44 @@ fn loop_closure_survives_a_grid_change() {
     }
 }
 
+/// A rest frame cropped by the field of view (its grid ends 12 mm short of
+/// the organ's tip, 22 % of it cut off: inside the volume check) is not a
+/// revisit of the rest: it was re-anchored before, since the reference
+/// resampled onto that grid was cut the same way, and the frames after it
+/// were tracked from a mesh fitted to the cut. The next full rest is.
+#[test]
+fn a_rest_frame_cut_by_the_field_of_view_is_not_re_anchored() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = (0..17).map(|i| {
+        let mut m = breathing_mask(i as f64 / 8.0, 0.2, 2.0);
+        if i == 8 {
+            // Keep the i-planes at x <= 12 mm (the organ reaches 30 mm).
+            let keep = (0..m.grid.dims[0])
+                .take_while(|&i| m.grid.to_world(Vec3::new(i as f64, 0.0, 0.0)).x <= 12.0)
+                .count();
+            assert!(
+                keep < m.grid.dims[0]
+                    && m.data
+                        .slice(ndarray::s![keep.., .., ..])
+                        .iter()
+                        .any(|&v| v != 0)
+            );
+            m.data = m.data.slice(ndarray::s![..keep, .., ..]).to_owned();
+            m.grid.dims[0] = keep;
+        }
+        Frame::new(i, i as f64 / 4.0, FramePayload::Mask(m))
+    });
+    let (recs, s) = run(config(4.0), dir.path(), frames);
+    assert_eq!(s.ok, 17, "{:?}", s.notes);
+    assert!(!recs[8].reanchored, "the cut rest frame was re-anchored");
+    assert!(
+        recs[16].reanchored,
+        "the full rest frame was not re-anchored"
+    );
+    let c = recs[16].corr.geodesic.unwrap();
+    assert!(c >= 0.999, "frame 16: geodesic c = {c}");
+}
+
 /// An organ drifting rigidly through a fixed field of view (a patient
 /// shifting: 2 mm, one voxel, per breath) still closes the loop at its
 /// rests: the rest mask and mesh are moved by the whole voxels of the drift

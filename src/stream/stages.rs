@@ -169,7 +169,9 @@ struct Reference {
     area_mm2: f64,
     /// The mask resampled onto the grid of the latest frame on another grid
     /// (a grid change mid-sequence), for the loop-closure test.
-    on_other_grid: Option<Mask>,
+    /// `None` on a grid that does not hold all of it (cached too: the check
+    /// reads the whole mask).
+    on_other_grid: Option<(crate::volume::Grid, Option<Mask>)>,
     /// The mask's voxel centroid on the latest frame's grid (for the drift).
     centroid: Option<(crate::volume::Grid, [f64; 3])>,
 }
@@ -182,16 +184,17 @@ impl Reference {
         if self.mask.grid == *grid {
             return Some(&self.mask);
         }
-        if self.on_other_grid.as_ref().is_none_or(|m| m.grid != *grid) {
+        if self.on_other_grid.as_ref().is_none_or(|(g, _)| g != grid) {
             // A grid that cuts the organ cannot show a revisit of the rest: a
             // frame cropped by the field of view matched the rest cropped the
             // same way, was re-anchored, and the next 13 frames were tracked
             // 0.02-0.03 lower in geodesic c (an outside check).
-            self.on_other_grid = crate::volume::holds(grid, &self.mask)
+            let on = crate::volume::holds(grid, &self.mask)
                 .then(|| resample_nearest(&self.mask, grid))
                 .flatten();
+            self.on_other_grid = Some((grid.clone(), on));
         }
-        self.on_other_grid.as_ref()
+        self.on_other_grid.as_ref()?.1.as_ref()
     }
 
     /// The reference mask on `grid` and its voxel centroid there (computed
