@@ -354,3 +354,53 @@ fn unwelded_quads_are_refused_with_a_weld_hint() {
         "{e}"
     );
 }
+
+/// A flat, doubly covered surface (a sphere squashed to a disc) is warned
+/// about, naming the file; so is a mesh of two surfaces one of which turns
+/// inwards (its curvature is still > 0 on both).
+#[test]
+fn flat_and_partly_inward_meshes_are_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = cube_sphere(6, 30.0, Vec3::zeros());
+    let flat: Vec<Vec3> = m
+        .positions
+        .iter()
+        .map(|p| Vec3::new(p.x, p.y, 0.0))
+        .collect();
+    let disc = dir.path().join("disc.obj");
+    write_obj(&disc, &flat, m.topology().quads());
+    let out = dir.path().join("d.csv");
+    let o = organflow(&[&disc, p("--out"), &out]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let want = format!("{}: 1 surface(s) enclose no volume (flat", disc.display());
+    assert!(err.contains(&want), "{err}");
+
+    let small = cube_sphere(6, 10.0, Vec3::new(80.0, 0.0, 0.0));
+    let nb = m.positions.len() as u32;
+    let positions = [&m.positions[..], &small.positions[..]].concat();
+    let quads: Vec<[u32; 4]> = m
+        .topology()
+        .quads()
+        .iter()
+        .copied()
+        .chain(
+            small
+                .topology()
+                .quads()
+                .iter()
+                .map(|&[a, b, c, d]| [d, c, b, a].map(|i| i + nb)),
+        )
+        .collect();
+    let two = dir.path().join("two.obj");
+    write_obj(&two, &positions, &quads);
+    let o = organflow(&[&two, p("--out"), &out]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let want = format!(
+        "{}: the faces of 1 of its 2 surfaces turn inwards",
+        two.display()
+    );
+    assert!(err.contains(&want), "{err}");
+    assert!(!err.contains("enclose no volume"), "{err}");
+}

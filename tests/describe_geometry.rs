@@ -71,6 +71,43 @@ fn curvature_sign_does_not_follow_orientation() {
     }
 }
 
+/// Two disjoint spheres, r = 30 at the origin with outward faces and r = 10
+/// at (80, 0, 0) with inward faces (an outside tester's file): each surface's
+/// outward side is its own, so H r is about +1 on both (the whole mesh's
+/// volume sign gave the small sphere -1.0004).
+fn two_spheres_small_inward() -> (QuadMesh, usize) {
+    let big = cube_sphere(7, 30.0, Vec3::zeros());
+    let small = cube_sphere(7, 10.0, Vec3::new(80.0, 0.0, 0.0));
+    let nb = big.positions.len();
+    let quads = big
+        .topology()
+        .quads()
+        .iter()
+        .copied()
+        .chain(
+            small
+                .topology()
+                .quads()
+                .iter()
+                .map(|&[a, b, c, d]| [d, c, b, a].map(|i| i + nb as u32)),
+        )
+        .collect();
+    let positions = [&big.positions[..], &small.positions[..]].concat();
+    let topo = Arc::new(QuadTopology::new(positions.len(), quads).unwrap());
+    (QuadMesh::new(topo, positions).unwrap(), nb)
+}
+
+#[test]
+fn curvature_sign_is_decided_per_surface() {
+    let (m, nb) = two_spheres_small_inward();
+    let d = describe(&m, None);
+    for (v, h) in d.mean_curvature.values.iter().enumerate() {
+        let r = if v < nb { 30.0 } else { 10.0 };
+        assert!((h * r - 1.0).abs() < 0.02, "vertex {v}: H r = {}", h * r);
+    }
+    assert_eq!(d.flat_components, 0);
+}
+
 /// Closed-form mean curvature of x^2/a^2 + y^2/b^2 + z^2/c^2 = 1 at a point
 /// on it (from H = (|g|^2 tr D - g^T D g) / (2 |g|^3), g = (x/a^2, y/b^2,
 /// z/c^2), D = diag(1/a^2, 1/b^2, 1/c^2), simplified on the surface).

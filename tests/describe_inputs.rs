@@ -164,3 +164,30 @@ fn compute_into_reuses_the_output_buffers() {
         .iter()
         .all(|e| (e - 0.01).abs() < 1e-12));
 }
+
+/// A sphere squashed to a disc (z = 0: every dihedral 180 degrees, H = 0)
+/// encloses no volume and is counted as flat; the sphere and a thin but real
+/// ellipsoid (100:1) are not.
+#[test]
+fn a_flat_doubly_covered_surface_is_counted() {
+    let m = cube_sphere(6, 30.0, Vec3::new(200.0, -50.0, 10.0));
+    let describe = |m: &organflow::mesh::QuadMesh| {
+        DescriptorSolver::new(DescribeConfig::default())
+            .compute(m, None, None)
+            .unwrap()
+    };
+    assert_eq!(describe(&m).flat_components, 0);
+    let squash = |z: f64| {
+        m.with_positions(
+            m.positions
+                .iter()
+                .map(|p| Vec3::new(p.x, p.y, 10.0 + z * (p.z - 10.0)))
+                .collect(),
+        )
+        .unwrap()
+    };
+    assert_eq!(describe(&squash(0.01)).flat_components, 0);
+    let disc = describe(&squash(0.0));
+    assert_eq!(disc.flat_components, 1);
+    assert!(all_finite(&disc));
+}

@@ -64,7 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let d = solver
                 .compute(&r, None, None)
                 .with_context(|| format!("reference {}", path.display()))?;
-            warn_degenerate(path, d.degenerate_faces);
+            warn_about(path, &d);
             Some(d)
         }
         None => None,
@@ -85,7 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(r) => format!("describing {} against {}", args.mesh.display(), r.display()),
             None => format!("describing {}", args.mesh.display()),
         })?;
-    warn_degenerate(&args.mesh, d.degenerate_faces);
+    warn_about(&args.mesh, &d);
     if let Some(k) = &d.implicit_curvature {
         let undefined = k.values.iter().filter(|v| v.is_nan()).count();
         if undefined > 0 {
@@ -136,13 +136,24 @@ fn write_csv(path: &Path, mesh: &QuadMesh, d: &Descriptors) -> anyhow::Result<()
     write(&mut w).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Warns of the degenerate faces of a mesh (the described one or its
-/// reference: the reference's once went unmentioned).
-fn warn_degenerate(path: &std::path::Path, faces: usize) {
+/// Warns of what makes some descriptors of a mesh (the described one or its
+/// reference: the reference's once went unmentioned) meaningless: degenerate
+/// faces, and flat surfaces (a sphere squashed to a disc was described with
+/// exit 0 and no word).
+fn warn_about(path: &std::path::Path, d: &Descriptors) {
+    let faces = d.degenerate_faces;
     if faces > 0 {
         tracing::warn!(
             "{}: {faces} degenerate (zero-area) face(s) left out of the dihedral angles and \
              curvature",
+            path.display()
+        );
+    }
+    let flat = d.flat_components;
+    if flat > 0 {
+        tracing::warn!(
+            "{}: {flat} surface(s) enclose no volume (flat and doubly covered, as a sphere \
+             squashed to a disc): their curvature, dihedral angles and outward side mean nothing",
             path.display()
         );
     }

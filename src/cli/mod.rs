@@ -248,8 +248,9 @@ pub(crate) fn check_output_file(
 /// Reads a pure quad mesh: a closed, consistently oriented 2-manifold (the
 /// dihedral angles and the curvature are meaningless across a boundary, a
 /// flipped face or a pinched vertex, and a tracked surface with a hole is no
-/// organ). Faces turned inwards are accepted (the curvature's sign does not
-/// depend on it) with a note. Used by `describe` and `track`.
+/// organ). Faces turned inwards, on some or all of its surfaces, are accepted
+/// (the curvature's sign does not depend on it) with a note. Used by
+/// `describe` and `track`.
 pub(crate) fn read_closed_quad_mesh(
     path: &std::path::Path,
 ) -> anyhow::Result<crate::mesh::QuadMesh> {
@@ -295,10 +296,21 @@ pub(crate) fn read_closed_quad_mesh(
             crate::bounds::significant(diagonal, 3)
         );
     }
-    if mesh.triangulate().signed_volume() < 0.0 {
+    // Each surface's outward side is its own (the curvature decides it per
+    // component), so a note names how many turn inwards.
+    let volumes = crate::mesh::quality::component_volumes(&mesh.triangulate());
+    let inward = volumes.iter().filter(|&&v| v < 0.0).count();
+    if inward > 0 && inward == volumes.len() {
         tracing::warn!(
             "{}: the faces turn inwards (negative enclosed volume); curvature is still > 0 on convex parts",
             path.display()
+        );
+    } else if inward > 0 {
+        tracing::warn!(
+            "{}: the faces of {inward} of its {} surfaces turn inwards (negative enclosed \
+             volume); curvature is still > 0 on convex parts of each",
+            path.display(),
+            volumes.len()
         );
     }
     Ok(mesh)

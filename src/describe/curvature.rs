@@ -10,7 +10,8 @@
 //! 4. H = (k1 + k2) / 2 = half the trace of the vertex tensor.
 //!
 //! With outward normals, II = dN/dx is positive definite on convex parts, so
-//! H = 1/r on a sphere of radius r.
+//! H = 1/r on a sphere of radius r. Which side is out is decided per
+//! connected component, from the sign of the volume it encloses.
 
 use crate::mesh::QuadMesh;
 use crate::Vec3;
@@ -26,13 +27,35 @@ pub struct CurvatureEstimator {
     normals: Vec<Vec3>,
     frames: Vec<(Vec3, Vec3)>,
     tensors: Vec<[f64; 3]>,
+    /// Union-find parents over the vertices, then each vertex's component.
+    component_of: Vec<u32>,
+    /// Per connected component, in the order of their first triangles.
+    components: Vec<Component>,
 }
+
+/// What the orientation of one connected component is decided from.
+#[derive(Debug, Clone, Copy)]
+struct Component {
+    /// A vertex of the component: volumes are summed relative to it, so a
+    /// surface far from the origin does not lose its volume to cancellation.
+    origin: Vec3,
+    /// 6 x the signed enclosed volume (mm^3): > 0 when the faces turn outwards.
+    volume6: f64,
+    /// 2 x the area (mm^2).
+    area2: f64,
+}
+
+/// A component encloses no volume when |V| <= this x A^(3/2): a sphere has
+/// 1 / (6 sqrt(pi)) = 0.094, an ellipsoid flattened 1000:1 about 3e-4; below
+/// 1e-6 the surface is flat and doubly covered (its sides cannot be told apart).
+pub const FLAT_VOLUME_RATIO: f64 = 1e-6;
 
 impl CurvatureEstimator {
     /// Writes the mean curvature of each vertex into `out` (length = vertex
     /// count). Triangles with (near) zero area are left out; a vertex with no
     /// remaining triangle gets H = 0. H > 0 where the surface is convex,
-    /// whichever way its faces turn.
+    /// whichever way its faces turn, on each connected component separately
+    /// (an organ surface and the inward-facing wall of another).
     pub fn mean_curvature(&mut self, mesh: &QuadMesh, tol: f64, out: &mut [f64]) {
         let n = mesh.positions.len();
         triangulate_into(mesh, &mut self.triangles);
@@ -124,23 +147,103 @@ impl CurvatureEstimator {
         }
 
         // H > 0 on convex parts for outward faces; faces turned inwards (a
-        // negative enclosed volume) would flip every sign, so undo that.
-        let volume: f64 = self
-            .triangles
-            .iter()
-            .map(|t| {
-                let [a, b, c] = t.map(|i| p[i as usize]);
-                a.dot(&b.cross(&c))
-            })
-            .sum();
-        let sign = if volume < 0.0 { -0.5 } else { 0.5 };
-        for ((h, k), &area) in out.iter_mut().zip(&self.tensors).zip(&self.point_areas) {
+        // negative enclosed volume) flip every sign, so undo that, per
+        // component: one surface's orientation says nothing of another's.
+        self.orient_components(mesh);
+        for (v, ((h, k), &area)) in out
+            .iter_mut()
+            .zip(&self.tensors)
+            .zip(&self.point_areas)
+            .enumerate()
+        {
+            let c = &self.components[self.component_of[v] as usize];
+            let sign = if c.volume6 < 0.0 { -0.5 } else { 0.5 };
             *h = if area > 0.0 {
                 sign * (k[0] + k[2])
             } else {
                 0.0
             };
         }
+    }
+
+    /// Labels each vertex with its connected component (union-find over the
+    /// triangles) and sums each component's signed volume and area.
+    fn orient_components(&mut self, mesh: &QuadMesh) {
+        fn find(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                parent[x as usize] = parent[parent[x as usize] as usize];
+                x = parent[x as usize];
+            }
+            x
+        }
+        let p = &mesh.positions;
+        let parent = &mut self.component_of;
+        parent.clear();
+        parent.extend(0..p.len() as u32);
+        for t in &self.triangles {
+            for c in 0..3 {
+                let (a, b) = (find(parent, t[c]), find(parent, t[(c + 1) % 3]));
+                if a != b {
+                    parent[a as usize] = b;
+                }
+            }
+        }
+        for v in 0..p.len() as u32 {
+            parent[v as usize] = find(parent, v);
+        }
+        // Every vertex now points at its root. Each root, in the order of the
+        // first triangles, is marked with its component's slot (a bit above
+        // any vertex index), then every vertex takes its root's mark.
+        const SLOT: u32 = 1 << 31;
+        self.components.clear();
+        for t in &self.triangles {
+            let r = parent[t[0] as usize] as usize;
+            if r < SLOT as usize && parent[r] < SLOT {
+                parent[r] = SLOT | self.components.len() as u32;
+                self.components.push(Component {
+                    origin: p[t[0] as usize],
+                    volume6: 0.0,
+                    area2: 0.0,
+                });
+            }
+        }
+        for v in 0..parent.len() {
+            if parent[v] < SLOT {
+                parent[v] = parent[parent[v] as usize];
+            }
+        }
+        for x in parent.iter_mut() {
+            // A vertex on no triangle (the CLI refuses those) joins component 0.
+            *x = if *x >= SLOT { *x & !SLOT } else { 0 };
+        }
+        if self.components.is_empty() {
+            self.components.push(Component {
+                origin: Vec3::zeros(),
+                volume6: 0.0,
+                area2: 0.0,
+            });
+        }
+        for t in &self.triangles {
+            let c = &mut self.components[parent[t[0] as usize] as usize];
+            let [a, b, d] = t.map(|i| p[i as usize] - c.origin);
+            let cross = b.cross(&d);
+            c.volume6 += a.dot(&cross);
+            c.area2 += (b - a).cross(&(d - a)).norm();
+        }
+    }
+
+    /// Connected components of the last mesh that enclose (next to) no
+    /// volume, |V| <= [`FLAT_VOLUME_RATIO`] x A^(3/2) with A > 0: a flat,
+    /// doubly covered surface (a sphere squashed to a disc), whose curvature
+    /// is 0, dihedral angles 180 degrees and orientation undefined.
+    pub fn flat_components(&self) -> usize {
+        self.components
+            .iter()
+            .filter(|c| {
+                let (volume, area) = (c.volume6.abs() / 6.0, c.area2 / 2.0);
+                area > 0.0 && volume <= FLAT_VOLUME_RATIO * area.powf(1.5)
+            })
+            .count()
     }
 }
 

@@ -51,7 +51,8 @@ impl From<crate::geodesic::GeodesicError> for DescribeError {
 /// The descriptors of one frame, one value per vertex of its quad mesh.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Descriptors {
-    /// Mean curvature H (mm^-1), positive where the outward surface is convex.
+    /// Mean curvature H (mm^-1), positive where the outward surface is convex
+    /// (outward decided per connected component).
     pub mean_curvature: VertexMap<f64>,
     /// Mean distance d(t) to the vertex's edge neighbours (mm).
     pub neighbour_distance: VertexMap<f64>,
@@ -68,6 +69,10 @@ pub struct Descriptors {
     /// Quads with (near) zero area or a zero-area triangle in their split; they
     /// are left out of the dihedral angles and the curvature.
     pub degenerate_faces: usize,
+    /// Connected components enclosing (next to) no volume: flat, doubly
+    /// covered surfaces, whose curvature and outward side mean nothing
+    /// ([`curvature::FLAT_VOLUME_RATIO`]).
+    pub flat_components: usize,
 }
 
 impl Descriptors {
@@ -84,6 +89,7 @@ impl Descriptors {
             geodesic_feature: None,
             implicit_curvature: None,
             degenerate_faces: 0,
+            flat_components: 0,
         }
     }
 

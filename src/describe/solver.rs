@@ -92,6 +92,7 @@ impl DescriptorSolver {
         out.degenerate_faces = (0..topo.quads().len())
             .filter(|&q| self.face_normals[q].is_none() || !self.curvature.triangles_valid(q))
             .count();
+        out.flat_components = self.curvature.flat_components();
 
         match reference {
             Some(r) => {
