@@ -1,6 +1,8 @@
 //! `organflow describe` end to end: CSV and VTK outputs, reference and mask
 //! columns, and the errors a user can cause.
 
+mod describe_common;
+
 use organflow::mesh::cube_sphere;
 use organflow::mesh::io::{read_mesh, write_mesh};
 use organflow::simulate::shapes::{shape_mask, Shape};
@@ -376,24 +378,9 @@ fn flat_and_partly_inward_meshes_are_warned_about() {
     let want = format!("{}: 1 surface(s) enclose no volume (flat", disc.display());
     assert!(err.contains(&want), "{err}");
 
-    let small = cube_sphere(6, 10.0, Vec3::new(80.0, 0.0, 0.0));
-    let nb = m.positions.len() as u32;
-    let positions = [&m.positions[..], &small.positions[..]].concat();
-    let quads: Vec<[u32; 4]> = m
-        .topology()
-        .quads()
-        .iter()
-        .copied()
-        .chain(
-            small
-                .topology()
-                .quads()
-                .iter()
-                .map(|&[a, b, c, d]| [d, c, b, a].map(|i| i + nb)),
-        )
-        .collect();
+    let (two_spheres, _) = describe_common::two_spheres_small_inward(6);
     let two = dir.path().join("two.obj");
-    write_obj(&two, &positions, &quads);
+    write_obj(&two, &two_spheres.positions, two_spheres.topology().quads());
     let o = organflow(&[&two, p("--out"), &out]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");

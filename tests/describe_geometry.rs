@@ -2,6 +2,8 @@
 //! curvature in closed form, a cube's right angles, exact scalings and rigid
 //! motions.
 
+mod describe_common;
+
 use nalgebra::{Rotation3, Unit};
 use organflow::describe::{DescribeConfig, DescriptorSolver, Descriptors};
 use organflow::mesh::{cube_sphere, QuadMesh, QuadTopology};
@@ -71,35 +73,9 @@ fn curvature_sign_does_not_follow_orientation() {
     }
 }
 
-/// Two disjoint spheres, r = 30 at the origin with outward faces and r = 10
-/// at (80, 0, 0) with inward faces (an outside tester's file): each surface's
-/// outward side is its own, so H r is about +1 on both (the whole mesh's
-/// volume sign gave the small sphere -1.0004).
-fn two_spheres_small_inward() -> (QuadMesh, usize) {
-    let big = cube_sphere(7, 30.0, Vec3::zeros());
-    let small = cube_sphere(7, 10.0, Vec3::new(80.0, 0.0, 0.0));
-    let nb = big.positions.len();
-    let quads = big
-        .topology()
-        .quads()
-        .iter()
-        .copied()
-        .chain(
-            small
-                .topology()
-                .quads()
-                .iter()
-                .map(|&[a, b, c, d]| [d, c, b, a].map(|i| i + nb as u32)),
-        )
-        .collect();
-    let positions = [&big.positions[..], &small.positions[..]].concat();
-    let topo = Arc::new(QuadTopology::new(positions.len(), quads).unwrap());
-    (QuadMesh::new(topo, positions).unwrap(), nb)
-}
-
 #[test]
 fn curvature_sign_is_decided_per_surface() {
-    let (m, nb) = two_spheres_small_inward();
+    let (m, nb) = describe_common::two_spheres_small_inward(7);
     let d = describe(&m, None);
     for (v, h) in d.mean_curvature.values.iter().enumerate() {
         let r = if v < nb { 30.0 } else { 10.0 };
