@@ -68,7 +68,9 @@ pub struct Peak {
     /// on the steep flanks, so a flat top, noise on it or a slow drift of c
     /// barely move it (a parabola through the top samples does move), s.
     /// The highest sample's time when the rising crossing is not known (the
-    /// reference frame).
+    /// reference frame). Once the trough after it is known, the peak comes
+    /// again with this time refined ([`PeakDetector::push`]'s `replaces`
+    /// peak: crossings at `prominence` x each side's own depth).
     pub time_s: f64,
     /// Time of the highest sample, s.
     pub sample_time_s: f64,
@@ -177,7 +179,9 @@ impl PeakDetector {
         self.trough = None;
     }
 
-    /// Feeds the sample (t, y) (t increasing); returns a peak when one is confirmed.
+    /// Feeds the sample (t, y) (t increasing); returns a peak when one is
+    /// confirmed, or when the last one's time is refined or a higher maximum
+    /// close to it takes its place (both with [`Peak::replaces`]).
     /// Non-finite samples are ignored.
     pub fn push(&mut self, t: f64, y: f64) -> Option<Peak> {
         if !t.is_finite() || !y.is_finite() {
