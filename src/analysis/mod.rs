@@ -225,7 +225,7 @@ pub struct MotionAnalysis {
 }
 
 /// The maximum of c still pending at the end of the data ([`PeakDetector::pending`])
-/// when it can be a rest: once the rhythm is known, only within [`frequency::INLIER`]
+/// when it can be a rest: once the rhythm is known, only within 25 %
 /// of a period after the last peak. A sequence that ends mid-exhale with
 /// c levelling off for a frame (2 mm voxels, 3 % boundary noise: a dip of
 /// 1e-5 half a period after the last rest) gave its flat top as the rest,

@@ -15,7 +15,7 @@ pub const AREA_COLUMN: &str = "area_mm2";
 pub enum Header {
     /// The first line must name the columns.
     Required,
-    /// Without a header the columns are x,y,z[,area_mm2] in that order.
+    /// Without a header the columns are `x,y,z[,area_mm2]` in that order.
     Optional,
 }
 

@@ -30,7 +30,7 @@ pub struct Args {
     pub target: Option<PathBuf>,
     /// Target points instead of a mask (world mm): a CSV whose header names
     /// the columns x, y, z and optionally area_mm2 (any order, others
-    /// ignored), or headerless lines x,y,z[,area_mm2]; without areas each
+    /// ignored), or headerless lines `x,y,z[,area_mm2]`; without areas each
     /// point's area is estimated from the local point density.
     #[arg(long, conflicts_with = "target")]
     pub target_points: Option<PathBuf>,
