@@ -28,7 +28,7 @@ pub struct Args {
     /// mask's pole-to-pole length). Needs --mask.
     #[arg(long, requires = "mask", allow_negative_numbers = true)]
     pub radius: Option<f64>,
-    /// Output: .csv (header x,y,z,<descriptors>, one row per vertex) or .vtk
+    /// Output: .csv (header `x,y,z,<descriptors>`, one row per vertex) or .vtk
     /// (the mesh with every descriptor as point data).
     #[arg(long)]
     pub out: PathBuf,

@@ -495,7 +495,7 @@ pub struct SurfaceTopology {
     pub genus: i64,
 }
 
-/// Topology of a closed triangle surface such as [`marching_cubes`] gives
+/// Topology of a closed triangle surface such as [`marching_cubes()`] gives
 /// (closed, so E = 3F / 2: no edge table needed; [`TriMesh::check_closed_manifold`]
 /// verifies the precondition in full).
 pub fn surface_topology(mesh: &TriMesh) -> Result<SurfaceTopology, MeshError> {

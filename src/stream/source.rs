@@ -444,7 +444,7 @@ impl Nifti4d {
         self.volumes
     }
 
-    /// Time between volumes from the header (pixdim[4] in its stated time
+    /// Time between volumes from the header (`pixdim[4]` in its stated time
     /// units): None when it gives none, Err(why) when it gives one that
     /// cannot be used.
     pub fn time_step_s(&self) -> Result<Option<f64>, String> {

@@ -140,7 +140,7 @@ pub struct Image {
     /// whatever the voxel type (a probability map stored as 0-255 with
     /// slope 1/255).
     pub scaled: bool,
-    /// Number of volumes in the file (dim[4]); only the first is read.
+    /// Number of volumes in the file (`dim[4]`); only the first is read.
     pub volumes_in_file: usize,
     /// The header's sform/qform codes (all 0 for images not read from NIfTI).
     pub space_codes: SpaceCodes,

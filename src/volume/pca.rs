@@ -22,7 +22,7 @@ pub struct Poles {
 }
 
 /// Coordinate-wise median of the mask region (world mm): the sphere centre of
-/// the geodesic feature (see [`region_median`]). Errors on an empty mask.
+/// the geodesic feature (see `region_median`). Errors on an empty mask.
 pub fn median_centre(mask: &Mask) -> Result<Vec3, VolumeError> {
     let g = &mask.grid;
     let pts: Vec<Vec3> = mask
