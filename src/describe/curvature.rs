@@ -27,7 +27,7 @@ pub struct CurvatureEstimator {
     normals: Vec<Vec3>,
     frames: Vec<(Vec3, Vec3)>,
     tensors: Vec<[f64; 3]>,
-    /// Union-find parents over the vertices, then each vertex's component.
+    /// Each vertex's connected component (`u32::MAX`: on no triangle).
     component_of: Vec<u32>,
     /// Per connected component, in the order of their first triangles.
     components: Vec<Component>,
@@ -156,8 +156,12 @@ impl CurvatureEstimator {
             .zip(&self.point_areas)
             .enumerate()
         {
-            let c = &self.components[self.component_of[v] as usize];
-            let sign = if c.volume6 < 0.0 { -0.5 } else { 0.5 };
+            // A vertex on no triangle has no area (H = 0 below): any sign.
+            let inward = self
+                .components
+                .get(self.component_of[v] as usize)
+                .is_some_and(|c| c.volume6 < 0.0);
+            let sign = if inward { -0.5 } else { 0.5 };
             *h = if area > 0.0 {
                 sign * (k[0] + k[2])
             } else {
@@ -166,65 +170,30 @@ impl CurvatureEstimator {
         }
     }
 
-    /// Labels each vertex with its connected component (union-find over the
-    /// triangles) and sums each component's signed volume and area.
+    /// Labels each vertex with its connected component and sums each
+    /// component's signed volume and area.
     fn orient_components(&mut self, mesh: &QuadMesh) {
-        fn find(parent: &mut [u32], mut x: u32) -> u32 {
-            while parent[x as usize] != x {
-                parent[x as usize] = parent[parent[x as usize] as usize];
-                x = parent[x as usize];
-            }
-            x
-        }
         let p = &mesh.positions;
-        let parent = &mut self.component_of;
-        parent.clear();
-        parent.extend(0..p.len() as u32);
-        for t in &self.triangles {
-            for c in 0..3 {
-                let (a, b) = (find(parent, t[c]), find(parent, t[(c + 1) % 3]));
-                if a != b {
-                    parent[a as usize] = b;
-                }
-            }
-        }
-        for v in 0..p.len() as u32 {
-            parent[v as usize] = find(parent, v);
-        }
-        // Every vertex now points at its root. Each root, in the order of the
-        // first triangles, is marked with its component's slot (a bit above
-        // any vertex index), then every vertex takes its root's mark.
-        const SLOT: u32 = 1 << 31;
+        let count = crate::mesh::quality::component_labels(
+            p.len(),
+            &self.triangles,
+            &mut self.component_of,
+        );
         self.components.clear();
-        for t in &self.triangles {
-            let r = parent[t[0] as usize] as usize;
-            if r < SLOT as usize && parent[r] < SLOT {
-                parent[r] = SLOT | self.components.len() as u32;
-                self.components.push(Component {
-                    origin: p[t[0] as usize],
-                    volume6: 0.0,
-                    area2: 0.0,
-                });
-            }
-        }
-        for v in 0..parent.len() {
-            if parent[v] < SLOT {
-                parent[v] = parent[parent[v] as usize];
-            }
-        }
-        for x in parent.iter_mut() {
-            // A vertex on no triangle (the CLI refuses those) joins component 0.
-            *x = if *x >= SLOT { *x & !SLOT } else { 0 };
-        }
-        if self.components.is_empty() {
-            self.components.push(Component {
+        self.components.resize(
+            count,
+            Component {
                 origin: Vec3::zeros(),
                 volume6: 0.0,
                 area2: 0.0,
-            });
+            },
+        );
+        // Each component's origin: a vertex of its first triangle.
+        for t in self.triangles.iter().rev() {
+            self.components[self.component_of[t[0] as usize] as usize].origin = p[t[0] as usize];
         }
         for t in &self.triangles {
-            let c = &mut self.components[parent[t[0] as usize] as usize];
+            let c = &mut self.components[self.component_of[t[0] as usize] as usize];
             let [a, b, d] = t.map(|i| p[i as usize] - c.origin);
             let cross = b.cross(&d);
             c.volume6 += a.dot(&cross);

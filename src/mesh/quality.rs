@@ -129,13 +129,12 @@ pub fn components(mesh: &TriMesh) -> usize {
     component_volumes(mesh).len()
 }
 
-/// Signed enclosed volume (mm^3) of each connected component of a triangle
-/// surface (by shared vertices), in the order of their first triangles:
-/// positive for a surface facing outwards, negative for one facing inwards
-/// (the wall of a cavity inside an organ, as marching cubes orients it).
-pub fn component_volumes(mesh: &TriMesh) -> Vec<f64> {
-    let n = mesh.positions.len();
-    let mut parent: Vec<u32> = (0..n as u32).collect();
+/// Labels each of `n` vertices with its connected component of `triangles`
+/// (by shared vertices), components numbered in the order of their first
+/// triangles; a vertex on no triangle gets `u32::MAX`. `labels` is the
+/// output and the union-find's buffer (kept between calls: no allocation
+/// once grown). Returns the number of components.
+pub fn component_labels(n: usize, triangles: &[[u32; 3]], labels: &mut Vec<u32>) -> usize {
     fn find(p: &mut [u32], mut x: u32) -> u32 {
         while p[x as usize] != x {
             p[x as usize] = p[p[x as usize] as usize];
@@ -143,24 +142,55 @@ pub fn component_volumes(mesh: &TriMesh) -> Vec<f64> {
         }
         x
     }
-    for t in &mesh.triangles {
+    let parent = labels;
+    parent.clear();
+    parent.extend(0..n as u32);
+    for t in triangles {
         for c in 0..3 {
-            let (a, b) = (find(&mut parent, t[c]), find(&mut parent, t[(c + 1) % 3]));
+            let (a, b) = (find(parent, t[c]), find(parent, t[(c + 1) % 3]));
             if a != b {
                 parent[a as usize] = b;
             }
         }
     }
-    let mut slot = vec![usize::MAX; n];
-    let mut volumes = Vec::new();
-    for t in &mesh.triangles {
-        let r = find(&mut parent, t[0]) as usize;
-        if slot[r] == usize::MAX {
-            slot[r] = volumes.len();
-            volumes.push(0.0);
+    for v in 0..n as u32 {
+        parent[v as usize] = find(parent, v);
+    }
+    // Every vertex now points at its root. Each root, in the order of the
+    // first triangles, is marked with its component's number (a bit above
+    // any vertex index), then every vertex takes its root's mark.
+    const MARK: u32 = 1 << 31;
+    let mut count = 0u32;
+    for t in triangles {
+        // (t[0] may be a root marked already: its entry is then a mark.)
+        let r = parent[t[0] as usize] as usize;
+        if r < MARK as usize && parent[r] < MARK {
+            parent[r] = MARK | count;
+            count += 1;
         }
+    }
+    for v in 0..n {
+        if parent[v] < MARK {
+            parent[v] = parent[parent[v] as usize];
+        }
+    }
+    for x in parent.iter_mut() {
+        *x = if *x >= MARK { *x & !MARK } else { u32::MAX };
+    }
+    count as usize
+}
+
+/// Signed enclosed volume (mm^3) of each connected component of a triangle
+/// surface (by shared vertices), in the order of their first triangles:
+/// positive for a surface facing outwards, negative for one facing inwards
+/// (the wall of a cavity inside an organ, as marching cubes orients it).
+pub fn component_volumes(mesh: &TriMesh) -> Vec<f64> {
+    let mut labels = Vec::new();
+    let count = component_labels(mesh.positions.len(), &mesh.triangles, &mut labels);
+    let mut volumes = vec![0.0; count];
+    for t in &mesh.triangles {
         let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-        volumes[slot[r]] += a.dot(&b.cross(&c)) / 6.0;
+        volumes[labels[t[0] as usize] as usize] += a.dot(&b.cross(&c)) / 6.0;
     }
     volumes
 }
@@ -170,6 +200,42 @@ mod tests {
     use super::*;
     use crate::mesh::cube_sphere;
     use crate::Vec3;
+
+    /// Two spheres, the second facing inwards, and a vertex on no triangle:
+    /// components numbered by first triangle, the stray vertex unlabelled,
+    /// and each volume 4/3 pi r^3 with its orientation's sign (within the
+    /// 3 % an inscribed 6 x 8^2-quad cube-sphere loses: 1.6 %).
+    #[test]
+    fn components_are_labelled_with_their_volumes() {
+        let a = cube_sphere(8, 10.0, Vec3::zeros()).triangulate();
+        let b = cube_sphere(8, 5.0, Vec3::new(30.0, 0.0, 0.0)).triangulate();
+        let na = a.positions.len() as u32;
+        let mut positions = [&a.positions[..], &b.positions[..]].concat();
+        positions.push(Vec3::new(100.0, 0.0, 0.0));
+        let mut triangles = a.triangles.clone();
+        triangles.extend(
+            b.triangles
+                .iter()
+                .map(|t| [t[2] + na, t[1] + na, t[0] + na]),
+        );
+        let mesh = TriMesh {
+            positions,
+            triangles,
+        };
+        let mut labels = Vec::new();
+        let n = mesh.positions.len();
+        assert_eq!(component_labels(n, &mesh.triangles, &mut labels), 2);
+        assert!(labels[..na as usize].iter().all(|&l| l == 0));
+        assert!(labels[na as usize..n - 1].iter().all(|&l| l == 1));
+        assert_eq!(labels[n - 1], u32::MAX);
+        let v = component_volumes(&mesh);
+        let ball = |r: f64| 4.0 / 3.0 * std::f64::consts::PI * r.powi(3);
+        assert!(
+            v.len() == 2 && (v[0] / ball(10.0) - 1.0).abs() < 0.03,
+            "{v:?}"
+        );
+        assert!((v[1] / ball(5.0) + 1.0).abs() < 0.03, "{v:?}");
+    }
 
     #[test]
     fn report_of_a_cube_sphere_on_its_own_surface() {
